@@ -1,0 +1,11 @@
+"""Offline sub-commands of ``avo`` provided by avo_core (no ROS, no pybullet)."""
+
+from __future__ import annotations
+
+import argparse
+
+from avo_core import bench
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    bench.register(sub)

@@ -1,0 +1,78 @@
+"""One configuration, read by the simulator, the planner and the hardware bridges alike.
+
+The shipped defaults are the YAML files beside this module, one per section
+(``scene.yaml`` -> ``cfg["scene"]``, ``solver.yaml`` -> ``cfg["solver"]``, ...).
+A user's parameter file (``--params FILE``) is a YAML mapping with the same
+sections; it may only override keys that exist in the defaults, so a typo is an
+error naming the file and the key instead of a silently ignored setting.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+CONFIG_DIR = Path(__file__).resolve().parent
+
+Config = dict[str, Any]
+
+
+class ConfigError(ValueError):
+    """A configuration file is malformed or names a key that does not exist."""
+
+
+def _read_yaml(path: Path) -> Any:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return yaml.safe_load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+
+
+def default_sections() -> list[str]:
+    """Names of the shipped sections (one YAML file each)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def _merge(base: Config, override: Mapping[str, Any], source: str, where: str = "") -> None:
+    for key, value in override.items():
+        dotted = f"{where}.{key}" if where else str(key)
+        if key not in base:
+            allowed = ", ".join(sorted(map(str, base))) or "(none)"
+            raise ConfigError(f"{source}: unknown key '{dotted}'; allowed here: {allowed}")
+        if isinstance(base[key], dict) and not base[key].get("__open__", False):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{source}: '{dotted}' must be a mapping, got {value!r}")
+            _merge(base[key], value, source, dotted)
+        else:
+            base[key] = copy.deepcopy(value)
+
+
+def load_config(params: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Load the shipped defaults, then apply a parameter file and in-code overrides.
+
+    Returns a plain nested dict: ``cfg["sim"]["dt"]``.
+    """
+    cfg: Config = {}
+    for path in sorted(CONFIG_DIR.glob("*.yaml")):
+        data = _read_yaml(path)
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping at the top level")
+        cfg[path.stem] = data
+    if params is not None:
+        path = Path(params)
+        data = _read_yaml(path)
+        if data is None:
+            data = {}
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{path}: expected a mapping of sections ({', '.join(cfg)})")
+        _merge(cfg, data, str(path))
+    if overrides:
+        _merge(cfg, overrides, "overrides")
+    return cfg

@@ -1,0 +1,1 @@
+"""rclpy nodes, the launcher and the topic/bag tools of the avo stack."""

@@ -1,0 +1,1 @@
+"""pybullet simulation of the Allegro hand and screwdriver, and its ROS node."""
