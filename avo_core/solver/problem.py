@@ -1,0 +1,80 @@
+"""The problem interface CSVTO solves. It knows nothing of hands or screwdrivers.
+
+A trajectory problem has T knots; the decision variables of one particle are a
+``(T, nv)`` array ``x`` (knot-major). Every constraint row belongs to one knot t and
+depends only on the variables of knots t-1 and t (the start state is fixed data of
+the problem, not a variable), so the constraint Jacobian is block bidiagonal and
+``dC dC^T`` block tridiagonal. Inequalities are ``g(x) <= 0``; the solver turns them
+into equalities with squared slacks itself.
+
+Everything is batched: B independent problems (different start states, same
+structure) x N particles. Shapes are written ``(B, N, T, nv)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class Evaluation:
+    """Cost and constraints of a batch of particles, with their derivatives.
+
+    cost:          (B, N)          total cost of each particle
+    cost_grad:     (B, N, T, nv)   d cost / d x
+    eq:            (B, N, T, ne)   equality residuals, want 0
+    eq_jac_prev:   (B, N, T, ne, nv)  d eq[t] / d x[t-1] (zeros at t = 0)
+    eq_jac_cur:    (B, N, T, ne, nv)  d eq[t] / d x[t]
+    ineq:          (B, N, T, ni)   inequality values, want <= 0
+    ineq_jac_prev: (B, N, T, ni, nv)
+    ineq_jac_cur:  (B, N, T, ni, nv)
+    The Jacobian fields may be None when the caller asked for values only.
+    """
+
+    cost: Tensor
+    cost_grad: Tensor | None
+    eq: Tensor
+    eq_jac_prev: Tensor | None
+    eq_jac_cur: Tensor | None
+    ineq: Tensor
+    ineq_jac_prev: Tensor | None
+    ineq_jac_cur: Tensor | None
+
+
+class TrajectoryProblem(Protocol):
+    """What CSVTO needs of a problem."""
+
+    batch_size: int  # B
+    horizon: int  # T
+    knot_dim: int  # nv
+    num_eq: int  # ne rows per knot
+    num_ineq: int  # ni rows per knot
+    eq_names: Sequence[str]  # family name of each equality row (len ne), for error messages
+    ineq_names: Sequence[str]  # family name of each inequality row (len ni)
+    device: torch.device
+    dtype: torch.dtype
+
+    def evaluate(self, x: Tensor, jacobians: bool = True) -> Evaluation:
+        """x: (B, N, T, nv) -> Evaluation."""
+        ...
+
+    def bounds(self) -> tuple[Tensor, Tensor]:
+        """Lower and upper bounds on x, each (B, T, nv) (use +-inf for unbounded)."""
+        ...
+
+    def initial_particles(self, num_particles: int, generators: Sequence[torch.Generator]) -> Tensor:
+        """Default initialisation, (B, N, T, nv); generators[b] drives problem b."""
+        ...
+
+
+# An extra cost term (value function, contact cost): x (B, N, T, nv) -> (cost (B, N),
+# grad (B, N, T, nv)). Used through the solver's hook, never by editing the problem.
+ExtraCost = Callable[[Tensor], tuple[Tensor, Tensor]]
+
+# A custom initialiser (diffusion samples): (problem, N, generators) -> (B, N, T, nv).
+Initializer = Callable[[TrajectoryProblem, int, Sequence[torch.Generator]], Tensor]
