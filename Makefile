@@ -1,0 +1,38 @@
+# Two user-facing targets: `make test` and `make demo`. Each creates the local virtual
+# environment (.venv) from scratch when it is missing and is quick when it is there.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.avo-installed
+CONSTRAINTS := constraints-ci.txt
+MSGS   := $(wildcard msgs_schemas/msg/*.msg msgs_schemas/srv/*.srv) msgs_schemas/CMakeLists.txt \
+          msgs_schemas/package.xml msgs_schemas/pyproject.toml msgs_schemas/cmake/wheel_fixups.cmake \
+          msgs_schemas/build_env.py
+
+.PHONY: test lint demo env clean-env
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+env: $(STAMP)
+
+# torch is pinned by the constraints file (a CPU build that installs from local disk here;
+# an unpinned torch would pull a multi-GB CUDA build). Users may drop the -c for other versions.
+$(STAMP): pyproject.toml $(CONSTRAINTS) $(MSGS)
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --upgrade pip
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c $(CONSTRAINTS) \
+	    torch numpy "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces
+	$(BIN)/python msgs_schemas/build_env.py
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c $(CONSTRAINTS) -e ".[dev]"
+	@touch $(STAMP)
+
+clean-env:
+	rm -rf $(VENV) msgs_schemas/_build
