@@ -1,0 +1,495 @@
+"""Value-function ensembles (AVO, FORMULATION.md section 6).
+
+An ensemble holds M small MLPs V_i(s, t, zeta) -> predicted task cost rho, each with one
+hidden ReLU layer. The members are stored as stacked weight tensors and evaluated with one
+batched ``einsum`` over members, never a Python loop. Inputs are the 15-D planner state
+``s`` (12 planned joints, then the screwdriver XYZ Euler angles), the knot index ``t`` and
+the auxiliary inputs ``zeta``; the whole input vector is z-scored with the training
+statistics (standard deviations floored), the targets are z-scored too, and both
+normalisations travel inside the checkpoint, so a loaded ensemble answers in rad^2.
+
+Shapes: ``S`` state size (15), ``Z`` zeta size (turn 1, regrasp 0), ``D = S + 1 + Z``
+input size, ``H`` hidden width, ``M`` members, ``K`` flattened query states.
+
+The trajectory cost of AVO is
+
+    J_V = alpha * sum_t mean_i V_i(s_t, t, zeta) + beta * sum_t var_i V_i(s_t, t, zeta)
+
+(population variance over members), with analytic gradients with respect to the states.
+:class:`ValueCost` wraps it as the solver's ``ExtraCost`` hook.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+CHECKPOINT_FORMAT = "avo-value-ensemble"
+CHECKPOINT_VERSION = 1
+
+_PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the avo_core package directory
+
+
+class CheckpointError(ValueError):
+    """A value-function checkpoint is missing, unreadable or does not fit the configuration."""
+
+
+@dataclass
+class ValueStats:
+    """Ensemble statistics per query state.
+
+    mean, variance:           (...)     in target units (rad^2)
+    mean_grad, variance_grad: (..., S)  d/d state, or None when not requested
+    """
+
+    mean: Tensor
+    variance: Tensor
+    mean_grad: Tensor | None = None
+    variance_grad: Tensor | None = None
+
+
+class ValueEnsemble(nn.Module):
+    """M one-hidden-layer ReLU MLPs evaluated as one batched tensor op.
+
+    Parameters: ``w1`` (M, D, H), ``b1`` (M, H), ``w2`` (M, H), ``b2`` (M,).
+    Buffers: ``input_mean``/``input_std`` (D,), ``target_mean``/``target_std`` (scalars).
+    Members are initialised independently (uniform +-1/sqrt(fan_in), as nn.Linear).
+    """
+
+    def __init__(
+        self,
+        num_members: int,
+        hidden: int,
+        state_dim: int = 15,
+        zeta_dim: int = 0,
+        mode: str = "",
+        *,
+        generator: torch.Generator | None = None,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__()
+        for name, value, low in (
+            ("num_members", num_members, 1),
+            ("hidden", hidden, 1),
+            ("state_dim", state_dim, 1),
+            ("zeta_dim", zeta_dim, 0),
+        ):
+            if not isinstance(value, int) or value < low:
+                raise ValueError(f"ValueEnsemble: {name} must be an integer >= {low}, got {value!r}")
+        self.num_members = num_members
+        self.hidden = hidden
+        self.state_dim = state_dim
+        self.zeta_dim = zeta_dim
+        self.mode = mode
+        d = self.input_dim
+        kw: dict[str, Any] = {"device": device, "dtype": dtype}
+
+        def uniform(shape: tuple[int, ...], fan_in: int) -> Tensor:
+            bound = 1.0 / math.sqrt(fan_in)
+            u = torch.rand(shape, generator=generator, dtype=dtype)
+            return ((2.0 * u - 1.0) * bound).to(device)
+
+        self.w1 = nn.Parameter(uniform((num_members, d, hidden), d))
+        self.b1 = nn.Parameter(uniform((num_members, hidden), d))
+        self.w2 = nn.Parameter(uniform((num_members, hidden), hidden))
+        self.b2 = nn.Parameter(uniform((num_members,), hidden))
+        self.register_buffer("input_mean", torch.zeros(d, **kw))
+        self.register_buffer("input_std", torch.ones(d, **kw))
+        self.register_buffer("target_mean", torch.zeros((), **kw))
+        self.register_buffer("target_std", torch.ones((), **kw))
+
+    @property
+    def input_dim(self) -> int:
+        """D = state_dim + 1 (knot index) + zeta_dim."""
+        return self.state_dim + 1 + self.zeta_dim
+
+    # ------------------------------------------------------------------ normalisation
+    def set_normalisation(
+        self,
+        input_mean: Tensor,
+        input_std: Tensor,
+        target_mean: float | Tensor,
+        target_std: float | Tensor,
+        std_floor: float = 1e-5,
+    ) -> None:
+        """Store the z-scoring statistics; standard deviations are floored at ``std_floor``."""
+        d = self.input_dim
+        input_mean = torch.as_tensor(input_mean, dtype=self.input_mean.dtype, device=self.input_mean.device)
+        input_std = torch.as_tensor(input_std, dtype=self.input_std.dtype, device=self.input_std.device)
+        if input_mean.shape != (d,) or input_std.shape != (d,):
+            raise ValueError(
+                f"normalisation: input statistics must have shape ({d},) (state {self.state_dim} + knot 1 + "
+                f"zeta {self.zeta_dim}), got {tuple(input_mean.shape)} and {tuple(input_std.shape)}"
+            )
+        tm = torch.as_tensor(target_mean, dtype=self.target_mean.dtype, device=self.target_mean.device)
+        ts = torch.as_tensor(target_std, dtype=self.target_std.dtype, device=self.target_std.device)
+        values = torch.cat([input_mean, input_std, tm.reshape(1), ts.reshape(1)])
+        if not bool(torch.isfinite(values).all()):
+            raise ValueError("normalisation: statistics contain NaN or inf")
+        with torch.no_grad():
+            self.input_mean.copy_(input_mean)
+            self.input_std.copy_(input_std.abs().clamp_min(std_floor))
+            self.target_mean.copy_(tm.reshape(()))
+            self.target_std.copy_(ts.abs().clamp_min(std_floor).reshape(()))
+
+    def fit_normalisation(
+        self, states: Tensor, knots: Tensor, zeta: Tensor | None, targets: Tensor, std_floor: float = 1e-5
+    ) -> None:
+        """Set the statistics from training data: states (K, S), knots (K,), zeta (K, Z), targets (K,)."""
+        u = self.assemble_inputs(states, knots, zeta)
+        y = torch.as_tensor(targets, dtype=u.dtype, device=u.device).reshape(-1)
+        if y.shape[0] != u.shape[0]:
+            raise ValueError(f"fit_normalisation: {u.shape[0]} inputs but {y.shape[0]} targets")
+        self.set_normalisation(
+            u.mean(0), u.std(0, unbiased=False), y.mean(), y.std(unbiased=False), std_floor=std_floor
+        )
+
+    def normalise_targets(self, targets: Tensor) -> Tensor:
+        """Targets in rad^2 -> z-scored targets (for training)."""
+        return (targets - self.target_mean) / self.target_std
+
+    # ------------------------------------------------------------------ evaluation
+    def assemble_inputs(self, states: Tensor, knots: Tensor | int, zeta: Tensor | None) -> Tensor:
+        """Raw input vectors (..., D) from states (..., S), knots (...) and zeta (..., Z).
+
+        ``knots`` and ``zeta`` broadcast against the leading shape of ``states``; ``zeta`` may
+        be None (or have a last dimension of 0) only when the ensemble has no zeta inputs.
+        """
+        ref = self.input_mean
+        states = torch.as_tensor(states, dtype=ref.dtype, device=ref.device)
+        if states.ndim < 1 or states.shape[-1] != self.state_dim:
+            raise ValueError(
+                f"value ensemble '{self.mode}': states must end in {self.state_dim}, "
+                f"got {tuple(states.shape)}"
+            )
+        lead = states.shape[:-1]
+        t = torch.as_tensor(knots, dtype=ref.dtype, device=ref.device)
+        try:
+            t = torch.broadcast_to(t, lead).unsqueeze(-1)
+        except RuntimeError:
+            raise ValueError(
+                f"value ensemble '{self.mode}': knot indices of shape {tuple(t.shape)} do not broadcast "
+                f"to the states' leading shape {tuple(lead)}"
+            ) from None
+        parts = [states, t]
+        if self.zeta_dim > 0:
+            if zeta is None:
+                raise ValueError(f"value ensemble '{self.mode}' needs zeta of size {self.zeta_dim}, got none")
+            z = torch.as_tensor(zeta, dtype=ref.dtype, device=ref.device)
+            if z.ndim < 1 or z.shape[-1] != self.zeta_dim:
+                raise ValueError(
+                    f"value ensemble '{self.mode}': zeta must end in {self.zeta_dim}, got {tuple(z.shape)}"
+                )
+            try:
+                z = torch.broadcast_to(z, (*lead, self.zeta_dim))
+            except RuntimeError:
+                raise ValueError(
+                    f"value ensemble '{self.mode}': zeta of shape {tuple(z.shape)} does not broadcast to "
+                    f"{(*tuple(lead), self.zeta_dim)}"
+                ) from None
+            parts.append(z)
+        elif zeta is not None and torch.as_tensor(zeta).numel() > 0:
+            raise ValueError(
+                f"value ensemble '{self.mode}' takes no zeta, got {tuple(torch.as_tensor(zeta).shape)}"
+            )
+        return torch.cat(parts, dim=-1)
+
+    def forward_normalised(self, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Raw inputs u (K, D) -> (z-scored outputs (M, K), hidden pre-activations (M, K, H))."""
+        un = (u - self.input_mean) / self.input_std
+        pre = torch.einsum("kd,mdh->mkh", un, self.w1) + self.b1.unsqueeze(1)
+        y = torch.einsum("mkh,mh->mk", torch.relu(pre), self.w2) + self.b2.unsqueeze(1)
+        return y, pre
+
+    def forward(self, states: Tensor, knots: Tensor | int, zeta: Tensor | None = None) -> Tensor:
+        """Every member's prediction in target units: states (..., S) -> (M, ...)."""
+        u = self.assemble_inputs(states, knots, zeta)
+        lead = u.shape[:-1]
+        y, _ = self.forward_normalised(u.reshape(-1, self.input_dim))
+        return (y * self.target_std + self.target_mean).reshape(self.num_members, *lead)
+
+    def evaluate(
+        self, states: Tensor, knots: Tensor | int, zeta: Tensor | None = None, gradients: bool = False
+    ) -> ValueStats:
+        """Mean and population variance over members, optionally with d/d state (analytic).
+
+        states (..., S), knots (...), zeta (..., Z) -> ValueStats with (...) and (..., S) fields.
+        """
+        u = self.assemble_inputs(states, knots, zeta)
+        lead = u.shape[:-1]
+        y, pre = self.forward_normalised(u.reshape(-1, self.input_dim))
+        values = y * self.target_std + self.target_mean  # (M, K)
+        mean = values.mean(0)
+        dev = values - mean
+        variance = (dev * dev).mean(0)
+        if not gradients:
+            return ValueStats(mean.reshape(lead), variance.reshape(lead))
+        s = self.state_dim
+        # dV_m/ds_d = target_std * sum_h w2[m,h] 1[pre>0] w1[m,d,h] / input_std[d]
+        active = (pre > 0).to(pre.dtype) * self.w2.unsqueeze(1)  # (M, K, H)
+        g = torch.einsum("mkh,mdh->mkd", active, self.w1[:, :s, :]) * (self.target_std / self.input_std[:s])
+        mean_grad = g.mean(0)
+        variance_grad = 2.0 * torch.einsum("mk,mkd->kd", dev, g) / self.num_members
+        return ValueStats(
+            mean.reshape(lead),
+            variance.reshape(lead),
+            mean_grad.reshape(*lead, s),
+            variance_grad.reshape(*lead, s),
+        )
+
+    # ------------------------------------------------------------------ checkpoints
+    def architecture(self) -> dict[str, Any]:
+        return {
+            "num_members": self.num_members,
+            "hidden": self.hidden,
+            "state_dim": self.state_dim,
+            "zeta_dim": self.zeta_dim,
+            "mode": self.mode,
+        }
+
+
+def trajectory_value_cost(
+    ensemble: ValueEnsemble,
+    states: Tensor,
+    knots: Tensor,
+    zeta: Tensor | None,
+    alpha: float,
+    beta: float,
+    gradients: bool = True,
+) -> tuple[Tensor, Tensor | None, ValueStats]:
+    """J_V of a batch of trajectories.
+
+    states (B, N, T, S), knots broadcastable to (B, N, T), zeta broadcastable to (B, N, T, Z)
+    -> (J_V (B, N), d J_V / d states (B, N, T, S) or None, per-knot ValueStats (B, N, T)).
+    """
+    stats = ensemble.evaluate(states, knots, zeta, gradients=gradients)
+    cost = alpha * stats.mean.sum(-1) + beta * stats.variance.sum(-1)
+    grad = None
+    if gradients:
+        assert stats.mean_grad is not None and stats.variance_grad is not None
+        grad = alpha * stats.mean_grad + beta * stats.variance_grad
+    return cost, grad, stats
+
+
+class ValueCost:
+    """J_V as the solver's ``ExtraCost``: x (B, N, T, nv) -> (cost (B, N), grad (B, N, T, nv)).
+
+    ``states_of(x)`` maps the solver's knot variables to planner states (B, N, T', 15); it must
+    be differentiable in torch (the gradient flows back through it by a vector-Jacobian
+    product). The knot index of state j is ``knot_start + j``; ``knot_start`` is an int or a
+    (B,) tensor (the step within the sub-task under a shrinking horizon) and ``zeta`` is
+    (B, Z) (one per problem) or None for a mode without auxiliary inputs. Update both with
+    :meth:`set_context` before each solve. After a call, ``last_stats`` holds the per-knot
+    ensemble statistics and ``last_cost`` the J_V of every particle, for diagnostics.
+    """
+
+    def __init__(
+        self,
+        ensemble: ValueEnsemble,
+        alpha: float,
+        beta: float,
+        states_of: Callable[[Tensor], Tensor],
+        zeta: Tensor | None = None,
+        knot_start: int | Tensor = 0,
+    ) -> None:
+        self.ensemble = ensemble
+        self.alpha = float(alpha)
+        self.beta = float(beta)
+        self.states_of = states_of
+        self.zeta = zeta
+        self.knot_start = knot_start
+        self.last_stats: ValueStats | None = None
+        self.last_cost: Tensor | None = None
+
+    def set_context(self, zeta: Tensor | None, knot_start: int | Tensor) -> None:
+        self.zeta = zeta
+        self.knot_start = knot_start
+
+    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        with torch.enable_grad():
+            xr = x.detach().requires_grad_(True)
+            states = self.states_of(xr)
+            if states.ndim != 4 or states.shape[:2] != x.shape[:2]:
+                raise ValueError(
+                    f"ValueCost: states_of must return (B, N, T', {self.ensemble.state_dim}) for x of shape "
+                    f"{tuple(x.shape)}, got {tuple(states.shape)}"
+                )
+            b, _, t = states.shape[:3]
+            start = torch.as_tensor(self.knot_start, dtype=states.dtype, device=states.device).reshape(-1)
+            if start.numel() not in (1, b):
+                raise ValueError(f"ValueCost: knot_start must be an int or ({b},), got {tuple(start.shape)}")
+            steps = torch.arange(t, dtype=states.dtype, device=states.device)
+            knots = (start.reshape(-1, 1) + steps).reshape(-1, 1, t)  # (B or 1, 1, T')
+            zeta = None
+            if self.zeta is not None:
+                z = torch.as_tensor(self.zeta, dtype=states.dtype, device=states.device)
+                if z.ndim == 1:
+                    z = z.unsqueeze(0)
+                zeta = z.reshape(z.shape[0], 1, 1, z.shape[-1])  # (B or 1, 1, 1, Z)
+            cost, grad_states, stats = trajectory_value_cost(
+                self.ensemble, states.detach(), knots, zeta, self.alpha, self.beta, gradients=True
+            )
+            assert grad_states is not None
+            (grad_x,) = torch.autograd.grad(states, xr, grad_outputs=grad_states, allow_unused=True)
+        if grad_x is None:
+            grad_x = torch.zeros_like(x)
+        self.last_stats = stats
+        self.last_cost = cost.detach()
+        return cost.detach(), grad_x.detach()
+
+
+# ---------------------------------------------------------------------- checkpoints
+def save_checkpoint(
+    ensemble: ValueEnsemble, path: str | Path, metadata: Mapping[str, Any] | None = None
+) -> Path:
+    """Write the ensemble (architecture, normalisation, weights, format version) to ``path``.
+
+    ``metadata``: free-form provenance (dataset, seeds, command) stored alongside; plain
+    Python values (str, int, float, bool, lists and dicts of them).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    weights = {k: ensemble.state_dict()[k].detach().cpu().clone() for k in ("w1", "b1", "w2", "b2")}
+    norm = {
+        k: ensemble.state_dict()[k].detach().cpu().clone()
+        for k in ("input_mean", "input_std", "target_mean", "target_std")
+    }
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "config": ensemble.architecture(),
+        "normalisation": norm,
+        "weights": weights,
+        "metadata": dict(metadata or {}),
+    }
+    torch.save(payload, path)
+    return path
+
+
+def resolve_checkpoint_path(path: str | Path) -> Path:
+    """An absolute path as is; a relative one against the working directory, else avo_core/."""
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    packaged = _PACKAGE_ROOT / p
+    return packaged if packaged.exists() else p
+
+
+def load_checkpoint(
+    path: str | Path,
+    *,
+    expected_state_dim: int | None = None,
+    expected_zeta_dim: int | None = None,
+    expected_mode: str | None = None,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> ValueEnsemble:
+    """Read a checkpoint written by :func:`save_checkpoint`; every mismatch raises CheckpointError."""
+    p = resolve_checkpoint_path(path)
+    if not p.is_file():
+        raise CheckpointError(
+            f"{path}: value checkpoint not found (looked in the working directory and in {_PACKAGE_ROOT}); "
+            f"train one with `avo train` or set value.modes.<mode>.checkpoint to null"
+        )
+    try:
+        payload = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt files
+        raise CheckpointError(f"{p}: not a readable value checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{p}: not an {CHECKPOINT_FORMAT} checkpoint")
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{p}: checkpoint format version {payload.get('version')!r}, this code reads {CHECKPOINT_VERSION}"
+        )
+    try:
+        arch = payload["config"]
+        ens = ValueEnsemble(
+            int(arch["num_members"]),
+            int(arch["hidden"]),
+            int(arch["state_dim"]),
+            int(arch["zeta_dim"]),
+            str(arch.get("mode", "")),
+            device=device,
+            dtype=dtype,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{p}: malformed architecture record: {exc}") from None
+    for what, expected, got in (
+        ("state size", expected_state_dim, ens.state_dim),
+        ("zeta size", expected_zeta_dim, ens.zeta_dim),
+    ):
+        if expected is not None and expected != got:
+            raise CheckpointError(f"{p}: made for {what} {got}, the configuration expects {expected}")
+    if expected_mode is not None and ens.mode and ens.mode != expected_mode:
+        raise CheckpointError(f"{p}: trained for mode '{ens.mode}', configured for mode '{expected_mode}'")
+    state = {**payload.get("weights", {}), **payload.get("normalisation", {})}
+    own = ens.state_dict()
+    missing = sorted(set(own) - set(state))
+    if missing:
+        raise CheckpointError(f"{p}: missing tensors {missing}")
+    for key, tensor in own.items():
+        if tuple(state[key].shape) != tuple(tensor.shape):
+            raise CheckpointError(
+                f"{p}: tensor '{key}' has shape {tuple(state[key].shape)}, the architecture "
+                f"{ens.architecture()} needs {tuple(tensor.shape)}"
+            )
+    ens.load_state_dict({k: state[k] for k in own})
+    ens.eval()
+    return ens
+
+
+def ensemble_from_config(
+    cfg: Mapping[str, Any],
+    mode: str,
+    *,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> ValueEnsemble:
+    """A fresh (untrained) ensemble with the sizes of ``cfg["value"]`` for ``mode``."""
+    vcfg = cfg["value"]
+    if mode not in vcfg["modes"]:
+        raise ValueError(f"value: unknown mode '{mode}'; configured modes: {', '.join(vcfg['modes'])}")
+    m = vcfg["modes"][mode]
+    return ValueEnsemble(
+        int(vcfg["num_members"]),
+        int(m["hidden"]),
+        int(vcfg["state_dim"]),
+        int(m["zeta_dim"]),
+        mode,
+        generator=generator,
+        device=device,
+        dtype=dtype,
+    )
+
+
+def load_mode_ensembles(
+    cfg: Mapping[str, Any], *, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
+) -> dict[str, ValueEnsemble]:
+    """Load the checkpoint of every mode in ``cfg["value"]["modes"]`` that names one.
+
+    Modes whose checkpoint is null are absent from the result. Sizes are checked against the
+    configuration at load time, so a wrong file fails here and not at the first query.
+    """
+    vcfg = cfg["value"]
+    out: dict[str, ValueEnsemble] = {}
+    for mode, mcfg in vcfg["modes"].items():
+        path = mcfg.get("checkpoint")
+        if not path:
+            continue
+        out[mode] = load_checkpoint(
+            path,
+            expected_state_dim=int(vcfg["state_dim"]),
+            expected_zeta_dim=int(mcfg["zeta_dim"]),
+            expected_mode=mode,
+            device=device,
+            dtype=dtype,
+        )
+    return out
