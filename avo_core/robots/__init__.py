@@ -1,0 +1,1 @@
+"""Robot models: the Allegro V4 right hand (``avo_core.robots.allegro``)."""
