@@ -1,0 +1,85 @@
+# The ROS 2 node graph (ARCHITECTURE.md, "ROS graph"): names, QoS, rates, thresholds, launch lists.
+# Read by avo_ros (nodes, launcher, topic/bag tools). Seconds, radians.
+
+# Nodes follow /clock (the sim bridge publishes it) when true. The launcher sets it per target.
+use_sim_time: false
+
+topics:
+  joint_states: /allegroHand_0/joint_states
+  joint_cmd: /allegroHand_0/joint_cmd
+  mocap: /vicon/screwdriver/screwdriver
+  state: /avo/state
+  contact_mode: /avo/contact_mode
+  events: /avo/events
+  # The planner reports executed actions here (avo_msgs/TaskEvent STEP_DONE, DROPPED, ABORTED).
+  planner_events: /avo/planner/events
+  plan: /avo/plan
+  diagnostics: /avo/planner/diagnostics
+  clock: /clock
+
+services:
+  evaluate_value: /avo/value/evaluate
+  task_start: /avo/task/start
+  task_abort: /avo/task/abort
+
+# History depths. Sensor topics are best effort (sensor-data QoS); the rest reliable.
+qos:
+  sensor_depth: 5
+  state_depth: 1
+  command_depth: 10
+  contact_mode_depth: 1
+  events_depth: 20
+  planner_events_depth: 20
+
+estimator:
+  # A sample older than this (receive time on the estimator's clock) makes the state invalid.
+  max_joint_age_s: 0.1
+  max_mocap_age_s: 0.1
+  # |‖q‖ - 1| above this: the mocap quaternion is rejected as non-unit.
+  quat_norm_tolerance: 0.01
+  # Rotation taking mocap-frame vectors to the world frame, quaternion [x, y, z, w].
+  mocap_to_world_quat: [0.0, 0.0, 0.0, 1.0]
+  # Rotation from the tracked marker body to the screwdriver's pivot frame, [x, y, z, w].
+  marker_to_object_quat: [0.0, 0.0, 0.0, 1.0]
+  # The state is published on every joint_states message; when none arrives for this long it is
+  # published from a timer anyway (then invalid, joint_states stale), so consumers see the fault.
+  watchdog_period_s: 0.05
+
+sequencer:
+  # An invalid /avo/state (or none at all) for longer than this during a task aborts it.
+  invalid_grace_s: 0.5
+  # Screwdriver axis tilt from vertical above this is a drop (FORMULATION.md section 9).
+  drop_tilt_rad: 0.5
+  # Period of the watchdog that checks the state's age and validity during a task.
+  check_period_s: 0.05
+  # /avo/task/start is refused unless a valid state arrived within this many seconds.
+  start_requires_state_within_s: 1.0
+
+launcher:
+  # Stop sequence per node: SIGINT, wait sigint_timeout_s; SIGTERM, wait sigterm_timeout_s; SIGKILL.
+  sigint_timeout_s: 2.5
+  sigterm_timeout_s: 1.5
+  # Supervisor poll period.
+  poll_period_s: 0.1
+  targets:
+    sim:
+      use_sim_time: true
+      nodes:
+        - sim_bridge.node
+        - avo_ros.state_estimator
+        - avo_ros.sequencer
+        - avo_ros.value_server
+    hardware:
+      use_sim_time: false
+      nodes:
+        - hardware_bridge.allegro_can
+        - hardware_bridge.vicon_adapter
+        - avo_ros.state_estimator
+        - avo_ros.sequencer
+        - avo_ros.value_server
+
+tools:
+  # How long `avo topic` / `avo bag` wait for discovery before deciding a topic does not exist.
+  discovery_timeout_s: 2.0
+  # `avo topic hz`: report period.
+  hz_window_s: 1.0
