@@ -1,0 +1,101 @@
+"""State estimator node: joint_states + mocap pose -> /avo/state (avo_msgs/TaskState).
+
+Subscribes (sensor-data QoS) to the hand's ``sensor_msgs/JointState`` and the mocap
+``geometry_msgs/TransformStamped`` of the screwdriver, fuses them with
+:class:`avo_core.estimation.StateFuser` and publishes a TaskState on every joint_states
+message (reliable, depth 1). If joint_states stop, a watchdog timer keeps publishing, then
+invalid, so consumers see the fault. Ages are measured on this node's clock from the
+receive time of each sample. Every change of the invalid reason is logged once.
+
+Run: ``python -m avo_ros.state_estimator --params FILE``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+from avo_msgs.msg import TaskState
+from geometry_msgs.msg import TransformStamped
+from rclpy.context import Context
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from avo_core.estimation import JOINT_NAMES, EstimatorConfig, FusedState, StateFuser
+from avo_ros.common import node_options, now_s, reliable_qos, run_node, sensor_qos
+
+
+def to_message(est: FusedState, stamp: Any) -> TaskState:
+    """A FusedState as a TaskState with header stamp ``stamp`` (builtin_interfaces/Time)."""
+    msg = TaskState()
+    msg.header.stamp = stamp
+    msg.header.frame_id = "world"
+    msg.joint_names = list(JOINT_NAMES)
+    msg.position = est.position.astype(float)
+    msg.velocity = est.velocity.astype(float)
+    q = est.quaternion
+    msg.object_orientation.x, msg.object_orientation.y = float(q[0]), float(q[1])
+    msg.object_orientation.z, msg.object_orientation.w = float(q[2]), float(q[3])
+    msg.object_euler = est.euler.astype(float)
+    msg.valid = bool(est.valid)
+    msg.invalid_reason = est.invalid_reason
+    msg.joint_age = float(est.joint_age)
+    msg.object_age = float(est.object_age)
+    return msg
+
+
+class StateEstimatorNode(Node):
+    def __init__(self, cfg: dict[str, Any], context: Context | None = None) -> None:
+        super().__init__("avo_state_estimator", context=context, **node_options(cfg))
+        ros = cfg["ros"]
+        self.fuser = StateFuser(EstimatorConfig.from_config(ros["estimator"]))
+        self._watchdog = float(ros["estimator"]["watchdog_period_s"])
+        topics, qos = ros["topics"], ros["qos"]
+        self.pub = self.create_publisher(TaskState, topics["state"], reliable_qos(qos["state_depth"]))
+        self.create_subscription(
+            JointState, topics["joint_states"], self._on_joints, sensor_qos(qos["sensor_depth"])
+        )
+        self.create_subscription(
+            TransformStamped, topics["mocap"], self._on_mocap, sensor_qos(qos["sensor_depth"])
+        )
+        self.create_timer(self._watchdog, self._on_timer)
+        self._last_publish = -math.inf
+        self._last_reason: str | None = None
+        self.published = 0
+
+    def _on_joints(self, msg: JointState) -> None:
+        self.fuser.update_joints(msg.name, msg.position, msg.velocity, now_s(self))
+        self.publish()
+
+    def _on_mocap(self, msg: TransformStamped) -> None:
+        r = msg.transform.rotation
+        self.fuser.update_mocap((r.x, r.y, r.z, r.w), now_s(self))
+
+    def _on_timer(self) -> None:
+        if now_s(self) - self._last_publish >= self._watchdog:
+            self.publish()
+
+    def publish(self) -> TaskState:
+        clock_now = self.get_clock().now()
+        t = clock_now.nanoseconds * 1e-9
+        est = self.fuser.estimate(t)
+        if est.invalid_reason != self._last_reason:
+            if est.valid:
+                self.get_logger().info("state valid")
+            else:
+                self.get_logger().warning(f"state invalid: {est.invalid_reason}")
+            self._last_reason = est.invalid_reason
+        msg = to_message(est, clock_now.to_msg())
+        self.pub.publish(msg)
+        self._last_publish = t
+        self.published += 1
+        return msg
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_node(StateEstimatorNode, argv, "avo_ros.state_estimator")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
