@@ -1,0 +1,1 @@
+"""Object models: the pivoting screwdriver (``screwdriver``) and pose rotations (``rotations``)."""
