@@ -233,6 +233,7 @@ class ScrewdriverEnv:
         self._oj = [ojoints[n] for n in OBJECT_JOINTS]
         self._cap = ojoints[CAP_JOINT]
         self._shaft_link = self._oj[2]
+        self._handle_link = ojoints["handle_joint"]
 
         # Dynamics: no built-in damping anywhere, added inertia on the moving hand links.
         added = float(sim["impedance"]["added_inertia"])
@@ -292,6 +293,18 @@ class ScrewdriverEnv:
             raise ValueError(f"scene.hand.nominal_grasp has {len(n)} values, expected 16")
         self._nominal = np.array(n)
         self._ring_hold = np.asarray(hand["ring_hold"], dtype=float)
+        # A visual-only stripe on the handle, so videos show the yaw (no collision, no mass).
+        r = float(sd["handle_radius"])
+        stripe = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=[0.0015, 0.003, 0.45 * float(sd["handle_length"])],
+            rgbaColor=[1.0, 0.85, 0.1, 1.0],
+            physicsClientId=c,
+        )
+        self._stripe = p.createMultiBody(
+            baseMass=0.0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=stripe, physicsClientId=c
+        )
+        self._stripe_offset = [r, 0.0, 0.5 * float(sd["handle_length"])]
         self._clean_state = p.saveState(physicsClientId=c)
 
     def close(self) -> None:
@@ -705,6 +718,13 @@ class ScrewdriverEnv:
     def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
         """An RGB image (H, W, 3) uint8 from the offscreen renderer (camera in ``sim.render``)."""
         rc = self.cfg["sim"]["render"]
+        ls = p.getLinkState(
+            self.obj, self._handle_link, computeForwardKinematics=True, physicsClientId=self.cid
+        )
+        pos, _ = p.multiplyTransforms(
+            ls[4], ls[5], self._stripe_offset, [0, 0, 0, 1], physicsClientId=self.cid
+        )
+        p.resetBasePositionAndOrientation(self._stripe, pos, ls[5], physicsClientId=self.cid)
         w = int(width or rc["width"])
         h = int(height or rc["height"])
         view = p.computeViewMatrixFromYawPitchRoll(

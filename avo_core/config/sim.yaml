@@ -72,10 +72,10 @@ render:
   height: 360
   fps: 20
   # Camera target (world, m), distance (m), yaw/pitch (degrees), vertical field of view (deg).
-  target: [0.0, -0.02, 1.33]
-  distance: 0.40
-  yaw: 50.0
-  pitch: -25.0
+  target: [0.0, -0.03, 1.32]
+  distance: 0.36
+  yaw: 230.0
+  pitch: -20.0
   fov: 50.0
   # `avo render` with no actions file: hold the reset grasp for this many actions.
   hold_actions: 4

@@ -1,0 +1,57 @@
+"""Simulator figures for ``avo bench``: real-time factor of one world, throughput of a batch."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from avo_core.config import load_config
+from sim_bridge.batched import BatchedScrewdriverEnv
+from sim_bridge.env import ScrewdriverEnv
+
+_HOLD_ACTIONS = 10
+_BATCH_WORLDS = 8
+_BATCH_ACTIONS = 3
+
+
+def bench_single(args: argparse.Namespace) -> dict[str, Any]:
+    """One world holding the reset grasp: simulated seconds per wall second, and reset time."""
+    cfg = load_config(getattr(args, "params", None))
+    with ScrewdriverEnv(cfg) as env:
+        t0 = time.perf_counter()
+        resets = 5
+        for seed in range(resets):
+            obs = env.reset(seed=seed)
+        t_reset = (time.perf_counter() - t0) / resets
+        t0 = time.perf_counter()
+        for _ in range(_HOLD_ACTIONS):
+            obs = env.step(obs.q_target)
+        wall = time.perf_counter() - t0
+        steps = _HOLD_ACTIONS * env.substeps
+    return {
+        "sim_realtime_factor": round(obs.t / wall, 2),
+        "sim_step_us": round(1e6 * wall / steps, 1),
+        "sim_reset_ms": round(1e3 * t_reset, 1),
+    }
+
+
+def bench_batched(args: argparse.Namespace) -> dict[str, Any]:
+    """B worlds in one process: physics steps per wall second summed over worlds."""
+    cfg = load_config(getattr(args, "params", None))
+    with BatchedScrewdriverEnv(cfg, _BATCH_WORLDS) as batch:
+        obs = batch.reset(np.arange(_BATCH_WORLDS))
+        t0 = time.perf_counter()
+        for _ in range(_BATCH_ACTIONS):
+            obs = batch.step(obs.q_target)
+        wall = time.perf_counter() - t0
+        steps = _BATCH_WORLDS * _BATCH_ACTIONS * batch.envs[0].substeps
+    return {
+        "sim_batched_steps_per_s": round(steps / wall, 0),
+        "sim_batched_worlds": _BATCH_WORLDS,
+    }
+
+
+BENCHMARKS = {"sim_single": bench_single, "sim_batched": bench_batched}

@@ -1,0 +1,94 @@
+"""Videos of rollouts from pybullet's offscreen renderer (``avo render``, evaluation).
+
+``render_rollout(cfg, "out.gif", seed=3, actions=A)`` resets a world with the seed, executes
+the joint targets ``A`` (T, 16) one action each (or holds the reset grasp), and writes the
+frames, sampled at ``sim.render.fps`` of simulated time, as a GIF (or MP4 when the
+``imageio-ffmpeg`` package is installed). The simulation is deterministic, so the seed and
+the executed actions of an evaluation trial reproduce the trial.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import imageio.v2 as imageio
+import numpy as np
+
+from sim_bridge.env import Observation, ScrewdriverEnv
+
+
+def load_actions(path: str | Path) -> np.ndarray:
+    """Joint targets (T, 16) from a ``.npy`` array or a ``.json`` list of 16-lists
+    (or ``{"actions": [...]}``)."""
+    path = Path(path)
+    if path.suffix == ".npy":
+        arr = np.load(path, allow_pickle=False)
+    elif path.suffix == ".json":
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if isinstance(data, dict):
+            if "actions" not in data:
+                raise ValueError(f"{path}: a JSON object needs an 'actions' key with a (T, 16) list")
+            data = data["actions"]
+        arr = np.asarray(data, dtype=float)
+    else:
+        raise ValueError(f"{path}: actions must be a .npy or .json file, got '{path.suffix}'")
+    arr = np.asarray(arr, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != 16 or len(arr) == 0:
+        raise ValueError(
+            f"{path}: actions have shape {arr.shape}, expected (T, 16) joint targets with T >= 1"
+        )
+    return arr
+
+
+def render_rollout(
+    cfg: dict[str, Any],
+    out: str | Path,
+    seed: int = 0,
+    actions: Sequence[Sequence[float]] | np.ndarray | None = None,
+    width: int | None = None,
+    height: int | None = None,
+) -> tuple[Path, list[Observation]]:
+    """Render one rollout to ``out`` (.gif or .mp4); returns the path and the observations
+    (reset first, then one per action). ``actions=None`` holds the reset grasp for
+    ``sim.render.hold_actions`` actions."""
+    out = Path(out)
+    if out.suffix not in (".gif", ".mp4"):
+        raise ValueError(f"{out}: the video must end in .gif or .mp4")
+    rc = cfg["sim"]["render"]
+    fps = float(rc["fps"])
+    frames: list[np.ndarray] = []
+    with ScrewdriverEnv(cfg) as env:
+        if actions is not None:
+            acts = np.asarray(actions, dtype=float)
+            if acts.ndim != 2 or acts.shape[1] != 16:
+                raise ValueError(f"actions have shape {acts.shape}, expected (T, 16)")
+            for k, a in enumerate(acts):  # refuse before rendering anything
+                try:
+                    env.check_target(a)
+                except ValueError as exc:
+                    raise ValueError(f"action {k}: {exc}") from None
+        obs = [env.reset(seed=seed)]
+        every = max(1, round(1.0 / (fps * env.dt)))
+
+        def grab(e: ScrewdriverEnv) -> None:
+            if e.steps % every == 0:
+                frames.append(e.render(width, height))
+
+        frames.append(env.render(width, height))
+        targets = acts if actions is not None else [obs[0].q_target] * int(rc["hold_actions"])
+        for a in targets:
+            obs.append(env.step(a, on_substep=grab))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix == ".gif":
+        imageio.mimsave(out, frames, duration=1000.0 / fps, loop=0)
+    else:
+        try:
+            imageio.mimsave(out, frames, fps=fps)
+        except (ImportError, ValueError, RuntimeError) as exc:
+            raise RuntimeError(
+                f"writing {out} needs the imageio-ffmpeg package ({exc}); or write a .gif"
+            ) from exc
+    return out, obs
