@@ -1,0 +1,125 @@
+# Real devices: Allegro hand V4 over CAN (or Wonik's ROS 2 stack) and the Vicon bridge.
+# Read by hardware_bridge (driver, emulator, adapters). Units: rad, s, ms where named, PWM counts.
+# Joint limits are NOT here: they come from the robot model (avo_core.robots, parsed from the URDF),
+# the one place the planner, the simulator and this driver read them from.
+
+can:
+  # Any python-can interface: socketcan (can0, the default lab setup), pcan (PCAN_USBBUS1), ...
+  # Tests use python-can's in-process `virtual` interface; `avo hand-emulator` across processes
+  # uses `udp_multicast` (channel = a multicast group) or `socketcan` on a vcan device.
+  interface: socketcan
+  channel: can0
+  bitrate: 1000000
+  device_id: 0
+
+driver:
+  # Positions are reported every period_ms; the control loop runs when all four finger frames of
+  # a period have arrived (paced by the bus, not by a timer): 3 ms -> 333 Hz.
+  period_ms: 3
+  # Switch the servos on at start-up and hold the joints where they are (pdControl). False: the
+  # driver starts with servos off and waits for `pdControl` or `home` on lib_cmd.
+  servo_on_at_start: true
+  # Joint-space PD to torque: pwm = p * (q_target - q) + d * (v_target - v), in PWM counts, then
+  # torque [Nm] = pwm / pwm_per_nm at 12 V. Stiffness p / pwm_per_nm = 4000 / 1200 = 3.33 Nm/rad;
+  # scene.hand.kp = 3.0 Nm/rad is the planner's (and the simulator's) model of this soft
+  # impedance: the same joint, rounded down (the PWM -> torque factor is nominal, at 12 V).
+  # If you change p here, change scene.hand.kp to p / pwm_per_nm so plans stay consistent.
+  p_gain: [4000.0, 4000.0, 4000.0, 4000.0,
+           4000.0, 4000.0, 4000.0, 4000.0,
+           4000.0, 4000.0, 4000.0, 4000.0,
+           4000.0, 4000.0, 4000.0, 4000.0]
+  d_gain: [150.0, 150.0, 150.0, 150.0,
+           150.0, 150.0, 150.0, 150.0,
+           150.0, 150.0, 150.0, 150.0,
+           150.0, 150.0, 150.0, 150.0]
+  pwm_per_nm: 1200.0
+  # Per-joint PWM clamps at 12 V (HARDWARE.md; = Nm x 1200): finger yaw, proximal, medial,
+  # distal 375 / 675 / 450 / 285; thumb 525 / 405 / 270 / 270. Every torque frame is clamped.
+  pwm_limit: [375, 675, 450, 285,
+              375, 675, 450, 285,
+              375, 675, 450, 285,
+              525, 405, 270, 270]
+  # Velocity = finite difference of low-pass filtered positions (first-order filter with this
+  # cut-off, applied to the positions before differencing), as the classic driver does.
+  velocity_cutoff_hz: 40.0
+  # Home pose for lib_cmd `home`, joint_0.0..joint_15.0; approached at home_speed (rad/s).
+  home: [0.0, 0.5, 0.65, 0.65,
+         0.0, 0.5, 0.65, 0.65,
+         0.0, 0.5, 0.65, 0.65,
+         0.7, 0.3, 0.4, 0.4]
+  home_speed: 0.6
+
+command:
+  # Largest allowed distance (rad) between a commanded target and the measured joint position.
+  max_step: 0.25
+  # A target beyond a joint limit or further than max_step from the measured position is
+  # `clip`ped (and logged) or `refuse`d (the whole command is dropped, logged, last target held).
+  # Unknown names, NaN/inf and malformed messages are always refused.
+  out_of_range: clip
+  # No fresh command for this long: hold the last target position with zero target velocity (the
+  # command's velocity feed-forward, if any, is dropped) and log once until commands return.
+  watchdog_timeout: 0.2
+
+fault:
+  # CAN fault policy (see hardware_bridge/driver.py for the full table).
+  #  - A gap in position reports up to silent_ms is a drop-out: nothing is sent (the hand keeps its
+  #    last torque), counted and logged; the loop resumes with the next complete set.
+  #  - No complete position set for silent_ms (silent bus), a failed CAN write, or the hand
+  #    reporting over-temperature / internal communication fault -> `on_silent` policy:
+  #      servo_off: zero torque + servo off (fingers go limp; an object may drop, the hand is safe);
+  #                 needs `pdControl` or `home` on lib_cmd to re-arm. The classic driver's choice.
+  #      hold:      keep the servos on with the last torque, resume PD when reports return.
+  #                 Keeps a grasp through a drop-out but pushes blind while the bus is silent.
+  silent_ms: 12
+  on_silent: servo_off
+  # A joint at its PWM clamp that does not move (stalled, blocked or stuck) for stall_time s:
+  # `relax` sets that joint's target to its measured position (no sustained stall current), or
+  # `servo_off`. A joint counts as not moving below stall_velocity rad/s.
+  stall_time: 0.5
+  stall_velocity: 0.05
+  on_stall: relax
+  # Consecutive complete sets arriving later than this (ms) count as late and are logged.
+  late_ms: 6
+
+emulator:
+  # Firmware emulator joint model: I qdd = tau - b qd, tau = pwm / pwm_per_nm, hard stops at the
+  # joint limits; integrated in substeps of substep_ms.
+  inertia: 1.0e-3
+  damping: 0.02
+  substep_ms: 0.5
+  # Initial joint positions (joint_0.0..joint_15.0); null = driver.home.
+  initial: null
+  hardware_version: 0x0400
+  firmware_version: 0x0401
+  serial: AH4R0001
+  temperature_c: 32
+  # In-process virtual bus channel for `--emulate`.
+  channel: avo-allegro-emulator
+
+wonik:
+  # Wonik's ros2_control stack: ah_joint<F><J>, F = 0 thumb, 1 index, 2 middle, 3 ring.
+  state_topic: /joint_states
+  command_topic: /allegro_hand_position_controller/commands
+  # Topics of our convention the adapter serves.
+  joint_states_topic: /allegroHand_0/joint_states
+  joint_cmd_topic: /allegroHand_0/joint_cmd
+
+vicon:
+  # `transform`: ethz-asl vicon_bridge, geometry_msgs/TransformStamped on /vicon/<subject>/<segment>.
+  # `pose`: OPT4SMART ros2-vicon-receiver, geometry_msgs/PoseStamped on /<namespace>/<subject>/<segment>.
+  source: transform
+  source_topic: /vicon_raw/screwdriver/screwdriver
+  output_topic: /vicon/screwdriver/screwdriver
+  frame_id: world
+  child_frame_id: vicon/screwdriver/screwdriver
+  # mocap frame -> world frame: p_world = R(quat) p_mocap + xyz; quaternion (x, y, z, w).
+  mocap_to_world_xyz: [0.0, 0.0, 0.0]
+  mocap_to_world_quat: [0.0, 0.0, 0.0, 1.0]
+  # A sample whose quaternion norm differs from 1 by more than this is rejected (an all-zero
+  # quaternion is the receiver's "occluded"); accepted ones are renormalised.
+  quat_norm_tolerance: 0.05
+  # Reject a sample that moved more than these from the last good one (m, rad) ...
+  jump_distance: 0.05
+  jump_angle: 0.5
+  # ... unless the last good sample is older than this (s): then accept and re-anchor.
+  stale_age: 0.5

@@ -1,0 +1,506 @@
+"""Allegro V4 control loop over python-can: PD to torque, command checks, watchdog, fault policy.
+
+No ROS here: ``allegro_can.py`` wraps this in a node. One thread owns the bus. The loop is
+paced by the hand: it runs once all four finger position frames of a report period have
+arrived (333 Hz at 3 ms), never by a timer (which destabilised the bus in the classic driver).
+
+Each cycle: positions -> low-pass filter -> finite-difference velocity -> target update
+(homing ramp, watchdog) -> ``pwm = p (q* - q) + d (v* - v)`` -> per-joint PWM clamp -> four
+torque frames. Published effort is the commanded torque ``pwm / pwm_per_nm`` (the V4 has no
+torque sensing).
+
+Commands (``command()``): refused, with the reason logged, when a name is unknown or repeated,
+a value is NaN/inf, lengths differ, only efforts are given, or the servos are off. A target
+beyond a joint limit or further than ``command.max_step`` from the measured position is clipped
+(or, with ``command.out_of_range: refuse``, refused), naming the joints and amounts.
+
+Watchdog: no command for ``command.watchdog_timeout`` -> hold the last target position with
+zero target velocity; logged once, and again when commands return.
+
+Fault policy (``fault`` section of hardware.yaml):
+
+- dropped / late frames (a period without a complete set; interval > ``late_ms``): hold,
+  nothing is sent and the hand keeps its last torque; counted and logged.
+- silent bus (no complete set for ``silent_ms``) or a failed CAN write: ``on_silent``, either
+  ``servo_off`` (zero torque, servo off; re-arm with pdControl/home) or ``hold`` (servos stay
+  on with the last torque; PD resumes when reports return).
+- no reports within ``STARTUP_TIMEOUT`` of start-up: fault, servos never switched on.
+- hand-info status over-temperature / internal communication fault (polled at 1 Hz): servo
+  off whatever ``on_silent`` says (heat hurts the motors).
+- stalled joint (at its PWM clamp, slower than ``stall_velocity``, for ``stall_time``):
+  ``on_stall``, either ``relax`` (its target := its measured position) or ``servo_off``.
+
+Every reaction is logged with its reason and recorded in ``events`` (kind, message).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+
+from hardware_bridge import protocol as P
+from hardware_bridge.joints import JOINT_INDEX, JOINT_NAMES, N_JOINTS, joint_limits
+
+_LOG = logging.getLogger("hardware_bridge.driver")
+STARTUP_TIMEOUT = 1.0  # s without any complete position set after start: the hand is not there
+INFO_POLL = 1.0  # s between hand-info requests (status bits: servo, over-temperature, comm fault)
+
+OFF, ENABLED, FAULT = "off", "enabled", "fault"
+
+
+@dataclass
+class DriverState:
+    """One control cycle's snapshot; arrays are (16,) in joint_0.0..joint_15.0 order."""
+
+    stamp: float  # time.time() of the cycle
+    cycle: int
+    q: np.ndarray
+    v: np.ndarray
+    effort: np.ndarray  # commanded torque, Nm
+    target: np.ndarray
+    mode: str
+    fault: str
+
+
+@dataclass
+class CommandResult:
+    accepted: bool
+    message: str
+    clipped: list[str] = field(default_factory=list)
+
+
+class AllegroDriver:
+    """Drives one Allegro V4 hand on a python-can bus.
+
+    ``cfg`` is the loaded config (section ``hardware`` is used). ``bus`` may be given (tests
+    share a virtual bus with the emulator); otherwise it is opened from ``hardware.can``.
+    ``on_cycle(state)`` is called from the bus thread after each control cycle.
+    """
+
+    def __init__(
+        self,
+        cfg: dict[str, Any],
+        bus: can.BusABC | None = None,
+        on_cycle: Callable[[DriverState], None] | None = None,
+        log: Callable[[int, str], None] | None = None,
+    ) -> None:
+        hw = cfg["hardware"]
+        drv, cmd, flt = hw["driver"], hw["command"], hw["fault"]
+        self.device_id = int(hw["can"]["device_id"])
+        self.period = float(drv["period_ms"]) / 1000.0
+        self.p = self._vec(drv["p_gain"], "driver.p_gain")
+        self.d = self._vec(drv["d_gain"], "driver.d_gain")
+        self.pwm_limit = self._vec(drv["pwm_limit"], "driver.pwm_limit")
+        self.pwm_per_nm = float(drv["pwm_per_nm"])
+        self.cutoff = float(drv["velocity_cutoff_hz"])
+        self.home = self._vec(drv["home"], "driver.home")
+        self.home_speed = float(drv["home_speed"])
+        self.servo_on_at_start = bool(drv["servo_on_at_start"])
+        self.max_step = float(cmd["max_step"])
+        self.refuse_out_of_range = self._choice(
+            cmd["out_of_range"], ("clip", "refuse"), "command.out_of_range"
+        )
+        self.watchdog_timeout = float(cmd["watchdog_timeout"])
+        self.silent = float(flt["silent_ms"]) / 1000.0
+        self.hold_on_silent = self._choice(flt["on_silent"], ("servo_off", "hold"), "fault.on_silent")
+        self.stall_time = float(flt["stall_time"])
+        self.stall_velocity = float(flt["stall_velocity"])
+        self.servo_off_on_stall = self._choice(flt["on_stall"], ("relax", "servo_off"), "fault.on_stall")
+        self.late = float(flt["late_ms"]) / 1000.0
+        self.lower, self.upper = joint_limits()
+        if np.any(self.home < self.lower) or np.any(self.home > self.upper):
+            raise ValueError("hardware.driver.home is outside the joint limits; fix the config")
+        if np.any(self.pwm_limit <= 0) or np.any(self.p < 0) or np.any(self.d < 0):
+            raise ValueError("hardware.driver: pwm_limit must be > 0 and gains >= 0")
+
+        self._own_bus = bus is None
+        if bus is None:
+            c = hw["can"]
+            bus = can.Bus(interface=c["interface"], channel=c["channel"], bitrate=int(c["bitrate"]))
+        self.bus = bus
+        self.on_cycle = on_cycle
+        self._log = log or (lambda level, msg: _LOG.log(level, msg))
+        self.events: deque[tuple[float, str, str]] = deque(maxlen=500)
+
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self.mode = OFF
+        self.fault = ""
+        self.hand_info: P.HandInfo | None = None
+        self.serial: str | None = None
+        # measurement
+        self._raw = np.zeros(N_JOINTS)
+        self._seen = np.zeros(4, dtype=bool)
+        self._have_q = False
+        self.q = np.zeros(N_JOINTS)
+        self._qf = np.zeros(N_JOINTS)
+        self.v = np.zeros(N_JOINTS)
+        # control
+        self.target = np.zeros(N_JOINTS)
+        self.v_target = np.zeros(N_JOINTS)
+        self._homing = False
+        self.pwm = np.zeros(N_JOINTS)
+        self._stall_since = np.full(N_JOINTS, math.nan)
+        # timing
+        self.cycles = 0
+        self.cycle_times: deque[float] = deque(maxlen=2000)  # monotonic time of each cycle
+        self.late_cycles = 0
+        self.dropouts = 0
+        self._t_start = 0.0
+        self._t_cycle = math.nan
+        self._t_cmd = -math.inf
+        self._watchdog_tripped = False
+        self._holding_blind = False
+        self._t_info = 0.0
+
+    # ------------------------------------------------------------------ helpers
+
+    @staticmethod
+    def _vec(values: Sequence[float], key: str) -> np.ndarray:
+        a = np.asarray(values, dtype=np.float64)
+        if a.shape != (N_JOINTS,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"hardware.{key} needs 16 finite values (joint_0.0..joint_15.0), got {values!r}")
+        return a
+
+    @staticmethod
+    def _choice(value: str, allowed: tuple[str, str], key: str) -> bool:
+        if value not in allowed:
+            raise ValueError(f"hardware.{key} is {value!r}; use one of {', '.join(allowed)}")
+        return value == allowed[1]
+
+    def _event(self, level: int, kind: str, msg: str) -> None:
+        self.events.append((time.monotonic(), kind, msg))
+        self._log(level, f"[{kind}] {msg}")
+
+    def _send(self, msg: can.Message) -> bool:
+        try:
+            self.bus.send(msg, timeout=self.period)
+            return True
+        except can.CanError as exc:
+            self._on_fault(f"CAN write failed ({exc})", force_off=False, write_failed=True)
+            return False
+
+    def _names(self, mask: np.ndarray) -> str:
+        return ", ".join(JOINT_NAMES[i] for i in np.flatnonzero(mask))
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> AllegroDriver:
+        """Ask for periodic positions and the hand's identity, then run the loop in a thread."""
+        self._running = True
+        self._t_start = time.monotonic()
+        self._send(P.set_period_frame(int(round(self.period * 1000)), 0, 0, self.device_id))
+        self._send(P.remote_request(P.ID_HAND_INFO, self.device_id))
+        self._send(P.remote_request(P.ID_SERIAL, self.device_id))
+        self._t_info = self._t_start
+        self._thread = threading.Thread(target=self._loop, name="allegro-can", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Zero torque, servos off (fingers go limp), stop reports, close the bus if we opened it."""
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+            self._thread = None
+        self._servo_off("driver stopped")
+        try:
+            self.bus.send(P.set_period_frame(0, 0, 0, self.device_id), timeout=self.period)
+        except can.CanError:
+            pass
+        if self._own_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> AllegroDriver:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ operator interface
+
+    def lib_cmd(self, word: str) -> CommandResult:
+        """Classic lib_cmd words: ``pdControl`` (servo on, hold here), ``home``, ``off``."""
+        word = word.strip()
+        with self._lock:
+            if word == "off":
+                self._servo_off("lib_cmd off")
+                return CommandResult(True, "servos off")
+            if word in ("pdControl", "home"):
+                if not self._have_q or self._reports_silent(time.monotonic()):
+                    msg = f"lib_cmd {word} refused: no fresh position reports from the hand"
+                    self._event(logging.WARNING, "refuse", msg)
+                    return CommandResult(False, msg)
+                self._arm(f"lib_cmd {word}")
+                self._homing = word == "home"
+                return CommandResult(True, "homing" if self._homing else "holding current position")
+        msg = f"lib_cmd {word!r} not supported; use one of: home, off, pdControl"
+        self._event(logging.WARNING, "refuse", msg)
+        return CommandResult(False, msg)
+
+    def command(
+        self,
+        names: Sequence[str],
+        positions: Sequence[float],
+        velocities: Sequence[float] = (),
+        efforts: Sequence[float] = (),
+    ) -> CommandResult:
+        """Set position targets (and optional target velocities) of the named joints."""
+        with self._lock:
+            res = self._check_command(list(names), positions, velocities, efforts)
+            if not res.accepted:
+                self._event(logging.WARNING, "refuse", res.message)
+            return res
+
+    def _check_command(self, names, positions, velocities, efforts) -> CommandResult:
+        if len(positions) == 0:
+            if len(efforts):
+                return CommandResult(False, "effort-only joint_cmd refused: send position targets")
+            return CommandResult(False, "joint_cmd without positions refused")
+        unknown = [n for n in names if n not in JOINT_INDEX]
+        if unknown:
+            return CommandResult(
+                False, f"joint_cmd refused: unknown joint names {unknown}; expected joint_0.0..joint_15.0"
+            )
+        if len(set(names)) != len(names):
+            return CommandResult(False, f"joint_cmd refused: repeated joint names in {names}")
+        if len(positions) != len(names) or (len(velocities) and len(velocities) != len(names)):
+            return CommandResult(
+                False,
+                f"joint_cmd refused: {len(names)} names but {len(positions)} positions, "
+                f"{len(velocities)} velocities",
+            )
+        idx = np.array([JOINT_INDEX[n] for n in names], dtype=np.int64)
+        pos = np.asarray(positions, dtype=np.float64)
+        vel = np.asarray(velocities, dtype=np.float64) if len(velocities) else np.zeros(len(idx))
+        bad = ~np.isfinite(pos) | ~np.isfinite(vel)
+        if np.any(bad):
+            bad_names = [names[i] for i in np.flatnonzero(bad)]
+            return CommandResult(False, f"joint_cmd refused: NaN/inf for {bad_names}")
+        if self.mode != ENABLED:
+            why = f"servos are {self.mode}" + (f" ({self.fault})" if self.fault else "")
+            return CommandResult(False, f"joint_cmd refused: {why}; send pdControl on lib_cmd")
+        want = pos.copy()
+        pos = np.clip(pos, self.lower[idx], self.upper[idx])
+        lim_hit = pos != want
+        q = self.q[idx]
+        stepped = np.clip(pos, q - self.max_step, q + self.max_step)
+        step_hit = stepped != pos
+        notes = []
+        if np.any(lim_hit):
+            notes.append(
+                "beyond joint limits: "
+                + ", ".join(f"{names[i]} {want[i]:.3f}->{pos[i]:.3f}" for i in np.flatnonzero(lim_hit))
+            )
+        if np.any(step_hit):
+            notes.append(
+                f"step beyond max_step {self.max_step} rad from measured: "
+                + ", ".join(f"{names[i]} {pos[i]:.3f}->{stepped[i]:.3f}" for i in np.flatnonzero(step_hit))
+            )
+        clipped = [names[i] for i in np.flatnonzero(lim_hit | step_hit)]
+        if notes and self.refuse_out_of_range:
+            return CommandResult(False, "joint_cmd refused, " + "; ".join(notes), clipped)
+        if notes:
+            self._event(logging.WARNING, "clip", "joint_cmd clipped, " + "; ".join(notes))
+        self.target[idx] = stepped
+        self.v_target[idx] = vel
+        self._homing = False
+        self._t_cmd = time.monotonic()
+        if self._watchdog_tripped:
+            self._event(logging.INFO, "watchdog", "joint_cmd stream resumed")
+        self._watchdog_tripped = False
+        return CommandResult(True, "; ".join(notes) or "ok", clipped)
+
+    def state(self) -> DriverState:
+        with self._lock:
+            return self._snapshot()
+
+    def _snapshot(self) -> DriverState:
+        return DriverState(
+            stamp=time.time(),
+            cycle=self.cycles,
+            q=self.q.copy(),
+            v=self.v.copy(),
+            effort=self.pwm / self.pwm_per_nm,
+            target=self.target.copy(),
+            mode=self.mode,
+            fault=self.fault,
+        )
+
+    # ------------------------------------------------------------------ mode changes (lock held)
+
+    def _arm(self, reason: str) -> None:
+        self.target = self.q.copy()
+        self.v_target[:] = 0.0
+        self._stall_since[:] = math.nan
+        self._t_cmd = time.monotonic()
+        self._watchdog_tripped = False
+        if self._send(P.servo_on(self.device_id)):
+            self.mode, self.fault = ENABLED, ""
+            self._holding_blind = False
+            self._event(logging.INFO, "mode", f"servos on, holding measured position ({reason})")
+
+    def _servo_off(self, reason: str) -> None:
+        self.pwm[:] = 0.0
+        self._homing = False
+        try:
+            for f in range(4):
+                self.bus.send(P.torque_frame(f, np.zeros(4), self.device_id), timeout=self.period)
+            self.bus.send(P.servo_off(self.device_id), timeout=self.period)
+        except can.CanError as exc:
+            reason += f"; servo-off frames could not be sent ({exc})"
+        if self.mode != OFF or reason != "driver stopped":
+            self._event(logging.WARNING, "mode", f"servos off: {reason}")
+        self.mode = OFF
+
+    def _on_fault(self, reason: str, force_off: bool, write_failed: bool = False) -> None:
+        if self.mode == FAULT or (self._holding_blind and not force_off):
+            return
+        if self.mode == ENABLED and self.hold_on_silent and not force_off:
+            self._holding_blind = True
+            self._event(logging.ERROR, "fault", f"{reason}: policy hold, servos stay on with the last torque")
+            return
+        if self.mode == ENABLED or force_off or write_failed:
+            if not write_failed:
+                self._servo_off(reason)
+            else:
+                self.pwm[:] = 0.0
+        self.mode, self.fault = FAULT, reason
+        self._event(logging.ERROR, "fault", f"{reason}: servos off, send pdControl or home to re-arm")
+
+    def _reports_silent(self, now: float) -> bool:
+        return math.isnan(self._t_cycle) or now - self._t_cycle > self.silent
+
+    # ------------------------------------------------------------------ the loop
+
+    def _loop(self) -> None:
+        armed_at_start = not self.servo_on_at_start
+        while self._running:
+            msg = self.bus.recv(timeout=0.002)
+            now = time.monotonic()
+            publish: DriverState | None = None
+            with self._lock:
+                if msg is not None:
+                    self._handle(msg)
+                if self._seen.all():
+                    self._seen[:] = False
+                    self._cycle(now)
+                    if not armed_at_start:
+                        armed_at_start = True
+                        self._arm("start-up")
+                    publish = self._snapshot()
+                self._supervise(now)
+            if publish is not None and self.on_cycle is not None:
+                self.on_cycle(publish)
+
+    def _handle(self, msg: can.Message) -> None:
+        try:
+            dev, frame = P.decode(msg)
+        except P.ProtocolError as exc:
+            self._event(logging.WARNING, "protocol", f"ignored frame: {exc}")
+            return
+        if dev != self.device_id:
+            return
+        if isinstance(frame, P.Positions):
+            self._raw[4 * frame.finger : 4 * frame.finger + 4] = frame.rad
+            self._seen[frame.finger] = True
+        elif isinstance(frame, P.HandInfo):
+            self.hand_info = frame
+            if frame.over_temperature or frame.comm_fault:
+                what = "over-temperature" if frame.over_temperature else "internal communication fault"
+                self._on_fault(f"hand reports {what}", force_off=True)
+        elif isinstance(frame, P.Serial):
+            self.serial = frame.serial
+
+    def _supervise(self, now: float) -> None:
+        if now - self._t_info > INFO_POLL:
+            self._t_info = now
+            self._send(P.remote_request(P.ID_HAND_INFO, self.device_id))
+        if math.isnan(self._t_cycle):
+            if now - self._t_start > STARTUP_TIMEOUT and self.mode != FAULT:
+                self._on_fault(f"no position reports within {STARTUP_TIMEOUT} s of start-up", force_off=True)
+            return
+        if now - self._t_cycle > self.silent:
+            gap_ms = 1000 * (now - self._t_cycle)
+            self._on_fault(f"silent bus: no complete position set for {gap_ms:.1f} ms", force_off=False)
+
+    def _cycle(self, now: float) -> None:
+        q = self._raw.copy()
+        if not self._have_q:
+            self._qf[:] = q
+            self._have_q = True
+            dt = self.period
+        else:
+            dt = float(np.clip(now - self._t_cycle, 0.5 * self.period, 5.0 * self.period))
+            gap = now - self._t_cycle
+            if gap > self.late:
+                self.late_cycles += 1
+                self.dropouts += int(gap / self.period + 0.5) - 1
+                if self.late_cycles <= 10 or self.late_cycles % 100 == 0:
+                    self._event(logging.WARNING, "late", f"position set {1000 * gap:.1f} ms after the last")
+        if self._holding_blind:
+            self._holding_blind = False
+            gap_ms = 1000 * (now - self._t_cycle)
+            self._event(logging.WARNING, "fault", f"position reports back after {gap_ms:.1f} ms")
+        alpha = 1.0 - math.exp(-2.0 * math.pi * self.cutoff * dt)
+        qf = self._qf + alpha * (q - self._qf)
+        self.v = (qf - self._qf) / dt
+        self._qf = qf
+        self.q = q
+        self._t_cycle = now
+        self.cycles += 1
+        self.cycle_times.append(now)
+        if self.mode != ENABLED:
+            return
+        if now - self._t_cmd > self.watchdog_timeout and not self._watchdog_tripped:
+            self._watchdog_tripped = True
+            self.v_target[:] = 0.0
+            self._event(
+                logging.WARNING,
+                "watchdog",
+                f"no joint_cmd for {self.watchdog_timeout} s: holding the last target, target velocity 0",
+            )
+        if self._homing:
+            step = self.home_speed * dt
+            self.target += np.clip(self.home - self.target, -step, step)
+            if np.allclose(self.target, self.home):
+                self._homing = False
+        elif np.any(self.v_target):
+            self.target = np.clip(self.target + self.v_target * dt, self.lower, self.upper)
+        pwm = self.p * (self.target - q) + self.d * (self.v_target - self.v)
+        pwm = np.clip(pwm, -self.pwm_limit, self.pwm_limit)
+        self._check_stall(now, pwm)
+        if self.mode != ENABLED:
+            return
+        self.pwm = np.rint(pwm)
+        for f in range(4):
+            if not self._send(P.torque_frame(f, self.pwm[4 * f : 4 * f + 4], self.device_id)):
+                return
+
+    def _check_stall(self, now: float, pwm: np.ndarray) -> None:
+        stalled = (np.abs(pwm) >= self.pwm_limit) & (np.abs(self.v) < self.stall_velocity)
+        self._stall_since[~stalled] = math.nan
+        self._stall_since[stalled & np.isnan(self._stall_since)] = now
+        over = stalled & (now - self._stall_since >= self.stall_time)
+        if not np.any(over):
+            return
+        names = self._names(over)
+        reason = f"{names} at the PWM clamp without moving for {self.stall_time} s (stalled or stuck)"
+        if self.servo_off_on_stall:
+            self._on_fault(reason, force_off=True)
+        else:
+            self.target[over] = self.q[over]
+            self.v_target[over] = 0.0
+            pwm[over] = self.p[over] * 0.0 - self.d[over] * self.v[over]
+            self._stall_since[over] = math.nan
+            self._event(logging.ERROR, "stall", f"{reason}: target relaxed to the measured position")

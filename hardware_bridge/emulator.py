@@ -1,0 +1,270 @@
+"""Allegro V4 firmware emulator on a python-can bus, with fault injection.
+
+It answers the V4 protocol like the hand does: servo on/off, set-period (positions, IMU and
+temperatures reported every period), torque frames that drive a simple joint model,
+remote requests for hand info, serial number and positions. It is the test double of the
+hand for the driver (python-can ``virtual`` bus in one process) and a stand-in for a lab
+dry run (``avo hand-emulator`` on ``udp_multicast`` or a ``vcan`` device).
+
+Joint model, per joint: ``I qdd = tau - b qd`` with ``tau = pwm / pwm_per_nm`` while the servos
+are on (zero when off: limp), hard stops at the joint limits, integrated in fixed substeps.
+
+Faults to inject (all thread-safe, effective immediately):
+- ``drop_frames(n, finger)``: the next n position frames (of one finger or any) are not sent;
+- ``delay_frames(delay_s, n)``: the next n report instants are sent ``delay_s`` late;
+- ``set_silent(True)``: the hand sends nothing at all (unplugged cable, dead firmware);
+- ``stick_joint(j)``: joint j stops moving whatever torque it gets (blocked or broken gear);
+- ``set_status_fault(over_temperature=..., comm_fault=...)``: status bits of the hand info.
+"""
+
+from __future__ import annotations
+
+import heapq
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import can
+import numpy as np
+
+from hardware_bridge import protocol as P
+from hardware_bridge.joints import N_JOINTS, joint_limits
+
+
+class HandEmulator:
+    """The hand's firmware: owns a python-can bus and two threads (receive, report + physics)."""
+
+    def __init__(
+        self,
+        cfg: dict[str, Any],
+        interface: str = "virtual",
+        channel: str | None = None,
+        bus: can.BusABC | None = None,
+        **bus_kwargs: Any,
+    ) -> None:
+        hw = cfg["hardware"]
+        em = hw["emulator"]
+        self.device_id = int(hw["can"]["device_id"])
+        self.pwm_per_nm = float(hw["driver"]["pwm_per_nm"])
+        self.inertia = float(em["inertia"])
+        self.damping = float(em["damping"])
+        self.substep = float(em["substep_ms"]) / 1000.0
+        self.serial = str(em["serial"])
+        self.hardware_version = int(em["hardware_version"])
+        self.firmware_version = int(em["firmware_version"])
+        self.temperature_c = int(em["temperature_c"])
+        self.lower, self.upper = joint_limits()
+        initial = em["initial"] if em["initial"] is not None else hw["driver"]["home"]
+        q0 = np.asarray(initial, dtype=np.float64)
+        if q0.shape != (N_JOINTS,):
+            raise ValueError(f"hardware.emulator.initial needs 16 values, got {q0.shape}")
+        self._own_bus = bus is None
+        self.bus = bus or can.Bus(interface=interface, channel=channel or em["channel"], **bus_kwargs)
+
+        self._lock = threading.Lock()
+        self.q = np.clip(q0, self.lower, self.upper)
+        self.qd = np.zeros(N_JOINTS)
+        self.pwm = np.zeros(N_JOINTS)
+        self.servo_on = False
+        self.period_ms = [0, 0, 0]  # position, imu, temperature
+        self.over_temperature = False
+        self.comm_fault = False
+        # fault injection
+        self._silent = False
+        self._drop: dict[int | None, int] = {}
+        self._delay: tuple[float, int] = (0.0, 0)
+        self._stuck = np.zeros(N_JOINTS, dtype=bool)
+        # what the host did (for tests and `avo hand-emulator` statistics)
+        self.torque_frames = 0
+        self.max_abs_pwm = np.zeros(N_JOINTS)
+        self.position_sets_sent = 0
+        self.servo_events: deque[tuple[float, bool]] = deque(maxlen=100)
+
+        self._running = False
+        self._threads: list[threading.Thread] = []
+        self._pending: list[tuple[float, int, can.Message]] = []  # heap of delayed frames
+        self._seq = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> HandEmulator:
+        self._running = True
+        self._threads = [
+            threading.Thread(target=self._rx_loop, name="emulator-rx", daemon=True),
+            threading.Thread(target=self._tick_loop, name="emulator-tick", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+        return self
+
+    def stop(self) -> None:
+        self._running = False
+        for t in self._threads:
+            t.join(timeout=1.0)
+        self._threads = []
+        if self._own_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> HandEmulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ fault injection
+
+    def drop_frames(self, n: int, finger: int | None = None) -> None:
+        with self._lock:
+            self._drop[finger] = self._drop.get(finger, 0) + int(n)
+
+    def delay_frames(self, delay_s: float, n: int) -> None:
+        with self._lock:
+            self._delay = (float(delay_s), int(n))
+
+    def set_silent(self, silent: bool) -> None:
+        with self._lock:
+            self._silent = bool(silent)
+
+    def stick_joint(self, joint: int, stuck: bool = True) -> None:
+        with self._lock:
+            self._stuck[joint] = stuck
+            self.qd[joint] = 0.0
+
+    def set_status_fault(self, over_temperature: bool = False, comm_fault: bool = False) -> None:
+        with self._lock:
+            self.over_temperature = over_temperature
+            self.comm_fault = comm_fault
+
+    def positions(self) -> np.ndarray:
+        """True joint positions (16,) of the emulated hand, rad (not quantised)."""
+        with self._lock:
+            return self.q.copy()
+
+    # ------------------------------------------------------------------ internals
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            pass  # a real hand does not notice that nobody listens
+
+    def _hand_info(self) -> P.HandInfo:
+        return P.HandInfo(
+            hardware_version=self.hardware_version,
+            firmware_version=self.firmware_version,
+            right_hand=True,
+            temperature_c=self.temperature_c,
+            servo_on=self.servo_on,
+            over_temperature=self.over_temperature,
+            comm_fault=self.comm_fault,
+        )
+
+    def _rx_loop(self) -> None:
+        while self._running:
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            try:
+                dev, frame = P.decode(msg)
+            except P.ProtocolError:
+                continue
+            if dev != self.device_id:
+                continue
+            reply: list[can.Message] = []
+            with self._lock:
+                if isinstance(frame, P.Torques):
+                    j = slice(4 * frame.finger, 4 * frame.finger + 4)
+                    self.pwm[j] = frame.pwm
+                    self.max_abs_pwm[j] = np.maximum(self.max_abs_pwm[j], np.abs(frame.pwm))
+                    self.torque_frames += 1
+                elif isinstance(frame, P.ServoOn):
+                    self.servo_on = True
+                    self.servo_events.append((time.monotonic(), True))
+                elif isinstance(frame, P.ServoOff):
+                    self.servo_on = False
+                    self.pwm[:] = 0.0
+                    self.servo_events.append((time.monotonic(), False))
+                elif isinstance(frame, P.Periods):
+                    self.period_ms = [frame.position_ms, frame.imu_ms, frame.temperature_ms]
+                elif isinstance(frame, P.Request) and not self._silent:
+                    if frame.command == P.ID_HAND_INFO:
+                        reply.append(P.hand_info_frame(self._hand_info(), self.device_id))
+                    elif frame.command == P.ID_SERIAL:
+                        reply.append(P.serial_frame(self.serial, self.device_id))
+                    elif P.ID_POSITION <= frame.command < P.ID_POSITION + 4:
+                        f = frame.command - P.ID_POSITION
+                        reply.append(P.position_frame(f, self.q[4 * f : 4 * f + 4], self.device_id))
+            for m in reply:
+                self._send(m)
+
+    def _integrate(self, dt: float) -> None:
+        """Advance the joint model by dt seconds (lock held)."""
+        n = max(1, int(np.ceil(dt / self.substep)))
+        h = dt / n
+        tau = self.pwm / self.pwm_per_nm if self.servo_on else np.zeros(N_JOINTS)
+        free = ~self._stuck
+        for _ in range(n):
+            qdd = (tau - self.damping * self.qd) / self.inertia
+            self.qd = np.where(free, self.qd + h * qdd, 0.0)
+            self.q = self.q + h * self.qd
+            hit = (self.q < self.lower) | (self.q > self.upper)
+            self.q = np.clip(self.q, self.lower, self.upper)
+            self.qd[hit] = 0.0
+
+    def _report(self, now: float) -> list[can.Message]:
+        """Position frames of one report instant, after drop injection (lock held)."""
+        out = []
+        for f in range(4):
+            for key in (f, None):
+                if self._drop.get(key, 0) > 0:
+                    self._drop[key] -= 1
+                    break
+            else:
+                out.append(P.position_frame(f, self.q[4 * f : 4 * f + 4], self.device_id))
+        self.position_sets_sent += 1
+        return out
+
+    def _tick_loop(self) -> None:
+        last = time.monotonic()
+        next_report = [last, last, last]
+        while self._running:
+            now = time.monotonic()
+            due: list[can.Message] = []
+            with self._lock:
+                self._integrate(min(now - last, 0.02))
+                last = now
+                for k in range(3):
+                    period = self.period_ms[k] / 1000.0
+                    if period <= 0.0:
+                        next_report[k] = now
+                        continue
+                    if now < next_report[k]:
+                        continue
+                    # a fixed-rate timer: catch up small lags, re-anchor after a long stall
+                    lagging = now - next_report[k] > 5 * period
+                    next_report[k] = now + period if lagging else next_report[k] + period
+                    if self._silent:
+                        continue
+                    if k == 0:
+                        frames = self._report(now)
+                    elif k == 1:
+                        frames = [P.imu_frame(np.zeros(3), self.device_id)]
+                    else:
+                        temps = np.full(4, self.temperature_c)
+                        frames = [P.temperature_frame(f, temps, self.device_id) for f in range(4)]
+                    delay, n_delay = self._delay
+                    if k == 0 and n_delay > 0:
+                        self._delay = (delay, n_delay - 1)
+                        for m in frames:
+                            self._seq += 1
+                            heapq.heappush(self._pending, (now + delay, self._seq, m))
+                    else:
+                        due.extend(frames)
+                while self._pending and self._pending[0][0] <= now:
+                    due.append(heapq.heappop(self._pending)[2])
+                active = [t for t, p in zip(next_report, self.period_ms, strict=True) if p > 0]
+                wake = min(active + [now + 0.005] + [p[0] for p in self._pending[:1]])
+            for m in due:
+                self._send(m)
+            time.sleep(max(0.0, min(wake - time.monotonic(), 0.005)))

@@ -1,0 +1,195 @@
+"""The CAN driver against the firmware emulator on a virtual bus: loop, PD, checks, faults."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from avo_core.config import load_config
+from hardware_bridge.joints import joint_limits
+from tests.hardware.conftest import wait_for
+
+LOWER, UPPER = joint_limits()
+SILENT_MS = load_config()["hardware"]["fault"]["silent_ms"]  # the shipped threshold
+
+
+def test_loop_runs_at_333_hz_paced_by_the_hand(rig):
+    drv = rig.driver
+    n0 = drv.cycles
+    wait_for(lambda: drv.cycles - n0 >= 340, timeout=3.0, what="340 control cycles")
+    t = np.array(drv.cycle_times)[-340:]
+    rate = (len(t) - 1) / (t[-1] - t[0])
+    assert rate == pytest.approx(333.3, rel=0.05), f"loop rate {rate:.1f} Hz"
+    # each cycle sent one torque frame per finger
+    assert rig.emulator.torque_frames >= 4 * 300
+    assert drv.hand_info is not None and drv.hand_info.right_hand and drv.serial == "AH4R0001"
+    assert rig.states[-1].mode == "enabled"
+
+
+def test_pd_tracks_a_step_on_the_emulated_joint(rig):
+    drv, em = rig.driver, rig.emulator
+    q0 = drv.state().q
+    target = q0.copy()
+    target[[1, 5, 13]] += [0.2, -0.15, 0.1]
+    res = drv.command([f"joint_{i}.0" for i in range(16)], target)
+    assert res.accepted and res.clipped == [], res.message
+    wait_for(lambda: np.max(np.abs(em.positions() - target)) < 0.01, timeout=2.0, what="joints at the target")
+    # the published effort is the commanded torque pwm / 1200 and points toward the target at first
+    peak = max((s.effort[1] for s in rig.states if s.cycle > 0), default=0.0)
+    assert peak == pytest.approx(675 / 1200, rel=1e-6)  # 4000 * 0.2 = 800 counts, clamped at 675
+
+
+def test_pwm_clamps_hold_on_the_wire(rig):
+    drv, em = rig.driver, rig.emulator
+    q = drv.state().q
+    # 0.25 rad * 4000 = 1000 PWM counts wanted on every joint: more than every clamp
+    step = np.where(q + 0.25 <= UPPER, 0.25, -0.25)
+    assert drv.command([f"joint_{i}.0" for i in range(16)], q + step).accepted
+    time.sleep(0.15)
+    limit = np.asarray(rig.cfg["hardware"]["driver"]["pwm_limit"], dtype=float)
+    np.testing.assert_array_equal(em.max_abs_pwm, limit)
+
+
+def test_beyond_limit_and_too_big_a_step_are_clipped_and_logged(rig):
+    drv = rig.driver
+    q = drv.state().q
+    res = drv.command(["joint_0.0", "joint_1.0"], [UPPER[0] + 1.0, q[1] + 0.6])
+    assert res.accepted and set(res.clipped) == {"joint_0.0", "joint_1.0"}
+    tgt = drv.state().target
+    max_step = rig.cfg["hardware"]["command"]["max_step"]
+    assert tgt[0] == pytest.approx(min(UPPER[0], q[0] + max_step))
+    assert tgt[1] == pytest.approx(q[1] + max_step)
+    (msg,) = rig.kinds("clip")
+    assert "joint_0.0" in msg and "joint limits" in msg and "max_step" in msg
+
+
+def test_refuse_policy_keeps_the_last_target(rig_factory):
+    rig = rig_factory({"command": {"out_of_range": "refuse"}})
+    before = rig.driver.state().target
+    res = rig.driver.command(["joint_12.0"], [LOWER[12] - 0.1])
+    assert not res.accepted and "joint_12.0" in res.message
+    np.testing.assert_array_equal(rig.driver.state().target, before)
+
+
+@pytest.mark.parametrize(
+    ("names", "pos", "vel", "eff", "reason"),
+    [
+        (["joint_1.0", "thumb"], [0.5, 0.5], [], [], "unknown joint names"),
+        (["joint_1.0"], [float("nan")], [], [], "NaN/inf"),
+        (["joint_1.0"], [0.5], [float("inf")], [], "NaN/inf"),
+        (["joint_1.0", "joint_1.0"], [0.5, 0.5], [], [], "repeated"),
+        (["joint_1.0", "joint_2.0"], [0.5], [], [], "2 names but 1 positions"),
+        (["joint_1.0"], [], [], [0.1], "effort-only"),
+    ],
+)
+def test_bad_commands_are_refused_with_a_reason(rig, names, pos, vel, eff, reason):
+    before = rig.driver.state().target
+    res = rig.driver.command(names, pos, vel, eff)
+    assert not res.accepted and reason in res.message
+    assert any(reason in m for m in rig.kinds("refuse"))
+    np.testing.assert_array_equal(rig.driver.state().target, before)
+
+
+def test_watchdog_holds_the_last_target(rig_factory):
+    rig = rig_factory({"command": {"watchdog_timeout": 0.1}})
+    drv = rig.driver
+    q = drv.state().q
+    assert drv.command(["joint_5.0"], [q[5]], [0.5]).accepted  # moving target, 0.5 rad/s
+    wait_for(lambda: rig.kinds("watchdog"), timeout=1.0, what="watchdog")
+    held = drv.state().target[5]
+    assert 0.02 < held - q[5] < 0.5 * 0.1 + 0.03  # moved for ~0.1 s, then stopped
+    time.sleep(0.3)
+    assert drv.state().target[5] == held
+    assert abs(rig.emulator.positions()[5] - held) < 0.01
+    assert drv.command(["joint_5.0"], [held]).accepted
+    assert "resumed" in rig.kinds("watchdog")[-1]
+
+
+def test_silent_bus_turns_servos_off_within_20_ms(rig_factory):
+    rig = rig_factory({"fault": {"silent_ms": SILENT_MS}})
+    drv, em = rig.driver, rig.emulator
+    t0 = time.monotonic()
+    em.set_silent(True)
+    wait_for(lambda: drv.mode == "fault", timeout=1.0, what="fault")
+    (t_fault, _, msg), *_ = [e for e in drv.events if e[1] == "fault"]
+    assert t_fault - t0 < 0.020, f"reacted after {1000 * (t_fault - t0):.1f} ms"
+    assert "silent bus" in msg and "servos off" in msg
+    assert not em.servo_on and em.servo_events[-1][1] is False
+    assert not drv.command(["joint_1.0"], [0.5]).accepted
+    assert not drv.lib_cmd("pdControl").accepted  # still silent: no re-arm
+    em.set_silent(False)
+    wait_for(lambda: drv.lib_cmd("pdControl").accepted, timeout=1.0, what="re-arm")
+    assert drv.mode == "enabled"
+    wait_for(lambda: em.servo_on, what="servo on frame")
+
+
+def test_silent_bus_with_hold_policy_keeps_servos_on(rig_factory):
+    rig = rig_factory({"fault": {"on_silent": "hold", "silent_ms": SILENT_MS}})
+    drv, em = rig.driver, rig.emulator
+    em.set_silent(True)
+    wait_for(lambda: rig.kinds("fault"), timeout=1.0, what="fault")
+    assert "policy hold" in rig.kinds("fault")[0]
+    time.sleep(0.05)
+    assert drv.mode == "enabled" and em.servo_on
+    em.set_silent(False)
+    wait_for(lambda: any("back after" in m for m in rig.kinds("fault")), timeout=1.0, what="reports back")
+    assert drv.command(["joint_1.0"], [drv.state().q[1]]).accepted
+
+
+def test_dropped_and_late_frames_are_held_through(rig):
+    drv, em = rig.driver, rig.emulator
+    em.drop_frames(2, finger=1)  # two periods without finger 1: a 9 ms gap
+    wait_for(lambda: rig.kinds("late"), timeout=1.0, what="late cycle after dropped frames")
+    em.delay_frames(0.006, 3)  # three report instants sent 6 ms late: a 9 ms gap
+    wait_for(lambda: len(rig.kinds("late")) >= 2, timeout=1.0, what="late cycle after delayed frames")
+    n = drv.cycles
+    time.sleep(0.05)
+    assert drv.mode == "enabled" and not rig.kinds("fault") and drv.cycles > n
+    assert drv.dropouts >= 2
+
+
+def test_stuck_joint_is_relaxed_after_stalling_at_its_clamp(rig_factory):
+    rig = rig_factory({"fault": {"stall_time": 0.2}})
+    drv, em = rig.driver, rig.emulator
+    em.stick_joint(9)
+    q = drv.state().q
+    assert drv.command(["joint_9.0", "joint_10.0"], [q[9] + 0.25, q[10] + 0.2]).accepted
+    wait_for(lambda: rig.kinds("stall"), timeout=1.0, what="stall detection")
+    msg = rig.kinds("stall")[0]
+    assert "joint_9.0" in msg and "joint_10.0" not in msg
+    st = drv.state()
+    assert abs(st.target[9] - st.q[9]) < 1e-9 and st.mode == "enabled"
+    time.sleep(0.02)
+    assert abs(drv.state().effort[9]) < 0.05  # no sustained stall torque
+
+
+def test_over_temperature_turns_servos_off(rig):
+    rig.emulator.set_status_fault(over_temperature=True)
+    wait_for(lambda: rig.driver.mode == "fault", timeout=2.5, what="over-temperature fault")
+    assert "over-temperature" in rig.driver.fault
+    wait_for(lambda: not rig.emulator.servo_on, what="servo off frame")
+
+
+def test_lib_cmd_home_off_pdcontrol(rig):
+    drv, em = rig.driver, rig.emulator
+    home = np.asarray(rig.cfg["hardware"]["driver"]["home"])
+    q = drv.state().q
+    assert drv.command(["joint_0.0"], [q[0] + 0.2]).accepted
+    wait_for(lambda: abs(em.positions()[0] - q[0] - 0.2) < 0.01, what="moved away from home")
+    assert drv.lib_cmd("home").accepted
+    wait_for(lambda: np.max(np.abs(em.positions() - home)) < 0.01, timeout=2.0, what="home")
+    assert drv.lib_cmd("off").accepted and drv.mode == "off"
+    wait_for(lambda: not em.servo_on, what="servo off frame")
+    assert not drv.lib_cmd("grasp_3").accepted
+    assert drv.lib_cmd("pdControl").accepted and drv.mode == "enabled"
+    wait_for(lambda: em.servo_on, what="servo on frame")
+
+
+def test_no_hand_at_start_up_is_a_fault(rig_factory):
+    rig = rig_factory(start_driver=False)
+    rig.emulator.set_silent(True)
+    rig.driver.start()
+    wait_for(lambda: rig.driver.mode == "fault", timeout=2.0, what="start-up fault")
+    assert "start-up" in rig.driver.fault and not rig.emulator.servo_on  # never switched on

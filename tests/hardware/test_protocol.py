@@ -1,0 +1,78 @@
+"""V4 frame encodings round-trip, and malformed frames are rejected with a reason."""
+
+from __future__ import annotations
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hardware_bridge import protocol as P
+
+angles = st.lists(st.floats(-2.5, 2.5, allow_nan=False), min_size=4, max_size=4)
+
+
+@given(finger=st.integers(0, 3), rad=angles, dev=st.integers(0, 3))
+def test_position_round_trip_within_one_count(finger, rad, dev):
+    msg = P.position_frame(finger, np.array(rad), dev)
+    assert msg.arbitration_id == ((0x20 + finger) << 2) | dev and not msg.is_extended_id
+    got_dev, frame = P.decode(msg)
+    assert got_dev == dev and isinstance(frame, P.Positions) and frame.finger == finger
+    np.testing.assert_allclose(frame.rad, rad, atol=P.RAD_PER_COUNT / 2 + 1e-12)
+
+
+def test_position_scale_is_333_3_degrees_per_65536_counts():
+    raw = np.array([65536 // 4, -1000, 0, 32767], dtype=np.int16)
+    msg = can.Message(arbitration_id=P.wire_id(P.ID_POSITION + 2), is_extended_id=False, data=raw.tobytes())
+    _, frame = P.decode(msg)
+    np.testing.assert_allclose(np.degrees(frame.rad), raw * 333.3 / 65536)
+    assert np.degrees(frame.rad[0]) == pytest.approx(333.3 / 4)
+
+
+@given(finger=st.integers(0, 3), pwm=st.lists(st.integers(-32768, 32767), min_size=4, max_size=4))
+def test_torque_round_trip_exact(finger, pwm):
+    _, frame = P.decode(P.torque_frame(finger, np.array(pwm)))
+    assert isinstance(frame, P.Torques) and frame.finger == finger
+    assert frame.pwm.tolist() == pwm
+
+
+def test_command_frames_round_trip():
+    assert isinstance(P.decode(P.servo_on(1))[1], P.ServoOn)
+    assert P.servo_on(1).arbitration_id == (0x40 << 2) | 1
+    assert isinstance(P.decode(P.servo_off())[1], P.ServoOff)
+    assert P.decode(P.set_period_frame(3, 10, 100))[1] == P.Periods(3, 10, 100)
+    req = P.remote_request(P.ID_HAND_INFO, 2)
+    assert req.is_remote_frame and P.decode(req) == (2, P.Request(P.ID_HAND_INFO))
+    assert P.decode(P.serial_frame("AH4R0042"))[1] == P.Serial("AH4R0042")
+    temps = P.decode(P.temperature_frame(3, np.array([30, 31, 32, 33])))[1]
+    np.testing.assert_array_equal(temps.celsius, [30, 31, 32, 33])
+
+
+@given(
+    hw=st.integers(0, 0xFFFF),
+    fw=st.integers(0, 0xFFFF),
+    right=st.booleans(),
+    temp=st.integers(-128, 127),
+    bits=st.tuples(st.booleans(), st.booleans(), st.booleans()),
+)
+def test_hand_info_round_trip(hw, fw, right, temp, bits):
+    info = P.HandInfo(hw, fw, right, temp, *bits)
+    assert P.decode(P.hand_info_frame(info))[1] == info
+
+
+def test_bad_frames_and_arguments_are_refused_with_reasons():
+    with pytest.raises(P.ProtocolError, match="unknown V4 command"):
+        P.decode(can.Message(arbitration_id=P.wire_id(0x55), is_extended_id=False, data=b""))
+    with pytest.raises(P.ProtocolError, match="3 data bytes, expected 8"):
+        P.decode(can.Message(arbitration_id=P.wire_id(0x21), is_extended_id=False, data=b"abc"))
+    with pytest.raises(P.ProtocolError, match="extended id"):
+        P.decode(can.Message(arbitration_id=0x80, is_extended_id=True, data=b""))
+    with pytest.raises(P.ProtocolError, match="finger 4"):
+        P.torque_frame(4, np.zeros(4))
+    with pytest.raises(P.ProtocolError, match="not finite"):
+        P.torque_frame(0, np.array([0, np.nan, 0, 0]))
+    with pytest.raises(P.ProtocolError, match="device id"):
+        P.wire_id(0x40, 4)
+    with pytest.raises(P.ProtocolError, match="longer than the 8 bytes"):
+        P.serial_frame("123456789")
