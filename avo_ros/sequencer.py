@@ -1,0 +1,217 @@
+"""Contact-mode sequencer node: walks the task's contact sequence and keeps the task safe.
+
+- Publishes ``/avo/contact_mode`` (avo_msgs/ContactMode, reliable, transient local) when a
+  task starts and whenever the sub-task or step changes, and ``/avo/events``
+  (avo_msgs/TaskEvent, reliable, transient local, depth 20).
+- Advances on the planner's reports on ``/avo/planner/events`` (protocol in
+  :mod:`avo_ros.sequencing`).
+- Services ``/avo/task/start`` and ``/avo/task/abort`` (std_srvs/Trigger). Start is refused
+  while a task runs, when the task file's sequence is malformed (the message says what is
+  wrong), or unless the latest ``/avo/state`` is valid and arrived within
+  ``start_requires_state_within_s``.
+- Safety, while a task runs: a screwdriver tilt above ``drop_tilt_rad`` is a drop; a state
+  that stays invalid (or stops) for more than ``invalid_grace_s`` aborts. On any abort the
+  hand is commanded to hold: one JointState on ``/allegroHand_0/joint_cmd`` with the last
+  valid measured positions of all 16 joints (the driver then keeps that target).
+
+Run: ``python -m avo_ros.sequencer --params FILE``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from avo_msgs.msg import ContactMode, TaskEvent, TaskState
+from rclpy.context import Context
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from avo_core.estimation import JOINT_NAMES, tilt_from_vertical
+from avo_ros.common import latched_qos, node_options, now_s, reliable_qos, run_node
+from avo_ros.sequencing import Event, SequenceError, TaskSequencer, read_sequence
+
+
+class SequencerNode(Node):
+    def __init__(self, cfg: dict[str, Any], context: Context | None = None) -> None:
+        super().__init__("avo_sequencer", context=context, **node_options(cfg))
+        ros = cfg["ros"]
+        scfg = ros["sequencer"]
+        self.grace = float(scfg["invalid_grace_s"])
+        self.drop_tilt = float(scfg["drop_tilt_rad"])
+        self.start_window = float(scfg["start_requires_state_within_s"])
+        self.sequence_error: str | None = None
+        self.seq: TaskSequencer | None = None
+        try:
+            fingers, subtasks = read_sequence(cfg.get("task"))
+            self.seq = TaskSequencer(fingers, subtasks)
+            self.get_logger().info(
+                "contact sequence: " + ", ".join(f"{s.name} {s.in_contact}" for s in subtasks)
+            )
+        except SequenceError as exc:
+            # Stay up and say why on every start request instead of crashing the graph.
+            self.sequence_error = str(exc)
+            self.get_logger().error(f"task file rejected, /avo/task/start will refuse: {exc}")
+        topics, qos = ros["topics"], ros["qos"]
+        self.mode_pub = self.create_publisher(
+            ContactMode, topics["contact_mode"], latched_qos(qos["contact_mode_depth"])
+        )
+        self.event_pub = self.create_publisher(TaskEvent, topics["events"], latched_qos(qos["events_depth"]))
+        self.cmd_pub = self.create_publisher(
+            JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
+        )
+        self.create_subscription(TaskState, topics["state"], self._on_state, reliable_qos(qos["state_depth"]))
+        self.create_subscription(
+            TaskEvent,
+            topics["planner_events"],
+            self._on_planner_event,
+            reliable_qos(qos["planner_events_depth"]),
+        )
+        self.create_service(Trigger, ros["services"]["task_start"], self._on_start)
+        self.create_service(Trigger, ros["services"]["task_abort"], self._on_abort)
+        self.create_timer(float(scfg["check_period_s"]), self._on_check)
+        self.last_state: TaskState | None = None
+        self.last_valid_time: float | None = None
+        self.last_valid_position: np.ndarray | None = None
+        self.holds_sent = 0
+
+    # ------------------------------------------------------------------ inputs
+    def _on_state(self, msg: TaskState) -> None:
+        self.last_state = msg
+        if not msg.valid:
+            return
+        self.last_valid_time = now_s(self)
+        self.last_valid_position = np.asarray(msg.position, dtype=float).copy()
+        if self.seq is not None and self.seq.running:
+            q = msg.object_orientation
+            tilt = float(tilt_from_vertical(np.array([q.x, q.y, q.z, q.w])))
+            if tilt > self.drop_tilt:
+                self._abort(
+                    f"screwdriver dropped: tilt {tilt:.3f} rad > {self.drop_tilt:.3f} rad", dropped=True
+                )
+
+    def _on_planner_event(self, msg: TaskEvent) -> None:
+        if self.seq is None:
+            self.get_logger().warning("planner event ignored: no valid contact sequence")
+            return
+        was_running = self.seq.running
+        events, warning = self.seq.on_planner_event(msg.event, msg.subtask_index, msg.step, msg.detail)
+        if warning:
+            self.get_logger().warning(warning)
+        self._emit(events)
+        if was_running and self.seq.phase == "aborted":
+            self._hold()
+        elif self.seq.running and events:
+            self._publish_mode()
+
+    def _on_check(self) -> None:
+        if self.seq is None or not self.seq.running:
+            return
+        now = now_s(self)
+        age = now - self.last_valid_time if self.last_valid_time is not None else float("inf")
+        if age > self.grace:
+            why = (
+                self.last_state.invalid_reason
+                if self.last_state is not None and not self.last_state.valid
+                else ""
+            )
+            why = why or "no state received"
+            self._abort(f"state invalid for {age:.2f} s > {self.grace:.2f} s: {why}")
+
+    # ------------------------------------------------------------------ services
+    def _on_start(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        response.success = False
+        if self.seq is None:
+            response.message = f"cannot start: the task's contact sequence is invalid: {self.sequence_error}"
+        elif self.seq.running:
+            response.message = f"cannot start: a task is already running (sub-task '{self.seq.current.name}')"
+        elif (
+            self.last_state is None
+            or not self.last_state.valid
+            or self.last_valid_time is None
+            or now_s(self) - self.last_valid_time > self.start_window
+        ):
+            reason = "no /avo/state received"
+            if self.last_state is not None:
+                reason = self.last_state.invalid_reason or "the latest state is too old"
+            response.message = (
+                f"cannot start: no valid state within {self.start_window:.1f} s ({reason}); "
+                "check the hand driver and the mocap"
+            )
+        else:
+            self._emit(self.seq.start())
+            self._publish_mode()
+            response.success = True
+            response.message = f"started: {len(self.seq.subtasks)} sub-tasks, first '{self.seq.current.name}'"
+        if response.success:  # (rclpy ties a severity to each logging call site)
+            self.get_logger().info(response.message)
+        else:
+            self.get_logger().warning(response.message)
+        return response
+
+    def _on_abort(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.seq is None or not self.seq.running:
+            response.success = False
+            response.message = "no task is running"
+        else:
+            self._abort("aborted by the operator")
+            response.success = True
+            response.message = "aborted; the hand holds its last measured position"
+        return response
+
+    # ------------------------------------------------------------------ outputs
+    def _abort(self, reason: str, dropped: bool = False) -> None:
+        assert self.seq is not None
+        self.get_logger().error(f"task aborted: {reason}")
+        self._emit(self.seq.abort(reason, dropped=dropped))
+        self._hold()
+
+    def _hold(self) -> None:
+        if self.last_valid_position is None or not np.all(np.isfinite(self.last_valid_position)):
+            self.get_logger().error("cannot command a hold: no valid joint measurement received")
+            return
+        cmd = JointState()
+        cmd.header.stamp = self.get_clock().now().to_msg()
+        cmd.name = list(JOINT_NAMES)
+        cmd.position = [float(v) for v in self.last_valid_position]
+        self.cmd_pub.publish(cmd)
+        self.holds_sent += 1
+        self.get_logger().warning("hold commanded at the last measured joint positions")
+
+    def _emit(self, events: Sequence[Event]) -> None:
+        stamp = self.get_clock().now().to_msg()
+        for ev in events:
+            msg = TaskEvent()
+            msg.header.stamp = stamp
+            msg.event = int(ev.kind)
+            msg.subtask = ev.subtask
+            msg.subtask_index = ev.subtask_index
+            msg.step = ev.step
+            msg.detail = ev.detail
+            self.event_pub.publish(msg)
+            self.get_logger().info(
+                f"event {ev.kind.name} {ev.subtask}[{ev.subtask_index}] step {ev.step} {ev.detail}"
+            )
+
+    def _publish_mode(self) -> None:
+        assert self.seq is not None
+        m = self.seq.mode()
+        msg = ContactMode()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.finger_names = list(m.fingers)
+        msg.in_contact = list(m.in_contact)
+        msg.subtask = m.subtask
+        msg.subtask_index = m.subtask_index
+        msg.step = m.step
+        msg.horizon = m.horizon
+        self.mode_pub.publish(msg)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_node(SequencerNode, argv, "avo_ros.sequencer")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

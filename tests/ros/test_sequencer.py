@@ -1,0 +1,184 @@
+"""The sequencer node: services, contact-mode and event topics, safety aborts with a hold."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from avo_msgs.msg import ContactMode, TaskEvent, TaskState
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from avo_core.config import load_config
+from avo_core.estimation import JOINT_NAMES, euler_xyz_to_quat
+from avo_ros.common import latched_qos, reliable_qos
+from avo_ros.sequencer import SequencerNode
+from avo_ros.sequencing import EventKind
+
+pytestmark = pytest.mark.ros
+
+SHORT = [
+    {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4},
+    {"name": "regrasp", "mode": [1, 0, 0], "horizon": 2},
+    {"name": "turn", "mode": [1, 1, 1], "horizon": 2},
+]
+
+
+class Rig:
+    def __init__(self, graph, task_sequence=SHORT) -> None:
+        self.cfg = load_config(
+            overrides={
+                "ros": {"sequencer": {"invalid_grace_s": 0.3, "check_period_s": 0.02}},
+                "task": {"sequence": task_sequence},
+            }
+        )
+        self.graph = graph
+        self.seqnode = graph.add(SequencerNode(self.cfg, context=graph.context))
+        io = self.io = graph.node("test_operator")
+        t, s = self.cfg["ros"]["topics"], self.cfg["ros"]["services"]
+        self.state_pub = io.create_publisher(TaskState, t["state"], reliable_qos(1))
+        self.planner_pub = io.create_publisher(TaskEvent, t["planner_events"], reliable_qos(20))
+        self.events: list[TaskEvent] = []
+        self.modes: list[ContactMode] = []
+        self.cmds: list[JointState] = []
+        io.create_subscription(TaskEvent, t["events"], self.events.append, latched_qos(20))
+        io.create_subscription(ContactMode, t["contact_mode"], self.modes.append, latched_qos(1))
+        io.create_subscription(JointState, t["joint_cmd"], self.cmds.append, reliable_qos(10))
+        self.start_cli = io.create_client(Trigger, s["task_start"])
+        self.abort_cli = io.create_client(Trigger, s["task_abort"])
+        self.valid = True
+        self.euler = [0.0, 0.0, 0.2]
+        self.position = np.linspace(0.0, 0.75, 16)
+        io.create_timer(0.02, self.publish_state)
+        assert graph.spin_until(
+            lambda: self.start_cli.service_is_ready() and self.seqnode.count_publishers(t["state"]) > 0
+        )
+
+    def publish_state(self) -> None:
+        m = TaskState()
+        m.joint_names = list(JOINT_NAMES)
+        m.position = self.position
+        q = euler_xyz_to_quat(self.euler)
+        m.object_orientation.x, m.object_orientation.y, m.object_orientation.z, m.object_orientation.w = map(
+            float, q
+        )
+        m.object_euler = np.asarray(self.euler, dtype=float)
+        m.valid = self.valid
+        m.invalid_reason = "" if self.valid else "mocap stale: 0.31 s > 0.10 s"
+        self.state_pub.publish(m)
+
+    def call(self, cli) -> Trigger.Response:
+        fut = cli.call_async(Trigger.Request())
+        assert self.graph.spin_until(fut.done)
+        return fut.result()
+
+    def planner(self, kind: int, index: int, step: int, detail: str = "") -> None:
+        m = TaskEvent()
+        m.event, m.subtask_index, m.step, m.detail = kind, index, step, detail
+        n = len(self.events)
+        self.planner_pub.publish(m)
+        self.graph.spin_until(lambda: len(self.events) > n, timeout=1.0)
+
+    def kinds(self) -> list[int]:
+        return [e.event for e in self.events]
+
+
+def test_event_codes_match_the_message_constants() -> None:
+    for kind in EventKind:
+        assert getattr(TaskEvent, kind.name) == int(kind)
+
+
+def test_full_task_walk_with_latched_topics(graph) -> None:
+    rig = Rig(graph)
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    resp = rig.call(rig.start_cli)
+    assert resp.success, resp.message
+    assert graph.spin_until(lambda: rig.modes and rig.kinds() == [TaskEvent.STARTED])
+    m = rig.modes[-1]
+    assert (m.subtask, m.subtask_index, list(m.in_contact), m.horizon) == ("pregrasp", 0, [False] * 3, 4)
+    assert list(m.finger_names) == ["index", "middle", "thumb"]
+    assert not rig.call(rig.start_cli).success  # already running
+    rig.planner(TaskEvent.FINISHED, 0, 1)
+    assert graph.spin_until(lambda: rig.modes[-1].subtask == "regrasp")
+    assert list(rig.modes[-1].in_contact) == [True, False, False] and rig.modes[-1].horizon == 2
+    rig.planner(TaskEvent.STEP_DONE, 1, 1)
+    assert graph.spin_until(lambda: rig.modes[-1].step == 1 and rig.modes[-1].horizon == 1)
+    rig.planner(TaskEvent.STEP_DONE, 0, 1)  # stale: ignored, no event
+    rig.planner(TaskEvent.STEP_DONE, 1, 2)
+    rig.planner(TaskEvent.STEP_DONE, 2, 1)
+    rig.planner(TaskEvent.STEP_DONE, 2, 2, "final yaw error 0.04 rad")
+    assert graph.spin_until(lambda: rig.kinds()[-1] == TaskEvent.FINISHED)
+    assert rig.kinds() == [0, 1, 2, 2, 1, 2, 2, 4]
+    assert rig.events[-1].detail == "final yaw error 0.04 rad" and rig.events[-1].subtask == "turn"
+    # a late subscriber (a recorder started afterwards) gets the event history and the last mode
+    late_events: list[TaskEvent] = []
+    late_modes: list[ContactMode] = []
+    late = graph.node("late_recorder")
+    late.create_subscription(
+        TaskEvent, rig.cfg["ros"]["topics"]["events"], late_events.append, latched_qos(20)
+    )
+    late.create_subscription(
+        ContactMode, rig.cfg["ros"]["topics"]["contact_mode"], late_modes.append, latched_qos(1)
+    )
+    assert graph.spin_until(lambda: len(late_events) == 8 and len(late_modes) == 1)
+    assert late_modes[0].subtask == "turn" and rig.cmds == []
+
+
+def test_invalid_state_beyond_grace_aborts_and_holds(graph) -> None:
+    rig = Rig(graph)
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    assert rig.call(rig.start_cli).success
+    rig.valid = False  # e.g. the mocap stopped mid-task
+    assert graph.spin_until(lambda: TaskEvent.ABORTED in rig.kinds() and rig.cmds, timeout=3.0)
+    ev = rig.events[-1]
+    assert ev.detail.startswith("state invalid for ") and "mocap stale" in ev.detail
+    hold = rig.cmds[-1]
+    assert list(hold.name) == list(JOINT_NAMES) and np.allclose(hold.position, rig.position)
+    assert TaskEvent.DROPPED not in rig.kinds()
+    resp = rig.call(rig.start_cli)  # cannot restart while the state is invalid
+    assert not resp.success and "no valid state" in resp.message and "mocap stale" in resp.message
+
+
+def test_tilt_beyond_limit_is_a_drop(graph) -> None:
+    rig = Rig(graph)
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    assert rig.call(rig.start_cli).success
+    rig.euler = [0.6, 0.0, 0.2]
+    assert graph.spin_until(lambda: TaskEvent.ABORTED in rig.kinds() and rig.cmds)
+    assert rig.kinds()[-2:] == [TaskEvent.DROPPED, TaskEvent.ABORTED]
+    assert "tilt 0.600 rad > 0.500 rad" in rig.events[-1].detail
+
+
+def test_operator_abort_and_abort_when_idle(graph) -> None:
+    rig = Rig(graph)
+    assert not rig.call(rig.abort_cli).success
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    assert rig.call(rig.start_cli).success
+    resp = rig.call(rig.abort_cli)
+    assert resp.success
+    assert graph.spin_until(lambda: rig.cmds and TaskEvent.ABORTED in rig.kinds())
+    assert rig.events[-1].detail == "aborted by the operator"
+
+
+def test_unknown_contact_mode_in_task_file_refuses_start_but_stays_up(graph) -> None:
+    bad = [
+        {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4},
+        {"name": "turn", "mode": [1, 1], "horizon": 2},
+    ]
+    rig = Rig(graph, task_sequence=bad)
+    graph.spin_until(lambda: rig.seqnode.last_state is not None)
+    resp = rig.call(rig.start_cli)
+    assert not resp.success
+    assert "contact sequence is invalid" in resp.message and "unknown contact mode [1, 1]" in resp.message
+    assert rig.events == [] and rig.modes == []
+
+
+def test_start_refused_without_state(graph) -> None:
+    cfg = load_config()
+    node = graph.add(SequencerNode(cfg, context=graph.context))
+    io = graph.node("op")
+    cli = io.create_client(Trigger, cfg["ros"]["services"]["task_start"])
+    assert graph.spin_until(cli.service_is_ready)
+    fut = cli.call_async(Trigger.Request())
+    assert graph.spin_until(fut.done)
+    assert not fut.result().success and "no /avo/state received" in fut.result().message
+    assert node.seq is not None and not node.seq.running
