@@ -221,7 +221,14 @@ class ValueEnsemble(nn.Module):
         """Mean and population variance over members, optionally with d/d state (analytic).
 
         states (..., S), knots (...), zeta (..., Z) -> ValueStats with (...) and (..., S) fields.
+        Inference only: runs without autograd (train through :meth:`forward_normalised`).
         """
+        with torch.no_grad():
+            return self._evaluate(states, knots, zeta, gradients)
+
+    def _evaluate(
+        self, states: Tensor, knots: Tensor | int, zeta: Tensor | None, gradients: bool
+    ) -> ValueStats:
         u = self.assemble_inputs(states, knots, zeta)
         lead = u.shape[:-1]
         y, pre = self.forward_normalised(u.reshape(-1, self.input_dim))

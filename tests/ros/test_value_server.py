@@ -1,0 +1,115 @@
+"""The value-function server with a small ensemble made and saved in the test."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from avo_msgs.srv import EvaluateValue
+
+from avo_core.config import load_config
+from avo_core.value import ValueEnsemble, load_checkpoint, save_checkpoint
+from avo_ros.value_server import ValueServerNode
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture
+def server(graph, tmp_path: Path):
+    gen = torch.Generator().manual_seed(0)
+    ens = ValueEnsemble(4, 8, 15, 1, "turn", generator=gen, dtype=torch.float64)
+    ens.set_normalisation(
+        torch.zeros(17, dtype=torch.float64), torch.ones(17, dtype=torch.float64) * 0.5, 1.0, 2.0
+    )
+    path = save_checkpoint(ens, tmp_path / "turn.pt")
+    cfg = load_config(overrides={"value": {"modes": {"turn": {"checkpoint": str(path)}}}})
+    node = graph.add(ValueServerNode(cfg, context=graph.context))
+    client = graph.node("planner_stub").create_client(EvaluateValue, cfg["ros"]["services"]["evaluate_value"])
+    assert graph.spin_until(client.service_is_ready)
+
+    def call(**fields) -> EvaluateValue.Response:
+        req = EvaluateValue.Request()
+        for k, v in fields.items():
+            setattr(req, k, v)
+        fut = client.call_async(req)
+        assert graph.spin_until(fut.done)
+        return fut.result()
+
+    return node, call, path
+
+
+def test_answers_means_variances_and_gradients_like_in_process(server) -> None:
+    node, call, path = server
+    rng = np.random.default_rng(1)
+    k = 6
+    states = rng.normal(size=(k, 15))
+    knots = np.arange(k, dtype=np.uint32)
+    zeta = rng.normal(size=(k, 1))
+    resp = call(
+        mode="turn", states=states.ravel(), knot_indices=knots, zeta=zeta.ravel(), want_gradients=True
+    )
+    assert resp.success, resp.message
+    assert resp.ensemble_size == 4
+    ref = load_checkpoint(path, dtype=torch.float64).evaluate(
+        torch.from_numpy(states),
+        torch.from_numpy(knots.astype(float)),
+        torch.from_numpy(zeta),
+        gradients=True,
+    )
+    assert np.allclose(resp.mean, ref.mean.numpy()) and np.allclose(resp.variance, ref.variance.numpy())
+    assert np.allclose(np.reshape(resp.mean_grad, (k, 15)), ref.mean_grad.numpy())
+    assert np.allclose(np.reshape(resp.variance_grad, (k, 15)), ref.variance_grad.numpy())
+    resp = call(
+        mode="turn", states=states.ravel(), knot_indices=knots, zeta=zeta.ravel(), want_gradients=False
+    )
+    assert resp.success and len(resp.mean_grad) == 0 and len(resp.variance_grad) == 0
+
+
+@pytest.mark.parametrize(
+    ("fields", "match"),
+    [
+        (
+            {"mode": "turn", "states": np.zeros(14), "knot_indices": [0], "zeta": [0.0]},
+            "states has 14 values",
+        ),
+        (
+            {"mode": "turn", "states": np.zeros(30), "knot_indices": [0], "zeta": [0.0, 0.0]},
+            "2 states but 1 knot",
+        ),
+        (
+            {"mode": "turn", "states": np.zeros(15), "knot_indices": [0], "zeta": []},
+            "zeta of size 1 per state",
+        ),
+        ({"mode": "turn", "states": np.full(15, np.nan), "knot_indices": [0], "zeta": [0.0]}, "NaN"),
+        ({"mode": "regrasp", "states": np.zeros(15), "knot_indices": [0]}, "no value-function checkpoint"),
+        ({"mode": "spin", "states": np.zeros(15), "knot_indices": [0]}, "unknown mode 'spin'"),
+    ],
+)
+def test_bad_requests_are_refused_with_a_message(server, fields, match) -> None:
+    node, call, _ = server
+    resp = call(**fields)
+    assert not resp.success and match in resp.message
+    assert len(resp.mean) == 0
+    # and the server keeps serving
+    ok = call(mode="turn", states=np.zeros(15), knot_indices=[3], zeta=[0.2])
+    assert ok.success and len(ok.mean) == 1
+
+
+def test_corrupt_checkpoint_stops_the_node_at_start_with_the_path(tmp_path: Path) -> None:
+    bad = tmp_path / "turn.pt"
+    bad.write_bytes(b"garbage")
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"value": {"modes": {"turn": {"checkpoint": str(bad)}}}}))
+    proc = subprocess.run(
+        [sys.executable, "-m", "avo_ros.value_server", "--params", str(params)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert str(bad) in proc.stderr and "not a readable value checkpoint" in proc.stderr
