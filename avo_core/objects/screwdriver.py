@@ -46,7 +46,7 @@ class SphereContact:
     normal:     (..., 3)     outward unit surface normal at ``point`` (= d dist / d p)
     dnormal_dp: (..., 3, 3)  [..., i, j] = d normal_i / d p_j
     dpoint_dp:  (..., 3, 3)  [..., i, j] = d point_i / d p_j
-    part:       (...)        index into PARTS of the closest part (int64)
+    part:       (...)        index into PARTS of the closest part (int64); "cap" on the top face
     ddist_de, dnormal_de, dpoint_de: (..., 3), (..., 3, 3), (..., 3, 3) derivatives w.r.t. the
         Euler angles (phi, theta, psi), last index; set by the world-frame query only.
     All vectors are in the frame the query was made in.
@@ -126,6 +126,8 @@ class Screwdriver:
         ) / self.mass
         self.com = self._t([0.0, 0.0, com_z])  # centre of mass in the object frame
         self.planner_mass = float(sd["planner_mass"])
+        tie = 1e-12 if dtype == torch.float64 else 1e-7  # metres: well above rounding, far below geometry
+        self._tie_bias = self._t([0.0, tie, 2.0 * tie])
 
     def _t(self, v: list[float]) -> Tensor:
         return torch.tensor(v, dtype=self.dtype, device=self.device)
@@ -153,8 +155,11 @@ class Screwdriver:
         outside_len = torch.sqrt(up * up + vp * vp)
         inside = (u <= 0) & (v <= 0)
         d_parts = torch.where(inside, torch.maximum(u, v), outside_len)
-        dist_sdf, part = d_parts.min(dim=-1)  # (...), (...)
+        # Nearest part; among parts tied to rounding (the cap's faces coincide with the handle's
+        # top and side) the higher one wins, so a fingertip on the top face reports "cap".
+        part = (d_parts - self._tie_bias).argmin(dim=-1)  # (...)
         pick = part.unsqueeze(-1)
+        dist_sdf = torch.gather(d_parts, -1, pick).squeeze(-1)  # (...)
 
         def sel(t: Tensor) -> Tensor:
             return torch.gather(t.expand(*d_parts.shape), -1, pick).squeeze(-1)

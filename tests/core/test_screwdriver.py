@@ -110,7 +110,7 @@ def test_sign_closest_point_and_normal_are_consistent(x, y, z):
 @given(coord, coord, height, coord, coord, coord)
 def test_sdf_is_1_lipschitz_everywhere(x, y, z, dx, dy, dz):
     a, b = _t(x, y, z), _t(x + 0.1 * dx, y + 0.1 * dy, z + 0.1 * dz)
-    assert abs(float(SD.sdf(a) - SD.sdf(b))) <= float((a - b).norm()) + 1e-12
+    assert abs(float(SD.sdf(a) - SD.sdf(b))) <= float((a - b).norm()) + 3e-12
 
 
 @settings(max_examples=100, deadline=None)
@@ -200,6 +200,9 @@ def test_batched_world_query_broadcasts_points_against_poses():
     assert c.dist.dtype == torch.float32
     single = sd32.sphere_contact_world(pts[2, 3, 1], e[2, 3, 0], 0.012)
     assert abs(float(single.dist - c.dist[2, 3, 1])) < 1e-6
+    c64 = SD.sphere_contact_world(pts.double(), e.double(), 0.012)
+    assert (c.dist.double() - c64.dist).abs().max() < 1e-6
+    assert (c.point.double() - c64.point).abs().max() < 1e-6
 
 
 def test_sdf_matches_pybullet_closest_points_on_the_urdf():
@@ -249,7 +252,7 @@ def test_nominal_grasp_touches_cap_and_handle_within_joint_margins():
     cap_w = SD.object_to_world(SD.cap_center, e)
     gap = tips[f["index"]] - cap_w
     assert abs(float(gap[2]) - 0.012) < 1e-3 and float(gap[:2].norm()) < 2e-3
-    assert PARTS[int(c.part[f["index"]])] in ("cap", "handle") and float(c.normal[f["index"], 2]) > 0.999
+    assert PARTS[int(c.part[f["index"]])] == "cap" and float(c.normal[f["index"], 2]) > 0.999
     # Middle and thumb: on the handle's side, roughly opposite each other.
     for name in ("middle", "thumb"):
         assert abs(float(c.dist[f[name]])) < 1.5e-3
