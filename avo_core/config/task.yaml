@@ -1,0 +1,68 @@
+# The screwdriver task: contact-mode sequence, horizons, goals, constraint parameters and
+# cost weights (FORMULATION.md sections 1-4). Read by avo_core.task.load_task(path) or, as
+# the `task` section of the loaded config, by avo_core.task.task_from_config(cfg).
+# Units: metres, radians, newtons. The joint stiffness K_p is scene.hand.kp (not repeated here).
+name: screwdriver_turn
+
+# Planned fingers, in the order of the contact-mode bits.
+fingers: [index, middle, thumb]
+
+# Sub-tasks in execution order. mode: 1 = stays in contact, 0 = regrasps. horizon: knots T.
+# goal: the object orientation o* = (roll, pitch, yaw_0 + yaw_offset), yaw_0 being the yaw at
+# the start of the sub-task (zeta). `costs` may override any of the default weights below.
+sequence:
+  - name: pregrasp
+    mode: [0, 0, 0]
+    horizon: 4
+    goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}
+  - name: regrasp
+    mode: [1, 0, 0]
+    horizon: 12
+    goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}
+  - name: turn
+    mode: [1, 1, 1]
+    horizon: 12
+    # 90 degrees clockwise seen from above.
+    goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5707963267948966}
+
+constraints:
+  # Fingertip-object friction coefficient of the planner's friction pyramid.
+  friction_mu: 0.95
+  # Sides k of the linearised friction cone (inscribed pyramid: facet normals at 2 pi j / k).
+  pyramid_sides: 4
+  # Pivot force cone: |f_e tangential| <= pivot_mu_factor * friction_mu * f_e,z.
+  pivot_mu_factor: 0.5
+  # Minimum normal force (N) of each finger while in contact.
+  min_normal_force: {index: 1.0e-4, middle: 0.1, thumb: 0.1}
+  # Regrasping fingers keep this signed distance (m) from the object until the last knot.
+  avoid_contact_distance: 0.015
+  # The finger that rests on the free-spinning cap: its contact point stays within
+  # cap_region_radius of the cap's top centre, it cannot exert a torque about the
+  # screwdriver axis on the cap, and the cap does not yaw with the handle under it.
+  cap_finger: index
+  cap_region_radius: 0.02
+  # Bounds: |f| per component (N), |dq| per knot (rad), margin inside the joint limits (rad).
+  force_bound: 10.0
+  dq_bound: 0.6283185307179586
+  joint_limit_margin: 0.05
+  # Gravity (m/s^2) on the planner's object mass scene.screwdriver.planner_mass; 0 disables the
+  # gravity force and torque in the object balance.
+  gravity: 9.81
+
+# Default particle initialisation (FORMULATION section 5).
+init:
+  dq_std: 0.025
+  force_std: 1.5
+  force_scale: {index: 0.01, middle: 1.0, thumb: 1.0}
+
+# Cost weights (FORMULATION section 4); the sum is multiplied by `scale`.
+costs:
+  scale: 10.0
+  goal_final: 10.0        # |o_T - o*|^2
+  goal_running: 3.0       # sum_{t<T} |o_t - o*|^2
+  upright: 500.0          # sum_t roll_t^2 + pitch_t^2
+  force: 1.0              # sum_t sum_i |f_i|^2 (finger contact forces)
+  env_force: 0.0          # sum_t |f_e|^2 (pivot force)
+  object_delta: 1.0       # sum_t |o_t - o_{t-1}|^2
+  dq: 10.0                # sum_t |dq_t|^2
+  state_to_final: 10.0    # sum_{t<T} |s_t - s_T|^2, s = (q, o)
