@@ -83,6 +83,7 @@ class AllegroDriver:
 
     ``cfg`` is the loaded config (section ``hardware`` is used). ``bus`` may be given (tests
     share a virtual bus with the emulator); otherwise it is opened from ``hardware.can``.
+    A given bus is left open on ``stop()`` unless ``owns_bus``.
     ``on_cycle(state)`` is called from the bus thread after each control cycle.
     """
 
@@ -92,6 +93,7 @@ class AllegroDriver:
         bus: can.BusABC | None = None,
         on_cycle: Callable[[DriverState], None] | None = None,
         log: Callable[[int, str], None] | None = None,
+        owns_bus: bool = False,
     ) -> None:
         hw = cfg["hardware"]
         drv, cmd, flt = hw["driver"], hw["command"], hw["fault"]
@@ -122,7 +124,7 @@ class AllegroDriver:
         if np.any(self.pwm_limit <= 0) or np.any(self.p < 0) or np.any(self.d < 0):
             raise ValueError("hardware.driver: pwm_limit must be > 0 and gains >= 0")
 
-        self._own_bus = bus is None
+        self._own_bus = bus is None or owns_bus
         if bus is None:
             c = hw["can"]
             bus = can.Bus(interface=c["interface"], channel=c["channel"], bitrate=int(c["bitrate"]))

@@ -48,6 +48,9 @@ driver:
          0.0, 0.5, 0.65, 0.65,
          0.7, 0.3, 0.4, 0.4]
   home_speed: 0.6
+  # The classic driver's lib_cmd topic (std_msgs/String: home, off, pdControl). joint_states and
+  # joint_cmd topics are ros.topics.joint_states / joint_cmd.
+  lib_cmd_topic: /allegroHand_0/lib_cmd
 
 command:
   # Largest allowed distance (rad) between a commanded target and the measured joint position.
@@ -100,16 +103,16 @@ wonik:
   # Wonik's ros2_control stack: ah_joint<F><J>, F = 0 thumb, 1 index, 2 middle, 3 ring.
   state_topic: /joint_states
   command_topic: /allegro_hand_position_controller/commands
-  # Topics of our convention the adapter serves.
-  joint_states_topic: /allegroHand_0/joint_states
-  joint_cmd_topic: /allegroHand_0/joint_cmd
+  # The adapter serves ros.topics.joint_states / joint_cmd (our names, joint_0.0..joint_15.0).
 
 vicon:
   # `transform`: ethz-asl vicon_bridge, geometry_msgs/TransformStamped on /vicon/<subject>/<segment>.
   # `pose`: OPT4SMART ros2-vicon-receiver, geometry_msgs/PoseStamped on /<namespace>/<subject>/<segment>.
   source: transform
-  source_topic: /vicon_raw/screwdriver/screwdriver
-  output_topic: /vicon/screwdriver/screwdriver
+  # The bridge's topic; it must differ from ros.topics.mocap (/vicon/screwdriver/screwdriver),
+  # which this adapter publishes: with the ethz bridge (/vicon/<subject>/<segment>) name the Vicon
+  # subject and segment screwdriver_raw (or remap); with the receiver, set its namespace.
+  source_topic: /vicon/screwdriver_raw/screwdriver_raw
   frame_id: world
   child_frame_id: vicon/screwdriver/screwdriver
   # mocap frame -> world frame: p_world = R(quat) p_mocap + xyz; quaternion (x, y, z, w).

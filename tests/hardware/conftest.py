@@ -68,3 +68,57 @@ def rig_factory() -> Iterator[Callable[..., Rig]]:
 @pytest.fixture
 def rig(rig_factory) -> Rig:
     return rig_factory()
+
+
+class RosGraph:
+    """Nodes of one test in their own rclpy context, spun by one executor."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.nodes: list = []
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def node(self, name: str):
+        from rclpy.node import Node
+
+        return self.add(Node(name, context=self.context))
+
+    def spin_until(self, cond: Callable[[], bool], timeout: float = 5.0, what: str = "condition") -> None:
+        end = time.monotonic() + timeout
+        while not cond():
+            if time.monotonic() > end:
+                pytest.fail(f"timed out after {timeout} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown(timeout_sec=1.0)
+        for n in self.nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture
+def ros_graph() -> Iterator[RosGraph]:
+    pytest.importorskip("rclpy")
+    g = RosGraph()
+    try:
+        yield g
+    finally:
+        g.close()

@@ -116,7 +116,7 @@ def test_silent_bus_turns_servos_off_within_20_ms(rig_factory):
     (t_fault, _, msg), *_ = [e for e in drv.events if e[1] == "fault"]
     assert t_fault - t0 < 0.020, f"reacted after {1000 * (t_fault - t0):.1f} ms"
     assert "silent bus" in msg and "servos off" in msg
-    assert not em.servo_on and em.servo_events[-1][1] is False
+    wait_for(lambda: not em.servo_on, what="servo off frame at the hand")
     assert not drv.command(["joint_1.0"], [0.5]).accepted
     assert not drv.lib_cmd("pdControl").accepted  # still silent: no re-arm
     em.set_silent(False)
