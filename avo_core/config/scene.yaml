@@ -2,9 +2,10 @@
 # Units: metres, kilograms, radians, seconds, newtons.
 
 hand:
-  # Pose of palm_link in the world frame (z up): position and quaternion (x, y, z, w).
-  # The reference scene's pose; with our URDF the nominal grasp below is reachable with
-  # every joint >= 0.26 rad from its limits (HARDWARE.md).
+  # Pose of palm_link in the world frame (z up): position and quaternion (x, y, z, w; it is
+  # normalised on load). The reference scene's pose, kept unchanged: with our URDF
+  # (avo_core/assets/allegro_right.urdf) the nominal grasp below is reachable with every
+  # joint >= 0.262 rad from its limits (checked by tests/core/test_screwdriver.py).
   base_pos: [0.0, -0.095, 1.33]
   base_quat: [0.2418, 0.2418, 0.6645, 0.6645]
   # Joint impedance stiffness, Nm/rad: the real hand's PD gain (~4000 PWM/rad / 1200),
@@ -14,14 +15,22 @@ hand:
   # Ring finger (joints 8-11) is held here and never planned.
   ring_hold: [0.0, 0.5, 0.65, 0.65]
   # Nominal grasp, joint_0.0..joint_15.0: index tip 12 mm above the cap centre, middle and
-  # thumb antipodal on the handle at z ~ 1.36 m.
+  # thumb antipodal on the handle at z ~ 1.36 m. Measured with our FK and the screwdriver
+  # upright: index tip centre 11.98 mm above the cap centre (0.05 mm off-axis); sphere-surface
+  # gaps index -0.02 mm, middle +0.02 mm, thumb +0.12 mm; middle and thumb normals 0.1 deg
+  # from antiparallel.
   nominal_grasp: [0.067, 0.659, 0.537, 0.53,
                   -0.036, 0.924, 0.559, 0.497,
                   0.0, 0.5, 0.65, 0.65,
                   1.134, 0.267, 0.903, 0.4]
 
 screwdriver:
-  # Pivot (shaft tip) position in the world frame; orientation is XYZ Euler about it.
+  # Pivot (shaft tip) position in the world frame; orientation is XYZ Euler about it:
+  # R = Rx(roll) Ry(pitch) Rz(yaw), the URDF chain pivot_x -> pivot_y -> pivot_z.
+  # Parts along the object z axis from the pivot: shaft [0, L_s], handle [L_s, L_s + L_h],
+  # cap = the top cap_thickness of that span (its top face is the cap centre, 0.2 m up).
+  # avo_core/assets/screwdriver.urdf is generated from these numbers by
+  # `python -m avo_core.robots.urdf_gen` (a test keeps the two equal).
   pivot_pos: [0.0, 0.0, 1.205]
   shaft_radius: 0.005
   shaft_length: 0.10

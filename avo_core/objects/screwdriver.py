@@ -98,7 +98,7 @@ class Screwdriver:
         sd = scene["screwdriver"]
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        self.device = torch.device(device)
+        self.device = torch.empty(0, device=device).device  # canonical form: "cuda" -> cuda:0
         self.dtype = dtype
         rs, ls = float(sd["shaft_radius"]), float(sd["shaft_length"])
         rh, lh = float(sd["handle_radius"]), float(sd["handle_length"])

@@ -267,7 +267,7 @@ class HandModel:
         hand = scene["hand"]
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-        self.device = torch.device(device)
+        self.device = torch.empty(0, device=device).device  # canonical form: "cuda" -> cuda:0
         self.dtype = dtype
         pos = [float(v) for v in hand["base_pos"]]
         if len(pos) != 3:
@@ -281,6 +281,7 @@ class HandModel:
         self.ring_hold = torch.tensor(ring, dtype=dtype, device=self.device)  # (4,)
         self.lower, self.upper = joint_limits(dtype, self.device)  # (16,), (16,)
         self._planned = torch.tensor(PLANNED_JOINTS, device=self.device)
+        self._planned_tips = torch.tensor([FINGERS.index(f) for f in PLANNED_FINGERS], device=self.device)
 
     def _check(self, q: Tensor, n: int = N_JOINTS, what: str = "q") -> Tensor:
         _check_q(q, n, what)
@@ -315,3 +316,13 @@ class HandModel:
         p, jac = _fk(self._check(q), with_jacobian=True)
         assert jac is not None
         return self.palm_to_world(p), self.base_rot @ jac
+
+    def planned_fingertips(self, q_planned: Tensor) -> tuple[Tensor, Tensor]:
+        """World tips and Jacobians of the planned fingers w.r.t. the planned joints.
+
+        q_planned (..., 12) in PLANNED_JOINTS order (ring held at ``ring_hold``) ->
+        pos (..., 3, 3) for PLANNED_FINGERS (index, middle, thumb), jac (..., 3, 3, 12).
+        """
+        pos, jac = self.fingertip_jacobians(self.full_joints(q_planned))
+        jac = jac.index_select(-3, self._planned_tips).index_select(-1, self._planned)
+        return pos.index_select(-2, self._planned_tips), jac

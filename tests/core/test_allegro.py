@@ -168,6 +168,22 @@ def test_full_joints_inserts_ring_hold(cfg):
     assert torch.equal(q[:, allegro.RING_JOINTS], model.ring_hold.expand(5, 4))
 
 
+def test_planned_fingertips_select_fingers_and_joints(cfg):
+    model = HandModel(cfg, dtype=torch.float64)
+    q12 = _random_q(10, seed=7)[:, list(allegro.PLANNED_JOINTS)]
+    pos, jac = model.planned_fingertips(q12)
+    assert pos.shape == (10, 3, 3) and jac.shape == (10, 3, 3, 12)
+    full_pos, full_jac = model.fingertip_jacobians(model.full_joints(q12))
+    tips = [allegro.FINGERS.index(f) for f in allegro.PLANNED_FINGERS]
+    assert torch.equal(pos, full_pos[:, tips])
+    assert torch.equal(jac, full_jac[:, tips][..., list(allegro.PLANNED_JOINTS)])
+    eps = 1e-6
+    d = torch.zeros(12, dtype=torch.float64)
+    d[9] = eps  # joint_13.0
+    fd = (model.planned_fingertips(q12 + d)[0] - model.planned_fingertips(q12 - d)[0]) / (2 * eps)
+    assert (fd - jac[..., 9]).abs().max() < 1e-8
+
+
 def test_bad_input_is_refused_with_the_expected_shape(cfg):
     with pytest.raises(ValueError, match=r"q must have shape \(\.\.\., 16\), got \(3, 12\)"):
         allegro.fingertip_positions(torch.zeros(3, 12))
