@@ -287,10 +287,10 @@ def make_problem(
     device/dtype default to start_state's.
     """
     sub = task.subtask(subtask)
-    dtype = dtype if dtype is not None else start_state.dtype if isinstance(start_state, Tensor) else None
+    _check_tensor(start_state, (None, STATE_DIM), "start_state (B, 15)")
+    dtype = start_state.dtype if dtype is None else dtype
     if dtype not in _FLOATS:
         raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-    _check_tensor(start_state, (None, STATE_DIM), "start_state (B, 15)")
     dev = torch.device(device) if device is not None else start_state.device
     start = start_state.to(device=dev, dtype=dtype)
     b = start.shape[0]
