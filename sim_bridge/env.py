@@ -343,6 +343,17 @@ class ScrewdriverEnv:
         )
         self._fixture = False
 
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Hand joint positions and velocities, (16,) each."""
+        return self._joint_state()
+
+    def object_quat(self) -> np.ndarray:
+        """Orientation xyzw (4,) of the screwdriver frame (origin at the pivot) in the world."""
+        ls = p.getLinkState(
+            self.obj, self._shaft_link, computeForwardKinematics=True, physicsClientId=self.cid
+        )
+        return np.asarray(ls[5])
+
     def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         js = p.getJointStates(self.hand, self._hj, physicsClientId=self.cid)
         return np.array([s[0] for s in js]), np.array([s[1] for s in js])
@@ -464,7 +475,7 @@ class ScrewdriverEnv:
         oq, oqd = self._object_state()
         tilt = tilt_of(oq)
         self.max_tilt = max(self.max_tilt, tilt)
-        quat = p.getLinkState(self.obj, self._shaft_link, computeForwardKinematics=True, physicsClientId=c)[5]
+        quat = self.object_quat()
         cap = p.getJointState(self.obj, self._cap, physicsClientId=c)[0]
         force, normal = self._contacts()
         return Observation(
@@ -475,7 +486,7 @@ class ScrewdriverEnv:
             tau=self._tau.copy(),
             object_euler=oq,
             object_euler_rate=oqd,
-            object_quat=np.asarray(quat),
+            object_quat=quat,
             cap_angle=float(cap),
             fingertip_pos=self.fingertip_positions(),
             fingertip_distance=self.fingertip_distances(),

@@ -85,10 +85,13 @@ node:
   real_time_factor: 1.0
   # Seed of the start state used when the node comes up, and of the Vicon noise stream.
   seed: 0
+  # Topics are ros.topics.joint_states / joint_cmd / mocap / clock; the reset service is here.
+  reset_service: /sim/reset
   joint_states_rate: 333.0
   vicon:
-    subject: screwdriver
-    segment: screwdriver
+    # ethz-asl vicon_bridge convention; the pose is the screwdriver frame (origin at the pivot).
+    parent_frame: world
+    child_frame: vicon/screwdriver/screwdriver
     rate: 100.0
     # Gaussian noise: translation std (m) and rotation std (rad, about a random axis).
     position_noise: 0.0

@@ -1,0 +1,268 @@
+"""The sim bridge node: the pybullet world behind the real hand driver's and Vicon's topics.
+
+Publishes ``/allegroHand_0/joint_states`` (sensor_msgs/JointState, ``joint_0.0..joint_15.0``,
+position / velocity / effort = commanded torque, ``sim.node.joint_states_rate`` Hz of sim
+time, best effort), ``/vicon/screwdriver/screwdriver`` (geometry_msgs/TransformStamped,
+``world`` -> ``vicon/screwdriver/screwdriver``, the screwdriver frame with its origin at the
+pivot, with the configured rate, noise, latency and drop-outs, best effort) and ``/clock``
+(every physics step). Takes ``/allegroHand_0/joint_cmd`` (position targets by name;
+invalid commands are refused with a logged reason and the last valid target is held) and
+serves ``/sim/reset`` (avo_msgs/srv/ResetSim). Sim time keeps running across resets.
+
+The physics runs on its own thread at ``sim.node.real_time_factor`` x real time (0: as fast
+as it goes); callbacks run on the executor and share the world under a lock.
+
+Run: ``python -m sim_bridge.node --params FILE``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import rclpy
+from avo_msgs.srv import ResetSim
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import TransformStamped
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from avo_core.config import ConfigError, load_config
+from sim_bridge.env import JOINT_NAMES, InfeasibleStartError, ScrewdriverEnv
+from sim_bridge.joint_command import validate_joint_command
+from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
+
+# Wall-clock lag (s) after which the pacing gives up catching up and re-anchors.
+_MAX_LAG = 0.25
+
+
+def _qos(depth: int, reliable: bool) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=int(depth),
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def to_time(t: float) -> Time:
+    sec = int(t)
+    return Time(sec=sec, nanosec=min(999_999_999, round((t - sec) * 1e9)))
+
+
+class SimBridgeNode(Node):
+    """``SimBridgeNode(cfg)``: resets the world with ``sim.node.seed`` and starts the physics."""
+
+    def __init__(self, cfg: dict[str, Any], context: Context | None = None, start: bool = True) -> None:
+        super().__init__("sim_bridge", context=context)
+        node_cfg = cfg["sim"]["node"]
+        ros = cfg["ros"]
+        self.cfg = cfg
+        self.rtf = float(node_cfg["real_time_factor"])
+        if self.rtf < 0:
+            raise ValueError(
+                f"sim.node.real_time_factor must be >= 0 (0 = as fast as possible), got {self.rtf}"
+            )
+        self.env = ScrewdriverEnv(cfg)
+        self.env.reset(seed=int(node_cfg["seed"]))
+        self._lock = threading.Lock()
+        self.steps = 0
+        self.rejected = 0
+        self.last_rejection = ""
+        self._js = RateSampler(float(node_cfg["joint_states_rate"]))
+        v = node_cfg["vicon"]
+        self.vicon = ViconEmulator(
+            float(v["rate"]),
+            float(v["position_noise"]),
+            float(v["rotation_noise"]),
+            float(v["latency"]),
+            float(v["dropout"]),
+            seed=int(node_cfg["seed"]),
+        )
+        self._parent, self._child = str(v["parent_frame"]), str(v["child_frame"])
+        self._pivot = np.asarray(cfg["scene"]["screwdriver"]["pivot_pos"], dtype=float)
+        self._cmd_cfg = node_cfg["commands"]
+        topics, qos = ros["topics"], ros["qos"]
+        self.js_pub = self.create_publisher(
+            JointState, topics["joint_states"], _qos(qos["sensor_depth"], False)
+        )
+        self.mocap_pub = self.create_publisher(
+            TransformStamped, topics["mocap"], _qos(qos["sensor_depth"], False)
+        )
+        self.clock_pub = self.create_publisher(Clock, topics["clock"], _qos(1, True))
+        self.create_subscription(
+            JointState, topics["joint_cmd"], self._on_cmd, _qos(qos["command_depth"], True)
+        )
+        self.create_service(ResetSim, str(node_cfg["reset_service"]), self._on_reset)
+        self._prev = self._sample()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="sim_bridge_physics", daemon=True)
+        if start:
+            self._thread.start()
+        self.get_logger().info(
+            f"up: seed {node_cfg['seed']}, real-time factor {self.rtf:g}, joint_states "
+            f"{node_cfg['joint_states_rate']:g} Hz, vicon {v['rate']:g} Hz on {topics['mocap']}"
+        )
+
+    # ----------------------------------------------------------------------- physics
+    @property
+    def sim_time(self) -> float:
+        """Seconds of simulated time since the node started (continues across resets)."""
+        return self.steps * self.env.dt
+
+    def _sample(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        q, qd = self.env.joint_state()
+        return self.sim_time, q, qd, self.env.tau
+
+    def step_once(self) -> None:
+        """One physics step and the publications that fall due in it (holds the lock)."""
+        with self._lock:
+            self.env.advance(1)
+            self.steps += 1
+            now = self._sample()
+            t = now[0]
+            for ts in self._js.due(t):
+                self._publish_joints(ts, now)
+            if self.vicon.sampler.next_time <= t + 1e-9:  # a frame is due: read the true pose
+                self.vicon.capture(t, self._pivot, self.env.object_quat())
+            for frame in self.vicon.ready(t):
+                self._publish_mocap(frame.stamp, frame.position, frame.quat)
+            self._prev = now
+        self.clock_pub.publish(Clock(clock=to_time(t)))
+
+    def _loop(self) -> None:
+        wall0, sim0 = time.monotonic(), self.sim_time
+        while not self._stop.is_set():
+            try:
+                self.step_once()
+            except Exception as exc:  # the context went down under us, or pybullet failed
+                if not self._stop.is_set():
+                    self.get_logger().error(f"physics loop stopped: {exc}")
+                return
+            if self.rtf > 0:
+                ahead = wall0 + (self.sim_time - sim0) / self.rtf - time.monotonic()
+                if ahead > 0:
+                    self._stop.wait(ahead)
+                elif ahead < -_MAX_LAG:
+                    wall0, sim0 = time.monotonic(), self.sim_time
+
+    # -------------------------------------------------------------------- publishing
+    def _publish_joints(self, ts: float, now: tuple[float, np.ndarray, np.ndarray, np.ndarray]) -> None:
+        t0, q0, qd0, tau0 = self._prev
+        t1, q1, qd1, tau1 = now
+        msg = JointState()
+        msg.header.stamp = to_time(ts)
+        msg.name = list(JOINT_NAMES)
+        msg.position = interpolate(t0, q0, t1, q1, ts).tolist()
+        msg.velocity = interpolate(t0, qd0, t1, qd1, ts).tolist()
+        msg.effort = tau1.tolist()
+        self.js_pub.publish(msg)
+
+    def _publish_mocap(self, stamp: float, pos: np.ndarray, quat: np.ndarray) -> None:
+        msg = TransformStamped()
+        msg.header.stamp = to_time(stamp)
+        msg.header.frame_id = self._parent
+        msg.child_frame_id = self._child
+        msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = (
+            float(x) for x in pos
+        )
+        r = msg.transform.rotation
+        r.x, r.y, r.z, r.w = (float(x) for x in quat)
+        self.mocap_pub.publish(msg)
+
+    # --------------------------------------------------------------------- callbacks
+    def _on_cmd(self, msg: JointState) -> None:
+        with self._lock:
+            check = validate_joint_command(
+                msg.name,
+                msg.position,
+                self.env.q_target,
+                self.env.lower,
+                self.env.upper,
+                require_all=bool(self._cmd_cfg["require_all_joints"]),
+                limit_tolerance=float(self._cmd_cfg["limit_tolerance"]),
+            )
+            if check.ok:
+                self.env.set_target(check.target)
+                return
+            self.rejected += 1
+            self.last_rejection = check.reason
+        self.get_logger().warning(f"{check.reason}; holding the last valid target")
+
+    def _on_reset(self, request: ResetSim.Request, response: ResetSim.Response) -> ResetSim.Response:
+        with self._lock:
+            try:
+                obs = self.env.reset(seed=int(request.seed))
+            except (InfeasibleStartError, ValueError) as exc:
+                response.success = False
+                response.message = str(exc)
+                self.get_logger().warning(f"reset refused: {exc}")
+                return response
+            self._prev = self._sample()
+        response.success = True
+        response.message = f"reset with seed {request.seed} ({self.env.reset_attempts} attempt(s))"
+        response.joint_positions = obs.q.tolist()
+        response.object_euler = obs.object_euler.tolist()
+        return response
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        self.env.close()
+        super().destroy_node()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="pybullet sim bridge (hand driver + Vicon emulation)")
+    parser.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
+    args, _ = parser.parse_known_args(argv)
+    try:
+        cfg = load_config(args.params)
+    except ConfigError as exc:
+        print(f"sim_bridge.node: {exc}", file=sys.stderr)
+        return 2
+    # Our own SIGINT/SIGTERM handlers and a polling spin: this node has no ROS timers (the physics
+    # thread publishes), and a blocking spin() with nothing to wake it never saw rclpy's handler.
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    context = Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    node: SimBridgeNode | None = None
+    try:
+        try:
+            node = SimBridgeNode(cfg, context=context)
+        except (ValueError, OSError, InfeasibleStartError) as exc:
+            print(f"sim_bridge.node: cannot start: {exc}", file=sys.stderr)
+            return 2
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            while not stop.is_set() and context.ok():
+                executor.spin_once(timeout_sec=0.05)
+        except ExternalShutdownException:
+            pass
+        finally:
+            executor.shutdown(timeout_sec=0.5)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
