@@ -41,14 +41,15 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import can
 import numpy as np
 
 from hardware_bridge import protocol as P
-from hardware_bridge.joints import JOINT_INDEX, JOINT_NAMES, N_JOINTS, joint_limits
+from hardware_bridge.checks import CommandResult, check_joint_command
+from hardware_bridge.joints import JOINT_NAMES, N_JOINTS, joint_limits
 
 _LOG = logging.getLogger("hardware_bridge.driver")
 STARTUP_TIMEOUT = 1.0  # s without any complete position set after start: the hand is not there
@@ -69,13 +70,6 @@ class DriverState:
     target: np.ndarray
     mode: str
     fault: str
-
-
-@dataclass
-class CommandResult:
-    accepted: bool
-    message: str
-    clipped: list[str] = field(default_factory=list)
 
 
 class AllegroDriver:
@@ -265,63 +259,25 @@ class AllegroDriver:
             return res
 
     def _check_command(self, names, positions, velocities, efforts) -> CommandResult:
-        if len(positions) == 0:
-            if len(efforts):
-                return CommandResult(False, "effort-only joint_cmd refused: send position targets")
-            return CommandResult(False, "joint_cmd without positions refused")
-        unknown = [n for n in names if n not in JOINT_INDEX]
-        if unknown:
-            return CommandResult(
-                False, f"joint_cmd refused: unknown joint names {unknown}; expected joint_0.0..joint_15.0"
-            )
-        if len(set(names)) != len(names):
-            return CommandResult(False, f"joint_cmd refused: repeated joint names in {names}")
-        if len(positions) != len(names) or (len(velocities) and len(velocities) != len(names)):
-            return CommandResult(
-                False,
-                f"joint_cmd refused: {len(names)} names but {len(positions)} positions, "
-                f"{len(velocities)} velocities",
-            )
-        idx = np.array([JOINT_INDEX[n] for n in names], dtype=np.int64)
-        pos = np.asarray(positions, dtype=np.float64)
-        vel = np.asarray(velocities, dtype=np.float64) if len(velocities) else np.zeros(len(idx))
-        bad = ~np.isfinite(pos) | ~np.isfinite(vel)
-        if np.any(bad):
-            bad_names = [names[i] for i in np.flatnonzero(bad)]
-            return CommandResult(False, f"joint_cmd refused: NaN/inf for {bad_names}")
+        res = check_joint_command(
+            names, positions, velocities, efforts, self.q, self.lower, self.upper, self.max_step,
+            self.refuse_out_of_range,
+        )  # fmt: skip
+        if not res.accepted:
+            return res
         if self.mode != ENABLED:
             why = f"servos are {self.mode}" + (f" ({self.fault})" if self.fault else "")
             return CommandResult(False, f"joint_cmd refused: {why}; send pdControl on lib_cmd")
-        want = pos.copy()
-        pos = np.clip(pos, self.lower[idx], self.upper[idx])
-        lim_hit = pos != want
-        q = self.q[idx]
-        stepped = np.clip(pos, q - self.max_step, q + self.max_step)
-        step_hit = stepped != pos
-        notes = []
-        if np.any(lim_hit):
-            notes.append(
-                "beyond joint limits: "
-                + ", ".join(f"{names[i]} {want[i]:.3f}->{pos[i]:.3f}" for i in np.flatnonzero(lim_hit))
-            )
-        if np.any(step_hit):
-            notes.append(
-                f"step beyond max_step {self.max_step} rad from measured: "
-                + ", ".join(f"{names[i]} {pos[i]:.3f}->{stepped[i]:.3f}" for i in np.flatnonzero(step_hit))
-            )
-        clipped = [names[i] for i in np.flatnonzero(lim_hit | step_hit)]
-        if notes and self.refuse_out_of_range:
-            return CommandResult(False, "joint_cmd refused, " + "; ".join(notes), clipped)
-        if notes:
-            self._event(logging.WARNING, "clip", "joint_cmd clipped, " + "; ".join(notes))
-        self.target[idx] = stepped
-        self.v_target[idx] = vel
+        if res.clipped:
+            self._event(logging.WARNING, "clip", res.message)
+        self.target[res.index] = res.position
+        self.v_target[res.index] = res.velocity
         self._homing = False
         self._t_cmd = time.monotonic()
         if self._watchdog_tripped:
             self._event(logging.INFO, "watchdog", "joint_cmd stream resumed")
         self._watchdog_tripped = False
-        return CommandResult(True, "; ".join(notes) or "ok", clipped)
+        return res
 
     def state(self) -> DriverState:
         with self._lock:

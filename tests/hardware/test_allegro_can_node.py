@@ -45,8 +45,10 @@ def test_node_publishes_states_and_follows_commands(ros_graph):
         ),
         what="emulated joints at the commanded targets",
     )
-    np.testing.assert_allclose(
-        np.array(got[-1].position)[[2, 13]], [target["joint_2.0"], target["joint_13.0"]], atol=0.01
+    want = np.array([target["joint_2.0"], target["joint_13.0"]])
+    ros_graph.spin_until(
+        lambda: np.max(np.abs(np.array(got[-1].position)[[2, 13]] - want)) < 0.01,
+        what="joint_states at target",
     )
 
     cmd.publish(JointState(name=["joint_99.0"], position=[0.0]))
