@@ -103,6 +103,12 @@ wonik:
   # Wonik's ros2_control stack: ah_joint<F><J>, F = 0 thumb, 1 index, 2 middle, 3 ring.
   state_topic: /joint_states
   command_topic: /allegro_hand_position_controller/commands
+  # Order of the position controller's command array: its `joints` parameter in Wonik's
+  # controller YAML. Copy it from there if your installation differs.
+  controller_joints: [ah_joint00, ah_joint01, ah_joint02, ah_joint03,
+                      ah_joint10, ah_joint11, ah_joint12, ah_joint13,
+                      ah_joint20, ah_joint21, ah_joint22, ah_joint23,
+                      ah_joint30, ah_joint31, ah_joint32, ah_joint33]
   # The adapter serves ros.topics.joint_states / joint_cmd (our names, joint_0.0..joint_15.0).
 
 vicon:
