@@ -9,6 +9,7 @@ down and the spin returns). A configuration or start-up error exits 2 with the m
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -19,6 +20,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from avo_core.config import ConfigError, load_config
 
@@ -80,16 +82,26 @@ def run_node(
     except ConfigError as exc:
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
+    # rclpy's handlers (below) shut the context down and then call the previous handler:
+    # make that a no-op so a Ctrl-C does not also raise KeyboardInterrupt in the clean-up.
+    signal.signal(signal.SIGINT, lambda *_: None)
     context = Context()
-    rclpy.init(context=context)
+    # A non-default context gets no signal handlers unless asked: without them SIGTERM kills
+    # the process uncleanly and SIGINT waits for the next callback to run.
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.ALL)
     node: Node | None = None
     code = 0
     try:
         try:
             node = factory(cfg, context)
-        except (ValueError, OSError) as exc:  # bad config, unreadable checkpoint, ...
-            print(f"{description}: cannot start: {exc}", file=sys.stderr)
-            return 2
+        except Exception as exc:
+            if not context.ok():  # stopped (Ctrl-C / SIGTERM) while starting up: a clean exit
+                return 0
+            if isinstance(exc, (ValueError, OSError)):  # bad config, unreadable checkpoint, ...
+                print(f"{description}: cannot start: {exc}", file=sys.stderr)
+                return 2
+            raise
+        node.get_logger().info("ready")
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:

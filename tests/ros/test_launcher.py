@@ -1,0 +1,107 @@
+"""The launcher as a real process tree: start, prefixed output, clean stop, a dying node."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytestmark = pytest.mark.ros
+
+NODES = ["avo_ros.state_estimator", "avo_ros.sequencer", "avo_ros.value_server"]
+
+
+class Launch:
+    def __init__(self, tmp_path: Path, nodes=NODES, target: str = "sim") -> None:
+        params = tmp_path / "params.yaml"
+        params.write_text(yaml.safe_dump({"ros": {"launcher": {"targets": {target: {"nodes": nodes}}}}}))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "avo_core.cli", "launch", target, "--params", str(params)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    def wait_for(self, text: str, timeout: float = 30.0, suffix: str = "") -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for line in list(self.lines):
+                if text in line and line.endswith(suffix):
+                    return line
+            if self.proc.poll() is not None:
+                self._t.join(1)
+            time.sleep(0.05)
+        raise AssertionError(f"no line containing {text!r}; output:\n" + "\n".join(self.lines))
+
+    def pids(self) -> dict[str, int]:
+        out = {}
+        for m in NODES:
+            line = self.wait_for(f"started {m} (pid ")
+            out[m] = int(line.rsplit("pid ", 1)[1].rstrip(")"))
+        return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill 0: check its state
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_launch_prefixes_output_and_stops_all_nodes_on_sigint_within_5s(tmp_path: Path) -> None:
+    la = Launch(tmp_path)
+    pids = la.pids()
+    for m in NODES:  # each node's own log line, prefixed with its module
+        la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
+    assert all(alive(p) for p in pids.values())
+    t0 = time.monotonic()
+    la.proc.send_signal(signal.SIGINT)
+    rc = la.proc.wait(timeout=10)
+    elapsed = time.monotonic() - t0
+    assert rc == 0 and elapsed < 5.0, (rc, elapsed)
+    assert not any(alive(p) for p in pids.values())
+    la._t.join(2)
+    stopped = [ln for ln in la.lines if ln.startswith("[launcher] stopped: ")][0]
+    for m in NODES:
+        assert f"{m} (0)" in stopped, "\n".join(la.lines)  # clean exit on SIGINT, no SIGTERM/SIGKILL
+
+
+def test_a_dying_node_is_named_and_stops_the_rest_with_nonzero_exit(tmp_path: Path) -> None:
+    la = Launch(tmp_path)
+    pids = la.pids()
+    for m in NODES:
+        la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
+    os.kill(pids["avo_ros.sequencer"], signal.SIGKILL)
+    rc = la.proc.wait(timeout=10)
+    assert rc == 1
+    la._t.join(2)
+    assert "[launcher] node avo_ros.sequencer exited with code -9; stopping the others" in la.lines
+    assert not any(alive(p) for p in pids.values())
+
+
+def test_missing_node_module_fails_before_starting_anything(tmp_path: Path) -> None:
+    la = Launch(tmp_path, nodes=["avo_ros.state_estimator", "hardware_bridge.no_such_driver"])
+    rc = la.proc.wait(timeout=30)
+    la._t.join(2)
+    assert rc == 2
+    assert any("not installed: hardware_bridge.no_such_driver" in ln for ln in la.lines), la.lines
+    assert not any("started" in ln for ln in la.lines)
