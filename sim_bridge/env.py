@@ -20,8 +20,11 @@ pybullet call passes ``physicsClientId``, so several worlds can live in one proc
   re-sampled with a seed derived from ``(seed, attempt)``.
 
 Observations are :class:`Observation` objects: attribute access (``obs.q``) and key access
-(``obs["q"]``) both work. ``fingertip_distance`` is pybullet's signed closest distance
-(``getClosestPoints``) between each tip sphere and the screwdriver's collision shapes.
+(``obs["q"]``) both work. ``fingertip_distance`` is the signed distance of each tip sphere
+to the screwdriver from the planner's closed-form geometry (``avo_core.objects.screwdriver``)
+at the simulated tip centres and pivot angles; it agrees with pybullet's collision shapes
+(``getClosestPoints``, used while placing the fingers at reset) within ~0.04 mm on the
+handle and shaft; pybullet's contact with the 1 mm thin cap disk is off by up to ~0.9 mm.
 """
 
 from __future__ import annotations
@@ -36,8 +39,10 @@ from typing import Any
 
 import numpy as np
 import pybullet as p
+import torch
 
 import avo_core
+from avo_core.objects.screwdriver import Screwdriver
 
 FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")
 JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(16))
@@ -288,6 +293,8 @@ class ScrewdriverEnv:
         inertia = np.array([mass[i, i] for i in range(3)])
         self._obj_damping_eff = self._obj_damping / (1.0 + self.dt * self._obj_damping / inertia)
 
+        self._geometry = Screwdriver(self.cfg, dtype=torch.float64)
+        self._tip_radius = float(hand["fingertip_radius"])
         n = [float(x) for x in hand["nominal_grasp"]]
         if len(n) != 16:
             raise ValueError(f"scene.hand.nominal_grasp has {len(n)} values, expected 16")
@@ -439,7 +446,15 @@ class ScrewdriverEnv:
         return float(best[8]), np.asarray(best[7])  # contactNormalOnB points from the object to the tip
 
     def fingertip_distances(self) -> np.ndarray:
-        """Signed distance (4,) of each tip sphere to the screwdriver (m)."""
+        """Signed distance (4,) of each tip sphere to the screwdriver (m, negative = penetration):
+        the planner's closed-form geometry (``avo_core.objects.screwdriver``) at the simulated
+        tip centres and pivot angles."""
+        tips = torch.as_tensor(self.fingertip_positions(), dtype=torch.float64)
+        euler = torch.as_tensor(self.object_joint_angles(), dtype=torch.float64)
+        return self._geometry.sphere_contact_world(tips, euler, self._tip_radius).dist.numpy()
+
+    def fingertip_distances_pybullet(self) -> np.ndarray:
+        """The same distances (4,) from pybullet's collision shapes (``getClosestPoints``)."""
         return np.array([self._closest(i)[0] for i in range(4)])
 
     def _contacts(self) -> tuple[np.ndarray, np.ndarray]:
@@ -688,7 +703,7 @@ class ScrewdriverEnv:
             return False, "the simulation diverged"
         if self.max_tilt > float(r["max_tilt"]):
             return False, f"tilt {self.max_tilt:.3f} rad > {r['max_tilt']} while settling"
-        dist = self.fingertip_distances()
+        dist = self.fingertip_distances_pybullet()
         far = [FINGERS[i] for i in fingers if dist[i] > float(r["max_tip_distance"])]
         if far:
             return False, f"{', '.join(far)} not in contact after settling"

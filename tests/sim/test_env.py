@@ -222,3 +222,26 @@ def test_unstable_impedance_config_refused():
     bad = load_config(overrides={"sim": {"impedance": {"added_inertia": 1e-5}}})
     with pytest.raises(ValueError, match="unstable"):
         ScrewdriverEnv(bad)
+
+
+def test_closed_form_distances_match_pybullet(env, cfg):
+    """Tip distances from the planner's closed-form geometry vs pybullet's collision shapes, near
+    contact. On the handle and shaft they agree within ~0.04 mm; pybullet's contact with the 1 mm
+    thin cap disk is off by up to ~0.9 mm (measured), so the cap gets that looser bound."""
+    import torch
+
+    q = np.array(cfg["scene"]["hand"]["nominal_grasp"], dtype=float)
+    rng = np.random.default_rng(0)
+    worst = {"cap": 0.0, "body": 0.0}
+    for _ in range(40):
+        qs = np.clip(q + rng.normal(0, 0.03, 16), env.lower, env.upper)
+        euler = np.array([*rng.normal(0, 0.05, 2), rng.uniform(0, 2 * np.pi)])
+        env.reset_to(qs, euler)
+        closed, bullet = env.fingertip_distances(), env.fingertip_distances_pybullet()
+        tips = torch.as_tensor(env.fingertip_positions(), dtype=torch.float64)
+        part = env._geometry.sphere_contact_world(tips, torch.as_tensor(euler), 0.012).part.numpy()
+        for i in np.flatnonzero(closed < 0.005):
+            key = "cap" if part[i] == 2 else "body"
+            worst[key] = max(worst[key], abs(closed[i] - bullet[i]))
+    assert worst["body"] < 1e-4, worst
+    assert worst["cap"] < 1.2e-3, worst
