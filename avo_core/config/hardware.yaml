@@ -130,5 +130,11 @@ vicon:
   # Reject a sample that moved more than these from the last good one (m, rad) ...
   jump_distance: 0.05
   jump_angle: 0.5
-  # ... unless the last good sample is older than this (s): then accept and re-anchor.
+  # ... unless the last good sample is older than this (s): then accept and re-anchor. Past this
+  # age the diagnostics report STALE.
   stale_age: 0.5
+  # Age of the last good sample and rejection counts (diagnostic_msgs/DiagnosticArray), Hz.
+  diagnostics_topic: /avo/vicon/diagnostics
+  diagnostics_rate: 10.0
+  # `--emulate`: rate (Hz) of the steady upright screwdriver pose published as the bridge would.
+  emulator_rate: 100.0
