@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +44,7 @@ import torch
 
 import avo_core
 from avo_core.objects.screwdriver import Screwdriver
+from avo_core.robots.urdf_gen import screwdriver_urdf
 
 FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")
 JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(16))
@@ -164,6 +166,11 @@ class ScrewdriverEnv:
                 "the explicit PD would be unstable; raise it or lower kd / dt"
             )
         self.substeps = max(1, round(float(sim["action_duration"]) / self.dt))
+        unknown = [f for f in sim["reset"]["grasp_fingers"] if f not in FINGERS]
+        if unknown:
+            raise ValueError(
+                f"sim.reset.grasp_fingers names unknown fingers {unknown}; choose from {FINGERS}"
+            )
         self._gravity = np.asarray(sim["gravity"], dtype=float)
         if gui:
             if not os.environ.get("DISPLAY"):
@@ -204,14 +211,21 @@ class ScrewdriverEnv:
             flags=p.URDF_USE_INERTIA_FROM_FILE,
             physicsClientId=c,
         )
-        self.obj = p.loadURDF(
-            str(SCREWDRIVER_URDF),
-            scene["screwdriver"]["pivot_pos"],
-            [0.0, 0.0, 0.0, 1.0],
-            useFixedBase=True,
-            flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER,
-            physicsClientId=c,
-        )
+        # The shipped URDF, or one generated for a config whose screwdriver differs from it.
+        text = screwdriver_urdf(scene["screwdriver"])
+        with tempfile.TemporaryDirectory(prefix="avo_sim_") as tmp:
+            path = SCREWDRIVER_URDF
+            if not (path.exists() and path.read_text(encoding="utf-8") == text):
+                path = Path(tmp) / "screwdriver.urdf"
+                path.write_text(text, encoding="utf-8")
+            self.obj = p.loadURDF(
+                str(path),
+                scene["screwdriver"]["pivot_pos"],
+                [0.0, 0.0, 0.0, 1.0],
+                useFixedBase=True,
+                flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_USE_IMPLICIT_CYLINDER,
+                physicsClientId=c,
+            )
         self._base_rot = np.asarray(
             p.getMatrixFromQuaternion(self._base_quat.tolist(), physicsClientId=c)
         ).reshape(3, 3)

@@ -245,3 +245,21 @@ def test_closed_form_distances_match_pybullet(env, cfg):
             worst[key] = max(worst[key], abs(closed[i] - bullet[i]))
     assert worst["body"] < 1e-4, worst
     assert worst["cap"] < 1.2e-3, worst
+
+
+def test_screwdriver_follows_the_config():
+    thick = load_config(overrides={"scene": {"screwdriver": {"handle_radius": 0.025, "cap_radius": 0.025}}})
+    q = np.array(thick["scene"]["hand"]["nominal_grasp"], dtype=float)
+    with ScrewdriverEnv(thick) as e:
+        e.reset_to(q)
+        closed, bullet = e.fingertip_distances(), e.fingertip_distances_pybullet()
+    middle, thumb = FINGERS.index("middle"), FINGERS.index("thumb")
+    # The nominal grasp touches a 20 mm handle; a 25 mm one pushes 5 mm into the tips, in both models.
+    for i in (middle, thumb):
+        assert closed[i] == pytest.approx(-0.005, abs=1e-3)
+        assert bullet[i] == pytest.approx(closed[i], abs=1e-4)
+
+
+def test_unknown_grasp_finger_refused():
+    with pytest.raises(ValueError, match="unknown fingers \\['pinky'\\]"):
+        ScrewdriverEnv(load_config(overrides={"sim": {"reset": {"grasp_fingers": ["index", "pinky"]}}}))
