@@ -1,0 +1,64 @@
+# CSVTO, the trajectory optimiser (FORMULATION.md section 5). Read as cfg["solver"].
+
+# Update y <- y - step_size * d with d = -alpha_J phi + alpha_C xi (reference values).
+step_size: 0.1
+alpha_J: 5.0e-3
+alpha_C: 1.0
+# Particles per problem. Reference: 16 (one AVO configuration used 4). Ours: 8, the size
+# the 2-core timing targets are set for.
+num_particles: 8
+
+kernel:
+  # k(x, x') = exp(-|x - x'|^2 / h) on the whole flattened trajectory (states and controls,
+  # not the slacks); h = median over particle pairs of |x_i - x_j|^2 / log N + bandwidth_eps.
+  type: rbf
+  bandwidth_eps: 1.0e-9
+
+gamma:
+  # Weight of the cost term in the Stein direction: annealed linearly 0 -> 1 over the
+  # iterations of a solve with more than this many iterations, else 1.
+  anneal_above: 50
+
+# Step clipping: the Euclidean norm of each particle's step d (all knots, slacks included).
+clip: 1.0
+# Squared slacks h + z^2 / 2 = 0 for inequalities h <= 0: z starts at sqrt(2|h|), kept in +-slack_clamp.
+slack_clamp: 1.0e3
+# A = dC dC^T + regularisation * I, factorised in linalg_dtype.
+regularisation: 1.0e-6
+linalg_dtype: float64
+fallback:
+  # When a Cholesky factorisation fails (rounding only: A is positive definite), that
+  # particle is refactorised with the regularisation multiplied by `factor`, at most
+  # `max_tries` times, and a warning is logged.
+  factor: 100.0
+  max_tries: 6
+
+# Particle ranking (resampling weights and best-particle choice): p = J + penalty_weight * violation,
+# violation = sum |eq| + sum max(ineq, 0).
+penalty_weight: 1.0e6
+resample:
+  # At the start of each online step: min-max normalise p, weights softmax(-p / temperature),
+  # resample, add tangent-projected N(0, noise_std^2) noise.
+  temperature: 0.1
+  noise_std: 0.01
+
+# Problem b of a batch draws from a generator seeded seed + b unless generators are given.
+seed: 0
+
+# Iterations per solve: `first` on the first step of a sub-task (warm-up), `online` on later steps.
+# high / low: the paper's experiment budgets; collect: the reference code's data collection.
+# The pregrasp is solved once (only its final configuration is executed), so it has no online steps.
+# Ours: pregrasp 80 in the high and low budgets too (the paper lists it only for data collection).
+budgets:
+  high:
+    pregrasp: {first: 80, online: 0}
+    regrasp: {first: 80, online: 25}
+    turn: {first: 100, online: 25}
+  low:
+    pregrasp: {first: 80, online: 0}
+    regrasp: {first: 40, online: 12}
+    turn: {first: 50, online: 12}
+  collect:
+    pregrasp: {first: 80, online: 0}
+    regrasp: {first: 100, online: 50}
+    turn: {first: 200, online: 50}

@@ -1,0 +1,459 @@
+"""CSVTO: constrained Stein variational trajectory optimisation, batched over problems x particles.
+
+One call: ``CSVTO(cfg["solver"]).solve(problem, iterations, ...)``. Each particle is a
+trajectory ``x (T, nv)`` plus one squared slack per inequality row, ``z (T, ni)``; the
+stacked constraints are ``C = [eq; ineq + z^2 / 2]``. Per iteration, for every particle i
+(FORMULATION section 5):
+
+    A_i   = dC_i dC_i^T + reg I                      (float64, block Cholesky over knots)
+    P_i v = v - dC_i^T A_i^{-1} dC_i v               (applied matrix-free)
+    xi_i  = dC_i^T A_i^{-1} C_i                      (Gauss-Newton return to the constraints)
+    phi_i = 1/N sum_j P_i P_j [gamma k_ji (-grad J_j) + grad_{x_j} k_ji]
+    d_i   = -alpha_J phi_i + alpha_C xi_i,  |d_i| <= clip,  y_i <- y_i - step_size d_i,
+
+then x is clamped to the problem's bounds and z to +-slack_clamp. The RBF kernel
+``k = exp(-|x - x'|^2 / h)`` acts on the whole flattened trajectory x (not the slacks),
+``h = median_{i<j} |x_i - x_j|^2 / log N + eps``. All B problems and N particles go
+through each step as one tensor pass; problem b draws its random numbers only from
+``generators[b]``, so a batched solve equals B separate solves with the same seeds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from avo_core.solver.banded import BlockCholesky, KnotJacobian, factor_gram, project
+from avo_core.solver.problem import Evaluation, ExtraCost, Initializer, TrajectoryProblem
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+class NonFiniteError(FloatingPointError):
+    """A cost or constraint value (or derivative) of the problem is NaN or infinite."""
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one solve, B problems x N particles.
+
+    particles:   (B, N, T, nv)  final trajectories (in the problem's dtype)
+    slacks:      (B, N, T, ni)  final squared-slack variables
+    best:        (B, T, nv)     lowest-penalty particle of each problem
+    best_index:  (B,)
+    penalties:   (B, N)         J + penalty_weight * violation, the ranking used for `best`
+    cost:        (B, N)         total cost (problem + extra costs)
+    violation:   (B, N)         sum |eq| + sum max(ineq, 0)
+    history:     name -> (iterations + 1, B): row k is the state before step k, the last row
+                 the final state. Names: cost_mean, cost_min, violation_max (worst single
+                 row over particles), violation_mean (mean over particles and rows).
+    fallbacks:   number of particle-iterations whose Cholesky needed more regularisation
+    timing:      seconds: total, evaluate (problem + extra costs), solver (the rest)
+    """
+
+    particles: Tensor
+    slacks: Tensor
+    best: Tensor
+    best_index: Tensor
+    penalties: Tensor
+    cost: Tensor
+    violation: Tensor
+    history: dict[str, Tensor]
+    fallbacks: int = 0
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+def make_generators(seeds: Sequence[int], device: torch.device | str = "cpu") -> list[torch.Generator]:
+    """One torch.Generator per problem, seeded with seeds[b]."""
+    gens = []
+    for s in seeds:
+        g = torch.Generator(device=torch.device(device))
+        g.manual_seed(int(s))
+        gens.append(g)
+    return gens
+
+
+def shift_particles(x: Tensor) -> Tensor:
+    """Warm start for the shrinking horizon: drop the executed first knot.
+
+    x (B, N, T, nv) -> (B, N, T-1, nv). The caller rebuilds the problem for the measured
+    start state with horizon T-1 and passes the result as ``x0``.
+    """
+    if x.dim() != 4:
+        raise ValueError(f"shift_particles: expected particles (B, N, T, nv), got shape {tuple(x.shape)}")
+    if x.shape[2] < 2:
+        raise ValueError("shift_particles: horizon is 1, nothing is left after the executed knot")
+    return x[:, :, 1:].clone()
+
+
+def budget_iterations(cfg: Mapping[str, Any], budget: str, subtask: str, online: bool) -> int:
+    """Iterations for a solve: cfg["budgets"][budget][subtask]["online" or "first"]."""
+    budgets = cfg["budgets"]
+    if budget not in budgets:
+        raise KeyError(f"solver budget '{budget}' unknown; known: {', '.join(sorted(budgets))}")
+    per = budgets[budget]
+    if subtask not in per:
+        raise KeyError(
+            f"solver budget '{budget}' has no sub-task '{subtask}'; known: {', '.join(sorted(per))}"
+        )
+    return int(per[subtask]["online" if online else "first"])
+
+
+_REQUIRED = (
+    "step_size",
+    "alpha_J",
+    "alpha_C",
+    "num_particles",
+    "kernel",
+    "gamma",
+    "clip",
+    "slack_clamp",
+    "regularisation",
+    "fallback",
+    "resample",
+    "penalty_weight",
+    "linalg_dtype",
+    "seed",
+)
+
+
+class CSVTO:
+    """The solver. Construct from ``cfg["solver"]``; call :meth:`solve`."""
+
+    def __init__(
+        self,
+        cfg: Mapping[str, Any],
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        missing = [k for k in _REQUIRED if k not in cfg]
+        if missing:
+            raise KeyError(f"solver config is missing {', '.join(missing)} (see avo_core/config/solver.yaml)")
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.step_size = float(cfg["step_size"])
+        self.alpha_J = float(cfg["alpha_J"])
+        self.alpha_C = float(cfg["alpha_C"])
+        self.num_particles = int(cfg["num_particles"])
+        self.bandwidth_eps = float(cfg["kernel"]["bandwidth_eps"])
+        self.anneal_above = int(cfg["gamma"]["anneal_above"])
+        self.clip = float(cfg["clip"])
+        self.slack_clamp = float(cfg["slack_clamp"])
+        self.reg = float(cfg["regularisation"])
+        self.fallback_factor = float(cfg["fallback"]["factor"])
+        self.fallback_tries = int(cfg["fallback"]["max_tries"])
+        self.penalty_weight = float(cfg["penalty_weight"])
+        self.resample_temperature = float(cfg["resample"]["temperature"])
+        self.resample_noise = float(cfg["resample"]["noise_std"])
+        self.seed = int(cfg["seed"])
+        if cfg["linalg_dtype"] not in _DTYPES:
+            raise ValueError(
+                f"solver.linalg_dtype must be one of {sorted(_DTYPES)}, got {cfg['linalg_dtype']!r}"
+            )
+        self.ldtype = _DTYPES[cfg["linalg_dtype"]]
+        if cfg["kernel"]["type"] != "rbf":
+            raise ValueError(f"solver.kernel.type must be 'rbf', got {cfg['kernel']['type']!r}")
+
+    # ------------------------------------------------------------------ public API
+    def solve(
+        self,
+        problem: TrajectoryProblem,
+        iterations: int,
+        x0: Tensor | None = None,
+        generators: Sequence[torch.Generator] | None = None,
+        extra_costs: Sequence[ExtraCost] = (),
+        initializer: Initializer | None = None,
+        resample: bool = False,
+        num_particles: int | None = None,
+    ) -> SolveResult:
+        """Run ``iterations`` CSVTO steps on B problems x N particles.
+
+        x0:          warm start (B, N, T, nv); else ``initializer`` or the problem's default
+        generators:  one torch.Generator per problem (default: seeded cfg seed + b)
+        extra_costs: additional cost terms x -> (cost (B, N), grad (B, N, T, nv))
+        resample:    resample by penalty and add tangent-projected noise first (online steps)
+        """
+        t_start = time.perf_counter()
+        self._eval_s = 0.0
+        B, T = int(problem.batch_size), int(problem.horizon)
+        nv, ne = int(problem.knot_dim), int(problem.num_eq)
+        if iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations}")
+        if generators is None:
+            generators = make_generators([self.seed + b for b in range(B)], self.device)
+        if len(generators) != B:
+            raise ValueError(f"need one generator per problem: got {len(generators)} for B = {B}")
+        if x0 is not None:
+            x = x0
+        else:
+            N0 = self.num_particles if num_particles is None else int(num_particles)
+            if N0 < 1:
+                raise ValueError(f"num_particles must be >= 1, got {N0}")
+            x = (initializer or _default_init)(problem, N0, generators)
+        if x.dim() != 4 or x.shape[0] != B or x.shape[2] != T or x.shape[3] != nv:
+            raise ValueError(
+                f"initial particles must have shape (B={B}, N, T={T}, nv={nv}), got {tuple(x.shape)}"
+            )
+        lo, hi = problem.bounds()
+        lo = lo.to(self.device, self.ldtype).unsqueeze(1)
+        hi = hi.to(self.device, self.ldtype).unsqueeze(1)
+        x = torch.clamp(x.to(self.device, self.ldtype), lo, hi)
+
+        ev = self._evaluate(problem, x, jacobians=resample, extra_costs=extra_costs)
+        z = torch.sqrt(2.0 * ev.ineq.abs()).clamp_(max=self.slack_clamp)
+        if resample:
+            x, z = self._resample(ev, x, z, generators, ne)
+            x = torch.clamp(x, lo, hi)
+            z = z.clamp(-self.slack_clamp, self.slack_clamp)
+
+        hist: dict[str, list[Tensor]] = {
+            k: [] for k in ("cost_mean", "cost_min", "violation_max", "violation_mean")
+        }
+        fallbacks = 0
+        anneal = iterations > self.anneal_above
+        for k in range(iterations):
+            ev = self._evaluate(problem, x, jacobians=True, extra_costs=extra_costs)
+            _record(hist, ev)
+            gamma = (k / (iterations - 1)) if anneal else 1.0
+            d, nfb = self._direction(ev, x, z, gamma, ne)
+            fallbacks += nfb
+            x = torch.clamp(x - self.step_size * d[..., :nv], lo, hi)
+            z = (z - self.step_size * d[..., nv:]).clamp_(-self.slack_clamp, self.slack_clamp)
+
+        ev = self._evaluate(problem, x, jacobians=False, extra_costs=extra_costs)
+        _record(hist, ev)
+        viol = _violation(ev)
+        penalties = ev.cost + self.penalty_weight * viol
+        best_index = penalties.argmin(dim=1)
+        xo = x.to(problem.dtype)
+        best = xo[torch.arange(B, device=x.device), best_index]
+        total = time.perf_counter() - t_start
+        return SolveResult(
+            particles=xo,
+            slacks=z.to(problem.dtype),
+            best=best,
+            best_index=best_index,
+            penalties=penalties,
+            cost=ev.cost,
+            violation=viol,
+            history={k: torch.stack(v) for k, v in hist.items()},
+            fallbacks=fallbacks,
+            timing={"total": total, "evaluate": self._eval_s, "solver": total - self._eval_s},
+        )
+
+    # ------------------------------------------------------------------ internals
+    def _evaluate(
+        self, problem: TrajectoryProblem, x: Tensor, jacobians: bool, extra_costs: Sequence[ExtraCost]
+    ) -> Evaluation:
+        """Evaluate the problem (+ extra costs) and convert everything to the linalg dtype."""
+        t0 = time.perf_counter()
+        xp = x.to(problem.dtype)
+        ev = problem.evaluate(xp, jacobians=jacobians)
+        ld = self.ldtype
+
+        def cv(t: Tensor | None) -> Tensor | None:
+            return None if t is None else t.to(ld)
+
+        cost = ev.cost.to(ld)
+        grad = cv(ev.cost_grad)
+        for i, extra in enumerate(extra_costs):
+            c_extra, g_extra = extra(xp)
+            _check_finite_extra(c_extra, g_extra, i)
+            cost = cost + c_extra.to(ld)
+            if jacobians:
+                grad = g_extra.to(ld) if grad is None else grad + g_extra.to(ld)
+        out = Evaluation(
+            cost=cost,
+            cost_grad=grad if jacobians else None,
+            eq=ev.eq.to(ld),
+            eq_jac_prev=cv(ev.eq_jac_prev) if jacobians else None,
+            eq_jac_cur=cv(ev.eq_jac_cur) if jacobians else None,
+            ineq=ev.ineq.to(ld),
+            ineq_jac_prev=cv(ev.ineq_jac_prev) if jacobians else None,
+            ineq_jac_cur=cv(ev.ineq_jac_cur) if jacobians else None,
+        )
+        _check_finite(out, problem, jacobians)
+        self._eval_s += time.perf_counter() - t0
+        return out
+
+    def _jacobian(self, ev: Evaluation, z: Tensor, ne: int) -> KnotJacobian:
+        assert ev.eq_jac_cur is not None and ev.ineq_jac_cur is not None
+        assert ev.eq_jac_prev is not None and ev.ineq_jac_prev is not None
+        cur = torch.cat([ev.eq_jac_cur, ev.ineq_jac_cur], dim=-2)
+        prev = torch.cat([ev.eq_jac_prev, ev.ineq_jac_prev], dim=-2)
+        return KnotJacobian(cur=cur, prev=prev, z=z, ne=ne)
+
+    def _factor(self, jac: KnotJacobian) -> tuple[BlockCholesky, int]:
+        chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries)
+        return chol, int((chol.reg > self.reg).sum())
+
+    def _direction(self, ev: Evaluation, x: Tensor, z: Tensor, gamma: float, ne: int) -> tuple[Tensor, int]:
+        """The CSVTO step d (B, N, T, nv + ni) and the number of factorisation fallbacks."""
+        assert ev.cost_grad is not None
+        B, N, T, nv = x.shape
+        jac = self._jacobian(ev, z, ne)
+        chol, nfb = self._factor(jac)
+        C = torch.cat([ev.eq, ev.ineq + 0.5 * z.square()], dim=-1)  # (B, N, T, m)
+
+        # Kernel on the flattened trajectories.
+        X = x.reshape(B, N, T * nv)
+        diff = X.unsqueeze(2) - X.unsqueeze(1)  # (B, j, i, D)
+        sq = diff.square().sum(-1)  # (B, j, i)
+        if N > 1:
+            iu = torch.triu_indices(N, N, offset=1, device=x.device)
+            med = sq[:, iu[0], iu[1]].median(dim=-1).values  # (B,)
+            h = med / math.log(N) + self.bandwidth_eps
+        else:
+            h = torch.ones(B, dtype=x.dtype, device=x.device)
+        Kmat = torch.exp(-sq / h[:, None, None])  # (B, j, i), symmetric
+
+        # Round 1: for every particle j, project its columns [x_i - xbar for all i, -grad_j]
+        # and solve A_j^{-1} C_j, with one factorisation and one pair of sweeps.
+        xc = x - x.mean(dim=1, keepdim=True)  # (B, N, T, nv)
+        cols_x = xc.permute(0, 2, 3, 1).unsqueeze(1)  # (B, 1, T, nv, N_i)
+        g = -ev.cost_grad  # (B, N, T, nv)
+        jx = jac.jvp(cols_x.expand(B, N, T, nv, N).contiguous())  # (B, j, T, m, N_i)
+        jg = jac.jvp(g.unsqueeze(-1))  # (B, j, T, m, 1)
+        w = chol.solve(torch.cat([jx, jg, C.unsqueeze(-1)], dim=-1))  # (B, j, T, m, N + 2)
+        gx, gz = jac.vjp(w)  # (B, j, T, nv, N+2), (B, j, T, ni, N+2)
+        xi = torch.cat([gx[..., N + 1], gz[..., N + 1]], dim=-1)  # (B, N, T, ny)
+        pg = torch.cat([g - gx[..., N], -gz[..., N]], dim=-1)  # P_j (-grad J_j), (B, j, T, ny)
+        px = torch.cat([cols_x - gx[..., :N], -gz[..., :N]], dim=-2)  # P_j (x_i - xbar), (B, j, T, ny, i)
+        px_self = torch.diagonal(px, dim1=1, dim2=-1).permute(0, 3, 1, 2)  # P_j (x_j - xbar), (B, j, T, ny)
+
+        # S_i = sum_j k_ji [gamma P_j(-grad J_j) + (2/h) P_j (x_i - x_j)]
+        S = gamma * torch.einsum("bji,bjty->bity", Kmat, pg)
+        rep = torch.einsum("bji,bjtyi->bity", Kmat, px) - torch.einsum("bji,bjty->bity", Kmat, px_self)
+        S = S + (2.0 / h)[:, None, None, None] * rep
+
+        # Round 2: phi_i = (1/N) P_i S_i.
+        ppx, ppz = project(jac, chol, S[..., :nv].unsqueeze(-1), S[..., nv:].unsqueeze(-1))
+        phi = torch.cat([ppx, ppz], dim=-2).squeeze(-1) / N
+
+        d = -self.alpha_J * phi + self.alpha_C * xi
+        norm = d.flatten(2).norm(dim=-1)  # (B, N)
+        scale = torch.clamp(self.clip / norm.clamp_min(1e-300), max=1.0)
+        return d * scale[:, :, None, None], nfb
+
+    def _resample(
+        self, ev: Evaluation, x: Tensor, z: Tensor, generators: Sequence[torch.Generator], ne: int
+    ) -> tuple[Tensor, Tensor]:
+        """Resample particles by penalty, then add tangent-projected Gaussian noise."""
+        B, N, T, nv = x.shape
+        ni = z.shape[-1]
+        p = ev.cost + self.penalty_weight * _violation(ev)
+        pmin = p.min(dim=1, keepdim=True).values
+        pmax = p.max(dim=1, keepdim=True).values
+        pn = (p - pmin) / (pmax - pmin).clamp_min(1e-12)
+        weights = torch.softmax(-pn / self.resample_temperature, dim=1)  # (B, N)
+        idx_list, noise_list = [], []
+        for b in range(B):  # random draws per problem, so batching does not change them
+            gen = generators[b]
+            idx_list.append(torch.multinomial(weights[b], N, replacement=True, generator=gen))
+            noise_list.append(
+                torch.randn(N, T, nv + ni, generator=gen, device=x.device, dtype=x.dtype)
+                * self.resample_noise
+            )
+        idx = torch.stack(idx_list)
+        noise = torch.stack(noise_list)
+        jac = self._jacobian(ev, z, ne).select(idx)
+        chol, _ = self._factor(jac)
+        nx, nz = project(jac, chol, noise[..., :nv].unsqueeze(-1), noise[..., nv:].unsqueeze(-1))
+        xs = _gather(x, idx) + nx.squeeze(-1)
+        zs = _gather(z, idx) + nz.squeeze(-1)
+        return xs, zs
+
+
+def _default_init(problem: TrajectoryProblem, n: int, generators: Sequence[torch.Generator]) -> Tensor:
+    return problem.initial_particles(n, generators)
+
+
+def _gather(t: Tensor, idx: Tensor) -> Tensor:
+    B = t.shape[0]
+    return t[torch.arange(B, device=t.device)[:, None], idx]
+
+
+def _violation(ev: Evaluation) -> Tensor:
+    """sum |eq| + sum max(ineq, 0) per particle, (B, N)."""
+    return ev.eq.abs().flatten(2).sum(-1) + ev.ineq.clamp_min(0).flatten(2).sum(-1)
+
+
+def _record(hist: dict[str, list[Tensor]], ev: Evaluation) -> None:
+    rows = torch.cat([ev.eq.abs().flatten(2), ev.ineq.clamp_min(0).flatten(2)], dim=-1)  # (B, N, R)
+    hist["cost_mean"].append(ev.cost.mean(dim=1))
+    hist["cost_min"].append(ev.cost.min(dim=1).values)
+    if rows.shape[-1] == 0:
+        zeros = ev.cost.new_zeros(ev.cost.shape[0])
+        hist["violation_max"].append(zeros)
+        hist["violation_mean"].append(zeros)
+    else:
+        hist["violation_max"].append(rows.amax(dim=(1, 2)))
+        hist["violation_mean"].append(rows.mean(dim=(1, 2)))
+
+
+def _all_finite(t: Tensor) -> bool:
+    # A sum is non-finite when any entry is (or on overflow, which the exact check then clears).
+    if bool(torch.isfinite(t.sum())):
+        return True
+    return bool(torch.isfinite(t).all())
+
+
+def _first_bad(t: Tensor) -> list[int]:
+    return (~torch.isfinite(t)).nonzero()[0].tolist()
+
+
+def _check_finite(ev: Evaluation, problem: TrajectoryProblem, jacobians: bool) -> None:
+    hint = "the solve was stopped so that no NaN reaches the plan; check the start state and the model"
+    if not _all_finite(ev.cost):
+        b, n = _first_bad(ev.cost)
+        raise NonFiniteError(f"CSVTO: non-finite cost (problem {b}, particle {n}); {hint}")
+    for kind, vals, names in (
+        ("equality", ev.eq, problem.eq_names),
+        ("inequality", ev.ineq, problem.ineq_names),
+    ):
+        if not _all_finite(vals):
+            b, n, t, r = _first_bad(vals)
+            raise NonFiniteError(
+                f"CSVTO: non-finite {kind} constraint '{names[r]}' at knot {t} "
+                f"(problem {b}, particle {n}, row {r}); {hint}"
+            )
+    if not jacobians:
+        return
+    assert ev.cost_grad is not None
+    if not _all_finite(ev.cost_grad):
+        b, n, t, v = _first_bad(ev.cost_grad)
+        raise NonFiniteError(
+            f"CSVTO: non-finite cost gradient at knot {t}, variable {v} (problem {b}, particle {n}); {hint}"
+        )
+    for kind, jac, names, wrt in (
+        ("equality", ev.eq_jac_cur, problem.eq_names, "its own knot"),
+        ("equality", ev.eq_jac_prev, problem.eq_names, "the previous knot"),
+        ("inequality", ev.ineq_jac_cur, problem.ineq_names, "its own knot"),
+        ("inequality", ev.ineq_jac_prev, problem.ineq_names, "the previous knot"),
+    ):
+        assert jac is not None
+        if not _all_finite(jac):
+            b, n, t, r, v = _first_bad(jac)
+            raise NonFiniteError(
+                f"CSVTO: non-finite Jacobian of {kind} constraint '{names[r]}' at knot {t} with respect to "
+                f"{wrt} (variable {v}; problem {b}, particle {n}, row {r}); {hint}"
+            )
+
+
+def _check_finite_extra(cost: Tensor, grad: Tensor, i: int) -> None:
+    if not _all_finite(cost):
+        b, n = _first_bad(cost)
+        raise NonFiniteError(f"CSVTO: extra cost term {i} is non-finite (problem {b}, particle {n})")
+    if not _all_finite(grad):
+        b, n, t, v = _first_bad(grad)
+        raise NonFiniteError(
+            f"CSVTO: gradient of extra cost term {i} is non-finite at knot {t}, variable {v} "
+            f"(problem {b}, particle {n})"
+        )

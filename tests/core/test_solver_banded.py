@@ -1,0 +1,113 @@
+"""The knot-structured linear algebra of CSVTO against dense reference computations."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+import torch
+
+from avo_core.solver.banded import KnotJacobian, dense_jacobian, factor_gram, project
+
+F64 = torch.float64
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These tiny problems are faster on one thread (no waits for a busy second core)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def random_jacobian(lead=(2, 3), T=5, ne=3, ni=4, nv=6, seed=0) -> KnotJacobian:
+    g = torch.Generator().manual_seed(seed)
+    m = ne + ni
+    cur = torch.randn(*lead, T, m, nv, generator=g, dtype=F64)
+    prev = torch.randn(*lead, T, m, nv, generator=g, dtype=F64)
+    prev[..., 0, :, :] = 0
+    z = torch.randn(*lead, T, ni, generator=g, dtype=F64)
+    return KnotJacobian(cur=cur, prev=prev, z=z, ne=ne)
+
+
+def test_gram_blocks_equal_dense_product() -> None:
+    jac = random_jacobian()
+    D = dense_jacobian(jac)
+    A = D @ D.transpose(-1, -2) + 1e-6 * torch.eye(D.shape[-2], dtype=F64)
+    diag, sub = jac.gram(1e-6)
+    T, m = jac.horizon, jac.rows
+    for t in range(T):
+        torch.testing.assert_close(diag[..., t, :, :], A[..., t * m : (t + 1) * m, t * m : (t + 1) * m])
+        if t > 0:
+            torch.testing.assert_close(
+                sub[..., t - 1, :, :], A[..., t * m : (t + 1) * m, (t - 1) * m : t * m]
+            )
+    # Blocks two or more knots apart are zero: A is block tridiagonal.
+    assert A[..., 2 * m : 3 * m, 0:m].abs().max() == 0
+
+
+def test_jvp_vjp_equal_dense_products() -> None:
+    jac = random_jacobian()
+    D = dense_jacobian(jac)
+    g = torch.Generator().manual_seed(1)
+    T, nv, ni, K = 5, 6, 4, 3
+    vx = torch.randn(2, 3, T, nv, K, generator=g, dtype=F64)
+    vz = torch.randn(2, 3, T, ni, K, generator=g, dtype=F64)
+    v = torch.cat([vx, vz], dim=-2).reshape(2, 3, T * (nv + ni), K)
+    torch.testing.assert_close(jac.jvp(vx, vz).reshape(2, 3, -1, K), D @ v)
+    w = torch.randn(2, 3, T, jac.rows, K, generator=g, dtype=F64)
+    gx, gz = jac.vjp(w)
+    ref = (D.transpose(-1, -2) @ w.reshape(2, 3, -1, K)).reshape(2, 3, T, nv + ni, K)
+    torch.testing.assert_close(gx, ref[..., :nv, :])
+    torch.testing.assert_close(gz, ref[..., nv:, :])
+
+
+@pytest.mark.parametrize("T", [1, 2, 7])
+def test_block_cholesky_solve_equals_dense_solve(T: int) -> None:
+    jac = random_jacobian(T=T, seed=T)
+    D = dense_jacobian(jac)
+    A = D @ D.transpose(-1, -2) + 1e-6 * torch.eye(D.shape[-2], dtype=F64)
+    chol = factor_gram(jac, 1e-6)
+    r = torch.randn(2, 3, T, jac.rows, 4, generator=torch.Generator().manual_seed(2), dtype=F64)
+    u = chol.solve(r)
+    ref = torch.linalg.solve(A, r.reshape(2, 3, -1, 4)).reshape(u.shape)
+    torch.testing.assert_close(u, ref, rtol=1e-8, atol=1e-8)
+
+
+def test_projection_is_the_dense_tangent_projector() -> None:
+    jac = random_jacobian(ne=2, ni=2, nv=6)  # fewer rows than variables: a real null space
+    D = dense_jacobian(jac)
+    n = D.shape[-1]
+    A = D @ D.transpose(-1, -2) + 1e-6 * torch.eye(D.shape[-2], dtype=F64)
+    P = torch.eye(n, dtype=F64) - D.transpose(-1, -2) @ torch.linalg.solve(A, D)
+    chol = factor_gram(jac, 1e-6)
+    g = torch.Generator().manual_seed(3)
+    vx = torch.randn(2, 3, 5, 6, 2, generator=g, dtype=F64)
+    vz = torch.randn(2, 3, 5, 2, 2, generator=g, dtype=F64)
+    px, pz = project(jac, chol, vx, vz)
+    ref = (P @ torch.cat([vx, vz], dim=-2).reshape(2, 3, n, 2)).reshape(2, 3, 5, 8, 2)
+    torch.testing.assert_close(torch.cat([px, pz], dim=-2), ref, rtol=1e-8, atol=1e-8)
+    # Projected directions leave the linearised constraints unchanged: dC P v ~ 0.
+    assert jac.jvp(px, pz).abs().max() < 1e-5
+
+
+def test_failed_factorisation_falls_back_to_more_regularisation(caplog: pytest.LogCaptureFixture) -> None:
+    # Two identical rows of size ~1e8: their Gram block is ~1e16 [[1, 1], [1, 1]], so the
+    # regularisation 1e-6 vanishes in rounding and the second pivot of particle 1 is not positive.
+    jac = random_jacobian(lead=(1, 2), T=3, ne=3, ni=2, nv=4)
+    for block in (jac.cur, jac.prev):
+        block[0, 1, :, 1] = block[0, 1, :, 0] * 1e8
+        block[0, 1, :, 2] = block[0, 1, :, 1]
+    with caplog.at_level(logging.WARNING, logger="avo_core.solver.banded"):
+        chol = factor_gram(jac, 1e-6)
+    assert chol.reg[0, 0] == 1e-6  # the healthy particle kept the nominal regularisation
+    assert chol.reg[0, 1] > 1e-6
+    assert "retried with regularisation" in caplog.text
+    D = dense_jacobian(jac)
+    r = torch.randn(1, 2, 3, 5, 1, generator=torch.Generator().manual_seed(4), dtype=F64)
+    u = chol.solve(r)
+    A = D @ D.transpose(-1, -2) + chol.reg[..., None, None] * torch.eye(D.shape[-2], dtype=F64)
+    resid = A @ u.reshape(1, 2, -1, 1) - r.reshape(1, 2, -1, 1)
+    assert torch.isfinite(u).all()
+    assert resid[0, 0].abs().max() < 1e-8
