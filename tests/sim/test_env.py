@@ -263,3 +263,25 @@ def test_screwdriver_follows_the_config():
 def test_unknown_grasp_finger_refused():
     with pytest.raises(ValueError, match="unknown fingers \\['pinky'\\]"):
         ScrewdriverEnv(load_config(overrides={"sim": {"reset": {"grasp_fingers": ["index", "pinky"]}}}))
+
+
+def test_scripted_turn_turns_the_handle(env, cfg):
+    """Middle and thumb tips moved about the axis (index pressing the free cap) turn the handle
+    clockwise seen from above, faster than the tips (rolling: about (R + r) / R)."""
+    obs = env.reset(seed=0)
+    yaw0 = obs.object_euler[2]
+    pivot = np.array(cfg["scene"]["screwdriver"]["pivot_pos"])
+    step = -0.06
+    rot = np.array([[np.cos(step), -np.sin(step), 0], [np.sin(step), np.cos(step), 0], [0, 0, 1]])
+    target = obs.q_target.copy()
+    for _ in range(4):
+        tips = env.fingertip_positions()
+        for f in (FINGERS.index("middle"), FINGERS.index("thumb")):
+            cols = slice(4 * f, 4 * f + 4)
+            rel = tips[f] - pivot
+            target[cols] += np.linalg.pinv(env.tip_jacobian(f)[:, cols]) @ (rot @ rel - rel)
+        obs = env.step(np.clip(target, env.lower, env.upper))
+    turned = obs.object_euler[2] - yaw0
+    assert turned < 4 * step * 1.3  # more than 1.3x the tips' rotation, clockwise
+    assert not obs.dropped and obs.max_tilt < 0.05
+    assert np.all(obs.fingertip_distance[[0, 1, 3]] < 1e-3)
