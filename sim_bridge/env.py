@@ -464,7 +464,7 @@ class ScrewdriverEnv:
         the planner's closed-form geometry (``avo_core.objects.screwdriver``) at the simulated
         tip centres and pivot angles."""
         tips = torch.as_tensor(self.fingertip_positions(), dtype=torch.float64)
-        euler = torch.as_tensor(self.object_joint_angles(), dtype=torch.float64)
+        euler = torch.as_tensor(self.object_joint_angles(), dtype=torch.float64).expand(4, 3)
         return self._geometry.sphere_contact_world(tips, euler, self._tip_radius).dist.numpy()
 
     def fingertip_distances_pybullet(self) -> np.ndarray:

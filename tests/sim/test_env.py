@@ -239,7 +239,9 @@ def test_closed_form_distances_match_pybullet(env, cfg):
         env.reset_to(qs, euler)
         closed, bullet = env.fingertip_distances(), env.fingertip_distances_pybullet()
         tips = torch.as_tensor(env.fingertip_positions(), dtype=torch.float64)
-        part = env._geometry.sphere_contact_world(tips, torch.as_tensor(euler), 0.012).part.numpy()
+        part = env._geometry.sphere_contact_world(
+            tips, torch.as_tensor(euler).expand(4, 3), 0.012
+        ).part.numpy()
         for i in np.flatnonzero(closed < 0.005):
             key = "cap" if part[i] == 2 else "body"
             worst[key] = max(worst[key], abs(closed[i] - bullet[i]))
