@@ -80,6 +80,9 @@ launcher:
 
 tools:
   # How long `avo topic` / `avo bag` wait for discovery before deciding a topic does not exist.
-  discovery_timeout_s: 2.0
+  # (They stop waiting as soon as the topic is there.)
+  discovery_timeout_s: 5.0
+  # `avo topic list` prints once the set of topics has not changed for this long.
+  list_settle_s: 1.0
   # `avo topic hz`: report period.
   hz_window_s: 1.0

@@ -1,0 +1,163 @@
+"""``avo bag record|info``: rosbag2 directories (MCAP storage + metadata.yaml) via ``rosbags``.
+
+Recording subscribes with ``raw=True`` (the CDR bytes as they came over the wire, no
+deserialise/serialise round trip) and writes them with ``rosbags.rosbag2.Writer``. Each
+connection carries its full message definition, so the bag is self-describing: standard
+rosbag2 tooling and ``rosbags`` read it without avo_msgs installed. Definitions come from
+rosbags' Jazzy type store; other types (avo_msgs, ...) are parsed from their ``.msg``
+files in the installed ``share/<pkg>/msg/`` (or the repository's ``msgs_schemas/msg``),
+following nested types through the message classes' field lists.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import yaml
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+from avo_ros.tools import ToolError, import_message, matching_qos, tool_node, topic_types, wait_for_topics
+
+_REPO_SCHEMAS = Path(__file__).resolve().parents[1] / "msgs_schemas"
+_NESTED = re.compile(r"^(?:sequence<)?([A-Za-z0-9_]+)/(?:msg/)?([A-Za-z0-9_]+)")
+
+
+def _msg_file(type_name: str) -> Path:
+    pkg, _, name = type_name.split("/")
+    roots = [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    roots.append(Path(sys.prefix))
+    candidates = [r / "share" / pkg / "msg" / f"{name}.msg" for r in roots]
+    if pkg == "avo_msgs":
+        candidates.append(_REPO_SCHEMAS / "msg" / f"{name}.msg")
+    for c in candidates:
+        if c.is_file():
+            return c
+    raise ToolError(f"no message definition for {type_name}: looked in {', '.join(map(str, candidates))}")
+
+
+def register_type(store: Typestore, type_name: str) -> None:
+    """Make ``type_name`` (pkg/msg/Name) and every type it nests known to ``store``."""
+    if type_name in store.types:
+        return
+    cls = import_message(type_name)
+    for field_type in cls.get_fields_and_field_types().values():
+        m = _NESTED.match(field_type)
+        if m:
+            register_type(store, f"{m.group(1)}/msg/{m.group(2)}")
+    text = _msg_file(type_name).read_text(encoding="utf-8")
+    store.register(get_types_from_msg(text, type_name))
+
+
+def record(
+    out_dir: str,
+    topics: list[str],
+    all_topics: bool,
+    duration: float | None,
+    timeout: float,
+    out: TextIO | None = None,
+) -> int:
+    """Record until Ctrl-C / SIGTERM or ``duration`` s; topics that appear later are added."""
+    out = out or sys.stdout
+    path = Path(out_dir)
+    if path.exists():
+        raise ToolError(f"{path} exists; rosbag2 writes a new directory, choose another -o")
+    if not topics and not all_topics:
+        raise ToolError("name the topics to record, or pass --all")
+    store = get_typestore(Stores.ROS2_JAZZY)
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    counts: dict[str, int] = {}
+    subs: dict[str, Any] = {}
+    with tool_node("avo_bag_record") as (node, executor):
+        try:
+            found = wait_for_topics(node, executor, topics, timeout) if topics else {}
+            missing = [t for t in topics if t not in found]
+            if missing:
+                out.write(f"waiting for topics not on the graph yet: {', '.join(missing)}\n")
+
+            def add(topic: str, type_name: str) -> None:
+                if topic in subs:
+                    return
+                try:
+                    register_type(store, type_name)
+                except ToolError as exc:
+                    out.write(f"skipping {topic}: {exc}\n")
+                    subs[topic] = None
+                    return
+                conn = writer.add_connection(topic, type_name, typestore=store)
+                counts[topic] = 0
+
+                def on_raw(data: bytes, conn: Any = conn, topic: str = topic) -> None:
+                    writer.write(conn, time.time_ns(), data)
+                    counts[topic] += 1
+
+                subs[topic] = node.create_subscription(
+                    import_message(type_name), topic, on_raw, matching_qos(node, topic, depth=1000), raw=True
+                )
+                out.write(f"recording {topic} [{type_name}]\n")
+                out.flush()
+
+            end = time.monotonic() + duration if duration is not None else math.inf
+            next_scan = 0.0
+            while node.context.ok() and time.monotonic() < end:
+                now = time.monotonic()
+                if now >= next_scan:
+                    graph = topic_types(node)
+                    for t, typ in graph.items():
+                        if all_topics or t in topics:
+                            add(t, typ)
+                    next_scan = now + 0.5
+                executor.spin_once(timeout_sec=0.02)
+        finally:
+            writer.close()
+    total = sum(counts.values())
+    out.write(f"wrote {total} messages on {len(counts)} topics to {path}\n")
+    for t, n in sorted(counts.items()):
+        out.write(f"  {t}: {n}\n")
+    return 0
+
+
+def bag_summary(path: str | Path) -> dict[str, Any]:
+    """Duration, time span and per-topic type and count of a rosbag2 directory."""
+    p = Path(path)
+    if not (p / "metadata.yaml").is_file():
+        raise ToolError(f"{p}: not a rosbag2 directory (no metadata.yaml)")
+    meta = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
+    with Reader(p) as reader:
+        topics = {
+            c.topic: {"type": c.msgtype, "count": c.msgcount, "serialization": c.ext.serialization_format}
+            for c in reader.connections
+        }
+        return {
+            "path": str(p),
+            "storage": meta["storage_identifier"],
+            "files": list(meta["relative_file_paths"]),
+            "messages": reader.message_count,
+            "start_ns": reader.start_time if reader.message_count else 0,
+            "end_ns": reader.end_time if reader.message_count else 0,
+            "duration_s": reader.duration * 1e-9 if reader.message_count else 0.0,
+            "topics": topics,
+        }
+
+
+def info(path: str, out: TextIO | None = None) -> int:
+    out = out or sys.stdout
+    s = bag_summary(path)
+    out.write(f"Files:        {', '.join(s['files'])}\n")
+    out.write(f"Storage id:   {s['storage']}\n")
+    out.write(f"Duration:     {s['duration_s']:.3f} s\n")
+    if s["messages"]:
+        out.write(f"Start:        {s['start_ns'] * 1e-9:.6f}\nEnd:          {s['end_ns'] * 1e-9:.6f}\n")
+    out.write(f"Messages:     {s['messages']}\n")
+    out.write(f"Topics:       {len(s['topics'])}\n")
+    for topic, t in sorted(s["topics"].items()):
+        out.write(f"  {topic} | {t['type']} | {t['count']} msgs | {t['serialization']}\n")
+    return 0

@@ -1,0 +1,139 @@
+"""avo topic list/echo/hz and avo bag record/info against a live publisher in another context."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from avo_msgs.msg import TaskEvent, TaskState
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from avo_core.cli import main as avo
+from avo_ros.bag import bag_summary
+from avo_ros.common import latched_qos, reliable_qos
+
+pytestmark = pytest.mark.ros
+
+
+class Publisher:
+    """A node publishing /avo/state at ~50 Hz and one latched /avo/events message, on its own thread."""
+
+    def __init__(self) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = Node("test_publisher", context=self.context)
+        self.pub = self.node.create_publisher(TaskState, "/avo/state", reliable_qos(1))
+        ev_pub = self.node.create_publisher(TaskEvent, "/avo/events", latched_qos(20))
+        ev = TaskEvent()
+        ev.event, ev.subtask, ev.detail = TaskEvent.STARTED, "pregrasp", "from the test"
+        ev_pub.publish(ev)
+        self.count = 0
+        self.node.create_timer(0.02, self.tick)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def tick(self) -> None:
+        m = TaskState()
+        m.header.frame_id = "world"
+        m.joint_names = [f"joint_{i}.0" for i in range(16)]
+        m.position = np.arange(16) * 0.1
+        m.object_orientation.w = 1.0
+        m.object_euler = np.array([0.0, 0.0, 1.25])
+        m.valid = True
+        m.joint_age = float(self.count)
+        self.count += 1
+        self.pub.publish(m)
+
+    def _spin(self) -> None:
+        while not self.stop:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        self.stop = True
+        self.thread.join(2)
+        self.executor.shutdown(timeout_sec=1)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture(scope="module")
+def publisher():
+    p = Publisher()
+    yield p
+    p.close()
+
+
+def test_topic_list_shows_types(publisher, capsys) -> None:
+    assert avo(["topic", "list", "-t"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "/avo/state [avo_msgs/msg/TaskState]" in out and "/avo/events [avo_msgs/msg/TaskEvent]" in out
+
+
+def test_topic_echo_prints_yaml_messages(publisher, capsys) -> None:
+    assert avo(["topic", "echo", "/avo/state", "-n", "2", "--wait", "20"]) == 0
+    docs = [d for d in yaml.safe_load_all(capsys.readouterr().out) if d]
+    assert len(docs) == 2
+    assert docs[0]["object_euler"] == [0.0, 0.0, 1.25] and docs[0]["valid"] is True
+    assert docs[1]["joint_age"] > docs[0]["joint_age"]
+    # a latched topic: the event published before we subscribed is still delivered
+    assert avo(["topic", "echo", "/avo/events", "--once", "--wait", "20"]) == 0
+    (ev,) = [d for d in yaml.safe_load_all(capsys.readouterr().out) if d]
+    assert ev["subtask"] == "pregrasp" and ev["detail"] == "from the test"
+
+
+def test_topic_echo_unknown_topic_fails_clearly(publisher, capsys) -> None:
+    assert avo(["topic", "echo", "/no/such/topic", "--once", "--timeout", "0.5"]) == 1
+    assert "topic /no/such/topic not found on the graph" in capsys.readouterr().err
+
+
+def test_topic_hz_reports_a_plausible_rate(publisher, capsys) -> None:
+    assert avo(["topic", "hz", "/avo/state", "--window", "1.5", "--duration", "3.2"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("average rate: ")]
+    assert lines, "no rate reported"
+    rate = float(lines[-1].split()[2])
+    assert 20.0 < rate < 80.0, lines  # the publisher's timer runs at 50 Hz on a loaded 2-core machine
+
+
+def test_bag_record_then_read_back_self_described(publisher, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "bag"
+    assert avo(["bag", "record", "-o", str(out), "/avo/state", "/avo/events", "--duration", "2.5"]) == 0
+    capsys.readouterr()
+    assert (out / "metadata.yaml").is_file() and list(out.glob("*.mcap"))
+    s = bag_summary(out)
+    assert s["storage"] == "mcap"
+    assert s["topics"]["/avo/state"]["type"] == "avo_msgs/msg/TaskState"
+    assert s["topics"]["/avo/state"]["count"] >= 10
+    assert s["topics"]["/avo/events"]["count"] == 1
+    # read it back with rosbags using only the definitions stored in the bag
+    store = get_typestore(Stores.EMPTY)
+    with Reader(out) as reader:
+        for c in reader.connections:
+            store.register(get_types_from_msg(c.msgdef.data, c.msgtype))
+        states = [
+            store.deserialize_cdr(raw, c.msgtype)
+            for c, _, raw in reader.messages()
+            if c.topic == "/avo/state"
+        ]
+    assert np.allclose(states[0].position, np.arange(16) * 0.1)
+    assert states[0].object_euler[2] == pytest.approx(1.25) and states[0].valid
+    ages = [m.joint_age for m in states]
+    assert ages == sorted(ages)  # in order
+    assert avo(["bag", "info", str(out)]) == 0
+    info = capsys.readouterr().out
+    assert "Storage id:   mcap" in info and "/avo/state | avo_msgs/msg/TaskState |" in info
+
+
+def test_bag_record_refuses_existing_directory(tmp_path: Path, capsys) -> None:
+    assert avo(["bag", "record", "-o", str(tmp_path), "--all", "--duration", "0.1"]) == 1
+    assert "exists" in capsys.readouterr().err
