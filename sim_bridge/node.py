@@ -89,6 +89,7 @@ class SimBridgeNode(Node):
             float(v["latency"]),
             float(v["dropout"]),
             seed=int(node_cfg["seed"]),
+            dropout_mode=str(v["dropout_mode"]),
         )
         self._parent, self._child = str(v["parent_frame"]), str(v["child_frame"])
         self._pivot = np.asarray(cfg["scene"]["screwdriver"]["pivot_pos"], dtype=float)

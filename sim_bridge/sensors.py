@@ -82,7 +82,9 @@ class ViconEmulator:
     """Frames at ``rate`` with Gaussian position noise (m, per axis), rotation noise (rad, a
     random rotation vector with this std per axis, applied in the world frame), a fixed
     ``latency`` (s) between capture and publication (stamped at capture, like vicon_bridge)
-    and independent drop-outs with probability ``dropout``. Seeded: reproducible."""
+    and independent drop-outs with probability ``dropout``: the frame is lost
+    (``dropout_mode="skip"``, vicon_bridge) or published as an all-zero pose (``"zero"``, what
+    the ros2-vicon-receiver sends for an occluded subject). Seeded: reproducible."""
 
     def __init__(
         self,
@@ -93,11 +95,15 @@ class ViconEmulator:
         dropout: float = 0.0,
         seed: int = 0,
         start: float = 0.0,
+        dropout_mode: str = "skip",
     ) -> None:
         if position_noise < 0 or rotation_noise < 0 or latency < 0:
             raise ValueError("vicon noise and latency must be >= 0")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"vicon dropout is a probability in [0, 1), got {dropout}")
+        if dropout_mode not in ("skip", "zero"):
+            raise ValueError(f"vicon dropout_mode must be 'skip' or 'zero', got {dropout_mode!r}")
+        self.dropout_mode = dropout_mode
         self.sampler = RateSampler(rate, start)
         self.position_noise = float(position_noise)
         self.rotation_noise = float(rotation_noise)
@@ -114,6 +120,8 @@ class ViconEmulator:
             self.captured += 1
             if self.dropout > 0 and self.rng.random() < self.dropout:
                 self.dropped += 1
+                if self.dropout_mode == "zero":
+                    self._queue.append(MocapFrame(stamp, stamp + self.latency, np.zeros(3), np.zeros(4)))
                 continue
             pos = np.asarray(position, dtype=float).copy()
             q = np.asarray(quat, dtype=float).copy()

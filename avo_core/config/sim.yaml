@@ -98,8 +98,10 @@ node:
     rotation_noise: 0.0
     # Frames are published this long after their capture (s), stamped at capture time.
     latency: 0.0
-    # Probability that a frame is lost (not published).
+    # Probability that a frame is lost; a lost frame is not published (skip, vicon_bridge) or
+    # published as an all-zero pose (zero, ros2-vicon-receiver's occluded subject).
     dropout: 0.0
+    dropout_mode: skip
   commands:
     # A joint_cmd must name all 16 joints (true), or may name a subset, the rest holding
     # their targets (false).

@@ -65,7 +65,18 @@ def test_vicon_is_reproducible_for_a_seed():
     assert all(np.array_equal(x.position, y.position) for (_, x), (_, y) in zip(a, b, strict=True))
 
 
+def test_vicon_zero_pose_dropouts():
+    vicon = ViconEmulator(100.0, dropout=0.5, seed=1, dropout_mode="zero")
+    frames = run(vicon, 1.0)
+    zeros = [f for _, f in frames if not np.any(f.quat)]
+    assert len(frames) == vicon.captured  # every frame published, the lost ones as zeros
+    assert len(zeros) == vicon.dropped > 20
+    assert all(not np.any(f.position) for f in zeros)
+
+
 def test_vicon_bad_settings_refused():
+    with pytest.raises(ValueError, match="dropout_mode"):
+        ViconEmulator(100.0, dropout_mode="nan")
     with pytest.raises(ValueError, match="probability"):
         ViconEmulator(100.0, dropout=1.0)
     with pytest.raises(ValueError, match="> 0 Hz"):
