@@ -1,9 +1,155 @@
-"""Sub-commands of ``avo`` provided by hardware_bridge."""
+"""Sub-commands of ``avo`` provided by hardware_bridge.
+
+- ``avo can-check``: read-only check of the hand on a CAN bus (identity, status bits, report
+  rate, positions within limits); exit 0 when all is well, 1 with the problems listed.
+- ``avo hand-emulator``: the V4 firmware emulator standalone on a bus other processes can
+  reach (``udp_multicast`` here, ``socketcan`` on a vcan device in a lab), with fault injection,
+  for dry runs of a driver: ``python -m hardware_bridge.allegro_can`` with the same bus settings.
+"""
 
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
+import time
+
+
+def _bus_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
+    p.add_argument("--interface", default=None, help="python-can interface (default hardware.can.interface)")
+    p.add_argument("--channel", default=None, help="python-can channel (default hardware.can.channel)")
+    p.add_argument("--port", type=int, default=None, help="UDP port for the udp_multicast interface")
+
+
+def _open(args: argparse.Namespace, cfg: dict):
+    import can
+
+    c = cfg["hardware"]["can"]
+    interface = args.interface or c["interface"]
+    channel = args.channel or c["channel"]
+    kwargs = {"port": args.port} if args.port is not None else {}
+    if interface == "udp_multicast":
+        kwargs["receive_own_messages"] = False
+    else:
+        kwargs["bitrate"] = int(c["bitrate"])
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs), f"{interface}:{channel}"
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise SystemExit(f"avo: cannot open CAN {interface}:{channel}: {exc}") from None
+
+
+def _can_check(args: argparse.Namespace) -> int:
+    from avo_core.config import ConfigError, load_config
+    from hardware_bridge.bus_check import check_bus
+
+    try:
+        cfg = load_config(args.params)
+    except ConfigError as exc:
+        print(f"avo can-check: {exc}", file=sys.stderr)
+        return 2
+    emulator = None
+    if args.emulate:
+        import uuid
+
+        import can
+
+        from hardware_bridge.emulator import HandEmulator
+
+        channel = f"can-check-{uuid.uuid4().hex}"
+        emulator = HandEmulator(cfg, interface="virtual", channel=channel).start()
+        bus, where = can.Bus(interface="virtual", channel=channel), "the in-process emulator"
+    else:
+        try:
+            bus, where = _open(args, cfg)
+        except SystemExit as exc:
+            print(exc, file=sys.stderr)
+            return 2
+    try:
+        print(f"checking the Allegro V4 on {where} for {args.duration} s (read-only: no servo, no torque)")
+        report = check_bus(bus, cfg, args.duration)
+    finally:
+        bus.shutdown()
+        if emulator is not None:
+            emulator.stop()
+    for line in report.lines():
+        print(line)
+    return 0 if report.ok else 1
+
+
+def _hand_emulator(args: argparse.Namespace) -> int:
+    from avo_core.config import ConfigError, load_config
+    from hardware_bridge.emulator import HandEmulator
+
+    try:
+        cfg = load_config(args.params)
+    except ConfigError as exc:
+        print(f"avo hand-emulator: {exc}", file=sys.stderr)
+        return 2
+    if args.interface is None:
+        args.interface = "udp_multicast"
+        args.channel = args.channel or "239.74.163.2"
+    try:
+        bus, where = _open(args, cfg)
+    except SystemExit as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    emu = HandEmulator(cfg, bus=bus).start()
+    stop = {"now": False}
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop["now"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    print(f"Allegro V4 emulator on {where} (serial {emu.serial}); Ctrl-C to stop", flush=True)
+    if args.stick_joint is not None:
+        emu.stick_joint(args.stick_joint)
+    t0 = time.monotonic()
+    next_status = t0 + args.status_every
+    last_drop = 0
+    try:
+        while not stop["now"]:
+            now = time.monotonic() - t0
+            if args.silent_after is not None and now >= args.silent_after:
+                emu.set_silent(True)
+            if args.drop_every and emu.position_sets_sent - last_drop >= args.drop_every:
+                last_drop = emu.position_sets_sent
+                emu.drop_frames(1)
+            if args.duration is not None and now >= args.duration:
+                break
+            if time.monotonic() >= next_status:
+                next_status += args.status_every
+                q = emu.positions()
+                print(
+                    f"t={now:6.1f} s servo {'on ' if emu.servo_on else 'off'} period {emu.period_ms[0]} ms "
+                    f"sets sent {emu.position_sets_sent} torque frames {emu.torque_frames} "
+                    f"q[0:4] {' '.join(f'{x:+.3f}' for x in q[:4])}",
+                    flush=True,
+                )
+            time.sleep(0.003)
+    finally:
+        emu.stop()
+        bus.shutdown()
+    print(
+        f"stopped after {emu.position_sets_sent} position sets, {emu.torque_frames} torque frames", flush=True
+    )
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this package's sub-commands (none yet) to the ``avo`` parser."""
+    """Add ``can-check`` and ``hand-emulator`` to the ``avo`` parser."""
+    p = sub.add_parser("can-check", help="read-only check of the Allegro hand on a CAN bus")
+    _bus_args(p)
+    p.add_argument("--duration", type=float, default=2.0, help="seconds of measuring (default 2)")
+    p.add_argument("--emulate", action="store_true", help="check the in-process emulator instead of a bus")
+    p.set_defaults(func=_can_check)
+
+    p = sub.add_parser("hand-emulator", help="run the Allegro V4 firmware emulator on a CAN bus")
+    _bus_args(p)
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--status-every", type=float, default=1.0, help="seconds between status lines")
+    p.add_argument("--silent-after", type=float, default=None, help="go silent after this many seconds")
+    p.add_argument("--stick-joint", type=int, default=None, help="joint index 0-15 that never moves")
+    p.add_argument("--drop-every", type=int, default=0, help="drop one position frame every N report sets")
+    p.set_defaults(func=_hand_emulator)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import can
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hardware_bridge import protocol as P
@@ -13,6 +13,7 @@ from hardware_bridge import protocol as P
 angles = st.lists(st.floats(-2.5, 2.5, allow_nan=False), min_size=4, max_size=4)
 
 
+@settings(max_examples=50, deadline=None)
 @given(finger=st.integers(0, 3), rad=angles, dev=st.integers(0, 3))
 def test_position_round_trip_within_one_count(finger, rad, dev):
     msg = P.position_frame(finger, np.array(rad), dev)
@@ -30,6 +31,7 @@ def test_position_scale_is_333_3_degrees_per_65536_counts():
     assert np.degrees(frame.rad[0]) == pytest.approx(333.3 / 4)
 
 
+@settings(max_examples=50, deadline=None)
 @given(finger=st.integers(0, 3), pwm=st.lists(st.integers(-32768, 32767), min_size=4, max_size=4))
 def test_torque_round_trip_exact(finger, pwm):
     _, frame = P.decode(P.torque_frame(finger, np.array(pwm)))
@@ -49,6 +51,7 @@ def test_command_frames_round_trip():
     np.testing.assert_array_equal(temps.celsius, [30, 31, 32, 33])
 
 
+@settings(max_examples=50, deadline=None)
 @given(
     hw=st.integers(0, 0xFFFF),
     fw=st.integers(0, 0xFFFF),

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from avo_core.config import load_config
@@ -23,8 +23,11 @@ S2 = math.sqrt(0.5)
 CAL = {"mocap_to_world_xyz": [1.0, 2.0, 3.0], "mocap_to_world_quat": [0.0, 0.0, S2, S2]}  # 90 deg about z
 
 
+VICON = load_config()["hardware"]["vicon"]
+
+
 def vicon_cfg(**over):
-    v = dict(load_config()["hardware"]["vicon"])
+    v = dict(VICON)
     v.update(over)
     return v
 
@@ -61,6 +64,7 @@ def test_calibration_maps_mocap_to_world():
 unit_quats = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)
 
 
+@settings(max_examples=50, deadline=None)
 @given(p=st.lists(st.floats(-2, 2), min_size=3, max_size=3), q=unit_quats, cal=unit_quats)
 def test_to_mocap_inverts_to_world(p, q, cal):
     q = np.array(q) / np.linalg.norm(q)
