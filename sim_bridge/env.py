@@ -344,7 +344,10 @@ class ScrewdriverEnv:
         self.close()
 
     def __del__(self) -> None:
-        self.close()
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: pybullet may already be gone
+            pass
 
     # ------------------------------------------------------------------------ low level
     def _hold_fixture(self, euler: np.ndarray) -> None:
@@ -353,7 +356,7 @@ class ScrewdriverEnv:
             self._oj,
             p.POSITION_CONTROL,
             targetPositions=[float(x) for x in euler],
-            forces=[50.0] * 3,
+            forces=[float(self.cfg["sim"]["reset"]["fixture_max_torque"])] * 3,
             physicsClientId=self.cid,
         )
         self._fixture = True

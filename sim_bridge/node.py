@@ -43,9 +43,6 @@ from sim_bridge.env import JOINT_NAMES, InfeasibleStartError, ScrewdriverEnv
 from sim_bridge.joint_command import validate_joint_command
 from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
 
-# Wall-clock lag (s) after which the pacing gives up catching up and re-anchors.
-_MAX_LAG = 0.25
-
 
 def _qos(depth: int, reliable: bool) -> QoSProfile:
     return QoSProfile(
@@ -74,6 +71,7 @@ class SimBridgeNode(Node):
             raise ValueError(
                 f"sim.node.real_time_factor must be >= 0 (0 = as fast as possible), got {self.rtf}"
             )
+        self.max_lag = float(node_cfg["max_lag"])
         self.env = ScrewdriverEnv(cfg)
         self.env.reset(seed=int(node_cfg["seed"]))
         self._lock = threading.Lock()
@@ -155,7 +153,7 @@ class SimBridgeNode(Node):
                 ahead = wall0 + (self.sim_time - sim0) / self.rtf - time.monotonic()
                 if ahead > 0:
                     self._stop.wait(ahead)
-                elif ahead < -_MAX_LAG:
+                elif ahead < -self.max_lag:
                     wall0, sim0 = time.monotonic(), self.sim_time
 
     # -------------------------------------------------------------------- publishing

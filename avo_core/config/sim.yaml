@@ -51,6 +51,8 @@ reset:
   # the screwdriver is held by a fixture (s), then the fixture lets go and everything settles (s).
   approach_time: 0.75
   fixture_hold_time: 0.5
+  # The fixture is a position motor on the pivot joints with this torque limit (N m).
+  fixture_max_torque: 50.0
   settle_time: 0.5
   # A start is infeasible (re-sampled with a seed derived from (seed, attempt)) when after
   # settling the tilt exceeds this (rad), a grasp tip is farther than this from the
@@ -83,6 +85,8 @@ render:
 node:
   # Simulated seconds per wall-clock second (1 = real time; 0 = as fast as possible).
   real_time_factor: 1.0
+  # When the physics falls this far (s of wall time) behind the pace, it stops catching up.
+  max_lag: 0.25
   # Seed of the start state used when the node comes up, and of the Vicon noise stream.
   seed: 0
   # Topics are ros.topics.joint_states / joint_cmd / mocap / clock; the reset service is here.
