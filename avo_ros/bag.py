@@ -112,7 +112,8 @@ def record(
                 if now >= next_scan:
                     graph = topic_types(node)
                     for t, typ in graph.items():
-                        if all_topics or t in topics:
+                        # subscribe once a publisher is known, so its QoS (latched or not) is copied
+                        if (all_topics or t in topics) and node.count_publishers(t) > 0:
                             add(t, typ)
                     next_scan = now + 0.5
                 executor.spin_once(timeout_sec=0.02)

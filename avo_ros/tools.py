@@ -75,12 +75,18 @@ def topic_types(node: Node) -> dict[str, str]:
 def wait_for_topics(
     node: Node, executor: SingleThreadedExecutor, wanted: list[str], timeout: float
 ) -> dict[str, str]:
-    """Spin until every wanted topic is on the graph or ``timeout``; returns those found with types."""
+    """Spin until every wanted topic has a publisher on the graph, or ``timeout``.
+
+    Returns the topics found (with their types). A topic only subscribed to does not count:
+    its publishers' QoS (latched or not) must be known before subscribing.
+    """
     end = time.monotonic() + timeout
     while True:
-        found = topic_types(node)
-        if all(t in found for t in wanted) or time.monotonic() >= end or not node.context.ok():
-            return {t: found[t] for t in wanted if t in found}
+        found = {
+            t: typ for t, typ in topic_types(node).items() if t in wanted and node.count_publishers(t) > 0
+        }
+        if len(found) == len(set(wanted)) or time.monotonic() >= end or not node.context.ok():
+            return found
         executor.spin_once(timeout_sec=0.05)
 
 
@@ -115,7 +121,9 @@ def _resolve(node: Node, executor: SingleThreadedExecutor, topic: str, timeout: 
     found = wait_for_topics(node, executor, [topic], timeout)
     if topic not in found:
         known = ", ".join(sorted(topic_types(node))) or "(none)"
-        raise ToolError(f"topic {topic} not found on the graph within {timeout:.1f} s; topics: {known}")
+        raise ToolError(
+            f"topic {topic} not found on the graph (with a publisher) within {timeout:.1f} s; topics: {known}"
+        )
     return found[topic], import_message(found[topic])
 
 

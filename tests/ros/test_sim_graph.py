@@ -1,0 +1,157 @@
+"""The launched sim graph (sim bridge + estimator + sequencer + value server) end to end.
+
+The planner node is not part of the graph yet (a later issue), so this checks everything
+that runs without it: the sim bridge's topics reach a valid /avo/state, the task starts,
+the contact mode and events are latched, the value service refuses without checkpoints,
+an operator abort commands a hold the sim accepts, a bag of the graph reads back, and the
+launcher takes everything down on SIGINT.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from avo_msgs.msg import ContactMode, TaskEvent, TaskState
+from avo_msgs.srv import EvaluateValue
+from rosbags.rosbag2 import Reader
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from avo_core.cli import main as avo
+from avo_core.config import load_config
+from avo_ros.common import latched_qos, reliable_qos
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+CFG = load_config()
+TOPICS = CFG["ros"]["topics"]
+EXPECTED_TYPES = {
+    TOPICS["joint_states"]: "sensor_msgs/msg/JointState",
+    TOPICS["joint_cmd"]: "sensor_msgs/msg/JointState",
+    TOPICS["mocap"]: "geometry_msgs/msg/TransformStamped",
+    TOPICS["state"]: "avo_msgs/msg/TaskState",
+    TOPICS["contact_mode"]: "avo_msgs/msg/ContactMode",
+    TOPICS["events"]: "avo_msgs/msg/TaskEvent",
+    TOPICS["planner_events"]: "avo_msgs/msg/TaskEvent",
+    TOPICS["clock"]: "rosgraph_msgs/msg/Clock",
+}
+
+
+@pytest.fixture(scope="module")
+def launched():
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "avo_core.cli", "launch", "sim"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: [lines.append(ln.rstrip()) for ln in proc.stdout], daemon=True)
+    reader.start()
+    yield proc, lines
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def test_sim_graph(launched, graph, tmp_path: Path) -> None:
+    proc, lines = launched
+    io = graph.node("test_sim_graph")
+    states: list[TaskState] = []
+    modes: list[ContactMode] = []
+    events: list[TaskEvent] = []
+    cmds: list[JointState] = []
+    io.create_subscription(TaskState, TOPICS["state"], states.append, reliable_qos(10))
+    io.create_subscription(ContactMode, TOPICS["contact_mode"], modes.append, latched_qos(1))
+    io.create_subscription(TaskEvent, TOPICS["events"], events.append, latched_qos(20))
+    io.create_subscription(JointState, TOPICS["joint_cmd"], cmds.append, reliable_qos(10))
+    start = io.create_client(Trigger, CFG["ros"]["services"]["task_start"])
+    abort = io.create_client(Trigger, CFG["ros"]["services"]["task_abort"])
+    value = io.create_client(EvaluateValue, CFG["ros"]["services"]["evaluate_value"])
+
+    # the estimator turns the simulated driver + Vicon topics into a valid state
+    assert graph.spin_until(lambda: bool(states) and states[-1].valid, timeout=90), "\n".join(lines[-30:]) + (
+        f"\nlast state: {states[-1].invalid_reason}" if states else ""
+    )
+    s = states[-1]
+    assert np.allclose(s.position[8:12], CFG["scene"]["hand"]["ring_hold"], atol=0.05)
+    assert abs(s.object_euler[0]) < 0.3 and abs(s.object_euler[1]) < 0.3
+    assert 0.0 <= s.object_age <= CFG["ros"]["estimator"]["max_mocap_age_s"]
+
+    # every topic of the table that exists without the planner, with its type
+    assert graph.spin_until(
+        lambda: all(t in dict(io.get_topic_names_and_types()) for t in EXPECTED_TYPES), timeout=10
+    )
+    types = dict(io.get_topic_names_and_types())
+    for topic, typ in EXPECTED_TYPES.items():
+        assert types[topic] == [typ], topic
+
+    # a plausible /avo/state rate (joint_states at 333 Hz of sim time, real-time factor 1)
+    n0, t0 = len(states), time.monotonic()
+    graph.spin_for(2.0)
+    rate = (len(states) - n0) / (time.monotonic() - t0)
+    assert rate > 30.0, rate
+
+    # the task starts: latched contact mode of the first sub-task and the STARTED event
+    assert graph.spin_until(start.service_is_ready, timeout=10)
+    fut = start.call_async(Trigger.Request())
+    assert graph.spin_until(fut.done) and fut.result().success, fut.result()
+    assert graph.spin_until(lambda: bool(modes) and bool(events))
+    assert modes[-1].subtask == "pregrasp" and list(modes[-1].in_contact) == [False, False, False]
+    assert events[0].event == TaskEvent.STARTED
+
+    # no checkpoints ship yet: the value service refuses clearly
+    assert graph.spin_until(value.service_is_ready, timeout=10)
+    req = EvaluateValue.Request()
+    req.mode, req.states, req.knot_indices, req.zeta = "turn", np.zeros(15), [0], [0.0]
+    fut = value.call_async(req)
+    assert graph.spin_until(fut.done)
+    assert not fut.result().success and "no value-function checkpoint" in fut.result().message
+
+    # a bag of the running graph, read back
+    bag = tmp_path / "bag"
+    rc = avo(
+        [
+            "bag",
+            "record",
+            "-o",
+            str(bag),
+            TOPICS["state"],
+            TOPICS["events"],
+            TOPICS["joint_states"],
+            "--duration",
+            "2.0",
+        ]
+    )
+    assert rc == 0
+    with Reader(bag) as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+    assert (
+        counts[TOPICS["state"]] > 10 and counts[TOPICS["joint_states"]] > 10 and counts[TOPICS["events"]] >= 1
+    )
+
+    # operator abort: ABORTED and a hold at the measured joints, accepted by the sim bridge
+    fut = abort.call_async(Trigger.Request())
+    assert graph.spin_until(fut.done) and fut.result().success
+    assert graph.spin_until(lambda: bool(cmds) and events[-1].event == TaskEvent.ABORTED)
+    assert np.allclose(cmds[-1].position, states[-1].position, atol=0.05)
+    graph.spin_for(0.5)
+    assert not any("refused" in ln and "sim_bridge" in ln for ln in lines), lines[-10:]
+    assert states[-1].valid
+
+    # SIGINT takes the whole graph down within 5 s, exit 0
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=10) == 0
+    assert time.monotonic() - t0 < 5.0
