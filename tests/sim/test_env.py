@@ -287,3 +287,17 @@ def test_scripted_turn_turns_the_handle(env, cfg):
     assert turned < 4 * step * 1.3  # more than 1.3x the tips' rotation, clockwise
     assert not obs.dropped and obs.max_tilt < 0.05
     assert np.all(obs.fingertip_distance[[0, 1, 3]] < 1e-3)
+
+
+def test_rejected_starts_are_resampled_deterministically():
+    strict = load_config(overrides={"sim": {"reset": {"max_tilt": 0.012}}})
+    with ScrewdriverEnv(strict) as a, ScrewdriverEnv(strict) as b:
+        for seed in range(20):
+            obs = a.reset(seed=seed)
+            if a.reset_attempts > 1:
+                break
+        assert a.reset_attempts > 1, "no seed in 0..19 needed a second attempt"
+        assert obs.tilt <= 0.012
+        again = b.reset(seed=seed)
+        assert b.reset_attempts == a.reset_attempts
+        assert np.array_equal(again.q, obs.q) and np.array_equal(again.object_euler, obs.object_euler)
