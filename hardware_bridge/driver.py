@@ -21,7 +21,7 @@ Fault policy (``fault`` section of hardware.yaml):
 
 - dropped / late frames (a period without a complete set; interval > ``late_ms``): hold,
   nothing is sent and the hand keeps its last torque; counted and logged.
-- silent bus (no complete set for ``silent_ms``) or a failed CAN write: ``on_silent``, either
+- silent bus (no complete set for ``silent_ms``), a failed CAN read or write: ``on_silent``, either
   ``servo_off`` (zero torque, servo off; re-arm with pdControl/home) or ``hold`` (servos stay
   on with the last torque; PD resumes when reports return).
 - no reports within ``STARTUP_TIMEOUT`` of start-up: fault, servos never switched on.
@@ -183,7 +183,7 @@ class AllegroDriver:
             self.bus.send(msg, timeout=self.period)
             return True
         except can.CanError as exc:
-            self._on_fault(f"CAN write failed ({exc})", force_off=False, write_failed=True)
+            self._on_fault(f"CAN write failed ({exc})", force_off=False)
             return False
 
     def _names(self, mask: np.ndarray) -> str:
@@ -238,6 +238,8 @@ class AllegroDriver:
                     self._event(logging.WARNING, "refuse", msg)
                     return CommandResult(False, msg)
                 self._arm(f"lib_cmd {word}")
+                if self.mode != ENABLED:
+                    return CommandResult(False, f"lib_cmd {word} failed: {self.fault or 'servo-on not sent'}")
                 self._homing = word == "home"
                 return CommandResult(True, "homing" if self._homing else "holding current position")
         msg = f"lib_cmd {word!r} not supported; use one of: home, off, pdControl"
@@ -321,18 +323,15 @@ class AllegroDriver:
             self._event(logging.WARNING, "mode", f"servos off: {reason}")
         self.mode = OFF
 
-    def _on_fault(self, reason: str, force_off: bool, write_failed: bool = False) -> None:
+    def _on_fault(self, reason: str, force_off: bool) -> None:
+        """Apply the fault policy (lock held); ``force_off`` ignores ``on_silent: hold``."""
         if self.mode == FAULT or (self._holding_blind and not force_off):
             return
         if self.mode == ENABLED and self.hold_on_silent and not force_off:
             self._holding_blind = True
             self._event(logging.ERROR, "fault", f"{reason}: policy hold, servos stay on with the last torque")
             return
-        if self.mode == ENABLED or force_off or write_failed:
-            if not write_failed:
-                self._servo_off(reason)
-            else:
-                self.pwm[:] = 0.0
+        self._servo_off(reason)  # best effort: on a dead bus the frames fail, which it notes
         self.mode, self.fault = FAULT, reason
         self._event(logging.ERROR, "fault", f"{reason}: servos off, send pdControl or home to re-arm")
 
@@ -344,7 +343,13 @@ class AllegroDriver:
     def _loop(self) -> None:
         armed_at_start = not self.servo_on_at_start
         while self._running:
-            msg = self.bus.recv(timeout=0.002)
+            try:
+                msg = self.bus.recv(timeout=0.002)
+            except can.CanError as exc:  # interface gone (USB adapter unplugged, link down)
+                with self._lock:
+                    self._on_fault(f"CAN read failed ({exc})", force_off=False)
+                time.sleep(self.period)
+                continue
             now = time.monotonic()
             publish: DriverState | None = None
             with self._lock:

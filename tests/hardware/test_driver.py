@@ -193,3 +193,13 @@ def test_no_hand_at_start_up_is_a_fault(rig_factory):
     rig.driver.start()
     wait_for(lambda: rig.driver.mode == "fault", timeout=2.0, what="start-up fault")
     assert "start-up" in rig.driver.fault and not rig.emulator.servo_on  # never switched on
+
+
+def test_lost_interface_is_a_fault_within_20_ms(rig_factory):
+    rig = rig_factory({"fault": {"silent_ms": SILENT_MS}})
+    t0 = time.monotonic()
+    rig.bus.shutdown()  # the driver's CAN interface disappears (adapter unplugged)
+    wait_for(lambda: rig.driver.mode == "fault", timeout=1.0, what="fault")
+    (t_fault, _, msg), *_ = [e for e in rig.driver.events if e[1] == "fault"]
+    assert t_fault - t0 < 0.020 and "CAN read failed" in msg and "servos off" in msg
+    assert not rig.driver.lib_cmd("pdControl").accepted
