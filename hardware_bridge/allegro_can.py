@@ -72,6 +72,8 @@ class AllegroCanNode(Node):
         self.get_logger().info(f"Allegro V4 driver on {where}")
 
     def _publish(self, s: DriverState) -> None:
+        if not self.context.ok():  # shutting down: the driver thread outlives the context briefly
+            return
         msg = JointState()
         msg.header.stamp = to_time(s.stamp)
         msg.name = list(JOINT_NAMES)

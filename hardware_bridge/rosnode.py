@@ -17,6 +17,7 @@ from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from avo_core.config import ConfigError, load_config
 
@@ -73,7 +74,10 @@ def run_node(
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
     context = Context()
-    rclpy.init(context=context)
+    # rclpy installs its SIGINT/SIGTERM handlers only for the default context unless asked:
+    # without them Ctrl-C cannot interrupt the executor's wait and SIGTERM kills without cleanup
+    # (the servo-off on shutdown would never be sent).
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.ALL)
     node: Node | None = None
     try:
         try:
