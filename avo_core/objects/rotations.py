@@ -30,49 +30,58 @@ def _check(x: Tensor, n: int, what: str) -> Tensor:
 
 def euler_to_matrix(e: Tensor) -> Tensor:
     """R = Rx(phi) Ry(theta) Rz(psi): e (..., 3) = (phi, theta, psi) -> (..., 3, 3) object-to-world."""
-    return euler_to_matrix_and_jacobian(e)[0]
+    _check(e, 3, "euler")
+    return _matrix(torch.sin(e), torch.cos(e))
+
+
+def _matrix(s: Tensor, c: Tensor) -> Tensor:
+    sa, sb, sc = s.unbind(-1)
+    ca, cb, cc = c.unbind(-1)
+    sasb, casb = sa * sb, ca * sb
+    # Rx(a) Ry(b) Rz(c), multiplied out, row-major.
+    entries = [
+        cb * cc, -cb * sc, sb,
+        ca * sc + sasb * cc, ca * cc - sasb * sc, -sa * cb,
+        sa * sc - casb * cc, sa * cc + casb * sc, ca * cb,
+    ]  # fmt: skip
+    return torch.stack(entries, dim=-1).unflatten(-1, (3, 3))
+
+
+def euler_world_axes(e: Tensor) -> Tensor:
+    """World-frame rotation axes of the three pivot joints, as columns: W (..., 3, 3).
+
+    W[..., :, k] is the axis of joint k (x; y after the roll; z after roll and pitch), so the
+    object's angular velocity is omega = W @ d e / dt and d R / d e_k = [W_k]x R.
+    """
+    _check(e, 3, "euler")
+    return _axes(torch.sin(e), torch.cos(e))
+
+
+def _axes(s: Tensor, c: Tensor) -> Tensor:
+    sa, sb = s[..., 0], s[..., 1]
+    ca, cb = c[..., 0], c[..., 1]
+    zero, one = torch.zeros_like(sa), torch.ones_like(sa)
+    # Columns e_x, Rx e_y, Rx Ry e_z (= R e_z), written row-major.
+    entries = [one, zero, sb, zero, ca, -sa * cb, zero, sa, ca * cb]
+    return torch.stack(entries, dim=-1).unflatten(-1, (3, 3))
+
+
+def euler_to_matrix_and_axes(e: Tensor) -> tuple[Tensor, Tensor]:
+    """R (..., 3, 3) and the world joint axes W (..., 3, 3) (see ``euler_world_axes``) together."""
+    _check(e, 3, "euler")
+    s, c = torch.sin(e), torch.cos(e)
+    return _matrix(s, c), _axes(s, c)
 
 
 def euler_to_matrix_and_jacobian(e: Tensor) -> tuple[Tensor, Tensor]:
-    """R (..., 3, 3) and dR (..., 3, 3, 3) with dR[..., i, j, k] = d R_ij / d e_k."""
-    _check(e, 3, "euler")
-    sa, sb, sc = torch.sin(e).unbind(-1)
-    ca, cb, cc = torch.cos(e).unbind(-1)
-    zero = torch.zeros_like(sa)
+    """R (..., 3, 3) and dR (..., 3, 3, 3) with dR[..., i, j, k] = d R_ij / d e_k.
 
-    def mat(rows: list[list[Tensor]]) -> Tensor:
-        return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
-
-    # Rx(a) Ry(b) Rz(c), multiplied out.
-    r = mat(
-        [
-            [cb * cc, -cb * sc, sb],
-            [ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb],
-            [sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb],
-        ]
-    )
-    d_a = mat(
-        [
-            [zero, zero, zero],
-            [-sa * sc + ca * sb * cc, -sa * cc - ca * sb * sc, -ca * cb],
-            [ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb],
-        ]
-    )
-    d_b = mat(
-        [
-            [-sb * cc, sb * sc, cb],
-            [sa * cb * cc, -sa * cb * sc, sa * sb],
-            [-ca * cb * cc, ca * cb * sc, -ca * sb],
-        ]
-    )
-    d_c = mat(
-        [
-            [-cb * sc, -cb * cc, zero],
-            [ca * cc - sa * sb * sc, -ca * sc - sa * sb * cc, zero],
-            [sa * cc + ca * sb * sc, -sa * sc + ca * sb * cc, zero],
-        ]
-    )
-    return r, torch.stack([d_a, d_b, d_c], dim=-1)
+    Uses d R / d e_k = [w_k]x R with w_k the world axis of joint k (``euler_world_axes``).
+    """
+    r, w = euler_to_matrix_and_axes(e)
+    # cross(w_k, column j of R) -> (..., k, j, i), then reorder to (..., i, j, k).
+    d = torch.linalg.cross(w.transpose(-1, -2)[..., :, None, :], r.transpose(-1, -2)[..., None, :, :], dim=-1)
+    return r, d.permute(*range(d.ndim - 3), -1, -2, -3)
 
 
 def matrix_to_euler(r: Tensor) -> Tensor:

@@ -8,14 +8,18 @@ Pose: XYZ Euler angles e = (phi, theta, psi), p_world = pivot + R(e) p_obj (see 
 
 Everything is closed form and batched over leading dimensions, float32 or float64:
 each part has the exact capped-cylinder signed distance (negative inside); the union takes
-the minimum, which is exact outside the object and continuous everywhere, including the
-handle/cap rim. For a fingertip sphere (centre p, radius r) the contact quantities are
+the minimum (ties within rounding go to the higher part), which is exact outside the object
+and continuous everywhere, including the handle/cap rim. Inside, it is the depth below the
+nearest part's surface (the sign is right; the magnitude can underestimate the union's depth
+next to an interface such as the shaft/handle joint). For a fingertip sphere (centre p,
+radius r) the contact quantities are
 
     dist = sdf(p) - r,   normal n = grad sdf(p),   point c = p - sdf(p) n  (on the surface),
 
 with d dist/dp = n, d n/dp and d c/dp = I - n n^T - sdf d n/dp in closed form. They are
 smooth except where two parts tie or the closest feature changes (face -> rim), where the
-one-sided derivatives of the part chosen are returned.
+one-sided derivatives of the part chosen are returned. The world-frame query also gives the
+derivatives w.r.t. the Euler angles, using d R / d e_k = [w_k]x R (``euler_world_axes``).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from avo_core.objects.rotations import euler_to_matrix_and_jacobian
+from avo_core.objects.rotations import euler_to_matrix, euler_to_matrix_and_axes, euler_to_matrix_and_jacobian
 
 PARTS: tuple[str, ...] = ("shaft", "handle", "cap")
 
@@ -66,6 +70,21 @@ class SphereContact:
     def ddist_dp(self) -> Tensor:
         """(..., 3) d dist / d p: the normal."""
         return self.normal
+
+
+@dataclass
+class _Raw:
+    """Frame-free pieces of a contact: n = w_r e_r + w_z e_axis (all (...) unless noted)."""
+
+    dist: Tensor  # signed distance of the centre
+    part: Tensor
+    w_r: Tensor
+    w_z: Tensor  # signed: includes the side (+ top, - bottom)
+    e_r: Tensor  # (..., 3) radial unit vector, object frame
+    inv_rho: Tensor  # 1 / radial distance (0 on the axis)
+    rad: Tensor  # radius of the chosen part
+    rim: Tensor  # bool: closest feature is a rim circle
+    d_safe: Tensor  # dist where outside, else 1
 
 
 def _check_points(p: Any, dtype: torch.dtype, device: torch.device, what: str = "p") -> Tensor:
@@ -128,6 +147,8 @@ class Screwdriver:
         self.planner_mass = float(sd["planner_mass"])
         tie = 1e-12 if dtype == torch.float64 else 1e-7  # metres: well above rounding, far below geometry
         self._tie_bias = self._t([0.0, tie, 2.0 * tie])
+        self._table = torch.stack([self.radius, self.z_mid, self.half], dim=-1)  # (3 parts, 3)
+        self._eye = torch.eye(3, dtype=dtype, device=self.device)
 
     def _t(self, v: list[float]) -> Tensor:
         return torch.tensor(v, dtype=self.dtype, device=self.device)
@@ -136,67 +157,89 @@ class Screwdriver:
 
     def sdf(self, p_obj: Tensor) -> Tensor:
         """Signed distance (...) of points (..., 3) in the object frame (negative inside)."""
-        return self.sphere_contact(p_obj, 0.0).dist
+        p = _check_points(p_obj, self.dtype, self.device, "p_obj")
+        d_parts = self._parts(p)[0]
+        return d_parts.gather(-1, self._nearest(d_parts)[..., None])[..., 0]
+
+    def _nearest(self, d_parts: Tensor) -> Tensor:
+        """Index (...) of the nearest part; among parts tied to rounding (the cap's faces coincide
+        with the handle's top and side) the higher one wins, so the top face reports "cap"."""
+        return (d_parts - self._tie_bias).argmin(dim=-1)
+
+    def _parts(self, p: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-part signed distances (..., 3) over shaft, handle, cap, and rho (...)."""
+        rho = torch.hypot(p[..., 0], p[..., 1])
+        # Exact capped-cylinder SDF: min(max(u, v), 0) + |(u, v)_+|, u radial and v axial excess.
+        u = rho[..., None] - self.radius
+        v = (p[..., 2, None] - self.z_mid).abs() - self.half
+        return torch.maximum(u, v).clamp(max=0.0) + torch.hypot(u.clamp(min=0.0), v.clamp(min=0.0)), rho
+
+    def _contact(self, p: Tensor) -> _Raw:
+        d_parts, rho = self._parts(p)
+        part = self._nearest(d_parts)  # (...)
+        dist = d_parts.gather(-1, part[..., None])[..., 0]  # (...)
+        rad, z_mid, half = self._table[part].unbind(-1)
+        dz = p[..., 2] - z_mid
+        u, v = rho - rad, dz.abs() - half
+        on_axis = rho < _AXIS_EPS
+        rho_c = rho.clamp(min=_AXIS_EPS)
+        one = torch.ones_like(rho)
+        # Radial unit vector (taken as +x on the axis, where no branch below depends on it).
+        e_r = torch.stack(
+            [
+                torch.where(on_axis, one, p[..., 0] / rho_c),
+                torch.where(on_axis, 0.0 * one, p[..., 1] / rho_c),
+                0.0 * one,
+            ],
+            dim=-1,
+        )
+        # Normal = gradient: (u_+, v_+) / dist outside; inside, the nearer face's direction.
+        outside = dist > 0.0
+        d_safe = torch.where(outside, dist, one)
+        w_r = torch.where(outside, u.clamp(min=0.0) / d_safe, (u > v).to(self.dtype))
+        w_z = torch.where(outside, v.clamp(min=0.0) / d_safe, (u <= v).to(self.dtype))
+        w_z = torch.where(dz >= 0.0, w_z, -w_z)
+        return _Raw(
+            dist=dist,
+            part=part,
+            w_r=w_r,
+            w_z=w_z,
+            e_r=e_r,
+            inv_rho=torch.where(on_axis, 0.0 * one, 1.0 / rho_c),
+            rad=rad,
+            rim=outside & (u > 0.0) & (v > 0.0),
+            d_safe=d_safe,
+        )
+
+    def _normal_derivs(self, raw: _Raw, n: Tensor, e_r: Tensor, z_axis: Tensor) -> tuple[Tensor, Tensor]:
+        """d n / dp and d point / dp (..., 3, 3) in a frame where the object axis is ``z_axis``.
+
+        d e_r / dp = (I - z z^T - e_r e_r^T) / rho. Rim (outside both faces): n = (p - c) / dist
+        with c = rad e_r + const z on the rim circle; as n^T d e_r/dp = 0, d n/dp =
+        (I - n n^T - rad d e_r/dp) / dist. Radial face: d e_r/dp; flat face: 0.
+        Closest point: d (p - dist n) / dp = I - n n^T - dist d n/dp.
+        """
+        nn = n[..., :, None] * n[..., None, :]
+        d_er = (
+            self._eye - z_axis[..., :, None] * z_axis[..., None, :] - e_r[..., :, None] * e_r[..., None, :]
+        ) * (raw.inv_rho[..., None, None])
+        rim_dn = (self._eye - nn - raw.rad[..., None, None] * d_er) / raw.d_safe[..., None, None]
+        dn = torch.where(raw.rim[..., None, None], rim_dn, (raw.w_r > 0.5)[..., None, None] * d_er)
+        return dn, self._eye - nn - raw.dist[..., None, None] * dn
 
     def sphere_contact(self, p_obj: Tensor, radius: float) -> SphereContact:
         """Contact of spheres with centres p_obj (..., 3) (object frame) and radius ``radius``."""
         p = _check_points(p_obj, self.dtype, self.device, "p_obj")
-        x, y, z = p[..., 0:1], p[..., 1:2], p[..., 2:3]  # (..., 1): broadcast against the 3 parts
-        rho = torch.sqrt(x * x + y * y)
-        on_axis = rho < _AXIS_EPS
-        safe = torch.where(on_axis, torch.ones_like(rho), rho)
-        ex = torch.where(on_axis, torch.ones_like(x), x / safe)  # radial unit vector (ex, ey, 0)
-        ey = torch.where(on_axis, torch.zeros_like(y), y / safe)
-        dz = z - self.z_mid
-        sz = torch.where(dz >= 0, torch.ones_like(dz), -torch.ones_like(dz))
-        u = rho - self.radius  # (..., 3) radial excess
-        v = dz.abs() - self.half  # (..., 3) axial excess
-        up, vp = u.clamp(min=0.0), v.clamp(min=0.0)
-        outside_len = torch.sqrt(up * up + vp * vp)
-        inside = (u <= 0) & (v <= 0)
-        d_parts = torch.where(inside, torch.maximum(u, v), outside_len)
-        # Nearest part; among parts tied to rounding (the cap's faces coincide with the handle's
-        # top and side) the higher one wins, so a fingertip on the top face reports "cap".
-        part = (d_parts - self._tie_bias).argmin(dim=-1)  # (...)
-        pick = part.unsqueeze(-1)
-        dist_sdf = torch.gather(d_parts, -1, pick).squeeze(-1)  # (...)
-
-        def sel(t: Tensor) -> Tensor:
-            return torch.gather(t.expand(*d_parts.shape), -1, pick).squeeze(-1)
-
-        u_s, v_s, sz_s, d_s = sel(u), sel(v), sel(sz), dist_sdf
-        ex_s, ey_s, rho_s = ex[..., 0], ey[..., 0], rho[..., 0]
-        radius_s = self.radius[part]
-        # Which feature: radial face, flat face, or rim (outside both).
-        rim = (u_s > 0) & (v_s > 0)
-        radial = ((u_s > 0) & (v_s <= 0)) | ((u_s <= 0) & (v_s <= 0) & (u_s > v_s))
-        rim_len = torch.where(rim, d_s, torch.ones_like(d_s))
-        w_r = torch.where(
-            rim, u_s / rim_len, torch.where(radial, torch.ones_like(d_s), torch.zeros_like(d_s))
-        )
-        w_z = torch.where(
-            rim, v_s / rim_len, torch.where(radial, torch.zeros_like(d_s), torch.ones_like(d_s))
-        )
-        zero = torch.zeros_like(d_s)
-        e_r = torch.stack([ex_s, ey_s, zero], dim=-1)  # (..., 3)
-        e_z = torch.stack([zero, zero, sz_s], dim=-1)
-        n = w_r[..., None] * e_r + w_z[..., None] * e_z
-
-        # d e_r / d p = (P_xy - e_r e_r^T) / rho (zero on the axis, where it is not used).
-        eye = torch.eye(3, dtype=self.dtype, device=self.device)
-        p_xy = torch.diag(torch.tensor([1.0, 1.0, 0.0], dtype=self.dtype, device=self.device))
-        inv_rho = torch.where(rho_s > _AXIS_EPS, 1.0 / torch.where(rho_s > _AXIS_EPS, rho_s, 1.0), 0.0)
-        d_er = (p_xy - e_r[..., :, None] * e_r[..., None, :]) * inv_rho[..., None, None]
-        # Rim: n = (p - c_rim) / d with c_rim = R e_r + (z_mid + s h) e_z, d c_rim / dp = R d_er.
-        nn = n[..., :, None] * n[..., None, :]
-        rim_dn = (eye - nn) @ (eye - radius_s[..., None, None] * d_er) / rim_len[..., None, None]
-        face_dn = torch.where(radial[..., None, None], d_er, torch.zeros_like(d_er))
-        dn = torch.where(rim[..., None, None], rim_dn, face_dn)
-
-        point = p - d_s[..., None] * n
-        dpoint = eye - nn - d_s[..., None, None] * dn
+        raw = self._contact(p)
+        n = raw.w_r[..., None] * raw.e_r + raw.w_z[..., None] * self._eye[2]
+        dn, dpoint = self._normal_derivs(raw, n, raw.e_r, self._eye[2])
         return SphereContact(
-            dist=d_s - radius, point=point, normal=n, dnormal_dp=dn, dpoint_dp=dpoint, part=part
+            dist=raw.dist - radius,
+            point=p - raw.dist[..., None] * n,
+            normal=n,
+            dnormal_dp=dn,
+            dpoint_dp=dpoint,
+            part=raw.part,
         )
 
     # ----------------------------------------------------------------- pose
@@ -208,45 +251,52 @@ class Screwdriver:
 
     def object_to_world(self, p_obj: Tensor, euler: Tensor) -> Tensor:
         """Points (..., 3) in the object frame -> world, object pose euler (..., 3); broadcasts."""
-        r, _ = self.rotation(euler)
-        return self.pivot + (r @ p_obj[..., None])[..., 0]
+        _check_points(euler, self.dtype, self.device, "euler")
+        return self.pivot + (euler_to_matrix(euler) @ p_obj[..., None])[..., 0]
 
     def world_to_object(self, p_world: Tensor, euler: Tensor) -> Tensor:
         """Points (..., 3) in the world -> object frame, object pose euler (..., 3); broadcasts."""
-        r, _ = self.rotation(euler)
-        return (r.transpose(-1, -2) @ (p_world - self.pivot)[..., None])[..., 0]
+        _check_points(euler, self.dtype, self.device, "euler")
+        return ((p_world - self.pivot)[..., None, :] @ euler_to_matrix(euler))[..., 0, :]
 
     def sphere_contact_world(self, p_world: Tensor, euler: Tensor, radius: float) -> SphereContact:
         """World-frame contact of spheres p_world (..., 3) with the object at pose euler (..., 3).
 
         Returns world-frame point/normal and derivatives w.r.t. the sphere centre (``*_dp``)
-        and the Euler angles (``*_de``, last index phi, theta, psi). Broadcasts p against euler.
+        and the Euler angles (``*_de``, last index phi, theta, psi). Broadcasts p against euler,
+        e.g. p (B, N, T, 3 fingers, 3) with euler (B, N, T, 1, 3).
         """
         _check_points(p_world, self.dtype, self.device, "p_world")
-        r, dr = self.rotation(euler)
+        _check_points(euler, self.dtype, self.device, "euler")
+        r, w = euler_to_matrix_and_axes(euler)  # (..., 3, 3) each; w columns: world joint axes
         rel = p_world - self.pivot
-        shape = torch.broadcast_shapes(rel.shape[:-1], r.shape[:-2])
-        rel = rel.expand(*shape, 3)
-        r = r.expand(*shape, 3, 3)
-        dr = dr.expand(*shape, 3, 3, 3)
-        rt = r.transpose(-1, -2)
-        p_obj = (rt @ rel[..., None])[..., 0]
-        c = self.sphere_contact(p_obj, radius)
-        # d p_obj / d e_k = dR_k^T rel: (..., 3 [i], 3 [k]).
-        dpobj_de = torch.einsum("...jik,...j->...ik", dr, rel)
-        n_w = (r @ c.normal[..., None])[..., 0]
-        point_w = self.pivot + (r @ c.point[..., None])[..., 0]
-        # dR_k n_obj and dR_k c_obj: (..., 3 [i], 3 [k]).
-        dr_n = torch.einsum("...ijk,...j->...ik", dr, c.normal)
-        dr_c = torch.einsum("...ijk,...j->...ik", dr, c.point)
+        raw = self._contact((rel[..., None, :] @ r)[..., 0, :])
+        z_w = w[..., 2]  # object axis in the world
+        e_rw = (raw.e_r[..., None, :] @ r.transpose(-1, -2))[..., 0, :]
+        n_w = raw.w_r[..., None] * e_rw + raw.w_z[..., None] * z_w
+        dn_w, dc_w = self._normal_derivs(raw, n_w, e_rw, z_w)
+        point_rel = rel - raw.dist[..., None] * n_w
+        # Turning about joint axis w_k moves the sphere centre, seen from the object, by
+        # x_k = -(w_k x rel); the object-fixed normal and point turn with w_k. One cross product
+        # for the three vectors: (..., vector, k, 3).
+        vecs = torch.stack(torch.broadcast_tensors(rel, n_w, point_rel), dim=-2)
+        a, b = torch.broadcast_tensors(w.transpose(-1, -2)[..., None, :, :], vecs[..., :, None, :])
+        turned = torch.linalg.cross(a, b, dim=-1).transpose(-1, -2)  # (..., vector, 3 [i], 3 [k])
+        x_de = -turned[..., 0, :, :]
+        dn_x = dn_w @ x_de
+        ddist_de = (n_w[..., :, None] * x_de).sum(dim=-2)
         return SphereContact(
-            dist=c.dist,
-            point=point_w,
+            dist=raw.dist - radius,
+            point=point_rel + self.pivot,
             normal=n_w,
-            dnormal_dp=r @ c.dnormal_dp @ rt,
-            dpoint_dp=r @ c.dpoint_dp @ rt,
-            part=c.part,
-            ddist_de=(c.normal[..., None, :] @ dpobj_de)[..., 0, :],
-            dnormal_de=dr_n + r @ c.dnormal_dp @ dpobj_de,
-            dpoint_de=dr_c + r @ c.dpoint_dp @ dpobj_de,
+            dnormal_dp=dn_w,
+            dpoint_dp=dc_w,
+            part=raw.part,
+            ddist_de=ddist_de,
+            dnormal_de=turned[..., 1, :, :] + dn_x,
+            # d c / d e = w x c + (I - n n^T - dist dn/dp) x_de
+            dpoint_de=turned[..., 2, :, :]
+            + x_de
+            - n_w[..., :, None] * ddist_de[..., None, :]
+            - raw.dist[..., None, None] * dn_x,
         )

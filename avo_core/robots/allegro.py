@@ -133,14 +133,15 @@ class _Folded:
     With K_k the skew matrix of joint k's axis, S_k the fixed transform after joint k and
     Rodrigues' R_k(q) = I + sin q K + (1 - cos q) K^2, one step of the recursion is
         r_{k+1} = r_k (A_k + s B_k + (1 - c) C_k),   p_{k+1} = p_k + r_k (a_k + s b_k + (1 - c) c_k)
-    with A = rot(S), B = K A, C = K^2 A and a = pos(S), b = K a, c = K^2 a.
+    with A = rot(S), B = K A, C = K^2 A and a = pos(S), b = K a, c = K^2 a. The constant
+    palm -> joint-0 rotation r_0 is multiplied into the k = 0 entries, so step 0 needs no product.
     """
 
-    r0: Tensor  # (4, 3, 3) palm -> joint-0 frame rotation, per finger
-    p0: Tensor  # (4, 3)
+    p0: Tensor  # (4, 3) joint-0 origins in the palm, per finger
+    axis0: Tensor  # (4, 3) joint-0 axes in the palm
     axes: Tensor  # (4, 4, 3) joint axes in their own frames
-    mat: Tensor  # (3, 4, 4, 3, 3) A, B, C
-    vec: Tensor  # (3, 4, 4, 3)    a, b, c
+    mat: Tensor  # (3, 4, 4, 3, 3) A, B, C (k = 0 entries premultiplied by r_0)
+    vec: Tensor  # (3, 4, 4, 3)    a, b, c (k = 0 entries premultiplied by r_0)
 
 
 @functools.lru_cache(maxsize=16)
@@ -162,11 +163,15 @@ def _folded(dtype: torch.dtype, device: str) -> _Folded:
     a_mat, a_vec = rot[:, 1:], pos[:, 1:]
     mat = torch.stack([a_mat, skew @ a_mat, skew2 @ a_mat])
     vec = torch.stack([a_vec, (skew @ a_vec[..., None])[..., 0], (skew2 @ a_vec[..., None])[..., 0]])
+    r0 = rot[:, 0]  # (4, 3, 3)
+    mat[:, :, 0] = r0 @ mat[:, :, 0]
+    vec[:, :, 0] = (r0 @ vec[:, :, 0, :, None])[..., 0]
+    axis0 = (r0 @ t.axes[:, 0, :, None])[..., 0]
 
     def on(x: Tensor) -> Tensor:
         return x.to(dtype=dtype, device=device).contiguous()
 
-    return _Folded(r0=on(rot[:, 0]), p0=on(pos[:, 0]), axes=on(t.axes), mat=on(mat), vec=on(vec))
+    return _Folded(p0=on(pos[:, 0]), axis0=on(axis0), axes=on(t.axes), mat=on(mat), vec=on(vec))
 
 
 def joint_limits(
@@ -188,34 +193,44 @@ def _check_q(q: Any, n: int = N_JOINTS, what: str = "q") -> Tensor:
 
 
 def _fk(q: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
-    """Closed-form FK of all four fingers. q (..., 16) -> tips (..., 4, 3), jac (..., 4, 3, 16) | None."""
+    """Closed-form FK of all four fingers. q (..., 16) -> tips (..., 4, 3), jac (..., 4, 3, 16) | None.
+
+    Written for few tensor operations (each is cheap; on a busy CPU their count dominates).
+    """
     c0 = _folded(q.dtype, str(q.device))
     batch = q.shape[:-1]
     qf = q.reshape(*batch, 4, 4)  # (..., finger, joint): joints are finger-contiguous (checked at parse)
-    s = torch.sin(qf)
-    omc = 1.0 - torch.cos(qf)
-    vec = c0.vec[0] + s[..., None] * c0.vec[1] + omc[..., None] * c0.vec[2]  # (..., 4, 4, 3)
-    r = c0.r0.expand(*batch, 4, 3, 3)
-    p = c0.p0.expand(*batch, 4, 3)
-    joint_pos, joint_axis = [], []
-    for k in range(4):
+    s = torch.sin(qf)[..., None]  # (..., 4, 4, 1)
+    omc = 1.0 - torch.cos(qf)[..., None]
+    vec = c0.vec[0] + s * c0.vec[1] + omc * c0.vec[2]  # (..., 4, 4, 3): step k's offset in frame k
+    if with_jacobian:
+        # Right-hand sides of steps 1..3: [offset | joint axis], one product per step gives both.
+        rhs = torch.cat([vec[..., 1:, :, None], c0.axes[:, 1:, :, None].expand(*batch, 4, 3, 3, 1)], dim=-1)
+    p = c0.p0 + vec[..., 0, :]  # (..., 4, 3) joint-1 origin (step 0 is premultiplied)
+    s1, o1 = s[..., None], omc[..., None]  # (..., 4, 4, 1, 1)
+    r = c0.mat[0, :, 0] + s1[..., 0, :, :] * c0.mat[1, :, 0] + o1[..., 0, :, :] * c0.mat[2, :, 0]
+    joint_pos, joint_axis = [c0.p0.expand(*batch, 4, 3)], [c0.axis0.expand(*batch, 4, 3)]
+    for k in range(1, 4):
         if with_jacobian:
+            both = r @ rhs[..., k - 1, :, :]  # (..., 4, 3, 2)
             joint_pos.append(p)
-            joint_axis.append((r @ c0.axes[:, k, :, None])[..., 0])
-        p = p + (r @ vec[..., k, :, None])[..., 0]
+            joint_axis.append(both[..., 1])
+            p = p + both[..., 0]
+        else:
+            p = p + (r @ vec[..., k, :, None])[..., 0]
         if k < 3:
-            sk = s[..., k, None, None]
-            ok = omc[..., k, None, None]
-            r = r @ (c0.mat[0, :, k] + sk * c0.mat[1, :, k] + ok * c0.mat[2, :, k])
+            r = r @ (
+                c0.mat[0, :, k] + s1[..., k, :, :] * c0.mat[1, :, k] + o1[..., k, :, :] * c0.mat[2, :, k]
+            )
     if not with_jacobian:
         return p, None
     jp = torch.stack(joint_pos, -2)  # (..., 4, 4, 3)
     ja = torch.stack(joint_axis, -2)
     cols = torch.linalg.cross(ja, p[..., None, :] - jp, dim=-1)  # (..., 4 finger, 4 joint, 3)
-    # Scatter finger f's 4 columns into block f of the 16: (..., f, 3, 1, k) * I[f, g] -> (..., f, 3, g, k).
-    eye4 = torch.eye(4, dtype=q.dtype, device=q.device)
-    jac = (cols.transpose(-1, -2)[..., None, :] * eye4[:, None, :, None]).reshape(*batch, 4, 3, N_JOINTS)
-    return p, jac
+    # Finger f's 4 columns go to block f of the 16: write the (f, g = f) diagonal of (..., f, 3, g, k).
+    jac = torch.zeros(*batch, 4, 3, 4, 4, dtype=q.dtype, device=q.device)
+    jac.diagonal(dim1=-4, dim2=-2).copy_(cols.permute(*range(len(batch)), -1, -2, -3))
+    return p, jac.reshape(*batch, 4, 3, N_JOINTS)
 
 
 def fingertip_positions(q: Tensor) -> Tensor:

@@ -53,6 +53,22 @@ def test_matrix_jacobian_matches_central_differences():
         assert (dr[..., k] - fd).abs().max() < 1e-9
 
 
+def test_world_axes_give_the_angular_velocity():
+    """[W de]x = dR R^T: the columns of W are the world axes of pivot_x, pivot_y, pivot_z."""
+    g = torch.Generator().manual_seed(1)
+    e = (torch.rand(40, 3, generator=g, dtype=torch.float64) - 0.5) * 3.0
+    w = rot.euler_world_axes(e)
+    r, dr = rot.euler_to_matrix_and_jacobian(e)
+    r2, w2 = rot.euler_to_matrix_and_axes(e)
+    assert torch.equal(r, r2) and torch.equal(w, w2)
+    for k in range(3):
+        skew = dr[..., k] @ r.transpose(-1, -2)
+        omega = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1)
+        assert torch.allclose(omega, w[..., k], atol=1e-12)
+        assert torch.allclose(skew, -skew.transpose(-1, -2), atol=1e-12)
+    assert torch.allclose(w[..., 2], r[..., :, 2], atol=1e-12)  # yaw axis = the object's z axis
+
+
 @settings(max_examples=100, deadline=None)
 @given(angle, tilt, angle)
 def test_euler_quat_round_trip(a, b, c):

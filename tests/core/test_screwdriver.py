@@ -102,6 +102,7 @@ def test_sign_closest_point_and_normal_are_consistent(x, y, z):
     # The closest point lies on the surface, |sdf| away along the normal.
     assert abs(float(SD.sdf(c.point))) < 1e-12
     assert torch.allclose(pt - c.point, c.dist * c.normal, atol=1e-12)
+    assert float(SD.sdf(pt)) == float(c.dist)
     # Lifting a sphere of radius r along the normal shifts dist by -r.
     assert abs(float(SD.sphere_contact(pt, 0.012).dist) - (float(c.dist) - 0.012)) < 1e-15
 
