@@ -11,7 +11,7 @@ Policy:
 - Before starting anything, every module must be importable and the parameter file must
   load; otherwise the launcher says which and exits 2.
 - Ctrl-C or SIGTERM to the launcher: every node gets SIGINT; survivors get SIGTERM after
-  ``sigint_timeout_s`` and SIGKILL after ``sigterm_timeout_s`` more (defaults: 2.5 + 1.5 s,
+  ``sigint_timeout_s`` and SIGKILL after ``sigterm_timeout_s`` more (defaults: 2.0 + 1.0 s,
   so the graph is down within 5 s). Exit code 0.
 - A node that exits by itself (crash or not) ends the launch: the launcher names it and its
   exit code, stops the others as above and exits 1.
@@ -162,8 +162,9 @@ class Launcher:
                 self.say(f"{n.module} ignored SIGINT and SIGTERM; killing it")
                 n.proc.kill()
                 n.proc.wait()
-        for n in self.nodes:
-            n.join_output()
+        deadline = time.monotonic() + 0.5
+        for n in self.nodes:  # the last lines of their output
+            n.join_output(max(0.0, deadline - time.monotonic()))
         return {n.module: int(n.proc.returncode) for n in self.nodes}
 
     def run(self) -> int:
@@ -178,8 +179,13 @@ class Launcher:
                 self.say(f"node {died.module} exited with code {code}; stopping the others")
             else:
                 self.say("stopping all nodes")
+            t0 = time.monotonic()
             codes = self.stop()
-            self.say("stopped: " + ", ".join(f"{m} ({c})" for m, c in codes.items()))
+            self.say(
+                "stopped: "
+                + ", ".join(f"{m} ({c})" for m, c in codes.items())
+                + f" in {time.monotonic() - t0:.2f} s"
+            )
             return 1 if died is not None else 0
         finally:
             for s, h in previous.items():

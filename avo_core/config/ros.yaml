@@ -57,8 +57,9 @@ sequencer:
 
 launcher:
   # Stop sequence per node: SIGINT, wait sigint_timeout_s; SIGTERM, wait sigterm_timeout_s; SIGKILL.
-  sigint_timeout_s: 2.5
-  sigterm_timeout_s: 1.5
+  # Keep the sum under ~3.5 s so the whole graph is down within 5 s of Ctrl-C.
+  sigint_timeout_s: 2.0
+  sigterm_timeout_s: 1.0
   # Supervisor poll period.
   poll_period_s: 0.1
   targets:

@@ -77,7 +77,7 @@ def test_launch_prefixes_output_and_stops_all_nodes_on_sigint_within_5s(tmp_path
     la.proc.send_signal(signal.SIGINT)
     rc = la.proc.wait(timeout=10)
     elapsed = time.monotonic() - t0
-    assert rc == 0 and elapsed < 5.0, (rc, elapsed)
+    assert rc == 0 and elapsed < 5.0, (rc, elapsed, la.lines[-6:])
     assert not any(alive(p) for p in pids.values())
     la._t.join(2)
     stopped = [ln for ln in la.lines if ln.startswith("[launcher] stopped: ")][0]
