@@ -192,10 +192,12 @@ def _check_q(q: Any, n: int = N_JOINTS, what: str = "q") -> Tensor:
     return q
 
 
-def _fk(q: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
-    """Closed-form FK of all four fingers. q (..., 16) -> tips (..., 4, 3), jac (..., 4, 3, 16) | None.
+def _chain(q: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """Closed-form FK of all four fingers in the palm frame.
 
-    Written for few tensor operations (each is cheap; on a busy CPU their count dominates).
+    q (..., 16) -> tips (..., 4, 3) and, with_jacobian, joint origins and unit axes (..., 4, 4, 3)
+    (finger, joint). Written for few tensor operations: each is cheap, and on a busy CPU
+    their count dominates.
     """
     c0 = _folded(q.dtype, str(q.device))
     batch = q.shape[:-1]
@@ -223,14 +225,54 @@ def _fk(q: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
                 c0.mat[0, :, k] + s1[..., k, :, :] * c0.mat[1, :, k] + o1[..., k, :, :] * c0.mat[2, :, k]
             )
     if not with_jacobian:
+        return p, None, None
+    return p, torch.stack(joint_pos, -2), torch.stack(joint_axis, -2)
+
+
+def _columns(tip: Tensor, joint_pos: Tensor, joint_axis: Tensor) -> Tensor:
+    """Translational Jacobian columns a_k x (p - o_k): (..., 4 finger, 4 joint, 3)."""
+    return torch.linalg.cross(joint_axis, tip[..., None, :] - joint_pos, dim=-1)
+
+
+def _fk(q: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
+    """Tips (..., 4, 3) and, with_jacobian, their Jacobians (..., 4, 3, 16), palm frame."""
+    p, jp, ja = _chain(q, with_jacobian)
+    if jp is None or ja is None:
         return p, None
-    jp = torch.stack(joint_pos, -2)  # (..., 4, 4, 3)
-    ja = torch.stack(joint_axis, -2)
-    cols = torch.linalg.cross(ja, p[..., None, :] - jp, dim=-1)  # (..., 4 finger, 4 joint, 3)
+    batch = q.shape[:-1]
+    cols = _columns(p, jp, ja)
     # Finger f's 4 columns go to block f of the 16: write the (f, g = f) diagonal of (..., f, 3, g, k).
     jac = torch.zeros(*batch, 4, 3, 4, 4, dtype=q.dtype, device=q.device)
     jac.diagonal(dim1=-4, dim2=-2).copy_(cols.permute(*range(len(batch)), -1, -2, -3))
     return p, jac.reshape(*batch, 4, 3, N_JOINTS)
+
+
+@dataclass
+class FingerFrames:
+    """Per-finger serial-chain quantities (finger order index, middle, ring, thumb).
+
+    tip:        (..., 4, 3)     tip-sphere centres
+    joint_pos:  (..., 4, 4, 3)  joint origins [finger, joint k]
+    joint_axis: (..., 4, 4, 3)  unit joint axes; also the angular Jacobian columns of the tip
+    col:        (..., 4, 4, 3)  translational Jacobian columns a_k x (tip - o_k)
+    """
+
+    tip: Tensor
+    joint_pos: Tensor
+    joint_axis: Tensor
+    col: Tensor
+
+
+def finger_frames(q: Tensor) -> FingerFrames:
+    """Tips, joint origins/axes and Jacobian columns of every finger in ``palm_link``: q (..., 16).
+
+    The tip's full Jacobian of finger f w.r.t. its own joints FINGER_JOINTS[f] is
+    [col; joint_axis] (translation; rotation), which is what the Jacobian of the sphere's
+    contact point p - r n, J_c = J_v + r [n]x J_w (n fixed), and its derivatives need.
+    """
+    p, jp, ja = _chain(_check_q(q), with_jacobian=True)
+    assert jp is not None and ja is not None
+    return FingerFrames(tip=p, joint_pos=jp, joint_axis=ja, col=_columns(p, jp, ja))
 
 
 def fingertip_positions(q: Tensor) -> Tensor:
@@ -341,3 +383,14 @@ class HandModel:
         pos, jac = self.fingertip_jacobians(self.full_joints(q_planned))
         jac = jac.index_select(-3, self._planned_tips).index_select(-1, self._planned)
         return pos.index_select(-2, self._planned_tips), jac
+
+    def finger_frames(self, q: Tensor) -> FingerFrames:
+        """``finger_frames`` in the world frame: q (..., 16) -> FingerFrames (world)."""
+        ff = finger_frames(self._check(q))
+        rt = self.base_rot.T
+        return FingerFrames(
+            tip=self.palm_to_world(ff.tip),
+            joint_pos=self.palm_to_world(ff.joint_pos),
+            joint_axis=ff.joint_axis @ rt,
+            col=ff.col @ rt,
+        )

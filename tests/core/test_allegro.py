@@ -128,6 +128,40 @@ def test_jacobian_matches_pybullet(bullet):
             assert np.abs(np.asarray(lin) - jac[n, f].numpy()).max() < 1e-6
 
 
+def test_finger_frames_match_jacobians_and_pybullet_angular_jacobian(cfg, bullet):
+    hand_cfg = cfg["scene"]["hand"]
+    quat = np.asarray(hand_cfg["base_quat"], dtype=float)
+    body, order, tip_ids = _load_hand(bullet, hand_cfg["base_pos"], (quat / np.linalg.norm(quat)).tolist())
+    model = HandModel(cfg, dtype=torch.float64)
+    q = _random_q(10, seed=8)
+    ff = model.finger_frames(q)
+    pos, jac = model.fingertip_jacobians(q)
+    assert torch.allclose(ff.tip, pos, atol=1e-12)
+    assert torch.allclose(ff.joint_axis.norm(dim=-1), torch.ones(10, 4, 4, dtype=torch.float64))
+    for f, name in enumerate(allegro.FINGERS):
+        idx = list(allegro.FINGER_JOINTS[name])
+        assert torch.allclose(ff.col[:, f].transpose(-1, -2), jac[:, f][..., idx], atol=1e-12)
+    palm = allegro.finger_frames(q)
+    assert torch.allclose(model.palm_to_world(palm.joint_pos), ff.joint_pos, atol=1e-12)
+    rot = model.base_rot.numpy()
+    zeros = [0.0] * 16
+    for n in range(q.shape[0]):
+        qn = q[n].tolist()
+        for j, v in zip(order, qn, strict=True):
+            p.resetJointState(body, j, v, physicsClientId=bullet)
+        # A link's world position: the joint origins are where pybullet puts the child links.
+        for f, name in enumerate(allegro.FINGERS):
+            for k, j in enumerate(allegro.FINGER_JOINTS[name]):
+                link = p.getLinkState(body, order[j], computeForwardKinematics=True, physicsClientId=bullet)
+                assert np.abs(np.asarray(link[4]) - ff.joint_pos[n, f, k].numpy()).max() < 1e-6
+            _, ang = p.calculateJacobian(
+                body, tip_ids[f], [0.0, 0.0, 0.0], qn, zeros, zeros, physicsClientId=bullet
+            )
+            ang_world = rot @ np.asarray(ang)  # pybullet: base frame for a fixed base (SIMULATION.md trap 1)
+            idx = list(allegro.FINGER_JOINTS[name])
+            assert np.abs(ang_world[:, idx] - ff.joint_axis[n, f].numpy().T).max() < 1e-6
+
+
 def test_hand_model_world_frame_matches_pybullet(cfg, bullet):
     hand_cfg = cfg["scene"]["hand"]
     quat = np.asarray(hand_cfg["base_quat"], dtype=float)
