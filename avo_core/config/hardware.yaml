@@ -3,6 +3,11 @@
 # Joint limits are NOT here: they come from the robot model (avo_core.robots, parsed from the URDF),
 # the one place the planner, the simulator and this driver read them from.
 
+# Which hand bridge `avo launch hardware` starts: `can` (hardware_bridge.allegro_can, our driver
+# on the CAN bus) or `wonik` (hardware_bridge.wonik_adapter on top of Wonik's ros2_control stack,
+# which the lab runs itself). `--emulate` always uses the CAN driver against its emulator.
+bridge: can
+
 can:
   # Any python-can interface: socketcan (can0, the default lab setup), pcan (PCAN_USBBUS1), ...
   # Tests use python-can's in-process `virtual` interface; `avo hand-emulator` across processes

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 
 import pytest
 
@@ -15,6 +14,7 @@ from geometry_msgs.msg import TransformStamped  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
 from avo_core.config import load_config  # noqa: E402
+from hardware_bridge.launch_plan import node_commands  # noqa: E402
 from hardware_bridge.rosnode import qos  # noqa: E402
 
 
@@ -22,18 +22,20 @@ def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp
     params = tmp_path / "params.yaml"
     # lenient silent-bus threshold: two Python processes on a loaded CI machine
     params.write_text("hardware:\n  fault:\n    silent_ms: 80\n")
+    cfg = load_config(params)
+    commands = node_commands(cfg, params, emulate=True)
+    assert [c[2] for c in commands] == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", mod, "--params", str(params), "--emulate"],
+            cmd,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
             env=os.environ,
         )
-        for mod in ("hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter")
+        for cmd in commands
     ]
     try:
-        cfg = load_config(params)
         probe = ros_graph.node("probe")
         js: list[JointState] = []
         mocap: list[TransformStamped] = []
@@ -49,3 +51,19 @@ def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp
         outs = [p.communicate(timeout=10)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert "servos off: driver stopped" in outs[0]
+
+
+def test_launch_plan_per_lab_variant():
+    for bridge, module in (
+        ("can", "hardware_bridge.allegro_can"),
+        ("wonik", "hardware_bridge.wonik_adapter"),
+    ):
+        cfg = load_config(overrides={"hardware": {"bridge": bridge}})
+        cmds = node_commands(cfg, "lab.yaml", emulate=False)
+        assert [c[2:] for c in cmds] == [
+            [module, "--params", "lab.yaml"],
+            ["hardware_bridge.vicon_adapter", "--params", "lab.yaml"],
+        ]
+        assert node_commands(cfg, None, emulate=True)[0][2:] == ["hardware_bridge.allegro_can", "--emulate"]
+    with pytest.raises(ValueError, match="hardware.bridge is 'ethercat'"):
+        node_commands(load_config(overrides={"hardware": {"bridge": "ethercat"}}), None, False)
