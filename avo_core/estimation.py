@@ -8,7 +8,8 @@ tracked body), converted to XYZ Euler angles and unwrapped so the angles are con
 
 Conventions: quaternions are (x, y, z, w); XYZ Euler means R = Rx(phi) Ry(theta) Rz(psi),
 the screwdriver's pivot joints about x, then y, then z (FORMULATION.md section 1).
-The rotation helpers below are per-message numpy wrappers of ``avo_core.objects.rotations``.
+The rotation helpers below are numpy twins of ``avo_core.objects.rotations`` (same
+conventions, checked by the tests), so the ROS nodes that use them start without torch.
 """
 
 from __future__ import annotations
@@ -19,44 +20,69 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
-
-from avo_core.objects import rotations
 
 # Joint order everywhere in the project (index 0-3, middle 4-7, ring 8-11, thumb 12-15).
 JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(16))
 
 
 # ---------------------------------------------------------------------- rotations
-# Thin per-message numpy wrappers over avo_core.objects.rotations (the project's one
-# implementation of the screwdriver's XYZ Euler / quaternion conventions).
-def _np(fn: Any, *args: Any) -> np.ndarray:
-    return fn(*(torch.as_tensor(np.asarray(a, dtype=float)) for a in args)).numpy()
-
-
+# numpy, per message, mirroring avo_core.objects.rotations (the torch implementation the
+# planner uses; tests check they agree). Kept separate so the ROS nodes start without torch.
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (..., 4) quaternions (x, y, z, w)."""
-    return _np(rotations.quat_multiply, a, b)
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions (x, y, z, w) -> (..., 3, 3) rotation matrices."""
-    return _np(rotations.quat_to_matrix, q)
+    """(..., 4) unit quaternions (x, y, z, w) -> (..., 3, 3) rotation matrices."""
+    x, y, z, w = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=-2,
+    )
 
 
 def quat_to_euler_xyz(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions -> (..., 3) XYZ Euler (phi, theta, psi), R = Rx Ry Rz."""
-    return _np(rotations.quat_to_euler, q)
+    """(..., 4) unit quaternions -> (..., 3) XYZ Euler (phi, theta, psi), R = Rx Ry Rz.
+
+    theta in [-pi/2, pi/2], phi and psi in (-pi, pi].
+    """
+    r = quat_to_matrix(q)
+    theta = np.arcsin(np.clip(r[..., 0, 2], -1.0, 1.0))
+    phi = np.arctan2(-r[..., 1, 2], r[..., 2, 2])
+    psi = np.arctan2(-r[..., 0, 1], r[..., 0, 0])
+    return np.stack([phi, theta, psi], axis=-1)
 
 
 def euler_xyz_to_quat(e: np.ndarray) -> np.ndarray:
-    """(..., 3) XYZ Euler (phi, theta, psi) -> (..., 4) unit quaternions (x, y, z, w)."""
-    return _np(rotations.euler_to_quat, e)
+    """(..., 3) XYZ Euler (phi, theta, psi) -> (..., 4) quaternions (x, y, z, w), w >= 0 not enforced."""
+    e = np.asarray(e, dtype=float)
+    half = e / 2.0
+    c, s = np.cos(half), np.sin(half)
+    zeros = np.zeros_like(half[..., 0])
+    qx = np.stack([s[..., 0], zeros, zeros, c[..., 0]], -1)
+    qy = np.stack([zeros, s[..., 1], zeros, c[..., 1]], -1)
+    qz = np.stack([zeros, zeros, s[..., 2], c[..., 2]], -1)
+    return quat_multiply(quat_multiply(qx, qy), qz)
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     """Angles to [-pi, pi)."""
-    return _np(rotations.wrap_angle, a)
+    return (np.asarray(a, dtype=float) + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def unwrap_near(angles: np.ndarray, previous: np.ndarray | None) -> np.ndarray:

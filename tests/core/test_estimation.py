@@ -150,3 +150,19 @@ def test_estimator_config_from_shipped_yaml_and_bad_rotation() -> None:
     bad = dict(cfg["ros"]["estimator"], mocap_to_world_quat=[0, 0, 0, 0])
     with pytest.raises(ValueError, match="mocap_to_world_quat: quaternion is zero"):
         EstimatorConfig.from_config(bad)
+
+
+@settings(max_examples=100, deadline=None)
+@given(angles, pitch, angles)
+def test_numpy_rotations_agree_with_the_planners_torch_rotations(
+    phi: float, theta: float, psi: float
+) -> None:
+    import torch
+
+    from avo_core.objects import rotations
+
+    e = np.array([phi, theta, psi])
+    q = euler_xyz_to_quat(e)
+    assert np.allclose(q, rotations.euler_to_quat(torch.tensor(e)).numpy(), atol=1e-12)
+    assert np.allclose(quat_to_euler_xyz(q), rotations.quat_to_euler(torch.tensor(q)).numpy(), atol=1e-9)
+    assert np.allclose(quat_to_matrix(q), rotations.quat_to_matrix(torch.tensor(q)).numpy(), atol=1e-12)

@@ -47,9 +47,9 @@ class Launch:
             time.sleep(0.05)
         raise AssertionError(f"no line containing {text!r}; output:\n" + "\n".join(self.lines))
 
-    def pids(self) -> dict[str, int]:
+    def pids(self, nodes=NODES) -> dict[str, int]:
         out = {}
-        for m in NODES:
+        for m in nodes:
             line = self.wait_for(f"started {m} (pid ")
             out[m] = int(line.rsplit("pid ", 1)[1].rstrip(")"))
         return out
@@ -86,9 +86,10 @@ def test_launch_prefixes_output_and_stops_all_nodes_on_sigint_within_5s(tmp_path
 
 
 def test_a_dying_node_is_named_and_stops_the_rest_with_nonzero_exit(tmp_path: Path) -> None:
-    la = Launch(tmp_path)
-    pids = la.pids()
-    for m in NODES:
+    light = NODES[:2]  # no torch import: a faster start
+    la = Launch(tmp_path, nodes=light)
+    pids = la.pids(light)
+    for m in light:
         la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
     os.kill(pids["avo_ros.sequencer"], signal.SIGKILL)
     rc = la.proc.wait(timeout=10)
