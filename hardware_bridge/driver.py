@@ -28,7 +28,8 @@ Fault policy (``fault`` section of hardware.yaml):
 - hand-info status over-temperature / internal communication fault (polled at 1 Hz): servo
   off whatever ``on_silent`` says (heat hurts the motors).
 - stalled joint (at its PWM clamp, slower than ``stall_velocity``, for ``stall_time``):
-  ``on_stall``, either ``relax`` (its target := its measured position) or ``servo_off``.
+  ``on_stall``, either ``relax`` (target backed off to ``relax_fraction`` of the clamp torque)
+  or ``servo_off``.
 
 Every reaction is logged with its reason and recorded in ``events`` (kind, message).
 """
@@ -111,6 +112,9 @@ class AllegroDriver:
         self.stall_time = float(flt["stall_time"])
         self.stall_velocity = float(flt["stall_velocity"])
         self.servo_off_on_stall = self._choice(flt["on_stall"], ("relax", "servo_off"), "fault.on_stall")
+        self.relax_fraction = float(flt["relax_fraction"])
+        if not 0.0 <= self.relax_fraction < 1.0:
+            raise ValueError(f"hardware.fault.relax_fraction must be in [0, 1), got {self.relax_fraction}")
         self.late = float(flt["late_ms"]) / 1000.0
         self.lower, self.upper = joint_limits()
         if np.any(self.home < self.lower) or np.any(self.home > self.upper):
@@ -462,8 +466,18 @@ class AllegroDriver:
         if self.servo_off_on_stall:
             self._on_fault(reason, force_off=True)
         else:
-            self.target[over] = self.q[over]
+            # back the target off so that the joint pushes with relax_fraction of its clamp: a
+            # squeezing grasp keeps (part of) its force, a blocked motor stops drawing stall current
+            err = self.target[over] - self.q[over]
+            p = np.maximum(self.p[over], 1e-9)
+            offset = np.sign(err) * np.minimum(np.abs(err), self.relax_fraction * self.pwm_limit[over] / p)
+            self.target[over] = self.q[over] + offset
             self.v_target[over] = 0.0
-            pwm[over] = self.p[over] * 0.0 - self.d[over] * self.v[over]
+            pwm[over] = np.clip(self.p[over] * offset - self.d[over] * self.v[over], -self.pwm_limit[over],
+                                self.pwm_limit[over])  # fmt: skip
             self._stall_since[over] = math.nan
-            self._event(logging.ERROR, "stall", f"{reason}: target relaxed to the measured position")
+            self._event(
+                logging.ERROR,
+                "stall",
+                f"{reason}: target backed off to {self.relax_fraction:.0%} of the clamp torque",
+            )

@@ -81,11 +81,14 @@ fault:
   silent_ms: 12
   on_silent: servo_off
   # A joint at its PWM clamp that does not move (stalled, blocked or stuck) for stall_time s:
-  # `relax` sets that joint's target to its measured position (no sustained stall current), or
-  # `servo_off`. A joint counts as not moving below stall_velocity rad/s.
-  stall_time: 0.5
+  # `relax` backs its target off toward the measured position until it pushes with
+  # relax_fraction of its clamp (no sustained current at the clamp; a grasp keeps some force), or
+  # `servo_off`. A joint counts as not moving below stall_velocity rad/s. A planned grasp needs far
+  # less than the clamp (1-2 N at 3-5 cm is ~0.05 Nm, under 10% of the distal clamp).
+  stall_time: 1.0
   stall_velocity: 0.05
   on_stall: relax
+  relax_fraction: 0.5
   # Consecutive complete sets arriving later than this (ms) count as late and are logged.
   late_ms: 6
 

@@ -160,9 +160,21 @@ def test_stuck_joint_is_relaxed_after_stalling_at_its_clamp(rig_factory):
     msg = rig.kinds("stall")[0]
     assert "joint_9.0" in msg and "joint_10.0" not in msg
     st = drv.state()
-    assert abs(st.target[9] - st.q[9]) < 1e-9 and st.mode == "enabled"
-    time.sleep(0.02)
-    assert abs(drv.state().effort[9]) < 0.05  # no sustained stall torque
+    half = 0.5 * rig.cfg["hardware"]["driver"]["pwm_limit"][9]
+    assert st.target[9] - st.q[9] == pytest.approx(half / 4000.0, abs=1e-3) and st.mode == "enabled"
+    time.sleep(0.05)
+    assert drv.state().effort[9] == pytest.approx(half / 1200.0, abs=0.01)  # pushes at half the clamp
+    assert rig.emulator.pwm[9] == pytest.approx(half, abs=5)
+
+
+def test_stuck_joint_with_servo_off_policy(rig_factory):
+    rig = rig_factory({"fault": {"stall_time": 0.2, "on_stall": "servo_off"}})
+    rig.emulator.stick_joint(1)
+    q = rig.driver.state().q
+    assert rig.driver.command(["joint_1.0"], [q[1] + 0.25]).accepted
+    wait_for(lambda: rig.driver.mode == "fault", timeout=1.0, what="stall fault")
+    assert "joint_1.0" in rig.driver.fault
+    wait_for(lambda: not rig.emulator.servo_on, what="servo off frame")
 
 
 def test_over_temperature_turns_servos_off(rig):
