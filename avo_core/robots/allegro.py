@@ -6,7 +6,8 @@ pytorch-kinematics; from the parsed chain this module takes, per finger, the ser
 origin, and evaluates it in closed form: four Rodrigues rotations per finger, all fingers
 and all leading batch dimensions in one tensor pass, with the geometric Jacobian
 (``axis_k x (p_tip - p_k)``) from the same pass. This is what pytorch-kinematics computes,
-without its per-frame generality, so a few thousand configurations cost about a millisecond.
+without its per-frame generality: several times faster than its generic path (timings:
+``bench/fk_speed.py``); tests check both against pybullet and finite differences.
 
 Joint order everywhere: ``joint_0.0 .. joint_15.0`` = index 0-3, middle 4-7, ring 8-11,
 thumb 12-15. Fingertip order: index, middle, ring, thumb. Positions are tip-sphere centres.
