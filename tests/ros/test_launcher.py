@@ -19,11 +19,18 @@ NODES = ["avo_ros.state_estimator", "avo_ros.sequencer", "avo_ros.value_server"]
 
 
 class Launch:
-    def __init__(self, tmp_path: Path, nodes=NODES, target: str = "sim") -> None:
+    def __init__(self, tmp_path: Path, nodes=NODES, target: str = "sim", cli: bool = True) -> None:
         params = tmp_path / "params.yaml"
         params.write_text(yaml.safe_dump({"ros": {"launcher": {"targets": {target: {"nodes": nodes}}}}}))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "avo_core.cli", "launch", target, "--params", str(params)],
+            [
+                sys.executable,
+                "-m",
+                *(["avo_core.cli", "launch"] if cli else ["avo_ros.launcher"]),
+                target,
+                "--params",
+                str(params),
+            ],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
@@ -87,7 +94,7 @@ def test_launch_prefixes_output_and_stops_all_nodes_on_sigint_within_5s(tmp_path
 
 def test_a_dying_node_is_named_and_stops_the_rest_with_nonzero_exit(tmp_path: Path) -> None:
     light = NODES[:2]  # no torch import: a faster start
-    la = Launch(tmp_path, nodes=light)
+    la = Launch(tmp_path, nodes=light, cli=False)  # python -m avo_ros.launcher: same code
     pids = la.pids(light)
     for m in light:
         la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
@@ -100,7 +107,7 @@ def test_a_dying_node_is_named_and_stops_the_rest_with_nonzero_exit(tmp_path: Pa
 
 
 def test_missing_node_module_fails_before_starting_anything(tmp_path: Path) -> None:
-    la = Launch(tmp_path, nodes=["avo_ros.state_estimator", "hardware_bridge.no_such_driver"])
+    la = Launch(tmp_path, nodes=["avo_ros.state_estimator", "hardware_bridge.no_such_driver"], cli=False)
     rc = la.proc.wait(timeout=30)
     la._t.join(2)
     assert rc == 2
