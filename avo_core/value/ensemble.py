@@ -344,12 +344,14 @@ class ValueCost:
                 self.ensemble, states.detach(), knots, zeta, self.alpha, self.beta, gradients=True
             )
             assert grad_states is not None
+            grad_states = grad_states.to(dtype=states.dtype, device=states.device)
             (grad_x,) = torch.autograd.grad(states, xr, grad_outputs=grad_states, allow_unused=True)
         if grad_x is None:
             grad_x = torch.zeros_like(x)
+        cost = cost.detach().to(dtype=x.dtype, device=x.device)
         self.last_stats = stats
-        self.last_cost = cost.detach()
-        return cost.detach(), grad_x.detach()
+        self.last_cost = cost
+        return cost, grad_x.detach()
 
 
 # ---------------------------------------------------------------------- checkpoints

@@ -206,3 +206,12 @@ def test_config_sizes_and_mode_loading(tmp_path: Path) -> None:
     cfg3 = load_config(overrides={"value": {"modes": {"regrasp": {"checkpoint": str(path)}}}})
     with pytest.raises(CheckpointError, match="zeta size 1, the configuration expects 0"):
         load_mode_ensembles(cfg3)
+
+
+def test_value_cost_with_float32_ensemble_and_float64_solver_variables() -> None:
+    ens = ValueEnsemble(3, 5, 15, 0, "regrasp", generator=torch.Generator().manual_seed(0))  # float32
+    vc = ValueCost(ens, 5.0, 50.0, lambda x: x[..., :15], knot_start=2)
+    x = torch.randn(2, 4, 6, 20, dtype=D64)
+    cost, grad = vc(x)
+    assert cost.dtype == D64 and grad.dtype == D64 and cost.shape == (2, 4)
+    assert torch.all(grad[..., 15:] == 0) and torch.any(grad[..., :15] != 0)
