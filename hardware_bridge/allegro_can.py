@@ -62,11 +62,17 @@ class AllegroCanNode(Node):
         )
         try:
             bus = open_bus(cfg, emulate)
-        except OSError:
+            try:
+                self.driver = AllegroDriver(
+                    cfg, bus=bus, on_cycle=self._publish, log=ros_logger(self), owns_bus=True
+                )
+            except Exception:
+                bus.shutdown()
+                raise
+        except Exception:
             if self.emulator is not None:
                 self.emulator.stop()
             raise
-        self.driver = AllegroDriver(cfg, bus=bus, on_cycle=self._publish, log=ros_logger(self), owns_bus=True)
         self.driver.start()
         where = "the in-process emulator" if emulate else f"{cfg['hardware']['can']['channel']}"
         self.get_logger().info(f"Allegro V4 driver on {where}")

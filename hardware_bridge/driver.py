@@ -121,6 +121,14 @@ class AllegroDriver:
             raise ValueError("hardware.driver.home is outside the joint limits; fix the config")
         if np.any(self.pwm_limit <= 0) or np.any(self.p < 0) or np.any(self.d < 0):
             raise ValueError("hardware.driver: pwm_limit must be > 0 and gains >= 0")
+        for key, value in (
+            ("driver.period_ms", self.period),
+            ("command.max_step", self.max_step),
+            ("command.watchdog_timeout", self.watchdog_timeout),
+            ("fault.silent_ms", self.silent),
+        ):
+            if not value > 0:
+                raise ValueError(f"hardware.{key} must be > 0, got {value}")
 
         self._own_bus = bus is None or owns_bus
         if bus is None:
@@ -213,7 +221,8 @@ class AllegroDriver:
         if self._thread is not None:
             self._thread.join(timeout=1.0)
             self._thread = None
-        self._servo_off("driver stopped")
+        with self._lock:
+            self._servo_off("driver stopped")
         try:
             self.bus.send(P.set_period_frame(0, 0, 0, self.device_id), timeout=self.period)
         except can.CanError:

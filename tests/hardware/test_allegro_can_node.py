@@ -62,3 +62,12 @@ def test_node_publishes_states_and_follows_commands(ros_graph):
     ros_graph.spin_until(lambda: not em.servo_on, what="servos off by lib_cmd")
     lib.publish(String(data="pdControl"))
     ros_graph.spin_until(lambda: em.servo_on and node.driver.mode == "enabled", what="servos on by lib_cmd")
+
+
+def test_node_refuses_a_bad_config_and_a_missing_bus(ros_graph):
+    bad = load_config(overrides={"hardware": {"command": {"out_of_range": "ignore"}}})
+    with pytest.raises(ValueError, match="out_of_range is 'ignore'; use one of clip, refuse"):
+        AllegroCanNode(bad, context=ros_graph.context, emulate=True)
+    missing = load_config(overrides={"hardware": {"can": {"interface": "virtual_nonexistent"}}})
+    with pytest.raises(OSError, match="cannot open CAN virtual_nonexistent:can0.*--emulate"):
+        AllegroCanNode(missing, context=ros_graph.context)
