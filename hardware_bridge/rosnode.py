@@ -42,6 +42,9 @@ def ros_logger(node: Node) -> Callable[[int, str], None]:
     log = node.get_logger()
 
     def emit(level: int, msg: str) -> None:
+        if not node.context.ok():  # after shutdown (the servo-off on exit): rosout is gone
+            print(f"[{logging.getLevelName(level)}] [{node.get_name()}]: {msg}", file=sys.stderr, flush=True)
+            return
         if level >= logging.ERROR:
             log.error(msg)
         elif level >= logging.WARNING:
