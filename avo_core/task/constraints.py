@@ -39,8 +39,8 @@ from torch import Tensor
 from avo_core.objects.rotations import euler_to_matrix_and_jacobian
 from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots.allegro import PLANNED_JOINTS, HandModel
-from avo_core.task.geometry import angular_displacement, skew, tangent_frame
-from avo_core.task.kinematics import finger_frames
+from avo_core.task.geometry import angular_displacement, cross, skew, tangent_frame
+from avo_core.task.kinematics import FingerFrames, finger_frames
 from avo_core.task.modes import ContactMode
 from avo_core.task.spec import ConstraintParams
 
@@ -101,12 +101,6 @@ def finger_q(f: int) -> slice:
 
 def finger_dq(f: int) -> slice:
     return slice(15 + 4 * f, 19 + 4 * f)
-
-
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    """Cross product over the last dim with broadcasting (torch.linalg.cross needs equal shapes)."""
-    a, b = torch.broadcast_tensors(a, b)
-    return torch.linalg.cross(a, b, dim=-1)
 
 
 def _dot(a: Tensor, b: Tensor) -> Tensor:
@@ -246,6 +240,7 @@ class ModeConstraints:
             p = fr.tip[:, ci]
             axis = fr.axis[:, ci]  # (M, nc, 4, 3)
             col = fr.col[:, ci]
+            fr_c = FingerFrames(tip=p, axis=axis, col=col)  # the contact fingers only
             dn_dq = dn_dq_all[:, ci]  # (M, nc, 3, 4)
             dn_do = sc.dnormal_de[:, ci]  # (M, nc, 3, 3)
             pc = p - r * n  # contact point on the finger
@@ -283,30 +278,27 @@ class ModeConstraints:
             qpf = torch.stack([q_prev[:, finger_q(fi)] for fi in ci], 1)
             delta = qf - qpf
             w = _vm(delta, axis)  # (M, nc, 3) = J_w delta
-            u = _vm(delta, col) + r * _cross(n, w) - _cross(om, rel)
+            u = _vm(delta, col) + r * cross(n, w) - cross(om, rel)
             t1, t2, dt1, dt2 = tangent_frame(n)
             eq[:, row : row + 2 * nc] = torch.stack([_dot(t1, u), _dot(t2, u)], -1).reshape(m, 2 * nc)
             if jacobians:
-                h, g = fr.hessian()  # (M, 3, 4 k, 4 j, 3)
-                h, g = h[:, ci], g[:, ci]
                 # du/dq_k = c_k + sum_j H[k,j] d_j + r (dn_k x w + n x (a_k + sum_j G[k,j] d_j)) - om x dpc_k
-                hd = (h * delta[:, :, None, :, None]).sum(3)  # (M, nc, 4, 3)
-                gd = (g * delta[:, :, None, :, None]).sum(3)
+                hd, gd = fr_c.hessian_times(delta)  # (M, nc, 4, 3)
                 dn_k = dn_dq.transpose(-1, -2)  # (M, nc, 4, 3)
                 du_dq = (
                     col
                     + hd
-                    + r * (_cross(dn_k, w[:, :, None]) + _cross(n[:, :, None], axis + gd))
-                    - _cross(om[:, :, None], dpc_dq.transpose(-1, -2))
+                    + r * (cross(dn_k, w[:, :, None]) + cross(n[:, :, None], axis + gd))
+                    - cross(om[:, :, None], dpc_dq.transpose(-1, -2))
                 )  # (M, nc, 4, 3) rows = joint
-                du_dqp = -(col + r * _cross(n[:, :, None], axis))
+                du_dqp = -(col + r * cross(n[:, :, None], axis))
                 dn_l = dn_do.transpose(-1, -2)  # (M, nc, 3 angle, 3)
                 du_do = (
-                    r * _cross(dn_l, w[:, :, None])
-                    - _cross(dom_c.transpose(-1, -2), rel[:, :, None])
-                    - _cross(om[:, :, None], dpc_do.transpose(-1, -2))
+                    r * cross(dn_l, w[:, :, None])
+                    - cross(dom_c.transpose(-1, -2), rel[:, :, None])
+                    - cross(om[:, :, None], dpc_do.transpose(-1, -2))
                 )  # (M, nc, 3 angle, 3)
-                du_dop = -_cross(dom_p.transpose(-1, -2), rel[:, :, None])
+                du_dop = -cross(dom_p.transpose(-1, -2), rel[:, :, None])
                 for b, (tb, dtb) in enumerate(((t1, dt1), (t2, dt2))):
                     gn = _vm(u, dtb)  # (M, nc, 3): d(t.u)/dn through t
                     r_q = _mv(du_dq, tb) + _vm(gn, dn_dq)  # (M, nc, 4)
@@ -324,7 +316,7 @@ class ModeConstraints:
             # 3a. object force and torque balance (about the pivot, gravity at the centre of mass)
             com_w = _mv(rot, self.com)
             eq[:, row : row + 3] = f.sum(1) + fe + self.gravity_force
-            torque = _cross(rel, f).sum(1) + _cross(com_w, self.gravity_force)
+            torque = cross(rel, f).sum(1) + cross(com_w, self.gravity_force)
             eq[:, row + 3 : row + 6] = torque
             if jacobians:
                 eye = torch.eye(3, dtype=dt, device=dev)
@@ -332,7 +324,7 @@ class ModeConstraints:
                 skew_f = skew(f)  # (M, nc, 3, 3)
                 dt_do = -(skew_f @ dpc_do).sum(1)  # (M, 3, 3)
                 dcom = (drot * self.com[:, None]).sum(-2)  # (M, 3, 3 angle): dR_l com
-                dt_do = dt_do - _cross(self.gravity_force, dcom.transpose(-1, -2)).transpose(-1, -2)
+                dt_do = dt_do - cross(self.gravity_force, dcom.transpose(-1, -2)).transpose(-1, -2)
                 ejc[:, row + 3 : row + 6, O] = dt_do
                 for j, fi in enumerate(ci):
                     ejc[:, row : row + 3, lay.force(j)] = eye
@@ -343,32 +335,29 @@ class ModeConstraints:
             # 3b. the free-spinning cap takes no torque about the screwdriver axis
             if self.cap_in_contact:
                 j = ci.index(self.cap)
-                fx = _cross(rel[:, j], f[:, j])
+                fx = cross(rel[:, j], f[:, j])
                 eq[:, row] = _dot(axis_obj, fx)
                 if jacobians:
-                    fa = _cross(f[:, j], axis_obj)  # d/d rel
-                    ejc[:, row, lay.force(j)] = _cross(axis_obj, rel[:, j])
+                    fa = cross(f[:, j], axis_obj)  # d/d rel
+                    ejc[:, row, lay.force(j)] = cross(axis_obj, rel[:, j])
                     ejc[:, row, finger_q(self.cap)] = _vm(fa, dpc_dq[:, j])
                     ejc[:, row, O] = _vm(fa, dpc_do[:, j]) + _vm(fx, daxis)
                 row += 1
 
             # 3c. joint impedance balance: -J_c^T f + K_p (q_{t-1} + dq - q_t) = 0
             dqf = torch.stack([dq[:, finger_q(fi)] for fi in ci], 1)
-            nxf = _cross(n, f)  # (M, nc, 3)
+            nxf = cross(n, f)  # (M, nc, 3)
             jtf = _mv(col, f) - r * _mv(axis, nxf)  # (M, nc, 4)
             eq[:, row : row + 4 * nc] = (-jtf + self.kp * (qpf + dqf - qf)).reshape(m, 4 * nc)
             if jacobians:
                 eye4 = torch.eye(4, dtype=dt, device=dev)
                 # d jtf_k / d q_m = H[m,k].f - r (G[m,k].(n x f) + a_k.(dn_m x f))
-                dnm_x_f = _cross(dn_dq.transpose(-1, -2), f[:, :, None])  # (M, nc, 4 m, 3)
-                djtf_dq = (
-                    (h * f[:, :, None, None, :]).sum(-1)
-                    - r * (g * nxf[:, :, None, None, :]).sum(-1)
-                    - r * (axis[:, :, None] * dnm_x_f[:, :, :, None]).sum(-1)
-                )  # (M, nc, 4 m, 4 k)
-                dnl_x_f = _cross(dn_do.transpose(-1, -2), f[:, :, None])  # (M, nc, 3 l, 3)
+                dnm_x_f = cross(dn_dq.transpose(-1, -2), f[:, :, None])  # (M, nc, 4 m, 3)
+                hf, gg = fr_c.hessian_dot(f, nxf)
+                djtf_dq = hf - r * gg - r * (dnm_x_f @ axis.transpose(-1, -2))  # (M, nc, 4 m, 4 k)
+                dnl_x_f = cross(dn_do.transpose(-1, -2), f[:, :, None])  # (M, nc, 3 l, 3)
                 djtf_do = -r * (axis @ dnl_x_f.transpose(-1, -2))  # (M, nc, 4 k, 3 l)
-                djtf_df = col - r * _cross(axis, n[:, :, None])  # (M, nc, 4 k, 3)
+                djtf_df = col - r * cross(axis, n[:, :, None])  # (M, nc, 4 k, 3)
                 for j, fi in enumerate(ci):
                     rs = slice(row + 4 * j, row + 4 * j + 4)
                     ejc[:, rs, finger_q(fi)] = -djtf_dq[:, j].transpose(-1, -2) - self.kp * eye4

@@ -25,7 +25,7 @@ from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from torch import Tensor
 
 from avo_core.robots import allegro
-from avo_core.task.geometry import skew
+from avo_core.task.geometry import cross, matmul_const, skew
 
 
 def _origin(xyz: list[float] | None, rpy: list[float] | None) -> Tensor:
@@ -117,14 +117,41 @@ class FingerFrames:
         a_j = a[..., None, :, :]
         c_k = c[..., :, None, :]
         c_j = c[..., None, :, :]
-        low = torch.linalg.cross(a_k.expand_as(c_j + c_k), c_j.expand_as(c_j + c_k), dim=-1)  # k <= j
-        high = torch.linalg.cross(a_j.expand_as(c_j + c_k), c_k.expand_as(c_j + c_k), dim=-1)  # k > j
+        low = cross(a_k, c_j)  # k <= j
+        high = cross(a_j, c_k)  # k > j
         idx = torch.arange(4, device=a.device)
         upper = (idx[:, None] <= idx[None, :])[..., None]  # (k, j, 1)
         h = torch.where(upper, low, high)
         strict = (idx[:, None] < idx[None, :])[..., None].to(a.dtype)
-        g = torch.linalg.cross(a_k.expand_as(a_j + a_k), a_j.expand_as(a_j + a_k), dim=-1) * strict
+        g = cross(a_k, a_j) * strict
         return h, g
+
+    def hessian_times(self, delta: Tensor) -> tuple[Tensor, Tensor]:
+        """sum_j H[k, j] delta_j and sum_j G[k, j] delta_j, (..., F, 4, 3) each, for delta (..., F, 4).
+
+        Without forming H: sum_j H[k,j] d_j = a_k x sum_{j>=k} d_j c_j + (sum_{j<k} d_j a_j) x c_k
+        and sum_j G[k,j] d_j = a_k x sum_{j>k} d_j a_j.
+        """
+        a, c = self.axis, self.col
+        dc = delta[..., None] * c
+        da = delta[..., None] * a
+        tail_c = dc.flip(-2).cumsum(-2).flip(-2)  # sum_{j >= k}
+        incl_a = da.cumsum(-2)
+        head_a = incl_a - da  # sum_{j < k}
+        tail_a = incl_a[..., -1:, :] - incl_a  # sum_{j > k}
+        return cross(a, tail_c) + cross(head_a, c), cross(a, tail_a)
+
+    def hessian_dot(self, f: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+        """H[m, k] . f and G[m, k] . g, (..., F, 4 m, 4 k) each, for vectors f, g (..., F, 3).
+
+        (a_m x c_k) . f = c_k . (f x a_m): one small product per finger, then the symmetric
+        fill H[m, k] = H[k, m] below the diagonal; G is strictly upper triangular.
+        """
+        a, c = self.axis, self.col
+        x = cross(f[..., None, :], a) @ c.transpose(-1, -2)  # [m, k] = (a_m x c_k) . f
+        hf = torch.triu(x) + torch.tril(x.transpose(-1, -2), -1)
+        y = cross(g[..., None, :], a) @ a.transpose(-1, -2)  # [m, k] = (a_m x a_k) . g
+        return hf, torch.triu(y, 1)
 
 
 def finger_frames(hand: allegro.HandModel, q: Tensor) -> FingerFrames:
@@ -144,14 +171,18 @@ def finger_frames(hand: allegro.HandModel, q: Tensor) -> FingerFrames:
     joint_pos, joint_axis = [], []
     for k in range(4):
         p = p + _mv(r, spos[:, k])
-        r = r @ srot[:, k]  # joint k's frame
+        r = matmul_const(r, srot[:, k])  # joint k's frame
         joint_pos.append(p)
         joint_axis.append(_mv(r, axes[:, k]))
-        r = r + (r @ rod[0, :, k]) * s[..., k, :, :] + (r @ rod[1, :, k]) * omc[..., k, :, :]
+        r = (
+            r
+            + matmul_const(r, rod[0, :, k]) * s[..., k, :, :]
+            + matmul_const(r, rod[1, :, k]) * omc[..., k, :, :]
+        )
     p = p + _mv(r, spos[:, 4])
     jp = torch.stack(joint_pos, -2)  # (..., F, 4, 3)
     ja = torch.stack(joint_axis, -2)
-    col = torch.linalg.cross(ja, p[..., None, :] - jp, dim=-1)
+    col = cross(ja, p[..., None, :] - jp)
     return FingerFrames(tip=p, axis=ja, col=col)
 
 

@@ -123,3 +123,19 @@ def test_tangent_frame_orthonormal_and_smooth(azimuth, polar) -> None:
         p, m = tangent_frame(n + d), tangent_frame(n - d)
         torch.testing.assert_close(dt1[:, j], (p[0] - m[0]) / (2 * eps), atol=1e-6, rtol=1e-6)
         torch.testing.assert_close(dt2[:, j], (p[1] - m[1]) / (2 * eps), atol=1e-6, rtol=1e-6)
+
+
+def test_hessian_contractions_match_dense() -> None:
+    q = _q(30, 2)
+    fr = finger_frames(HAND, q)
+    h, g = fr.hessian()  # [k, j]
+    gen = torch.Generator().manual_seed(0)
+    delta = torch.randn(30, 3, 4, generator=gen, dtype=torch.float64)
+    f = torch.randn(30, 3, 3, generator=gen, dtype=torch.float64)
+    v = torch.randn(30, 3, 3, generator=gen, dtype=torch.float64)
+    hd, gd = fr.hessian_times(delta)
+    torch.testing.assert_close(hd, (h * delta[..., None, :, None]).sum(-2))
+    torch.testing.assert_close(gd, (g * delta[..., None, :, None]).sum(-2))
+    hf, gv = fr.hessian_dot(f, v)
+    torch.testing.assert_close(hf, (h * f[..., None, None, :]).sum(-1))
+    torch.testing.assert_close(gv, (g * v[..., None, None, :]).sum(-1))
