@@ -451,8 +451,10 @@ class AllegroDriver:
             self.target += np.clip(self.home - self.target, -step, step)
             if np.allclose(self.target, self.home):
                 self._homing = False
-        elif np.any(self.v_target):
-            self.target = np.clip(self.target + self.v_target * dt, self.lower, self.upper)
+        elif np.any(self.v_target):  # velocity feed-forward: the target moves, on a leash
+            lo = np.maximum(self.lower, q - self.max_step)
+            hi = np.minimum(self.upper, q + self.max_step)
+            self.target = np.clip(self.target + self.v_target * dt, lo, hi)
         pwm = self.p * (self.target - q) + self.d * (self.v_target - self.v)
         pwm = np.clip(pwm, -self.pwm_limit, self.pwm_limit)
         self._check_stall(now, pwm)

@@ -66,18 +66,21 @@ command:
   out_of_range: clip
   # No fresh command for this long: hold the last target position with zero target velocity (the
   # command's velocity feed-forward, if any, is dropped) and log once until commands return.
-  watchdog_timeout: 0.2
+  # While a velocity is fed forward the moving target never gets further than max_step from the
+  # measured position.
+  watchdog_timeout: 0.5
 
 fault:
-  # CAN fault policy (see hardware_bridge/driver.py for the full table).
-  #  - A gap in position reports up to silent_ms is a drop-out: nothing is sent (the hand keeps its
-  #    last torque), counted and logged; the loop resumes with the next complete set.
-  #  - No complete position set for silent_ms (silent bus), a failed CAN write, or the hand
-  #    reporting over-temperature / internal communication fault -> `on_silent` policy:
+  # CAN fault policy (the full table is in hardware_bridge/driver.py):
+  #  - A gap in position reports shorter than silent_ms is a drop-out: nothing is sent (the hand
+  #    keeps its last torque), counted and logged; the loop resumes with the next complete set.
+  #  - No complete position set for silent_ms (silent bus) or a failed CAN read/write -> on_silent:
   #      servo_off: zero torque + servo off (fingers go limp; an object may drop, the hand is safe);
   #                 needs `pdControl` or `home` on lib_cmd to re-arm. The classic driver's choice.
   #      hold:      keep the servos on with the last torque, resume PD when reports return.
   #                 Keeps a grasp through a drop-out but pushes blind while the bus is silent.
+  #  - The hand reporting over-temperature or an internal communication fault: always servo off.
+  #  silent_ms = 4 report periods: the reaction (servo-off frames sent) comes within ~13 ms.
   silent_ms: 12
   on_silent: servo_off
   # A joint at its PWM clamp that does not move (stalled, blocked or stuck) for stall_time s:
