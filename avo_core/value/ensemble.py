@@ -22,7 +22,7 @@ The trajectory cost of AVO is
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -288,13 +288,19 @@ def trajectory_value_cost(
 class ValueCost:
     """J_V as the solver's ``ExtraCost``: x (B, N, T, nv) -> (cost (B, N), grad (B, N, T, nv)).
 
-    ``states_of(x)`` maps the solver's knot variables to planner states (B, N, T', 15); it must
-    be differentiable in torch (the gradient flows back through it by a vector-Jacobian
-    product). The knot index of state j is ``knot_start + j``; ``knot_start`` is an int or a
-    (B,) tensor (the step within the sub-task under a shrinking horizon) and ``zeta`` is
-    (B, Z) (one per problem) or None for a mode without auxiliary inputs. Update both with
-    :meth:`set_context` before each solve. After a call, ``last_stats`` holds the per-knot
-    ensemble statistics and ``last_cost`` the J_V of every particle, for diagnostics.
+    The planner states are taken from the solver's knot variables in one of two ways:
+
+    - ``state_columns``: the 15 columns of each knot's variables that hold the state
+      (x[..., state_columns] is (B, N, T, 15)); the gradient is scattered back directly,
+      no autograd (the fast path);
+    - ``states_of(x)``: any torch-differentiable map to states (B, N, T', 15); the gradient
+      flows back through it by one vector-Jacobian product.
+
+    The knot index of state j is ``knot_start + j``; ``knot_start`` is an int or a (B,) tensor
+    (the step within the sub-task under a shrinking horizon) and ``zeta`` is (B, Z) (one per
+    problem) or None for a mode without auxiliary inputs. Update both with :meth:`set_context`
+    before each solve. After a call, ``last_stats`` holds the per-knot ensemble statistics and
+    ``last_cost`` the J_V of every particle, for diagnostics.
     """
 
     def __init__(
@@ -302,14 +308,27 @@ class ValueCost:
         ensemble: ValueEnsemble,
         alpha: float,
         beta: float,
-        states_of: Callable[[Tensor], Tensor],
+        states_of: Callable[[Tensor], Tensor] | None = None,
         zeta: Tensor | None = None,
         knot_start: int | Tensor = 0,
+        *,
+        state_columns: Sequence[int] | Tensor | None = None,
     ) -> None:
+        if (states_of is None) == (state_columns is None):
+            raise ValueError("ValueCost: give exactly one of states_of and state_columns")
         self.ensemble = ensemble
         self.alpha = float(alpha)
         self.beta = float(beta)
         self.states_of = states_of
+        self.columns: Tensor | None = None
+        if state_columns is not None:
+            cols = torch.as_tensor(state_columns, dtype=torch.long).reshape(-1)
+            if cols.numel() != ensemble.state_dim or len(set(cols.tolist())) != cols.numel():
+                raise ValueError(
+                    f"ValueCost: state_columns must name {ensemble.state_dim} distinct columns, "
+                    f"got {cols.tolist()}"
+                )
+            self.columns = cols
         self.zeta = zeta
         self.knot_start = knot_start
         self.last_stats: ValueStats | None = None
@@ -319,39 +338,55 @@ class ValueCost:
         self.zeta = zeta
         self.knot_start = knot_start
 
+    def _context(self, states: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Knot indices (B or 1, 1, T') and zeta (B or 1, 1, 1, Z) for states (B, N, T', S)."""
+        b, _, t = states.shape[:3]
+        start = torch.as_tensor(self.knot_start, dtype=states.dtype, device=states.device).reshape(-1)
+        if start.numel() not in (1, b):
+            raise ValueError(f"ValueCost: knot_start must be an int or ({b},), got {tuple(start.shape)}")
+        steps = torch.arange(t, dtype=states.dtype, device=states.device)
+        knots = (start.reshape(-1, 1) + steps).reshape(-1, 1, t)
+        zeta = None
+        if self.zeta is not None:
+            z = torch.as_tensor(self.zeta, dtype=states.dtype, device=states.device)
+            if z.ndim == 1:
+                z = z.unsqueeze(0)
+            zeta = z.reshape(z.shape[0], 1, 1, z.shape[-1])
+        return knots, zeta
+
     def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        with torch.enable_grad():
-            xr = x.detach().requires_grad_(True)
-            states = self.states_of(xr)
-            if states.ndim != 4 or states.shape[:2] != x.shape[:2]:
-                raise ValueError(
-                    f"ValueCost: states_of must return (B, N, T', {self.ensemble.state_dim}) for x of shape "
-                    f"{tuple(x.shape)}, got {tuple(states.shape)}"
-                )
-            b, _, t = states.shape[:3]
-            start = torch.as_tensor(self.knot_start, dtype=states.dtype, device=states.device).reshape(-1)
-            if start.numel() not in (1, b):
-                raise ValueError(f"ValueCost: knot_start must be an int or ({b},), got {tuple(start.shape)}")
-            steps = torch.arange(t, dtype=states.dtype, device=states.device)
-            knots = (start.reshape(-1, 1) + steps).reshape(-1, 1, t)  # (B or 1, 1, T')
-            zeta = None
-            if self.zeta is not None:
-                z = torch.as_tensor(self.zeta, dtype=states.dtype, device=states.device)
-                if z.ndim == 1:
-                    z = z.unsqueeze(0)
-                zeta = z.reshape(z.shape[0], 1, 1, z.shape[-1])  # (B or 1, 1, 1, Z)
+        if self.columns is not None:
+            cols = self.columns.to(x.device)
+            states = x.detach().index_select(-1, cols)
+            knots, zeta = self._context(states)
             cost, grad_states, stats = trajectory_value_cost(
-                self.ensemble, states.detach(), knots, zeta, self.alpha, self.beta, gradients=True
+                self.ensemble, states, knots, zeta, self.alpha, self.beta, gradients=True
             )
             assert grad_states is not None
-            grad_states = grad_states.to(dtype=states.dtype, device=states.device)
-            (grad_x,) = torch.autograd.grad(states, xr, grad_outputs=grad_states, allow_unused=True)
-        if grad_x is None:
             grad_x = torch.zeros_like(x)
+            grad_x.index_copy_(-1, cols, grad_states.to(dtype=x.dtype, device=x.device))
+        else:
+            assert self.states_of is not None
+            with torch.enable_grad():
+                xr = x.detach().requires_grad_(True)
+                states = self.states_of(xr)
+                if states.ndim != 4 or states.shape[:2] != x.shape[:2]:
+                    raise ValueError(
+                        f"ValueCost: states_of must return (B, N, T', {self.ensemble.state_dim}) for x of "
+                        f"shape {tuple(x.shape)}, got {tuple(states.shape)}"
+                    )
+                knots, zeta = self._context(states)
+                cost, grad_states, stats = trajectory_value_cost(
+                    self.ensemble, states.detach(), knots, zeta, self.alpha, self.beta, gradients=True
+                )
+                assert grad_states is not None
+                grad_states = grad_states.to(dtype=states.dtype, device=states.device)
+                (g,) = torch.autograd.grad(states, xr, grad_outputs=grad_states, allow_unused=True)
+            grad_x = torch.zeros_like(x) if g is None else g.detach()
         cost = cost.detach().to(dtype=x.dtype, device=x.device)
         self.last_stats = stats
         self.last_cost = cost
-        return cost, grad_x.detach()
+        return cost, grad_x
 
 
 # ---------------------------------------------------------------------- checkpoints

@@ -215,3 +215,19 @@ def test_value_cost_with_float32_ensemble_and_float64_solver_variables() -> None
     cost, grad = vc(x)
     assert cost.dtype == D64 and grad.dtype == D64 and cost.shape == (2, 4)
     assert torch.all(grad[..., 15:] == 0) and torch.any(grad[..., :15] != 0)
+
+
+def test_value_cost_state_columns_fast_path_equals_autograd_path() -> None:
+    ens = make(members=4, hidden=6, seed=11)
+    cols = [3, 0, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+    zeta = torch.tensor([[0.3], [0.1]], dtype=D64)
+    fast = ValueCost(ens, 3.3, 5.4, zeta=zeta, knot_start=torch.tensor([1, 4]), state_columns=cols)
+    slow = ValueCost(ens, 3.3, 5.4, lambda x: x[..., cols], zeta=zeta, knot_start=torch.tensor([1, 4]))
+    x = torch.randn(2, 3, 5, 22, dtype=D64)
+    (cf, gf), (cs, gs) = fast(x), slow(x)
+    assert torch.allclose(cf, cs, atol=1e-12) and torch.allclose(gf, gs, atol=1e-12)
+    assert torch.all(gf[..., [1, 2, 4, 5, 6, 20, 21]] == 0)
+    with pytest.raises(ValueError, match="exactly one"):
+        ValueCost(ens, 1.0, 1.0)
+    with pytest.raises(ValueError, match="15 distinct columns"):
+        ValueCost(ens, 1.0, 1.0, state_columns=[0] * 15)
