@@ -99,7 +99,7 @@ def tilt_from_vertical(q: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))
 
 
-def quaternion_problem(q: Sequence[float], tolerance: float) -> str | None:
+def quaternion_problem(q: Sequence[float] | np.ndarray, tolerance: float) -> str | None:
     """Why ``q`` (x, y, z, w) is not a usable unit quaternion, or None when it is."""
     arr = np.asarray(q, dtype=float)
     if arr.shape != (4,):

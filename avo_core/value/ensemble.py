@@ -62,6 +62,11 @@ class ValueEnsemble(nn.Module):
     Members are initialised independently (uniform +-1/sqrt(fan_in), as nn.Linear).
     """
 
+    input_mean: Tensor
+    input_std: Tensor
+    target_mean: Tensor
+    target_std: Tensor
+
     def __init__(
         self,
         num_members: int,
