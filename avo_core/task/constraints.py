@@ -11,6 +11,9 @@ equilibrium reached at s_t: the hand commanded to q_{t-1} + dq_{t-1} settles at 
 the contact forces. Regrasping fingers have no force variables; with no finger in contact
 (pregrasp) there is no pivot force either and the object is held still.
 
+Forces f_i are the fingers' forces on the object (pushing: -n.f > 0 with n the outward
+normal), f_e the pivot's force on it (world frame), so the finger feels -f_i.
+
 Rows per knot (the same at every knot; rows that do not apply at a knot are zero):
 equalities  contact (sd = 0), rolling (2 tangential components of the relative contact
             displacement), force_balance and torque_balance (object, about the pivot,
@@ -367,9 +370,10 @@ class ModeConstraints:
                     ejp[:, rs, finger_q(fi)] = self.kp * eye4
             row += 4 * nc
 
-            # 4. friction pyramid on f in the contact frame (t1, t2, n); minimum normal force
+            # 4. friction pyramid on f in the contact frame (t1, t2, n); minimum normal force.
+            # f acts on the object and pushes into it: its normal component is -n.f >= 0.
             k = self.facets.shape[0]
-            ft1, ft2, fn = _dot(t1, f), _dot(t2, f), _dot(n, f)  # (M, nc)
+            ft1, ft2, fn = _dot(t1, f), _dot(t2, f), -_dot(n, f)  # (M, nc)
             fric = ft1[..., None] * self.facets[:, 0] + ft2[..., None] * self.facets[:, 1]
             fric = fric - self.mu_facet * fn[..., None]  # (M, nc, k)
             ineq[:, irow : irow + k * nc] = fric.reshape(m, k * nc)
@@ -378,22 +382,22 @@ class ModeConstraints:
             if jacobians:
                 d1 = self.facets[:, 0][:, None]  # (k, 1)
                 d2 = self.facets[:, 1][:, None]
-                # d/df: d1 t1 + d2 t2 - mu n ; d/dn: d1 dt1^T f + d2 dt2^T f - mu f
+                # d/df: d1 t1 + d2 t2 + mu n ; d/dn: d1 dt1^T f + d2 dt2^T f + mu f
                 g1 = _vm(f, dt1)  # (M, nc, 3) = dt1^T f
                 g2 = _vm(f, dt2)
                 for j, fi in enumerate(ci):
                     rs = slice(irow + k * j, irow + k * j + k)
                     df = (
-                        d1 * t1[:, j, None] + d2 * t2[:, j, None] - self.mu_facet * n[:, j, None]
+                        d1 * t1[:, j, None] + d2 * t2[:, j, None] + self.mu_facet * n[:, j, None]
                     )  # (M, k, 3)
-                    dn = d1 * g1[:, j, None] + d2 * g2[:, j, None] - self.mu_facet * f[:, j, None]
+                    dn = d1 * g1[:, j, None] + d2 * g2[:, j, None] + self.mu_facet * f[:, j, None]
                     ijc[:, rs, lay.force(j)] = df
                     ijc[:, rs, finger_q(fi)] = dn @ dn_dq[:, j]
                     ijc[:, rs, O] = dn @ dn_do[:, j]
                     mr = irow + k * nc + j
-                    ijc[:, mr, lay.force(j)] = -n[:, j]
-                    ijc[:, mr, finger_q(fi)] = -_vm(f[:, j], dn_dq[:, j])
-                    ijc[:, mr, O] = -_vm(f[:, j], dn_do[:, j])
+                    ijc[:, mr, lay.force(j)] = n[:, j]
+                    ijc[:, mr, finger_q(fi)] = _vm(f[:, j], dn_dq[:, j])
+                    ijc[:, mr, O] = _vm(f[:, j], dn_do[:, j])
             irow += (k + 1) * nc
 
             # 3d. pivot force cone: |f_e tangential| <= (mu/2) f_e,z (pyramid, world z up)

@@ -333,3 +333,58 @@ def test_task_must_plan_the_three_fingers() -> None:
         ValueError, match="two-finger task: the trajectory problem plans fingers index, middle, thumb"
     ):
         make_problem(task, "turn", _start(1, torch.Generator().manual_seed(0)), CFG)
+
+
+def test_squeezing_grasp_is_feasible_and_pulling_is_not() -> None:
+    """At the nominal grasp, fingers pushing along -n satisfy friction and min force; pulling does not;
+    an antipodal squeeze with the index pressing down balances the object with an upward pivot force."""
+    start = planner_state(NOMINAL[None], torch.zeros(1, 3, dtype=torch.float64))
+    problem = make_problem(TASK, "turn", start, CFG, horizon=1)
+    lay = problem.layout
+    x = torch.zeros(1, 1, 1, problem.knot_dim, dtype=torch.float64)
+    x[..., :15] = start
+    tips = problem.hand.fingertip_positions(full_joints(start[:, :12], RING))[0, [0, 1, 3]]
+    normals = problem.screwdriver.sphere_contact_world(tips, start[0, 12:15], problem.hand.tip_radius).normal
+    push = torch.tensor([0.05, 2.0, 2.0], dtype=torch.float64)
+    for j in range(3):
+        x[..., lay.force(j)] = -push[j] * normals[j]
+    ev = problem.evaluate(x, jacobians=False)
+    for fam in ("friction", "min_force"):
+        rows = [i for i, n in enumerate(problem.ineq_names) if n == fam]
+        assert (ev.ineq[..., rows] < 0).all(), (fam, ev.ineq[..., rows])
+    # close the object's force balance with the pivot force: it must push up, inside its cone
+    fb = [i for i, n in enumerate(problem.eq_names) if n == "force_balance"]
+    x[..., lay.env_force] = -ev.eq[..., fb]
+    ev = problem.evaluate(x, jacobians=False)
+    assert float(x[..., lay.env_force][..., 2]) > 0
+    cone = [i for i, n in enumerate(problem.ineq_names) if n == "pivot_cone"]
+    assert (ev.ineq[..., cone] < 0).all()
+    assert ev.eq[..., fb].abs().max() < 1e-12
+    for j in range(3):
+        x[..., lay.force(j)] = push[j] * normals[j]  # pulling on the object
+    ev = problem.evaluate(x, jacobians=False)
+    rows = [i for i, n in enumerate(problem.ineq_names) if n == "min_force"]
+    assert (ev.ineq[..., rows] > 0).all()
+
+
+def test_joint_balance_commands_targets_into_the_object() -> None:
+    """The dq that balances a pushing force moves each fingertip's target into the object."""
+    start = planner_state(NOMINAL[None], torch.zeros(1, 3, dtype=torch.float64))
+    problem = make_problem(TASK, "turn", start, CFG, horizon=1)
+    lay = problem.layout
+    x = torch.zeros(1, 1, 1, problem.knot_dim, dtype=torch.float64)
+    x[..., :15] = start
+    q16 = full_joints(start[:, :12], RING)
+    tips, jac = problem.hand.fingertip_jacobians(q16)
+    tips, jac = tips[0, [0, 1, 3]], jac[0, [0, 1, 3]][..., [0, 1, 2, 3, 4, 5, 6, 7, 12, 13, 14, 15]]
+    normals = problem.screwdriver.sphere_contact_world(tips, start[0, 12:15], problem.hand.tip_radius).normal
+    for j in range(3):
+        x[..., lay.force(j)] = -1.0 * normals[j]
+    jb = [i for i, n in enumerate(problem.eq_names) if n == "joint_balance"]
+    # joint_balance is linear in dq with d/d dq = K_p I: one Newton step solves it
+    ev = problem.evaluate(x)
+    x[..., lay.dq] -= ev.eq[..., jb] / CFG["scene"]["hand"]["kp"]
+    assert problem.evaluate(x, jacobians=False).eq[..., jb].abs().max() < 1e-12
+    dq = x[0, 0, 0, lay.dq]
+    for j in range(3):
+        assert float(normals[j] @ (jac[j] @ dq)) < 0, j
