@@ -19,8 +19,19 @@ gamma:
   # iterations of a solve with more than this many iterations, else 1.
   anneal_above: 50
 
-# Step clipping: the Euclidean norm of each particle's step d (all knots, slacks included).
-clip: 1.0
+# Step clipping: |d| <= max_norm, the Euclidean norm taken over each particle's whole step
+# (per: particle) or over each knot's part of it (per: knot); slacks included.
+# Ours: max_norm 10 (the reference code's max_norm), not 1: on the screwdriver turn problem
+# from the default initialisation, 100 iterations cut the worst constraint violation only
+# 1.6x with max_norm 1 per particle (15-20x per knot), 130-370x with 10.
+clip:
+  max_norm: 10.0
+  per: particle
+# Ours: a variable that the last step pushed into its bound (and the clamp held there) has its
+# constraint-Jacobian columns dropped for the next step, so the return-to-constraint step
+# uses the free variables instead of being clamped away again (false: clamp only, as the
+# reference code does).
+freeze_at_bounds: true
 # Squared slacks h + z^2 / 2 = 0 for inequalities h <= 0: z starts at sqrt(2|h|), kept in +-slack_clamp.
 slack_clamp: 1.0e3
 # A = dC dC^T + regularisation * I, factorised in linalg_dtype.

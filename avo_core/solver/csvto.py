@@ -120,6 +120,7 @@ _REQUIRED = (
     "penalty_weight",
     "linalg_dtype",
     "seed",
+    "freeze_at_bounds",
 )
 
 
@@ -144,7 +145,10 @@ class CSVTO:
         self.num_particles = int(cfg["num_particles"])
         self.bandwidth_eps = float(cfg["kernel"]["bandwidth_eps"])
         self.anneal_above = int(cfg["gamma"]["anneal_above"])
-        self.clip = float(cfg["clip"])
+        self.clip = float(cfg["clip"]["max_norm"])
+        self.clip_per = str(cfg["clip"]["per"])
+        if self.clip_per not in ("particle", "knot"):
+            raise ValueError(f"solver.clip.per must be 'particle' or 'knot', got {self.clip_per!r}")
         self.slack_clamp = float(cfg["slack_clamp"])
         self.reg = float(cfg["regularisation"])
         self.fallback_factor = float(cfg["fallback"]["factor"])
@@ -153,6 +157,7 @@ class CSVTO:
         self.resample_temperature = float(cfg["resample"]["temperature"])
         self.resample_noise = float(cfg["resample"]["noise_std"])
         self.seed = int(cfg["seed"])
+        self.freeze_at_bounds = bool(cfg["freeze_at_bounds"])
         if cfg["linalg_dtype"] not in _DTYPES:
             raise ValueError(
                 f"solver.linalg_dtype must be one of {sorted(_DTYPES)}, got {cfg['linalg_dtype']!r}"
@@ -218,13 +223,19 @@ class CSVTO:
         }
         fallbacks = 0
         anneal = iterations > self.anneal_above
+        held: Tensor | None = None  # variables the last step pushed into a bound, (B, N, T, nv)
         for k in range(iterations):
             ev = self._evaluate(problem, x, jacobians=True, extra_costs=extra_costs)
             _record(hist, ev)
             gamma = (k / (iterations - 1)) if anneal else 1.0
-            d, nfb = self._direction(ev, x, z, gamma, ne)
+            d, nfb = self._direction(ev, x, z, gamma, ne, held)
             fallbacks += nfb
-            x = torch.clamp(x - self.step_size * d[..., :nv], lo, hi)
+            x_new = x - self.step_size * d[..., :nv]
+            if self.freeze_at_bounds:
+                held = (x_new < lo) | (x_new > hi)
+                if not bool(held.any()):
+                    held = None
+            x = torch.clamp(x_new, lo, hi)
             z = (z - self.step_size * d[..., nv:]).clamp_(-self.slack_clamp, self.slack_clamp)
 
         ev = self._evaluate(problem, x, jacobians=False, extra_costs=extra_costs)
@@ -294,11 +305,22 @@ class CSVTO:
         chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries)
         return chol, int((chol.reg > self.reg).sum())
 
-    def _direction(self, ev: Evaluation, x: Tensor, z: Tensor, gamma: float, ne: int) -> tuple[Tensor, int]:
-        """The CSVTO step d (B, N, T, nv + ni) and the number of factorisation fallbacks."""
+    def _direction(
+        self, ev: Evaluation, x: Tensor, z: Tensor, gamma: float, ne: int, held: Tensor | None = None
+    ) -> tuple[Tensor, int]:
+        """The CSVTO step d (B, N, T, nv + ni) and the number of factorisation fallbacks.
+
+        held (B, N, T, nv): variables held at a bound; their Jacobian columns are dropped so
+        that the return step uses the free variables instead of being clamped away.
+        """
         assert ev.cost_grad is not None
         B, N, T, nv = x.shape
         jac = self._jacobian(ev, z, ne)
+        if held is not None:
+            free = (~held).to(jac.cur.dtype).unsqueeze(-2)  # (B, N, T, 1, nv)
+            jac.cur = jac.cur * free
+            if T > 1:
+                jac.prev = torch.cat([jac.prev[:, :, :1], jac.prev[:, :, 1:] * free[:, :, :-1]], dim=2)
         chol, nfb = self._factor(jac)
         C = torch.cat([ev.eq, ev.ineq + 0.5 * z.square()], dim=-1)  # (B, N, T, m)
 
@@ -338,9 +360,12 @@ class CSVTO:
         phi = torch.cat([ppx, ppz], dim=-2).squeeze(-1) / N
 
         d = -self.alpha_J * phi + self.alpha_C * xi
-        norm = d.flatten(2).norm(dim=-1)  # (B, N)
+        if self.clip_per == "knot":
+            norm = d.norm(dim=-1, keepdim=True)  # (B, N, T, 1)
+        else:
+            norm = d.flatten(2).norm(dim=-1)[:, :, None, None]  # (B, N, 1, 1)
         scale = torch.clamp(self.clip / norm.clamp_min(1e-300), max=1.0)
-        return d * scale[:, :, None, None], nfb
+        return d * scale, nfb
 
     def _resample(
         self, ev: Evaluation, x: Tensor, z: Tensor, generators: Sequence[torch.Generator], ne: int
