@@ -6,9 +6,9 @@ control cycle: 333 Hz, best effort). Takes ``ros.topics.joint_cmd`` (JointState 
 by name, optional velocities; checked and clipped or refused by the driver, reasons logged) and
 ``hardware.driver.lib_cmd_topic`` (std_msgs/String: ``home``, ``off``, ``pdControl``).
 
-``--emulate`` runs the firmware emulator in this process on a python-can ``virtual`` bus (a dry
-run with no hand); otherwise the bus is ``hardware.can`` (SocketCAN ``can0`` by default).
-On shutdown the servos are switched off (fingers go limp).
+``--emulate`` (or ``hardware.emulate: true``) runs the firmware emulator in this process on a
+python-can ``virtual`` bus (a dry run with no hand); otherwise the bus is ``hardware.can``
+(SocketCAN ``can0`` by default). On shutdown the servos are switched off (fingers go limp).
 
 Run: ``python -m hardware_bridge.allegro_can --params FILE [--emulate]``.
 """
@@ -109,7 +109,9 @@ def _args(parser: argparse.ArgumentParser) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     return run_node(
-        lambda cfg, args, ctx: AllegroCanNode(cfg, context=ctx, emulate=args.emulate),
+        lambda cfg, args, ctx: AllegroCanNode(
+            cfg, context=ctx, emulate=args.emulate or bool(cfg["hardware"]["emulate"])
+        ),
         argv,
         "hardware_bridge.allegro_can",
         _args,

@@ -1,6 +1,8 @@
 """Which hardware_bridge processes a launcher starts for a configuration (one place, no ROS).
 
-``node_commands(cfg, params, emulate)`` returns the argv of each process, to run as given:
+``bridge_modules(cfg)`` names the modules (each runnable as ``python -m MODULE --params FILE``;
+with ``hardware.emulate: true`` in FILE they run the dry run); ``node_commands(cfg, params,
+emulate)`` returns complete argv lists with ``--emulate`` as a flag:
 
 | lab | processes (modules of hardware_bridge) |
 |---|---|
@@ -23,11 +25,18 @@ BRIDGES = {"can": "hardware_bridge.allegro_can", "wonik": "hardware_bridge.wonik
 VICON = "hardware_bridge.vicon_adapter"
 
 
-def node_commands(cfg: dict[str, Any], params: str | Path | None, emulate: bool) -> list[list[str]]:
-    """argv lists (``python -m module --params FILE [--emulate]``) of the bridge processes."""
-    bridge = cfg["hardware"]["bridge"]
+def bridge_modules(cfg: dict[str, Any], emulate: bool | None = None) -> list[str]:
+    """Modules to start for ``cfg`` (``emulate`` defaults to ``hardware.emulate``)."""
+    hw = cfg["hardware"]
+    bridge = hw["bridge"]
     if bridge not in BRIDGES:
         raise ValueError(f"hardware.bridge is {bridge!r}; use one of {', '.join(BRIDGES)}")
-    modules = [BRIDGES["can"] if emulate else BRIDGES[bridge], VICON]
+    emulate = bool(hw["emulate"]) if emulate is None else emulate
+    return [BRIDGES["can"] if emulate else BRIDGES[bridge], VICON]
+
+
+def node_commands(cfg: dict[str, Any], params: str | Path | None, emulate: bool) -> list[list[str]]:
+    """argv lists (``python -m module --params FILE [--emulate]``) of the bridge processes."""
+    modules = bridge_modules(cfg, emulate)
     tail = (["--params", str(params)] if params is not None else []) + (["--emulate"] if emulate else [])
     return [[sys.executable, "-m", m, *tail] for m in modules]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -76,6 +77,9 @@ def run_node(
     except ConfigError as exc:
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
+    # rclpy's handlers shut the context down, then call the previous handler: make that a no-op,
+    # so a Ctrl-C cannot raise KeyboardInterrupt in the middle of the clean-up (servo off).
+    signal.signal(signal.SIGINT, lambda *_: None)
     context = Context()
     # rclpy installs its SIGINT/SIGTERM handlers only for the default context unless asked:
     # without them Ctrl-C cannot interrupt the executor's wait and SIGTERM kills without cleanup
@@ -85,9 +89,14 @@ def run_node(
     try:
         try:
             node = factory(cfg, args, context)
-        except (ValueError, OSError) as exc:  # bad config, CAN interface missing, ...
-            print(f"{description}: cannot start: {exc}", file=sys.stderr)
-            return 2
+        except Exception as exc:
+            if not context.ok():  # stopped (Ctrl-C / SIGTERM) while starting up: a clean exit
+                return 0
+            if isinstance(exc, (ValueError, OSError)):  # bad config, CAN interface missing, ...
+                print(f"{description}: cannot start: {exc}", file=sys.stderr)
+                return 2
+            raise
+        node.get_logger().info("ready")
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:

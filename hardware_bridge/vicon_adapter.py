@@ -14,8 +14,9 @@ receiving clock (mocap and hand clocks drift). The age of the last good sample a
 rejection counts go out on ``hardware.vicon.diagnostics_topic`` (diagnostic_msgs/DiagnosticArray;
 level STALE past ``stale_age``).
 
-``--emulate`` also publishes a steady upright screwdriver at ``scene.screwdriver.pivot_pos`` on
-the source topic, as the configured bridge would (a dry run without a Vicon).
+``--emulate`` (or ``hardware.emulate: true``) also publishes a steady upright screwdriver at
+``scene.screwdriver.pivot_pos`` on the source topic, as the configured bridge would (a dry run
+without a Vicon).
 
 Run: ``python -m hardware_bridge.vicon_adapter --params FILE [--emulate]``.
 """
@@ -227,7 +228,9 @@ def _args(parser: argparse.ArgumentParser) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     return run_node(
-        lambda cfg, args, ctx: ViconAdapterNode(cfg, context=ctx, emulate=args.emulate),
+        lambda cfg, args, ctx: ViconAdapterNode(
+            cfg, context=ctx, emulate=args.emulate or bool(cfg["hardware"]["emulate"])
+        ),
         argv,
         "hardware_bridge.vicon_adapter",
         _args,

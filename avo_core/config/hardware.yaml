@@ -7,6 +7,10 @@
 # on the CAN bus) or `wonik` (hardware_bridge.wonik_adapter on top of Wonik's ros2_control stack,
 # which the lab runs itself). `--emulate` always uses the CAN driver against its emulator.
 bridge: can
+# Dry run without a hand or a Vicon: the CAN driver runs against its in-process firmware emulator
+# and the Vicon adapter publishes a steady upright screwdriver as the bridge would (the nodes'
+# `--emulate` flag does the same). A launcher's `--emulate` sets this in its parameter file.
+emulate: false
 
 can:
   # Any python-can interface: socketcan (can0, the default lab setup), pcan (PCAN_USBBUS1), ...

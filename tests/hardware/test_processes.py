@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 
 import pytest
 
@@ -14,17 +15,19 @@ from geometry_msgs.msg import TransformStamped  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
 from avo_core.config import load_config  # noqa: E402
-from hardware_bridge.launch_plan import node_commands  # noqa: E402
+from hardware_bridge.launch_plan import bridge_modules, node_commands  # noqa: E402
 from hardware_bridge.rosnode import qos  # noqa: E402
 
 
 def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp_path):
     params = tmp_path / "params.yaml"
-    # lenient silent-bus threshold: two Python processes on a loaded CI machine
-    params.write_text("hardware:\n  fault:\n    silent_ms: 80\n")
+    # lenient silent-bus threshold: two Python processes on a loaded CI machine; the dry run is
+    # asked for the way a launcher does it, in the parameter file
+    params.write_text("hardware:\n  emulate: true\n  fault:\n    silent_ms: 80\n")
     cfg = load_config(params)
-    commands = node_commands(cfg, params, emulate=True)
-    assert [c[2] for c in commands] == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
+    modules = bridge_modules(cfg)
+    assert modules == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
+    commands = [[sys.executable, "-m", m, "--params", str(params)] for m in modules]
     procs = [
         subprocess.Popen(
             cmd,
@@ -50,7 +53,7 @@ def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp
             p.send_signal(sig)
         outs = [p.communicate(timeout=10)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
-    assert "servos off: driver stopped" in outs[0]
+    assert "servos off: driver stopped" in outs[0] and "ready" in outs[0] and "ready" in outs[1]
 
 
 def test_launch_plan_per_lab_variant():
@@ -65,5 +68,8 @@ def test_launch_plan_per_lab_variant():
             ["hardware_bridge.vicon_adapter", "--params", "lab.yaml"],
         ]
         assert node_commands(cfg, None, emulate=True)[0][2:] == ["hardware_bridge.allegro_can", "--emulate"]
+        assert bridge_modules(cfg)[0] == module
+        dry = load_config(overrides={"hardware": {"bridge": bridge, "emulate": True}})
+        assert bridge_modules(dry) == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
     with pytest.raises(ValueError, match="hardware.bridge is 'ethercat'"):
         node_commands(load_config(overrides={"hardware": {"bridge": "ethercat"}}), None, False)
