@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 
 from avo_core import bench
+from avo_core.eval import report
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     bench.register(sub)
+    report.register(sub)

@@ -1,0 +1,375 @@
+"""``avo report``: the paper's results table and box plots from evaluation directories.
+
+An evaluation directory (written by ``avo evaluate``) holds ``trials.jsonl``, one JSON object
+per trial, and ``summary.json``. The report recomputes every statistic from the trials (the
+summary names the seeds that belong to the evaluation and its provenance), prints a markdown
+table in the paper's format with the paper's numbers beside ours
+(:mod:`avo_core.eval.paper`), draws box plots of the angle difference per method, one panel
+per budget, and can rewrite the marked results section of a README in place, so published
+results are always generated, never typed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avo_core.eval.paper import BUDGET_ORDER, METHOD_LABELS, method_label, paper_result
+
+TRIALS_FILE = "trials.jsonl"
+SUMMARY_FILE = "summary.json"
+README_BEGIN = "<!-- results:begin -->"
+README_END = "<!-- results:end -->"
+
+# Keys every trial line must have for the statistics.
+_TRIAL_KEYS = ("seed", "angle_deg", "yaw_turned_deg", "dropped", "plan_s")
+
+
+class ReportError(ValueError):
+    """An evaluation directory or a report target is missing or malformed."""
+
+
+def read_trials(path: str | Path) -> tuple[list[dict[str, Any]], int]:
+    """The trials of a ``trials.jsonl`` file and the byte length of its complete lines.
+
+    An unterminated last line (a write cut off by an interrupt) is left out; a complete line
+    that is not a JSON object with the trial keys is an error naming the file and line.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1  # complete lines only
+    trials: list[dict[str, Any]] = []
+    for number, raw in enumerate(data[:end].splitlines(), start=1):
+        if not raw.strip():
+            continue
+        try:
+            trial = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise ReportError(f"{path}:{number}: not valid JSON ({exc})") from None
+        if not isinstance(trial, dict):
+            raise ReportError(f"{path}:{number}: expected a JSON object per line")
+        missing = [k for k in _TRIAL_KEYS if k not in trial]
+        if missing:
+            raise ReportError(f"{path}:{number}: trial lacks {', '.join(missing)}")
+        trials.append(trial)
+    return trials, end
+
+
+def trial_statistics(trials: Sequence[Mapping[str, Any]]) -> dict[str, float | int]:
+    """The evaluation protocol's numbers over trials (FORMULATION section 9).
+
+    median_angle_deg, median_yaw_turned_deg: medians over trials; drop_rate: fraction dropped;
+    mean_plan_s_per_action: mean over every executed action of every trial.
+    """
+    if not trials:
+        raise ReportError("no trials to summarise")
+    angle = np.array([float(t["angle_deg"]) for t in trials])
+    yaw = np.array([float(t["yaw_turned_deg"]) for t in trials])
+    dropped = np.array([bool(t["dropped"]) for t in trials])
+    plan = np.concatenate([np.asarray(t["plan_s"], dtype=float).reshape(-1) for t in trials])
+    return {
+        "trials": len(trials),
+        "median_angle_deg": float(np.median(angle)),
+        "drop_rate": float(dropped.mean()),
+        "mean_plan_s_per_action": float(plan.mean()) if plan.size else math.nan,
+        "median_yaw_turned_deg": float(np.median(yaw)),
+    }
+
+
+@dataclass
+class Evaluation:
+    """One evaluation directory: its method, budget, trials (the summary's seeds) and summary."""
+
+    path: Path
+    method: str
+    budget: str
+    trials: list[dict[str, Any]]
+    summary: dict[str, Any]
+
+    @property
+    def stats(self) -> dict[str, float | int]:
+        return trial_statistics(self.trials)
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.summary.get("complete", True))
+
+    def gifs(self) -> list[Path]:
+        return sorted(self.path.glob("trial_*.gif"))
+
+
+def load_evaluation(directory: str | Path) -> Evaluation:
+    """Read an evaluation directory; with a ``summary.json`` only the trials of its seeds count."""
+    directory = Path(directory)
+    trials_path = directory / TRIALS_FILE
+    if not trials_path.is_file():
+        raise ReportError(f"{directory}: no {TRIALS_FILE}; is this an 'avo evaluate --out' directory?")
+    trials, _ = read_trials(trials_path)
+    summary: dict[str, Any] = {}
+    summary_path = directory / SUMMARY_FILE
+    if summary_path.is_file():
+        try:
+            summary = json.loads(summary_path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise ReportError(f"{summary_path}: not valid JSON ({exc})") from None
+        if not isinstance(summary, dict):
+            raise ReportError(f"{summary_path}: expected a JSON object")
+    if "seeds" in summary:
+        by_seed = {int(t["seed"]): t for t in trials}
+        lacking = [s for s in summary["seeds"] if int(s) not in by_seed and summary.get("complete", True)]
+        if lacking:
+            raise ReportError(f"{directory}: {SUMMARY_FILE} names seeds with no trial: {lacking[:10]}")
+        trials = [by_seed[int(s)] for s in summary["seeds"] if int(s) in by_seed]
+    if not trials:
+        raise ReportError(f"{trials_path}: no finished trials")
+    method = summary.get("method") or _only(trials, "method", trials_path)
+    budget = summary.get("budget") or _only(trials, "budget", trials_path)
+    return Evaluation(directory, str(method), str(budget), trials, summary)
+
+
+def _only(trials: Sequence[Mapping[str, Any]], key: str, path: Path) -> str:
+    values = {str(t.get(key)) for t in trials}
+    if len(values) != 1 or "None" in values:
+        raise ReportError(f"{path}: trials disagree on (or lack) '{key}': {sorted(values)}")
+    return values.pop()
+
+
+def _budget_rank(budget: str) -> tuple[int, str]:
+    return (BUDGET_ORDER.index(budget) if budget in BUDGET_ORDER else len(BUDGET_ORDER), budget)
+
+
+def _method_rank(method: str) -> tuple[int, str]:
+    order = list(METHOD_LABELS)
+    return (order.index(method) if method in order else len(order), method)
+
+
+def ordered(evaluations: Sequence[Evaluation]) -> list[Evaluation]:
+    """Budgets in the paper's order (high, low, others), methods in the paper's order within a budget.
+
+    Two evaluations of the same method and budget are refused: the table would be ambiguous.
+    """
+    seen: dict[tuple[str, str], Path] = {}
+    for e in evaluations:
+        key = (e.method, e.budget)
+        if key in seen:
+            raise ReportError(
+                f"two evaluations of method '{e.method}' with budget '{e.budget}': {seen[key]} and {e.path}; "
+                "pass one of them"
+            )
+        seen[key] = e.path
+    return sorted(evaluations, key=lambda e: (_budget_rank(e.budget), _method_rank(e.method)))
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{100.0 * x:.1f} %"
+
+
+def _num(x: float | None, digits: int) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def markdown_table(evaluations: Sequence[Evaluation]) -> str:
+    """The results table in the paper's format, the paper's simulation numbers beside ours."""
+    header = (
+        "| Method | Budget | Trials | Drop rate | Drop rate (paper) | Median angle difference (deg) "
+        "| Median yaw turned (deg) | Planning s / action | Planning s / action (paper) |"
+    )
+    lines = [header, "|" + "---|" * 9]
+    for e in ordered(evaluations):
+        s = e.stats
+        paper = paper_result(e.method, e.budget)
+        trials = (
+            f"{s['trials']}" if e.complete else f"{s['trials']} of {e.summary.get('trials_requested', '?')}"
+        )
+        lines.append(
+            f"| {method_label(e.method)} | {e.budget} | {trials} | {_pct(float(s['drop_rate']))} "
+            f"| {_pct(paper.drop_rate if paper else None)} | {_num(float(s['median_angle_deg']), 1)} "
+            f"| {_num(float(s['median_yaw_turned_deg']), 1)} | {_num(float(s['mean_plan_s_per_action']), 2)} "
+            f"| {_num(paper.plan_s_per_action if paper else None, 2)} |"
+        )
+    return "\n".join(lines)
+
+
+def provenance(evaluations: Sequence[Evaluation]) -> list[str]:
+    """One line per evaluation: directory, seeds, batch, commit and configuration hash."""
+    out = []
+    for e in ordered(evaluations):
+        s = e.summary
+        seeds = [int(t["seed"]) for t in e.trials]
+        span = (
+            f"{min(seeds)}..{max(seeds)}" if seeds == list(range(min(seeds), max(seeds) + 1)) else str(seeds)
+        )
+        commit = str(s.get("git_commit") or "unknown")[:10] + (
+            " (modified tree)" if s.get("git_dirty") else ""
+        )
+        out.append(
+            f"- {method_label(e.method)}, {e.budget}: `{e.path.name}`, seeds {span}, "
+            f"batch {s.get('batch', '?')}, commit {commit}, config {s.get('config_hash', 'unknown')}"
+            + ("" if e.complete else " — **incomplete**")
+        )
+    return out
+
+
+def box_plot(evaluations: Sequence[Evaluation], path: str | Path) -> Path:
+    """Box plots (PNG) of the angle difference per method, one panel per budget, medians labelled.
+
+    Each trial is also drawn as a point (dropped trials as red crosses).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ReportError(f"--plot {path}: the plot is written as PNG; give a .png file name")
+    evals = ordered(evaluations)
+    budgets = sorted({e.budget for e in evals}, key=_budget_rank)
+    panel_width = max(3.2, 1.3 * max(sum(e.budget == b for e in evals) for b in budgets) + 1.2)
+    fig = Figure(figsize=(panel_width * len(budgets), 4.2), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(budgets), sharey=True, squeeze=False)[0]
+    rng = np.random.default_rng(0)  # jitter of the points only
+    for ax, budget, letter in zip(axes, budgets, "abcdefghij", strict=False):
+        group = [e for e in evals if e.budget == budget]
+        data = [np.array([float(t["angle_deg"]) for t in e.trials]) for e in group]
+        ax.boxplot(data, widths=0.55, showfliers=False, medianprops={"color": "tab:orange", "linewidth": 2})
+        for i, (e, angles) in enumerate(zip(group, data, strict=True), start=1):
+            dropped = np.array([bool(t["dropped"]) for t in e.trials])
+            x = i + rng.uniform(-0.12, 0.12, size=len(angles))
+            ax.scatter(x[~dropped], angles[~dropped], s=10, color="tab:blue", alpha=0.6, zorder=3)
+            ax.scatter(x[dropped], angles[dropped], s=18, color="tab:red", marker="x", zorder=3)
+            median = float(np.median(angles))
+            ax.annotate(
+                f"{median:.1f}",
+                (i + 0.3, median),
+                va="center",
+                fontsize=9,
+                color="tab:orange",
+                fontweight="bold",
+            )
+        ax.set_xticks(range(1, len(group) + 1), [method_label(e.method) for e in group])
+        ax.set_title(f"({letter}) {budget.capitalize()} budget")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("angle difference to the goal (deg)")
+    if any(bool(t["dropped"]) for e in evals for t in e.trials):
+        axes[-1].scatter([], [], color="tab:red", marker="x", label="dropped")
+        axes[-1].legend(loc="upper right", fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def _link(target: Path, base: Path) -> str:
+    return Path(os.path.relpath(target.resolve(), base.resolve())).as_posix()
+
+
+def render_markdown(
+    evaluations: Sequence[Evaluation], base: str | Path, plot: str | Path | None = None, command: str = ""
+) -> str:
+    """The results section: table, provenance, the plot and the trial GIFs, linked relative to ``base``."""
+    base = Path(base)
+    parts = [markdown_table(evaluations), ""]
+    parts.append(
+        "Paper: simulation, 50 trials per row (FORMULATION section 9); its planning times are from a GPU "
+        "workstation, ours are wall-clock seconds per action of one batch of worlds planned together on CPU. "
+        "The paper gives median angle differences only in a figure."
+    )
+    if command:
+        parts += ["", f"Generated by `{command}` from:"]
+    else:
+        parts += ["", "Generated by `avo report` from:"]
+    parts += provenance(evaluations)
+    if plot is not None:
+        parts += ["", f"![Angle difference to the goal per method and budget]({_link(Path(plot), base)})"]
+    for e in ordered(evaluations):
+        by_seed = {int(t["seed"]): t for t in e.trials}
+        for gif in e.gifs():
+            seed_text = gif.stem.removeprefix("trial_")
+            trial = by_seed.get(int(seed_text)) if seed_text.isdigit() else None
+            what = (
+                f", yaw turned {float(trial['yaw_turned_deg']):.1f} deg, "
+                f"{'dropped' if trial['dropped'] else 'not dropped'}"
+                if trial
+                else ""
+            )
+            parts.append(
+                f"- [{method_label(e.method)} {e.budget}, seed {seed_text}{what}]({_link(gif, base)})"
+            )
+    return "\n".join(parts) + "\n"
+
+
+def replace_marked_section(path: str | Path, content: str) -> None:
+    """Replace the text between the README_BEGIN and README_END markers of ``path`` with ``content``."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ReportError(f"--readme {path}: cannot read it ({exc.strerror})") from None
+    begin, end = text.find(README_BEGIN), text.find(README_END)
+    if begin < 0 or end < 0 or end < begin or text.count(README_BEGIN) != 1 or text.count(README_END) != 1:
+        raise ReportError(
+            f"--readme {path}: needs exactly one '{README_BEGIN}' followed by one '{README_END}' line "
+            "around the generated results; add them where the results belong"
+        )
+    start = begin + len(README_BEGIN)
+    new = text[:start] + "\n" + content.rstrip("\n") + "\n" + text[end:]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(new, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        evaluations = [load_evaluation(d) for d in args.dirs]
+        ordered(evaluations)  # refuse duplicates before writing anything
+        for e in evaluations:
+            if not e.complete:
+                print(
+                    f"avo report: warning: {e.path} is incomplete ({len(e.trials)} of "
+                    f"{e.summary.get('trials_requested', '?')} trials); rerun its 'avo evaluate' to finish",
+                    file=sys.stderr,
+                )
+        plot = box_plot(evaluations, args.plot) if args.plot else None
+        command = "avo report " + " ".join(str(d) for d in args.dirs)
+        if args.plot:
+            command += f" --plot {args.plot}"
+        print(render_markdown(evaluations, Path.cwd(), plot, command), end="")
+        if args.out:
+            out = Path(args.out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(render_markdown(evaluations, out.parent, plot, command), encoding="utf-8")
+        if args.readme:
+            readme = Path(args.readme)
+            replace_marked_section(readme, render_markdown(evaluations, readme.parent, plot, command))
+    except (ReportError, OSError) as exc:
+        print(f"avo report: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``avo report`` to the ``avo`` parser."""
+    p = sub.add_parser(
+        "report",
+        help="results table (markdown, the paper's numbers beside ours) and box plots from evaluation dirs",
+        description="Read 'avo evaluate --out' directories and print the results table in the paper's "
+        "format; optionally write it to a file, draw box plots of the angle difference and rewrite the "
+        f"results section of a README between '{README_BEGIN}' and '{README_END}'.",
+    )
+    p.add_argument("dirs", nargs="+", metavar="DIR", help="evaluation directories (avo evaluate --out)")
+    p.add_argument("--out", metavar="FILE.md", help="also write the markdown to this file")
+    p.add_argument("--plot", metavar="FILE.png", help="write box plots of the angle difference (PNG)")
+    p.add_argument(
+        "--readme",
+        metavar="README.md",
+        help=f"replace the text between '{README_BEGIN}' and '{README_END}' in this file",
+    )
+    p.set_defaults(func=_run)

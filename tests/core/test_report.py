@@ -1,0 +1,196 @@
+"""``avo report``: statistics, the paper-format table, box plots and the README section."""
+
+from __future__ import annotations
+
+import json
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from avo_core.cli import main
+from avo_core.eval.paper import RESULTS, paper_result
+from avo_core.eval.report import (
+    README_BEGIN,
+    README_END,
+    ReportError,
+    load_evaluation,
+    markdown_table,
+    read_trials,
+    trial_statistics,
+)
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _trials(method, budget, n, seed0, rng, drops, angle_mean, plan_mean):
+    """n trial lines like ``avo evaluate`` writes: ``drops`` of them dropped (large angle)."""
+    out = []
+    dropped = np.zeros(n, dtype=bool)
+    dropped[rng.choice(n, size=drops, replace=False)] = True
+    for k in range(n):
+        angle = float(rng.uniform(120, 175)) if dropped[k] else float(abs(rng.normal(angle_mean, 12.0)))
+        yaw = float(rng.uniform(0, 20)) if dropped[k] else float(90.0 - angle * rng.uniform(0.7, 1.0))
+        out.append(
+            {
+                "seed": seed0 + k,
+                "method": method,
+                "budget": budget,
+                "angle_deg": angle,
+                "yaw_turned_deg": yaw,
+                "dropped": bool(dropped[k]),
+                "max_tilt_rad": 0.6 if dropped[k] else 0.05,
+                "final_fingertip_distance_m": [0.001, 0.002, 0.01, 0.0015],
+                "plan_s": [float(v) for v in rng.normal(plan_mean, 0.05, size=25).clip(0.01)],
+                "subtasks": [{"name": "turn", "start_yaw": 1.0, "end_euler": [0.0, 0.0, 0.2]}],
+            }
+        )
+    return out
+
+
+def _write_eval(directory, trials, batch=10, summary_extra=None):
+    directory.mkdir(parents=True)
+    with open(directory / "trials.jsonl", "w", encoding="utf-8") as fh:
+        for t in trials:
+            fh.write(json.dumps(t) + "\n")
+    summary = {
+        "method": trials[0]["method"],
+        "budget": trials[0]["budget"],
+        "seeds": [t["seed"] for t in trials],
+        "complete": True,
+        "trials_requested": len(trials),
+        "batch": batch,
+        "config_hash": "0123456789ab",
+        "git_commit": "f" * 40,
+        "git_dirty": False,
+    }
+    summary.update(summary_extra or {})
+    (directory / "summary.json").write_text(json.dumps(summary), encoding="utf-8")
+    return directory
+
+
+@pytest.fixture
+def evals(tmp_path):
+    rng = np.random.default_rng(7)
+    specs = {
+        "to_high": ("to", "high", 50, 3, 38.0, 0.62),
+        "to_low": ("to", "low", 50, 5, 47.0, 0.31),
+        "avo_high": ("avo", "high", 50, 2, 24.0, 0.70),
+    }
+    out = {}
+    for name, (method, budget, n, drops, angle, plan) in specs.items():
+        trials = _trials(method, budget, n, 0, rng, drops, angle, plan)
+        out[name] = (_write_eval(tmp_path / name, trials), trials)
+    return out
+
+
+def test_statistics_are_the_protocols_numbers(evals):
+    d, trials = evals["to_high"]
+    s = trial_statistics(trials)
+    angles = [t["angle_deg"] for t in trials]
+    assert s["trials"] == 50
+    assert s["drop_rate"] == pytest.approx(3 / 50)
+    assert s["median_angle_deg"] == pytest.approx(float(np.median(angles)))
+    assert s["median_yaw_turned_deg"] == pytest.approx(
+        float(np.median([t["yaw_turned_deg"] for t in trials]))
+    )
+    assert s["mean_plan_s_per_action"] == pytest.approx(float(np.mean([t["plan_s"] for t in trials])))
+    assert load_evaluation(d).stats == s
+
+
+def test_table_has_ours_and_the_papers_numbers_in_order(evals):
+    table = markdown_table([load_evaluation(d) for d, _ in evals.values()])
+    lines = table.splitlines()
+    assert lines[0].startswith("| Method | Budget | Trials | Drop rate | Drop rate (paper) | Median angle")
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+    # Budgets high then low; within a budget AVO before T.O. (the paper's order).
+    assert [(r[0], r[1]) for r in rows] == [("AVO", "high"), ("T.O.", "high"), ("T.O.", "low")]
+    by = {(r[0], r[1]): r for r in rows}
+    for label, key in (("T.O.", "to_high"), ("T.O.", "to_low"), ("AVO", "avo_high")):
+        _, trials = evals[key]
+        s = trial_statistics(trials)
+        row = by[(label, key.split("_")[1])]
+        assert row[2] == "50"
+        assert row[3] == f"{100 * s['drop_rate']:.1f} %"
+        assert row[5] == f"{s['median_angle_deg']:.1f}"
+        assert row[6] == f"{s['median_yaw_turned_deg']:.1f}"
+        assert row[7] == f"{s['mean_plan_s_per_action']:.2f}"
+    assert by[("T.O.", "high")][4] == "4.0 %" and by[("T.O.", "high")][8] == "4.74"
+    assert by[("T.O.", "low")][4] == "8.0 %" and by[("T.O.", "low")][8] == "2.38"
+    assert by[("AVO", "high")][4] == "4.0 %" and by[("AVO", "high")][8] == "5.07"
+
+
+def test_paper_data_matches_formulation():
+    assert paper_result("single_vf", "high").drop_rate == pytest.approx(0.46)
+    assert paper_result("to", "low").plan_s_per_action == pytest.approx(2.38)
+    assert paper_result("hybrid", "low") is None
+    sim = [r for r in RESULTS if r.setting == "simulation"]
+    assert len(sim) == 8 and all(r.trials == 50 for r in sim)
+
+
+def test_report_command_writes_markdown_plot_and_readme(evals, tmp_path, capsys):
+    readme = tmp_path / "README.md"
+    before, after = "# avo\n\n## Results\n\n", "\n\n## Licence\n\nMIT\n"
+    readme.write_text(f"{before}{README_BEGIN}\nnone yet\n{README_END}{after}", encoding="utf-8")
+    gif = evals["to_high"][0] / "trial_0.gif"
+    imageio.mimsave(gif, [np.zeros((8, 8, 3), np.uint8)] * 2, duration=100)
+    plot, md = tmp_path / "fig" / "angles.png", tmp_path / "results.md"
+    dirs = [str(d) for d, _ in evals.values()]
+    argv = ["report", *dirs, "--out", str(md), "--plot", str(plot), "--readme", str(readme)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| T.O. | high | 50 |" in printed
+
+    data = plot.read_bytes()
+    assert data[:8] == PNG_SIGNATURE
+    img = imageio.imread(plot)
+    assert img.ndim == 3 and img.shape[1] > img.shape[0] > 200  # two panels side by side
+    assert img[..., :3].std() > 10  # not a blank image
+
+    text = readme.read_text(encoding="utf-8")
+    assert text.startswith(before + README_BEGIN) and text.endswith(README_END + after)
+    assert "none yet" not in text and "| AVO | high | 50 |" in text
+    assert "(fig/angles.png)" in text  # linked relative to the README
+    assert "(to_high/trial_0.gif)" in text and "seed 0" in text
+    assert "(fig/angles.png)" in md.read_text(encoding="utf-8")
+    # Regenerating gives the same README (nothing accumulates between the markers).
+    assert main(argv) == 0
+    assert readme.read_text(encoding="utf-8") == text
+
+
+def test_readme_without_markers_is_refused_untouched(evals, tmp_path, capsys):
+    readme = tmp_path / "README.md"
+    readme.write_text("# avo\n\n## Results\n", encoding="utf-8")
+    assert main(["report", str(evals["to_low"][0]), "--readme", str(readme)]) == 2
+    assert README_BEGIN in capsys.readouterr().err
+    assert readme.read_text(encoding="utf-8") == "# avo\n\n## Results\n"
+
+
+def test_bad_inputs_are_refused(evals, tmp_path, capsys):
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "no trials.jsonl" in capsys.readouterr().err
+    d = evals["to_low"][0]
+    assert main(["report", str(d), str(d)]) == 2
+    assert "two evaluations of method 'to' with budget 'low'" in capsys.readouterr().err
+    assert main(["report", str(d), "--plot", str(tmp_path / "p.jpg")]) == 2
+    assert ".png" in capsys.readouterr().err
+    with open(d / "trials.jsonl", "a", encoding="utf-8") as fh:
+        fh.write("{not json}\n")
+    with pytest.raises(ReportError, match=r"trials.jsonl:51: not valid JSON"):
+        load_evaluation(d)
+
+
+def test_cut_off_last_line_is_ignored_and_summary_selects_seeds(tmp_path):
+    rng = np.random.default_rng(3)
+    trials = _trials("to", "high", 6, 10, rng, 1, 30.0, 0.5)
+    d = _write_eval(tmp_path / "e", trials[:5], summary_extra={"seeds": [10, 11, 12]})
+    with open(d / "trials.jsonl", "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(trials[5])[:40])  # an interrupted write
+    read, valid = read_trials(d / "trials.jsonl")
+    assert [t["seed"] for t in read] == [10, 11, 12, 13, 14]
+    assert valid == len((d / "trials.jsonl").read_bytes()) - 40
+    e = load_evaluation(d)
+    assert [t["seed"] for t in e.trials] == [10, 11, 12]
+    assert e.stats["median_angle_deg"] == pytest.approx(
+        float(np.median([t["angle_deg"] for t in trials[:3]]))
+    )
