@@ -268,7 +268,7 @@ class ModeConstraints:
             om = omega[:, None, :].expand(m, nc, 3).clone()
             dom_c = dom_cur[:, None].expand(m, nc, 3, 3).clone()
             dom_p = dom_prev[:, None].expand(m, nc, 3, 3).clone()
-            if self.cap_in_contact:
+            if self.cap is not None and self.cap_in_contact:
                 # The cap spins freely: it follows the handle's tilt but not its turn about the axis.
                 j = ci.index(self.cap)
                 s_ax = _dot(omega, axis_obj)
@@ -336,7 +336,7 @@ class ModeConstraints:
             row += 6
 
             # 3b. the free-spinning cap takes no torque about the screwdriver axis
-            if self.cap_in_contact:
+            if self.cap is not None and self.cap_in_contact:
                 j = ci.index(self.cap)
                 fx = cross(rel[:, j], f[:, j])
                 eq[:, row] = _dot(axis_obj, fx)

@@ -34,18 +34,6 @@ def cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
-def matmul_const(a: Tensor, b: Tensor) -> Tensor:
-    """a (..., F, i, j) @ b (F, j, k) -> (..., F, i, k): a per-F constant table applied to a batch.
-
-    Done as F large matrix products (all of a's batch rows at once): torch's broadcasting
-    batched matmul of many tiny matrices is far slower on CPU.
-    """
-    f = b.shape[0]
-    lead = a.movedim(-3, 0)  # (F, ..., i, j)
-    out = lead.reshape(f, -1, a.shape[-1]) @ b  # (F, prod(...) * i, k)
-    return out.reshape(*lead.shape[:-1], b.shape[-1]).movedim(0, -3)
-
-
 def quat_mul(a: Tensor, b: Tensor) -> Tensor:
     """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
     aw, ax, ay, az = a.unbind(-1)

@@ -216,17 +216,17 @@ def task_from_dict(data: Any, source: str = "<task>") -> TaskSpec:
         gravity=r.number(c["gravity"], "constraints.gravity", 0.0),
     )
 
-    i = r.mapping(top["init"], "init", _INIT_KEYS, _INIT_KEYS)
+    ini = r.mapping(top["init"], "init", _INIT_KEYS, _INIT_KEYS)
     init = InitParams(
-        dq_std=r.number(i["dq_std"], "init.dq_std", 0.0),
-        force_std=r.number(i["force_std"], "init.force_std", 0.0),
-        force_scale=r.per_finger(i["force_scale"], "init.force_scale", fingers, 0.0),
+        dq_std=r.number(ini["dq_std"], "init.dq_std", 0.0),
+        force_std=r.number(ini["force_std"], "init.force_std", 0.0),
+        force_scale=r.per_finger(ini["force_scale"], "init.force_scale", fingers, 0.0),
     )
 
     seq = top["sequence"]
     if not isinstance(seq, list) or not seq:
         raise r.fail("sequence", "must be a non-empty list of sub-tasks (name, mode, horizon, goal)")
-    subtasks = []
+    subtasks: list[SubTask] = []
     for k, item in enumerate(seq):
         key = f"sequence[{k}]"
         s = r.mapping(item, key, _SUB_KEYS, ("name", "mode", "horizon", "goal"))
