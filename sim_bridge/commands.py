@@ -1,4 +1,4 @@
-"""Sub-commands of ``avo`` provided by sim_bridge: ``avo render``."""
+"""Sub-commands of ``avo`` provided by sim_bridge: ``avo render``, ``avo evaluate``, ``avo demo``."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from avo_core.config import ConfigError, load_config
+from sim_bridge import experiment_cli
 
 
 def _render(args: argparse.Namespace) -> int:
@@ -49,3 +50,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--width", type=int, default=None, help="image width (default sim.render.width)")
     p.add_argument("--height", type=int, default=None, help="image height (default sim.render.height)")
     p.set_defaults(func=_render)
+
+    experiment_cli.register(sub)

@@ -1,0 +1,341 @@
+"""Evaluation experiments: N seeded trials of one method and budget, written to a directory.
+
+    summary = evaluate(cfg, "to", "high", seeds=range(50), out_dir="runs/to_high",
+                       make_env=lambda cfg, b: BatchedScrewdriverEnv(cfg, b), batch=10)
+
+Trial ``k`` of ``avo evaluate --seed S`` uses seed ``S + k``; a seed fixes the start state,
+so every method sees the same starts. The trials run in batches of worlds through
+:func:`avo_core.eval.runner.run_batch`; after each batch its trials are appended to
+``trials.jsonl`` (one JSON object per line) and its executed joint targets saved as
+``actions/seed_<seed>.npy`` (T, 16), which ``avo render --seed S --actions FILE`` replays.
+Seeds already in ``trials.jsonl`` are not run again, so an interrupted evaluation resumes
+where it stopped. ``summary.json`` holds the protocol's numbers over the requested seeds.
+
+Methods are a registry ``name -> builder(cfg, task) -> Method``; a method of the paper is
+one more entry of :data:`METHODS`. The simulator is passed in (``make_env``), so this module
+never imports pybullet.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avo_core.eval.report import SUMMARY_FILE, TRIALS_FILE, read_trials, trial_statistics
+from avo_core.eval.runner import BatchedEnvironment, BatchOutcome, Method, run_batch
+from avo_core.planner import PlanStep
+from avo_core.task import TaskSpec
+
+ACTIONS_DIR = "actions"
+
+MethodBuilder = Callable[[Mapping[str, Any], TaskSpec], Method]
+EnvFactory = Callable[[Mapping[str, Any], int], AbstractContextManager[BatchedEnvironment]]
+# (trials in the batch, sub-task name, step within the sub-task) after each executed action.
+ProgressCallback = Callable[[int, str, int], None]
+
+
+class ExperimentError(ValueError):
+    """Bad experiment settings, raised before any work; ``field`` names the setting
+    (method, budget, trials, seed, batch, out) so a CLI can name its flag."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _trajectory_optimisation(cfg: Mapping[str, Any], task: TaskSpec) -> Method:
+    """T.O.: CSVTO with the task's costs only (J_V = 0), default particle initialisation."""
+    return Method("to")
+
+
+METHODS: dict[str, MethodBuilder] = {
+    "to": _trajectory_optimisation,
+}
+
+
+def method_names() -> list[str]:
+    return sorted(METHODS)
+
+
+def budget_names(cfg: Mapping[str, Any]) -> list[str]:
+    """The iteration budgets of the configuration (solver.budgets)."""
+    return sorted(cfg["solver"]["budgets"])
+
+
+def build_method(name: str, cfg: Mapping[str, Any], task: TaskSpec) -> Method:
+    if name not in METHODS:
+        raise ExperimentError(f"unknown method '{name}'; available: {', '.join(method_names())}", "method")
+    return METHODS[name](cfg, task)
+
+
+def actions_per_trial(task: TaskSpec) -> int:
+    """Executed actions of one trial: 1 for a pregrasp (all fingers regrasping), T otherwise."""
+    return sum(1 if not any(sub.mode.bits) else int(sub.horizon) for sub in task.sequence)
+
+
+def trial_seeds(seed: int, trials: int) -> list[int]:
+    """Seeds S, S + 1, ..., S + N - 1 of an evaluation of N trials."""
+    if int(trials) < 1:
+        raise ExperimentError(f"the number of trials must be >= 1, got {trials}", "trials")
+    if int(seed) < 0:
+        raise ExperimentError(f"the seed must be >= 0, got {seed}", "seed")
+    return [int(seed) + k for k in range(int(trials))]
+
+
+def config_hash(cfg: Mapping[str, Any]) -> str:
+    """First 12 hex digits of the SHA-256 of the configuration as canonical JSON."""
+    text = json.dumps(cfg, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
+
+
+def git_state() -> tuple[str | None, bool | None]:
+    """(commit, tracked files modified) of the checkout holding this package; (None, None) outside git."""
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD"], cwd=here, capture_output=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+    return commit or None, dirty.returncode == 1
+
+
+def check_output_dir(out_dir: str | Path) -> Path:
+    """Create ``out_dir`` if needed and prove it writable, before any work starts."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
+            pass
+    except OSError as exc:
+        raise ExperimentError(
+            f"output directory {out} is not writable ({exc.strerror or exc})", "out"
+        ) from None
+    return out
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _append_lines(path: Path, valid_bytes: int, lines: Iterable[dict[str, Any]]) -> int:
+    """Append JSON lines after the first ``valid_bytes`` bytes (dropping a cut-off last line); fsync."""
+    with open(path, "ab") as fh:
+        if fh.tell() > valid_bytes:
+            fh.truncate(valid_bytes)
+        for line in lines:
+            fh.write((json.dumps(line) + "\n").encode("utf-8"))
+        fh.flush()
+        os.fsync(fh.fileno())
+        return fh.tell()
+
+
+def executed_actions(outcome: BatchOutcome, b: int) -> np.ndarray:
+    """Joint targets (T, 16) sent to world ``b``, every sub-task in order."""
+    return np.concatenate([r.targets[b] for r in outcome.records], axis=0)
+
+
+def run_trials(
+    env: BatchedEnvironment,
+    cfg: Mapping[str, Any],
+    task: TaskSpec,
+    method: Method,
+    budget: str,
+    seeds: Sequence[int],
+    progress: ProgressCallback | None = None,
+) -> BatchOutcome:
+    """One batch of trials (one world per seed) through the task runner."""
+    batch = len(seeds)
+
+    def on_step(name: str, step: int, _: PlanStep) -> None:
+        if progress is not None:
+            progress(batch, name, step)
+
+    return run_batch(env, cfg, task, list(seeds), method=method, budget=budget, on_step=on_step)
+
+
+@dataclass
+class EvaluationPlan:
+    """A checked evaluation: settings, the seeds still to run and what ``trials.jsonl`` already holds."""
+
+    cfg: Mapping[str, Any]
+    task: TaskSpec
+    method: str
+    built_method: Method
+    budget: str
+    seeds: list[int]
+    batch: int
+    out: Path
+    missing: list[int]
+    done: list[dict[str, Any]]
+    valid_bytes: int
+    config_hash: str
+    git_commit: str | None
+    git_dirty: bool | None
+
+    @property
+    def trials_path(self) -> Path:
+        return self.out / TRIALS_FILE
+
+    @property
+    def total_actions(self) -> int:
+        """Actions still to execute over all missing trials (the progress bar's total)."""
+        return len(self.missing) * actions_per_trial(self.task)
+
+    def actions_file(self, seed: int) -> Path:
+        return self.out / ACTIONS_DIR / f"seed_{int(seed)}.npy"
+
+
+def prepare_evaluation(
+    cfg: Mapping[str, Any],
+    method: str,
+    budget: str,
+    seeds: Sequence[int],
+    out_dir: str | Path,
+    batch: int | None = None,
+    task: TaskSpec | None = None,
+) -> EvaluationPlan:
+    """Check every setting and read what ``out_dir`` holds, before any trial runs.
+
+    Raises ExperimentError (its ``field`` names the setting) for an unknown method or budget,
+    no or repeated seeds, a batch < 1, an unwritable directory, or a directory whose trials
+    were made with another method, budget or configuration.
+    """
+    from avo_core.task import task_from_config
+
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ExperimentError("no seeds to evaluate", "trials")
+    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ExperimentError(f"seeds must be distinct and >= 0, got {seeds[:10]}", "seed")
+    if method not in METHODS:
+        raise ExperimentError(f"unknown method '{method}'; available: {', '.join(method_names())}", "method")
+    if budget not in cfg["solver"]["budgets"]:
+        raise ExperimentError(
+            f"unknown budget '{budget}'; available: {', '.join(budget_names(cfg))}", "budget"
+        )
+    batch = len(seeds) if batch is None else int(batch)
+    if batch < 1:
+        raise ExperimentError(f"the batch size must be >= 1, got {batch}", "batch")
+    out = check_output_dir(out_dir)
+    task = task or task_from_config(cfg)
+    built = build_method(method, cfg, task)
+    digest = config_hash(cfg)
+    trials_path = out / TRIALS_FILE
+    done, valid_bytes = read_trials(trials_path) if trials_path.exists() else ([], 0)
+    for t in done:
+        theirs = (t.get("method"), t.get("budget"), t.get("config_hash"))
+        if theirs != (method, budget, digest):
+            raise ExperimentError(
+                f"{trials_path} holds trials of method '{theirs[0]}', budget '{theirs[1]}', config "
+                f"{theirs[2]}; this run is '{method}', '{budget}', config {digest}. Resume with the same "
+                "--method, --budget and --params, or choose another --out",
+                "out",
+            )
+    done_seeds = {int(t["seed"]) for t in done}
+    commit, dirty = git_state()
+    return EvaluationPlan(
+        cfg=cfg,
+        task=task,
+        method=method,
+        built_method=built,
+        budget=budget,
+        seeds=seeds,
+        batch=batch,
+        out=out,
+        missing=[s for s in seeds if s not in done_seeds],
+        done=list(done),
+        valid_bytes=valid_bytes,
+        config_hash=digest,
+        git_commit=commit,
+        git_dirty=dirty,
+    )
+
+
+def summarize(plan: EvaluationPlan, wall_s: float) -> dict[str, Any]:
+    """The summary over the plan's seeds of the trials finished so far."""
+    by_seed = {int(t["seed"]): t for t in plan.done}
+    finished = [by_seed[s] for s in plan.seeds if s in by_seed]
+    summary: dict[str, Any] = {"method": plan.method, "budget": plan.budget}
+    if finished:
+        summary.update(trial_statistics(finished))
+    else:
+        summary["trials"] = 0
+    summary.update(
+        complete=len(finished) == len(plan.seeds),
+        trials_requested=len(plan.seeds),
+        seeds=plan.seeds,
+        batch=plan.batch,
+        config_hash=plan.config_hash,
+        git_commit=plan.git_commit,
+        git_dirty=plan.git_dirty,
+        # Wall-clock seconds of the batches that made these trials (over every resume).
+        trials_wall_s=float(sum(t.get("batch_wall_s", 0.0) / t.get("batch_size", 1) for t in finished)),
+        wall_s=float(wall_s),
+    )
+    return summary
+
+
+def run_evaluation(
+    plan: EvaluationPlan, make_env: EnvFactory, progress: ProgressCallback | None = None
+) -> dict[str, Any]:
+    """Run the plan's missing seeds in batches, appending each batch's trials as it finishes;
+    write and return ``summary.json``. An exception (an interrupt) keeps the finished batches
+    and writes the summary with ``complete: false``."""
+    t_start = time.perf_counter()
+    (plan.out / ACTIONS_DIR).mkdir(exist_ok=True)
+    try:
+        for start in range(0, len(plan.missing), plan.batch):
+            chunk = plan.missing[start : start + plan.batch]
+            t0 = time.perf_counter()
+            with make_env(plan.cfg, len(chunk)) as env:
+                outcome = run_trials(
+                    env, plan.cfg, plan.task, plan.built_method, plan.budget, chunk, progress
+                )
+            wall = time.perf_counter() - t0
+            lines = outcome.trials(plan.method, plan.budget)
+            for b, trial in enumerate(lines):
+                path = plan.actions_file(trial["seed"])
+                np.save(path, executed_actions(outcome, b), allow_pickle=False)
+                trial.update(
+                    config_hash=plan.config_hash,
+                    git_commit=plan.git_commit,
+                    batch_size=len(chunk),
+                    batch_wall_s=wall,
+                    actions_file=path.relative_to(plan.out).as_posix(),
+                )
+            plan.valid_bytes = _append_lines(plan.trials_path, plan.valid_bytes, lines)
+            plan.done.extend(lines)
+    finally:
+        summary = summarize(plan, time.perf_counter() - t_start)
+        _write_json_atomic(plan.out / SUMMARY_FILE, summary)
+    return summary
+
+
+def evaluate(
+    cfg: Mapping[str, Any],
+    method: str,
+    budget: str,
+    seeds: Sequence[int],
+    out_dir: str | Path,
+    make_env: EnvFactory,
+    batch: int | None = None,
+    progress: ProgressCallback | None = None,
+) -> dict[str, Any]:
+    """prepare_evaluation + run_evaluation: the whole evaluation, resuming what ``out_dir`` holds."""
+    plan = prepare_evaluation(cfg, method, budget, seeds, out_dir, batch=batch)
+    return run_evaluation(plan, make_env, progress)

@@ -1,0 +1,169 @@
+"""``avo evaluate`` and ``avo demo`` through the real runner and the real pybullet worlds.
+
+The budgets are cut to one CSVTO iteration per solve and two particles so a trial takes
+seconds; the horizons (25 actions per trial) and everything else are the shipped ones.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from avo_core.cli import main
+from avo_core.eval.report import trial_statistics
+
+TINY = """\
+solver:
+  num_particles: 2
+  budgets:
+    low:
+      pregrasp: {first: 1, online: 0}
+      regrasp: {first: 1, online: 1}
+      turn: {first: 1, online: 1}
+sim:
+  render: {width: 64, height: 48, fps: 4}
+"""
+ACTIONS_PER_TRIAL = 1 + 12 + 12  # pregrasp final configuration, regrasp and turn horizons
+SUMMARY_KEYS = {
+    "method",
+    "budget",
+    "trials",
+    "median_angle_deg",
+    "drop_rate",
+    "mean_plan_s_per_action",
+    "median_yaw_turned_deg",
+    "config_hash",
+    "git_commit",
+    "wall_s",
+    "seeds",
+}
+
+
+@pytest.fixture
+def params(tmp_path):
+    p = tmp_path / "tiny.yaml"
+    p.write_text(TINY, encoding="utf-8")
+    return str(p)
+
+
+def _lines(path):
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--method", "avo"], "--method: unknown method 'avo'; available: to"),
+        (["--budget", "medium"], "--budget: unknown budget 'medium'; available: collect, high, low"),
+        (["--trials", "0"], "--trials: the number of trials must be >= 1, got 0"),
+        (["--seed", "-1"], "--seed: the seed must be >= 0"),
+        (["--batch", "0"], "--batch: the batch size must be >= 1"),
+    ],
+)
+def test_bad_settings_are_refused_before_any_work(tmp_path, params, capsys, argv, expected):
+    out = tmp_path / "ev"
+    base = ["evaluate", "--method", "to", "--budget", "low", "--trials", "2", "--out", str(out)]
+    assert main([*base, "--params", params, *argv]) == 2
+    assert expected in capsys.readouterr().err
+    assert not out.exists()  # refused before the directory was even created
+
+
+def test_unwritable_output_and_bad_params_are_refused(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    base = ["evaluate", "--budget", "low", "--trials", "1"]
+    assert main([*base, "--out", str(blocker / "ev")]) == 2
+    assert "--out: output directory" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("solver:\n  num_particels: 2\n")
+    assert main([*base, "--out", str(tmp_path / "ev"), "--params", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "--params" in err and "num_particels" in err
+
+
+def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
+    out = tmp_path / "ev"
+    argv = ["evaluate", "--method", "to", "--budget", "low", "--seed", "3", "--out", str(out)]
+    argv += ["--params", params]
+    trials_file = out / "trials.jsonl"
+
+    # 1. Two trials in batches of one; Ctrl-C once the first is written keeps that trial.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "avo_core.cli", *argv, "--trials", "2", "--batch", "1"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while not (trials_file.exists() and trials_file.read_bytes().endswith(b"\n")):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the first trial did not finish"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "1 of 2 trials are saved" in err
+    first_bytes = trials_file.read_bytes()
+    (first,) = _lines(trials_file)
+    assert first["seed"] == 3
+    partial = json.loads((out / "summary.json").read_text())
+    assert partial["complete"] is False and partial["trials"] == 1 and partial["seeds"] == [3, 4]
+
+    # 2. The same command resumes: only seed 4 runs, appended; the first line is untouched.
+    capsys.readouterr()
+    assert main([*argv, "--trials", "2", "--render-first"]) == 0
+    captured = capsys.readouterr()
+    assert "1 of 2 trials already in" in captured.out
+    assert f"{ACTIONS_PER_TRIAL}/{ACTIONS_PER_TRIAL}" in captured.err  # the bar counted one trial's actions
+    assert "warning" not in captured.err  # the GIF replay reproduced the recorded trial
+    assert trials_file.read_bytes().startswith(first_bytes)
+    trials = _lines(trials_file)
+    assert [t["seed"] for t in trials] == [3, 4]
+    for t in trials:
+        assert t["method"] == "to" and t["budget"] == "low"
+        assert isinstance(t["dropped"], bool) and 0.0 <= t["angle_deg"] <= 180.0
+        assert len(t["plan_s"]) == ACTIONS_PER_TRIAL and all(s > 0 for s in t["plan_s"])
+        assert [s["name"] for s in t["subtasks"]] == ["pregrasp", "regrasp", "turn"]
+        assert [len(s["iterations"]) for s in t["subtasks"]] == [1, 12, 12]
+        actions = np.load(out / t["actions_file"])
+        assert actions.shape == (ACTIONS_PER_TRIAL, 16) and np.isfinite(actions).all()
+    assert trials[0]["config_hash"] == trials[1]["config_hash"]
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["complete"] is True and summary["seeds"] == [3, 4] and summary["trials"] == 2
+    for key, value in trial_statistics(trials).items():
+        assert summary[key] == pytest.approx(value), key
+
+    frames = imageio.mimread(out / "trial_3.gif")
+    assert len(frames) > 1 and frames[0].shape[:2] == (48, 64)
+
+    # 3. Nothing left to run: the summary is rewritten from the file, no trial added.
+    assert main([*argv, "--trials", "2"]) == 0
+    assert "2 of 2 trials already in" in capsys.readouterr().out
+    assert len(_lines(trials_file)) == 2
+
+    # 4. Another configuration may not be mixed into the same directory.
+    assert main(["evaluate", "--budget", "low", "--seed", "3", "--trials", "3", "--out", str(out)]) == 2
+    assert "--out:" in capsys.readouterr().err
+
+    # 5. The demo runs the same seed in one world and gets the evaluated trial's result.
+    assert main(["demo", "--budget", "low", "--seed", "4", "--params", params]) == 0
+    text = capsys.readouterr().out
+    assert f"{trials[1]['angle_deg']:.1f} deg" in text
+    assert "yaw turned" in text and ("dropped" in text)
+    assert f"({ACTIONS_PER_TRIAL} actions)" in text
