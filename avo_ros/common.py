@@ -90,17 +90,8 @@ def run_node(
     # the process uncleanly and SIGINT waits for the next callback to run.
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.ALL)
     node: Node | None = None
-    code = 0
     try:
-        try:
-            node = factory(cfg, context)
-        except Exception as exc:
-            if not context.ok():  # stopped (Ctrl-C / SIGTERM) while starting up: a clean exit
-                return 0
-            if isinstance(exc, (ValueError, OSError)):  # bad config, unreadable checkpoint, ...
-                print(f"{description}: cannot start: {exc}", file=sys.stderr)
-                return 2
-            raise
+        node = factory(cfg, context)
         node.get_logger().info("ready")
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
@@ -110,8 +101,15 @@ def run_node(
             pass
         finally:
             executor.shutdown(timeout_sec=0.5)
+    except Exception as exc:
+        if not context.ok():  # stopped (Ctrl-C / SIGTERM) while starting up: a clean exit
+            return 0
+        if isinstance(exc, (ValueError, OSError)):  # bad config, unreadable checkpoint, ...
+            print(f"{description}: cannot start: {exc}", file=sys.stderr)
+            return 2
+        raise
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
-    return code
+    return 0
