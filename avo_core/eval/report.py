@@ -326,6 +326,14 @@ def replace_marked_section(path: str | Path, content: str) -> None:
     os.replace(tmp, path)
 
 
+def _shown(path: str | Path) -> str:
+    """``path`` relative to the working directory when inside it (no machine paths in a README)."""
+    try:
+        return Path(path).resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def _run(args: argparse.Namespace) -> int:
     try:
         evaluations = [load_evaluation(d) for d in args.dirs]
@@ -338,9 +346,10 @@ def _run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
         plot = box_plot(evaluations, args.plot) if args.plot else None
-        command = "avo report " + " ".join(str(d) for d in args.dirs)
-        if args.plot:
-            command += f" --plot {args.plot}"
+        command = " ".join(["avo report", *(_shown(d) for d in args.dirs)])
+        for flag, value in (("--out", args.out), ("--plot", args.plot), ("--readme", args.readme)):
+            if value:
+                command += f" {flag} {_shown(value)}"
         print(render_markdown(evaluations, Path.cwd(), plot, command), end="")
         if args.out:
             out = Path(args.out)
