@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import yaml
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -54,6 +55,32 @@ def register_type(store: Typestore, type_name: str) -> None:
             register_type(store, f"{m.group(1)}/msg/{m.group(2)}")
     text = _msg_file(type_name).read_text(encoding="utf-8")
     store.register(get_types_from_msg(text, type_name))
+
+
+def _time(d: Any) -> QosTime:
+    ns = int(d.nanoseconds)
+    return QosTime(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def offered_qos(node: Any, topic: str) -> list[Qos]:
+    """The QoS each publisher of ``topic`` offers, as rosbag2 stores it (``ros2 bag play`` reuses it)."""
+    out = []
+    for info in node.get_publishers_info_by_topic(topic):
+        q = info.qos_profile
+        out.append(
+            Qos(
+                history=QosHistory(int(q.history)),
+                depth=int(q.depth),
+                reliability=QosReliability(int(q.reliability)),
+                durability=QosDurability(int(q.durability)),
+                deadline=_time(q.deadline),
+                lifespan=_time(q.lifespan),
+                liveliness=QosLiveliness(int(q.liveliness)),
+                liveliness_lease_duration=_time(q.liveliness_lease_duration),
+                avoid_ros_namespace_conventions=bool(q.avoid_ros_namespace_conventions),
+            )
+        )
+    return out
 
 
 def record(
@@ -92,7 +119,9 @@ def record(
                     out.write(f"skipping {topic}: {exc}\n")
                     subs[topic] = None
                     return
-                conn = writer.add_connection(topic, type_name, typestore=store)
+                conn = writer.add_connection(
+                    topic, type_name, typestore=store, offered_qos_profiles=offered_qos(node, topic)
+                )
                 counts[topic] = 0
 
                 def on_raw(data: bytes, conn: Any = conn, topic: str = topic) -> None:

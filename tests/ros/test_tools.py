@@ -115,6 +115,14 @@ def test_bag_record_then_read_back_self_described(publisher, tmp_path: Path, cap
     assert s["topics"]["/avo/state"]["type"] == "avo_msgs/msg/TaskState"
     assert s["topics"]["/avo/state"]["count"] >= 10
     assert s["topics"]["/avo/events"]["count"] == 1
+    # the publishers' QoS is stored, so a replay can latch /avo/events again
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    qos = {
+        t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+        for t in meta["topics_with_message_count"]
+    }
+    assert [q["durability"] for q in qos["/avo/events"]] == ["transient_local"]
+    assert [q["reliability"] for q in qos["/avo/state"]] == ["reliable"]
     # read it back with rosbags using only the definitions stored in the bag
     store = get_typestore(Stores.EMPTY)
     with Reader(out) as reader:
