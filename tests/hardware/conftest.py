@@ -30,7 +30,7 @@ class Rig:
     def __init__(self, overrides: dict | None = None, start_driver: bool = True) -> None:
         # Tests of other behaviours use a lenient silent-bus threshold so that scheduler jitter on
         # a loaded CI machine cannot trip it; the fault tests set the shipped value explicitly.
-        hw = {"fault": {"silent_ms": 80}}
+        hw = {"fault": {"silent_ms": 500}}
         for section, values in (overrides or {}).items():
             hw.setdefault(section, {}).update(values)
         self.cfg = load_config(overrides={"hardware": hw})

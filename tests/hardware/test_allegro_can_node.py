@@ -20,7 +20,7 @@ from hardware_bridge.rosnode import qos  # noqa: E402
 
 def test_node_publishes_states_and_follows_commands(ros_graph):
     # lenient silent-bus threshold: scheduler jitter on a loaded machine must not trip it here
-    hw = {"emulator": {"channel": f"node-{uuid.uuid4().hex}"}, "fault": {"silent_ms": 80}}
+    hw = {"emulator": {"channel": f"node-{uuid.uuid4().hex}"}, "fault": {"silent_ms": 500}}
     cfg = load_config(overrides={"hardware": hw})
     node = ros_graph.add(AllegroCanNode(cfg, context=ros_graph.context, emulate=True))
     probe = ros_graph.node("probe")

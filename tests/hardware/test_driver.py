@@ -114,7 +114,7 @@ def test_silent_bus_turns_servos_off_within_20_ms(rig_factory):
     em.set_silent(True)
     wait_for(lambda: drv.mode == "fault", timeout=1.0, what="fault")
     (t_fault, _, msg), *_ = [e for e in drv.events if e[1] == "fault"]
-    assert t_fault - t0 < 0.020, f"reacted after {1000 * (t_fault - t0):.1f} ms"
+    assert 0.0 < t_fault - t0 < 0.020, f"reacted after {1000 * (t_fault - t0):.1f} ms"
     assert "silent bus" in msg and "servos off" in msg
     wait_for(lambda: not em.servo_on, what="servo off frame at the hand")
     assert not drv.command(["joint_1.0"], [0.5]).accepted
@@ -140,9 +140,10 @@ def test_silent_bus_with_hold_policy_keeps_servos_on(rig_factory):
 
 def test_dropped_and_late_frames_are_held_through(rig):
     drv, em = rig.driver, rig.emulator
-    em.drop_frames(2, finger=1)  # two periods without finger 1: a 9 ms gap
+    # (gaps well above late_ms = 6 ms, so that a loaded machine's report bursts cannot hide them)
+    em.drop_frames(4, finger=1)  # four periods without finger 1: a 15 ms gap
     wait_for(lambda: rig.kinds("late"), timeout=1.0, what="late cycle after dropped frames")
-    em.delay_frames(0.006, 3)  # three report instants sent 6 ms late: a 9 ms gap
+    em.delay_frames(0.010, 3)  # three report instants sent 10 ms late: a 13 ms gap
     wait_for(lambda: len(rig.kinds("late")) >= 2, timeout=1.0, what="late cycle after delayed frames")
     n = drv.cycles
     time.sleep(0.05)
@@ -213,5 +214,5 @@ def test_lost_interface_is_a_fault_within_20_ms(rig_factory):
     rig.bus.shutdown()  # the driver's CAN interface disappears (adapter unplugged)
     wait_for(lambda: rig.driver.mode == "fault", timeout=1.0, what="fault")
     (t_fault, _, msg), *_ = [e for e in rig.driver.events if e[1] == "fault"]
-    assert t_fault - t0 < 0.020 and "CAN read failed" in msg and "servos off" in msg
+    assert 0.0 < t_fault - t0 < 0.020 and "CAN read failed" in msg and "servos off" in msg
     assert not rig.driver.lib_cmd("pdControl").accepted

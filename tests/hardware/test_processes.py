@@ -23,7 +23,7 @@ def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp
     params = tmp_path / "params.yaml"
     # lenient silent-bus threshold: two Python processes on a loaded CI machine; the dry run is
     # asked for the way a launcher does it, in the parameter file
-    params.write_text("hardware:\n  emulate: true\n  fault:\n    silent_ms: 80\n")
+    params.write_text("hardware:\n  emulate: true\n  fault:\n    silent_ms: 500\n")
     cfg = load_config(params)
     modules = bridge_modules(cfg)
     assert modules == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
