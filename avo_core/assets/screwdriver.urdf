@@ -69,18 +69,18 @@
   </joint>
   <link name="handle">
     <inertial>
-      <origin xyz="0 0 0.05" rpy="0 0 0"/>
+      <origin xyz="0 0 0.0495" rpy="0 0 0"/>
       <mass value="0.3"/>
-      <inertia ixx="0.00028000000000000003" ixy="0" ixz="0" iyy="0.00028000000000000003" iyz="0" izz="6e-05"/>
+      <inertia ixx="0.000275025" ixy="0" ixz="0" iyy="0.000275025" iyz="0" izz="6e-05"/>
     </inertial>
     <visual>
-      <origin xyz="0 0 0.05" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.02" length="0.1"/></geometry>
+      <origin xyz="0 0 0.0495" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.02" length="0.099"/></geometry>
       <material name="red"/>
     </visual>
     <collision>
-      <origin xyz="0 0 0.05" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.02" length="0.1"/></geometry>
+      <origin xyz="0 0 0.0495" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.02" length="0.099"/></geometry>
     </collision>
   </link>
   <joint name="cap_joint" type="continuous">

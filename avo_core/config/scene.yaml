@@ -27,8 +27,9 @@ hand:
 screwdriver:
   # Pivot (shaft tip) position in the world frame; orientation is XYZ Euler about it:
   # R = Rx(roll) Ry(pitch) Rz(yaw), the URDF chain pivot_x -> pivot_y -> pivot_z.
-  # Parts along the object z axis from the pivot: shaft [0, L_s], handle [L_s, L_s + L_h],
-  # cap = the top cap_thickness of that span (its top face is the cap centre, 0.2 m up).
+  # Parts along the object z axis from the pivot: shaft [0, L_s], then handle_length split
+  # into the handle's solid [L_s, L_s + L_h - t_c] and the free cap on top of it (its top face
+  # centre is the cap centre, 0.2 m up; only the cap reaches the top face).
   # avo_core/assets/screwdriver.urdf is generated from these numbers by
   # `python -m avo_core.robots.urdf_gen` (a test keeps the two equal).
   pivot_pos: [0.0, 0.0, 1.205]

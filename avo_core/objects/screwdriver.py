@@ -1,18 +1,18 @@
 """The screwdriver as the planner sees it: a union of capped cylinders pivoting about its tip.
 
 Object frame: origin at the pivot (shaft tip), z along the screwdriver axis. Bottom to top
-(``cfg["scene"]["screwdriver"]``): shaft [0, Ls] radius rs, handle [Ls, Ls + Lh] radius rh,
-cap [Ls + Lh - tc, Ls + Lh] radius rc (its top face is the top of the screwdriver, as in
-``screwdriver.urdf``). The cap turns freely about z, which leaves its geometry unchanged.
+(``cfg["scene"]["screwdriver"]``): shaft [0, Ls] radius rs, handle [Ls, Ls + Lh - tc] radius
+rh, cap [Ls + Lh - tc, Ls + Lh] radius rc (its top face is the top of the screwdriver), as in
+``screwdriver.urdf``. The cap turns freely about z, which leaves its geometry unchanged.
 Pose: XYZ Euler angles e = (phi, theta, psi), p_world = pivot + R(e) p_obj (see ``rotations``).
 
 Everything is closed form and batched over leading dimensions, float32 or float64:
 each part has the exact capped-cylinder signed distance (negative inside); the union takes
-the minimum (ties within rounding go to the higher part), which is exact outside the object
-and continuous everywhere, including the handle/cap rim. Inside, it is the depth below the
-nearest part's surface (the sign is right; the magnitude can underestimate the union's depth
-next to an interface such as the shaft/handle joint). For a fingertip sphere (centre p,
-radius r) the contact quantities are
+the minimum (ties within rounding, as on the handle/cap seam, go to the higher part), which
+is exact outside the object and continuous everywhere, including the handle/cap rim. Inside,
+it is the depth below the nearest part's surface: the sign is right, the magnitude can
+underestimate the union's depth next to an interface such as the shaft/handle joint. For a
+fingertip sphere (centre p, radius r) the contact quantities are
 
     dist = sdf(p) - r,   normal n = grad sdf(p),   point c = p - sdf(p) n  (on the surface),
 
@@ -128,14 +128,15 @@ class Screwdriver:
         for name, v in (("handle_length", lh), ("cap_radius", rc), ("cap_thickness", tc)):
             if v <= 0.0:
                 raise ValueError(f"scene.screwdriver.{name} must be > 0, got {v}")
-        if tc > lh:
-            raise ValueError(f"scene.screwdriver.cap_thickness ({tc}) must not exceed handle_length ({lh})")
+        if tc >= lh:
+            raise ValueError(f"scene.screwdriver.cap_thickness ({tc}) must be less than handle_length ({lh})")
         top = ls + lh
         self.length = top
         # Per part (shaft, handle, cap): radius, axial centre, half length; (3,) each.
         self.radius = self._t([rs, rh, rc])
-        self.z_mid = self._t([0.5 * ls, ls + 0.5 * lh, top - 0.5 * tc])
-        self.half = self._t([0.5 * ls, 0.5 * lh, 0.5 * tc])
+        lb = lh - tc  # the handle's solid ends where the cap begins
+        self.z_mid = self._t([0.5 * ls, ls + 0.5 * lb, top - 0.5 * tc])
+        self.half = self._t([0.5 * ls, 0.5 * lb, 0.5 * tc])
         self.cap_center = self._t([0.0, 0.0, top])  # centre of the cap's top face, object frame
         self.pivot = self._t([float(v) for v in sd["pivot_pos"]])  # world
         masses = [float(sd["shaft_mass"]), float(sd["handle_mass"]), float(sd["cap_mass"])]
@@ -162,8 +163,8 @@ class Screwdriver:
         return d_parts.gather(-1, self._nearest(d_parts)[..., None])[..., 0]
 
     def _nearest(self, d_parts: Tensor) -> Tensor:
-        """Index (...) of the nearest part; among parts tied to rounding (the cap's faces coincide
-        with the handle's top and side) the higher one wins, so the top face reports "cap"."""
+        """Index (...) of the nearest part; among parts tied to rounding (the cap's side continues
+        the handle's, so points beside the seam are equidistant) the higher one wins."""
         return (d_parts - self._tie_bias).argmin(dim=-1)
 
     def _parts(self, p: Tensor) -> tuple[Tensor, Tensor]:

@@ -266,8 +266,9 @@ def screwdriver_urdf(sd: Mapping[str, Any]) -> str:
     ``pivot_base`` is the shaft tip (load it fixed at ``pivot_pos``). Joints ``pivot_x``,
     ``pivot_y`` (limited to +-``tilt_joint_limit``) and ``pivot_z`` (continuous) give the
     orientation R = Rx(roll) Ry(pitch) Rz(yaw). ``shaft`` (and ``handle``, fixed to it) are
-    cylinders along the object z axis from the pivot; ``cap`` sits on top of the handle on the
-    continuous ``cap_joint`` about the same axis, its top face at shaft + handle length.
+    cylinders along the object z axis from the pivot; ``cap`` is the top ``cap_thickness`` of
+    the handle's length, a separate disk on the continuous ``cap_joint`` about the same axis,
+    its top face at shaft + handle length (the handle's solid ends below it).
     Damping is deliberately absent (the simulator applies it, see SIMULATION.md).
     """
     rs, ls, ms = float(sd["shaft_radius"]), float(sd["shaft_length"]), float(sd["shaft_mass"])
@@ -328,12 +329,15 @@ def screwdriver_urdf(sd: Mapping[str, Any]) -> str:
     out.append(_geometry_pair((0.0, 0.0, 0.5 * ls), _cylinder(rs, ls), "grey"))
     out.append("  </link>\n")
     out.append(_joint("handle_joint", "fixed", "shaft", "handle", (0.0, 0.0, ls)))
+    # The handle's solid stops where the cap begins, so a finger on the top face touches the
+    # free cap only (if both reached the top, the handle would hold the index finger too).
+    lb = lh - tc
     out.append('  <link name="handle">\n')
-    out.append(_inertial(mh, (0.0, 0.0, 0.5 * lh), _cylinder_inertia(mh, rh, lh)))
-    out.append(_geometry_pair((0.0, 0.0, 0.5 * lh), _cylinder(rh, lh), "red"))
+    out.append(_inertial(mh, (0.0, 0.0, 0.5 * lb), _cylinder_inertia(mh, rh, lb)))
+    out.append(_geometry_pair((0.0, 0.0, 0.5 * lb), _cylinder(rh, lb), "red"))
     out.append("  </link>\n")
-    # The cap link's origin is the centre of its top face (lh above the handle origin); the
-    # disk hangs below it, overlapping the handle's top millimetre.
+    # The cap link's origin is the centre of its top face (handle_length above the handle
+    # origin); the disk hangs below it, on top of the handle's solid.
     out.append(
         _joint(
             "cap_joint",

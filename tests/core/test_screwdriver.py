@@ -36,7 +36,7 @@ def _t(*xs: float) -> torch.Tensor:
 def _brute_force_sdf(pt: np.ndarray) -> float:
     """Distance to the union by sampling each part's surface densely (slow, independent)."""
     best = math.inf
-    parts = [(RS, 0.0, LS), (RH, LS, TOP)]  # the cap has the handle's radius inside its top mm
+    parts = [(RS, 0.0, LS), (RH, LS, TOP)]  # handle + cap: one cylinder (same radius)
     x, y, z = pt
     rho = math.hypot(x, y)
     inside = any(rho <= r and z0 <= z <= z1 for r, z0, z1 in parts)
@@ -72,17 +72,9 @@ def test_sdf_is_zero_on_the_outer_surface(part, s, ang, face):
     else:
         z = zm - h if face == "bottom" else zm + h
         pt = _t(r * s * math.cos(ang), r * s * math.sin(ang), z)
-    d = float(SD.sdf(pt))
-    # Faces inside the union: the cap's underside lies in the handle (d < 0); the shaft's top
-    # and the handle's bottom within the shaft's radius are their shared interface (d = 0
-    # there, an artefact of the min-union, irrelevant for fingertips outside).
-    name = PARTS[part]
-    buried = (name == "cap" and face == "bottom" and s < 1.0) or (
-        (name, face) in (("shaft", "top"), ("handle", "bottom")) and s * r < RS
-    )
-    assert d <= 1e-12
-    if not buried:
-        assert abs(d) < 1e-12
+    # The parts touch without overlapping: each face is on the surface or on an interface
+    # between two parts (the shaft/handle and handle/cap joints), where the min-union is 0 too.
+    assert abs(float(SD.sdf(pt))) < 1e-12
 
 
 @settings(max_examples=200, deadline=None)
@@ -238,6 +230,38 @@ def test_sdf_matches_pybullet_closest_points_on_the_urdf():
             assert abs(theirs - ours) < 5e-4, (p_obj, e, ours, theirs)
             n_checked += 1
         assert n_checked > 20
+    finally:
+        p.disconnect(physicsClientId=cid)
+
+
+def test_only_the_free_cap_reaches_the_top_face_in_the_urdf():
+    """A fingertip pressed on the top touches the cap link, not the handle (else the cap is not free)."""
+    sdc = CFG["scene"]["screwdriver"]
+    cid = p.connect(p.DIRECT)
+    try:
+        body = p.loadURDF(
+            str(urdf_gen.SCREWDRIVER_FILE),
+            sdc["pivot_pos"],
+            useFixedBase=True,
+            flags=p.URDF_USE_IMPLICIT_CYLINDER,
+            physicsClientId=cid,
+        )
+        links = {
+            p.getJointInfo(body, j, physicsClientId=cid)[12].decode(): j
+            for j in range(p.getNumJoints(body, physicsClientId=cid))
+        }
+        sphere = p.createCollisionShape(p.GEOM_SPHERE, radius=0.012, physicsClientId=cid)
+        top = np.asarray(sdc["pivot_pos"]) + np.array([0.0, 0.0, TOP])
+        for offset in ([0.0, 0.0], [0.008, 0.0], [0.0, -0.015]):
+            centre = top + np.array([*offset, 0.012 - 0.0003])  # 0.3 mm into the top face
+            ball = p.createMultiBody(0.0, sphere, basePosition=centre.tolist(), physicsClientId=cid)
+            near = p.getClosestPoints(body, ball, 0.0005, physicsClientId=cid)
+            touched = {pt[3] for pt in near if pt[8] < 0.0}
+            assert touched == {links["cap"]}, (offset, touched)
+            p.removeBody(ball, physicsClientId=cid)
+        # And the model agrees: the nearest part there is the cap.
+        c = SD.sphere_contact(_t(0.0, 0.0, TOP + 0.012 - 0.0003), 0.012)
+        assert PARTS[int(c.part)] == "cap" and abs(float(c.dist) + 0.0003) < 1e-12
     finally:
         p.disconnect(physicsClientId=cid)
 
