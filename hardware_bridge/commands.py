@@ -15,10 +15,10 @@ import sys
 import time
 
 
-def _bus_args(p: argparse.ArgumentParser) -> None:
+def _bus_args(p: argparse.ArgumentParser, default: str = "hardware.can.interface / channel") -> None:
     p.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
-    p.add_argument("--interface", default=None, help="python-can interface (default hardware.can.interface)")
-    p.add_argument("--channel", default=None, help="python-can channel (default hardware.can.channel)")
+    p.add_argument("--interface", default=None, help=f"python-can interface (default {default})")
+    p.add_argument("--channel", default=None, help="python-can channel (see --interface)")
     p.add_argument("--port", type=int, default=None, help="UDP port for the udp_multicast interface")
 
 
@@ -145,8 +145,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--emulate", action="store_true", help="check the in-process emulator instead of a bus")
     p.set_defaults(func=_can_check)
 
-    p = sub.add_parser("hand-emulator", help="run the Allegro V4 firmware emulator on a CAN bus")
-    _bus_args(p)
+    p = sub.add_parser(
+        "hand-emulator",
+        help="run the Allegro V4 firmware emulator on a CAN bus",
+        description="Point a driver at the same bus, e.g. hardware.can.interface: udp_multicast, "
+        "channel: 239.74.163.2 in its --params file (or socketcan on a vcan device).",
+    )
+    _bus_args(p, "udp_multicast on group 239.74.163.2")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--status-every", type=float, default=1.0, help="seconds between status lines")
     p.add_argument("--silent-after", type=float, default=None, help="go silent after this many seconds")
