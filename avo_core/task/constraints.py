@@ -159,13 +159,17 @@ class ModeConstraints:
         fingers = mode.fingers
         self.cap = None if params.cap_finger is None else fingers.index(params.cap_finger)
         self.cap_in_contact = self.cap is not None and self.cap in lay.contact
-        self.min_force = [params.min_normal_force[fingers[f]] for f in lay.contact]
+        self.min_force = torch.tensor(
+            [params.min_normal_force[fingers[f]] for f in lay.contact], dtype=self.dtype, device=self.device
+        )
 
         k = params.pyramid_sides
         ang = torch.arange(k, dtype=self.dtype, device=self.device) * (2.0 * math.pi / k)
         self.facets = torch.stack([torch.cos(ang), torch.sin(ang)], -1)  # (k, 2)
         self.mu_facet = params.friction_mu * math.cos(math.pi / k)
         self.mu_pivot = params.pivot_mu_factor * params.friction_mu * math.cos(math.pi / k)
+        mu_col = torch.full((k, 1), -self.mu_pivot, dtype=self.dtype, device=self.device)
+        self.pivot_cone = torch.cat([self.facets, mu_col], -1)  # (k, 3): rows of the pivot pyramid
         g = params.gravity * screwdriver.planner_mass
         self.gravity_force = torch.tensor([0.0, 0.0, -g], dtype=self.dtype, device=self.device)
         self.com = screwdriver.com
@@ -256,9 +260,9 @@ class ModeConstraints:
             # 1. contact
             eq[:, row : row + nc] = sd_all[:, ci]
             if jacobians:
+                ejc[:, row : row + nc, O] = sc.ddist_de[:, ci]
                 for j, fi in enumerate(ci):
                     ejc[:, row + j, finger_q(fi)] = dsd_dq_all[:, fi]
-                    ejc[:, row + j, O] = sc.ddist_de[:, fi]
             row += nc
 
             # 2. rolling: tangential part of J_c (q_t - q_{t-1}) - omega x (p_c - p_pivot)
@@ -302,18 +306,17 @@ class ModeConstraints:
                     - cross(om[:, :, None], dpc_do.transpose(-1, -2))
                 )  # (M, nc, 3 angle, 3)
                 du_dop = -cross(dom_p.transpose(-1, -2), rel[:, :, None])
-                for b, (tb, dtb) in enumerate(((t1, dt1), (t2, dt2))):
-                    gn = _vm(u, dtb)  # (M, nc, 3): d(t.u)/dn through t
-                    r_q = _mv(du_dq, tb) + _vm(gn, dn_dq)  # (M, nc, 4)
-                    r_qp = _mv(du_dqp, tb)
-                    r_o = _mv(du_do, tb) + _vm(gn, dn_do)
-                    r_op = _mv(du_dop, tb)
-                    for j, fi in enumerate(ci):
-                        rr = row + 2 * j + b
-                        ejc[:, rr, finger_q(fi)] = r_q[:, j]
-                        ejc[:, rr, O] = r_o[:, j]
-                        ejp[:, rr, finger_q(fi)] = r_qp[:, j]
-                        ejp[:, rr, O] = r_op[:, j]
+                tm = torch.stack([t1, t2], -2)  # (M, nc, 2, 3)
+                gn = torch.stack([_vm(u, dt1), _vm(u, dt2)], -2)  # (M, nc, 2, 3): d(t_b . u)/dn via t_b
+                r_q = tm @ du_dq.transpose(-1, -2) + gn @ dn_dq  # (M, nc, 2, 4)
+                r_qp = tm @ du_dqp.transpose(-1, -2)
+                r_o = tm @ du_do.transpose(-1, -2) + gn @ dn_do  # (M, nc, 2, 3)
+                r_op = tm @ du_dop.transpose(-1, -2)
+                ejc[:, row : row + 2 * nc, O] = r_o.reshape(m, 2 * nc, 3)
+                ejp[:, row : row + 2 * nc, O] = r_op.reshape(m, 2 * nc, 3)
+                for j, fi in enumerate(ci):
+                    ejc[:, row + 2 * j : row + 2 * j + 2, finger_q(fi)] = r_q[:, j]
+                    ejp[:, row + 2 * j : row + 2 * j + 2, finger_q(fi)] = r_qp[:, j]
             row += 2 * nc
 
             # 3a. object force and torque balance (about the pivot, gravity at the centre of mass)
@@ -377,8 +380,7 @@ class ModeConstraints:
             fric = ft1[..., None] * self.facets[:, 0] + ft2[..., None] * self.facets[:, 1]
             fric = fric - self.mu_facet * fn[..., None]  # (M, nc, k)
             ineq[:, irow : irow + k * nc] = fric.reshape(m, k * nc)
-            fmin = torch.tensor(self.min_force, dtype=dt, device=dev)
-            ineq[:, irow + k * nc : irow + (k + 1) * nc] = fmin - fn
+            ineq[:, irow + k * nc : irow + (k + 1) * nc] = self.min_force - fn
             if jacobians:
                 d1 = self.facets[:, 0][:, None]  # (k, 1)
                 d2 = self.facets[:, 1][:, None]
@@ -404,8 +406,7 @@ class ModeConstraints:
             piv = fe[:, 0:1] * self.facets[:, 0] + fe[:, 1:2] * self.facets[:, 1] - self.mu_pivot * fe[:, 2:3]
             ineq[:, irow : irow + k] = piv
             if jacobians:
-                cone = torch.cat([self.facets, torch.full((k, 1), -self.mu_pivot, dtype=dt, device=dev)], -1)
-                ijc[:, irow : irow + k, lay.env_force] = cone
+                ijc[:, irow : irow + k, lay.env_force] = self.pivot_cone
             irow += k
 
         # 5. cap region: the cap finger's contact point within a radius of the cap's top centre

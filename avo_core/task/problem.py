@@ -278,12 +278,14 @@ def make_problem(
     zeta: Tensor | None = None,
     device: str | torch.device | None = None,
     dtype: torch.dtype | None = None,
+    goal: Tensor | None = None,
 ) -> ContactTrajectoryProblem:
     """The problem of sub-task ``subtask`` from measured planner states.
 
     start_state: (B, 15) (12 planned joints, roll, pitch, yaw). horizon: knots T (default the
     sub-task's; the runner passes T, T-1, ..., 1 as steps execute). zeta: (B,) yaw at the
-    start of the sub-task (default the start states' yaw): goal = (roll, pitch, zeta + yaw_offset).
+    start of the sub-task (default the start states' yaw): goal = (roll, pitch, zeta + yaw_offset)
+    from the task file, unless ``goal`` (B, 3) gives the goal orientation explicitly.
     device/dtype default to start_state's.
     """
     sub = task.subtask(subtask)
@@ -304,8 +306,12 @@ def make_problem(
     else:
         _check_tensor(zeta, (b,), f"zeta (B,) with B = {b}")
         yaw0 = zeta.to(device=dev, dtype=dtype)
-    g = sub.goal
-    goal = torch.stack(
-        [torch.full_like(yaw0, g.roll), torch.full_like(yaw0, g.pitch), yaw0 + g.yaw_offset], -1
-    )
-    return ContactTrajectoryProblem(task, sub, start, goal, cfg, horizon, dev, dtype)
+    if goal is None:
+        g = sub.goal
+        o_goal = torch.stack(
+            [torch.full_like(yaw0, g.roll), torch.full_like(yaw0, g.pitch), yaw0 + g.yaw_offset], -1
+        )
+    else:
+        _check_tensor(goal, (b, 3), f"goal (B, 3) with B = {b}")
+        o_goal = goal.to(device=dev, dtype=dtype)
+    return ContactTrajectoryProblem(task, sub, start, o_goal, cfg, horizon, dev, dtype)

@@ -264,6 +264,10 @@ def test_goal_from_zeta_and_start_yaw() -> None:
         make_problem(TASK, "turn", start, CFG, zeta=zeta).goal[:, 2], zeta - math.pi / 2
     )
     torch.testing.assert_close(make_problem(TASK, "regrasp", start, CFG).goal[:, 2], start[:, 14])
+    explicit = torch.tensor([[0.0, 0.1, 1.0], [0.0, 0.0, -1.0]], dtype=torch.float64)
+    torch.testing.assert_close(make_problem(TASK, "turn", start, CFG, goal=explicit).goal, explicit)
+    with pytest.raises(ValueError, match=r"goal \(B, 3\) with B = 2"):
+        make_problem(TASK, "turn", start, CFG, goal=explicit[:, :2])
 
 
 def test_float32_matches_float64() -> None:
