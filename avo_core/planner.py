@@ -169,10 +169,12 @@ class SubtaskPlanner:
     def action(self, state: Tensor, best: Tensor) -> Tensor:
         """Joint targets (B, 16) of the first knot: q + dq for the planned joints, ring held."""
         q_planned = state[:, :12] + best[:, 0, self.layout.dq]
-        q = full_joints(q_planned, self._ring)
-        return torch.minimum(torch.maximum(q, self._q_lo), self._q_hi)
+        return self.clamp(full_joints(q_planned, self._ring))
 
     def final_configuration(self, best: Tensor) -> Tensor:
-        """Joint targets (B, 16) of the last knot of a plan (the pregrasp executes only these)."""
-        q = full_joints(best[:, -1, self.layout.q], self._ring)
+        """Joint configuration (B, 16) of the last knot of a plan (the pregrasp executes only this)."""
+        return full_joints(best[:, -1, self.layout.q], self._ring)
+
+    def clamp(self, q: Tensor) -> Tensor:
+        """Joint targets (B, 16) clamped inside the joint limits less the task's margin."""
         return torch.minimum(torch.maximum(q, self._q_lo), self._q_hi)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from avo_core.eval.metrics import angle_difference, degrees, is_dropped
+from avo_core.grasp import press_offsets
 from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
 from avo_core.solver.problem import Initializer
 from avo_core.task import TaskSpec, planner_state
@@ -156,6 +157,11 @@ def run_batch(
         if pregrasp:
             step = planner.plan(state)
             q_target = planner.final_configuration(step.best)
+            press = cfg["runner"]["pregrasp"]
+            q_target = planner.clamp(
+                q_target
+                + press_offsets(cfg, q_target, state[:, 12:15], press["fingers"], float(press["press_force"]))
+            )
             obs = env.step(q_target.numpy())
             state = _state(obs, dtype)
             states.append(state.numpy().copy())
