@@ -5,8 +5,11 @@
 - the object's angular displacement between two knots from quaternions,
   omega = 2 vec((Q_t - Q_{t-1}) Q_{t-1}^*) = 2 vec(Q_t Q_{t-1}^*), with d omega / d o;
 - a smooth orthonormal tangent frame (t1, t2) of a unit normal n and its derivative
-  (Duff et al.'s branch-free basis around the world z axis; singular only for n = -z,
-  a normal pointing straight down, which no planned contact has).
+  (Duff et al.'s branch-free basis, turned so that its one singular normal is
+  TANGENT_POLE = (1, 1, -1)/sqrt(3): pointing down and sideways, a direction the
+  screwdriver's normals take only on the lower rims of shaft and handle, where no finger
+  makes contact; the cap top (+z), the handle side (horizontal) and even the handle's
+  bottom face (-z) stay far from it).
 
 Quaternions here are (w, x, y, z), Hamilton product. Every function broadcasts over
 leading dimensions ``(...)``.
@@ -99,13 +102,19 @@ def angular_displacement(o_prev: Tensor, o_cur: Tensor) -> tuple[Tensor, Tensor,
     return omega, d_prev.transpose(-1, -2), d_cur.transpose(-1, -2)
 
 
-def tangent_frame(n: Tensor, eps: float = 1e-9) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Tangent vectors of a unit normal and their derivatives with respect to n.
+_S3, _S2, _S6 = 3.0**0.5, 2.0**0.5, 6.0**0.5
+# Rows u1, u2, -pole: a rotation taking TANGENT_POLE to -z (u1 x u2 = -pole).
+_POLE_ROT = (
+    (1.0 / _S2, -1.0 / _S2, 0.0),
+    (1.0 / _S6, 1.0 / _S6, 2.0 / _S6),
+    (-1.0 / _S3, -1.0 / _S3, 1.0 / _S3),
+)
+TANGENT_POLE = (1.0 / _S3, 1.0 / _S3, -1.0 / _S3)
 
-    n (..., 3) -> t1, t2 (..., 3) with (t1, t2, n) right-handed orthonormal for |n| = 1, and
-    dt1, dt2 (..., 3, 3) with dt[..., i, j] = d t_i / d n_j. Singular at n = (0, 0, -1).
-    """
-    x, y, z = n.unbind(-1)
+
+def _basis_about_z(m: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Duff et al.'s basis of a unit m (..., 3), singular at m = -z, and d t / d m."""
+    x, y, z = m.unbind(-1)
     a = 1.0 / (1.0 + z).clamp_min(eps)
     b = -x * y * a
     zero = torch.zeros_like(x)
@@ -113,7 +122,7 @@ def tangent_frame(n: Tensor, eps: float = 1e-9) -> tuple[Tensor, Tensor, Tensor,
     t1 = torch.stack([one - x * x * a, b, -x], -1)
     t2 = torch.stack([b, one - y * y * a, -y], -1)
     a2 = a * a
-    # Columns: d/dx, d/dy, d/dz.
+    # dt[..., i, j] = d t_i / d m_j.
     dt1 = torch.stack(
         [
             torch.stack([-2 * x * a, zero, x * x * a2], -1),
@@ -131,3 +140,21 @@ def tangent_frame(n: Tensor, eps: float = 1e-9) -> tuple[Tensor, Tensor, Tensor,
         -2,
     )
     return t1, t2, dt1, dt2
+
+
+def tangent_frame(n: Tensor, eps: float = 1e-9) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Tangent vectors of a unit normal and their derivatives with respect to n.
+
+    n (..., 3) -> t1, t2 (..., 3) with (t1, t2, n) right-handed orthonormal for |n| = 1, and
+    dt1, dt2 (..., 3, 3) with dt[..., i, j] = d t_i / d n_j. Smooth except at n = TANGENT_POLE.
+    With P the fixed rotation taking the pole to -z: t_i(n) = P^T b_i(P n), dt_i = P^T db_i P.
+    """
+    rot = torch.tensor(_POLE_ROT, dtype=n.dtype, device=n.device)
+    lead = n.shape[:-1]
+    m = (n.reshape(-1, 3) @ rot.T).reshape(*lead, 3)
+    b1, b2, db1, db2 = _basis_about_z(m, eps)
+    t1 = (b1.reshape(-1, 3) @ rot).reshape(*lead, 3)
+    t2 = (b2.reshape(-1, 3) @ rot).reshape(*lead, 3)
+    dt1 = rot.T @ db1.reshape(-1, 3, 3) @ rot
+    dt2 = rot.T @ db2.reshape(-1, 3, 3) @ rot
+    return t1, t2, dt1.reshape(*lead, 3, 3), dt2.reshape(*lead, 3, 3)

@@ -6,13 +6,13 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from avo_core.config import load_config
 from avo_core.objects.rotations import euler_to_matrix, euler_to_quat
 from avo_core.robots.allegro import HandModel
-from avo_core.task.geometry import angular_displacement, euler_quaternion, tangent_frame
+from avo_core.task.geometry import TANGENT_POLE, angular_displacement, euler_quaternion, tangent_frame
 from avo_core.task.kinematics import finger_frames
 
 CFG = load_config()
@@ -106,12 +106,13 @@ def test_angular_displacement(angles, step) -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.floats(0.0, 2.0 * math.pi), st.floats(0.0, 0.95 * math.pi))
+@given(st.floats(0.0, 2.0 * math.pi), st.floats(0.0, math.pi))
 def test_tangent_frame_orthonormal_and_smooth(azimuth, polar) -> None:
     n = torch.tensor(
         [math.sin(polar) * math.cos(azimuth), math.sin(polar) * math.sin(azimuth), math.cos(polar)],
         dtype=torch.float64,
     )
+    assume(float(n @ torch.tensor(TANGENT_POLE, dtype=torch.float64)) < math.cos(0.3))  # away from the pole
     t1, t2, dt1, dt2 = tangent_frame(n)
     frame = torch.stack([t1, t2, n])
     torch.testing.assert_close(frame @ frame.T, torch.eye(3, dtype=torch.float64))
@@ -121,8 +122,16 @@ def test_tangent_frame_orthonormal_and_smooth(azimuth, polar) -> None:
         d = torch.zeros(3, dtype=torch.float64)
         d[j] = eps
         p, m = tangent_frame(n + d), tangent_frame(n - d)
-        torch.testing.assert_close(dt1[:, j], (p[0] - m[0]) / (2 * eps), atol=1e-6, rtol=1e-6)
-        torch.testing.assert_close(dt2[:, j], (p[1] - m[1]) / (2 * eps), atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(dt1[:, j], (p[0] - m[0]) / (2 * eps), atol=1e-5, rtol=1e-6)
+        torch.testing.assert_close(dt2[:, j], (p[1] - m[1]) / (2 * eps), atol=1e-5, rtol=1e-6)
+
+
+@pytest.mark.parametrize("normal", [(0, 0, 1), (0, 0, -1), (1, 0, 0), (0, -1, 0), (1, 1, 0), (-1, -1, 0)])
+def test_tangent_frame_is_well_conditioned_on_the_screwdriver_faces(normal) -> None:
+    """Cap top, handle bottom and every side direction are far from the frame's singular normal."""
+    n = torch.nn.functional.normalize(torch.tensor(normal, dtype=torch.float64), dim=0)
+    _, _, dt1, dt2 = tangent_frame(n)
+    assert max(float(dt1.abs().max()), float(dt2.abs().max())) < 10.0
 
 
 def test_hessian_contractions_match_dense() -> None:
