@@ -17,7 +17,8 @@ normal), f_e the pivot's force on it (world frame), so the finger feels -f_i.
 Rows per knot (the same at every knot; rows that do not apply at a knot are zero):
 equalities  contact (sd = 0), rolling (2 tangential components of the relative contact
             displacement), force_balance and torque_balance (object, about the pivot,
-            with gravity), cap_spin (the free cap takes no torque about its axis),
+            with gravity), cap_spin (the free cap takes no torque about its axis; only when
+            another finger is in contact too, else the axial torque balance says it),
             joint_balance (J_c^T(-f) + K_p(q_{t-1} + dq_{t-1} - q_t) = 0), free_motion
             (q_t = q_{t-1} + dq_{t-1}), recontact (sd = 0, last knot only), object_still
             (no contact finger);
@@ -159,6 +160,9 @@ class ModeConstraints:
         fingers = mode.fingers
         self.cap = None if params.cap_finger is None else fingers.index(params.cap_finger)
         self.cap_in_contact = self.cap is not None and self.cap in lay.contact
+        # With the cap finger as the only contact, the axial torque balance already says it
+        # exerts no torque about the axis: the cap_spin row would repeat it (a singular dC dC^T).
+        self.cap_spin = self.cap_in_contact and nc > 1
         self.min_force = torch.tensor(
             [params.min_normal_force[fingers[f]] for f in lay.contact], dtype=self.dtype, device=self.device
         )
@@ -184,7 +188,7 @@ class ModeConstraints:
         eq_names += ["contact"] * nc + ["rolling"] * (2 * nc)
         if nc:
             eq_names += ["force_balance"] * 3 + ["torque_balance"] * 3
-        if self.cap_in_contact:
+        if self.cap_spin:
             eq_names += ["cap_spin"]
         eq_names += ["joint_balance"] * (4 * nc) + ["free_motion"] * (4 * nr) + ["recontact"] * nr
         if not nc:
@@ -339,7 +343,7 @@ class ModeConstraints:
             row += 6
 
             # 3b. the free-spinning cap takes no torque about the screwdriver axis
-            if self.cap is not None and self.cap_in_contact:
+            if self.cap is not None and self.cap_spin:
                 j = ci.index(self.cap)
                 fx = cross(rel[:, j], f[:, j])
                 eq[:, row] = _dot(axis_obj, fx)

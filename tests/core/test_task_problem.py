@@ -161,6 +161,7 @@ def test_row_families_per_mode() -> None:
     regrasp = make_problem(TASK, "regrasp", start, CFG)
     assert regrasp.knot_dim == 15 + 12 + 3 + 3
     assert regrasp.eq_names.count("free_motion") == 8 and regrasp.eq_names.count("recontact") == 2
+    assert "cap_spin" not in regrasp.eq_names  # implied by the axial torque balance there
     assert regrasp.ineq_names.count("avoid_contact") == 2
     pre = make_problem(TASK, "pregrasp", start, CFG)
     assert pre.horizon == 4 and pre.knot_dim == 27 and "torque_balance" not in pre.eq_names
