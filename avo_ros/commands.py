@@ -1,4 +1,4 @@
-"""Sub-commands of ``avo`` provided by avo_ros: launch, topic, bag.
+"""Sub-commands of ``avo`` provided by avo_ros: launch, topic, bag, demo-ros.
 
 ROS is imported when a command runs, not when ``avo --help`` builds the parser.
 """
@@ -53,7 +53,7 @@ def _bag(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``avo launch``, ``avo topic`` and ``avo bag`` to the ``avo`` parser."""
+    """Add ``avo launch``, ``avo topic``, ``avo bag`` and ``avo demo-ros`` to the ``avo`` parser."""
     p = sub.add_parser("launch", help="start the ROS node graph against the sim or the hardware")
     p.add_argument("target", choices=["sim", "hardware"], help="which graph (ros.launcher.targets)")
     p.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
@@ -93,3 +93,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = bsub.add_parser("info", help="duration, topics, types and message counts of a bag")
     q.add_argument("path")
     b.set_defaults(func=_bag)
+
+    register_demo(sub)
+
+
+def _demo_ros(args: argparse.Namespace) -> int:
+    from avo_ros.demo import demo
+
+    return demo(args)
+
+
+def register_demo(sub: argparse._SubParsersAction) -> None:
+    """``avo demo-ros``: one task through the launched sim graph (``avo demo`` is the in-process trial)."""
+    d = sub.add_parser(
+        "demo-ros",
+        help="launch the sim node graph, run one task through it, print the result, shut down",
+    )
+    d.add_argument("--method", default="to", help="planning method (avo_core.eval.experiment registry)")
+    d.add_argument("--budget", default="low", help="iteration budget of solver.budgets (default low)")
+    d.add_argument("--seed", type=int, default=0, help="start-state and planner seed (default 0)")
+    d.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
+    d.add_argument("--verbose", action="store_true", help="stream the nodes' output to stderr")
+    d.set_defaults(func=_demo_ros)

@@ -55,6 +55,35 @@ sequencer:
   # /avo/task/start is refused unless a valid state arrived within this many seconds.
   start_requires_state_within_s: 1.0
 
+planner:
+  # Method of the registry in avo_core.eval.experiment (its extra cost terms and initialisers)
+  # and iteration budget of solver.budgets. Sub-task k of a task is planned with the seed
+  # seed * 1000 + k, as the offline runner plans trial `seed`.
+  method: to
+  budget: high
+  seed: 0
+  # true: every sub-task with a value.modes entry gets the J_V term from the value server
+  # (services.evaluate_value), each query waiting at most value.service_timeout_s; a failed
+  # query switches the term off for the rest of that solve (logged, reported in diagnostics).
+  remote_value: false
+  # How long one action is held before the next state is measured, in ROS time (sim time under
+  # /clock). null: sim.action_duration, so the sim graph executes actions like the offline
+  # runner; set seconds here for the hardware.
+  action_duration_s: null
+  # A valid /avo/state older than this (s, ROS time) is not planned from.
+  max_state_age_s: 0.2
+  # Wall-clock seconds the planner waits for a fresh valid state, for the ROS clock to advance,
+  # or for the sequencer to acknowledge a report before it aborts the task.
+  stall_timeout_s: 10.0
+  # torch device of the solver.
+  device: cpu
+
+demo:
+  # `avo demo-ros`: longest wait for the graph to come up with a valid state (s), and for the
+  # task to end once started (s, wall clock).
+  startup_timeout_s: 180.0
+  task_timeout_s: 3600.0
+
 launcher:
   # Stop sequence per node: SIGINT, wait sigint_timeout_s; SIGTERM, wait sigterm_timeout_s; SIGKILL.
   # Keep the sum under ~3.5 s so the whole graph is down within 5 s of Ctrl-C.
@@ -70,6 +99,7 @@ launcher:
         - avo_ros.state_estimator
         - avo_ros.sequencer
         - avo_ros.value_server
+        - avo_ros.planner_node
     hardware:
       use_sim_time: false
       nodes:
@@ -78,6 +108,7 @@ launcher:
         - avo_ros.state_estimator
         - avo_ros.sequencer
         - avo_ros.value_server
+        - avo_ros.planner_node
 
 tools:
   # How long `avo topic` / `avo bag` wait for discovery before deciding a topic does not exist.

@@ -1,0 +1,406 @@
+"""``avo demo-ros``: one task through the whole ROS node graph against the pybullet sim.
+
+Launches ``avo launch sim`` (the supervisor, as a child process) with the user's parameter
+file plus the demo's choices (``ros.planner.method/budget/seed``, ``sim.node.seed``), waits
+until the estimator reports a valid state and the planner is up, starts the task on
+``/avo/task/start``, follows ``/avo/events`` until FINISHED or ABORTED, prints the result and
+stops the graph (SIGINT to the supervisor, which stops every node). Exit code 0 when the
+task finished and the graph shut down cleanly, 1 when it was aborted, timed out, a node
+died, or the shutdown was not clean; 2 for bad arguments; 130 on Ctrl-C / SIGTERM.
+
+The result, from what the graph publishes: the angle difference of the final
+``/avo/state`` orientation to the last sub-task's goal (its start yaw from the planner's
+diagnostics ``subtask_start_yaw``), the yaw turned, whether it dropped (a DROPPED event, or
+a tilt above ``sim.drop.max_tilt`` in any state of the task; the fingertip-distance
+criterion of the offline runner needs the simulator's contact query and is not on the
+graph), and the planner's solve time per action.
+
+:func:`run_graph_trial` is the same run as a function (the ``ros_overhead_ratio`` benchmark).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import yaml
+
+from avo_core.config import ConfigError, load_config
+
+
+class DemoError(RuntimeError):
+    """The graph could not run the task (a node died, no valid state, a timeout, ...)."""
+
+
+@dataclass
+class GraphTrial:
+    """What one task through the graph produced."""
+
+    finished: bool
+    detail: str  # the FINISHED / ABORTED event's detail
+    actions: int
+    solve_s: list[float]  # per action, the planner's diagnostics
+    wall_s: float  # STARTED -> FINISHED / ABORTED, wall clock at the observer
+    angle_rad: float
+    yaw_turned_rad: float
+    goal_yaw_rad: float
+    dropped: bool
+    max_tilt_rad: float
+    final_euler: list[float]
+    value_warnings: int
+    subtasks: list[str] = field(default_factory=list)
+
+    @property
+    def wall_per_action_s(self) -> float:
+        return self.wall_s / max(self.actions, 1)
+
+
+def demo_params(
+    user_params: str | Path | None, out_dir: Path, overrides: dict[str, Any]
+) -> tuple[Path, dict[str, Any]]:
+    """Write the user's parameter file merged with ``overrides`` to ``out_dir``; check it loads."""
+    user: dict[str, Any] = {}
+    if user_params is not None:
+        try:
+            user = yaml.safe_load(Path(user_params).read_text(encoding="utf-8")) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{user_params}: cannot read the parameter file: {exc}") from None
+        if not isinstance(user, dict):
+            raise ConfigError(f"{user_params}: a parameter file must be a mapping of sections")
+    _merge(user, overrides)
+    path = out_dir / "demo_params.yaml"
+    path.write_text(yaml.safe_dump(user, sort_keys=False), encoding="utf-8")
+    return path, load_config(path)
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> None:
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _merge(base[k], v)
+        else:
+            base[k] = v
+
+
+class _Output:
+    """The supervisor's output: kept (last lines) and optionally streamed."""
+
+    def __init__(self, proc: subprocess.Popen, stream: TextIO | None, keep: int = 60) -> None:
+        self.lines: collections.deque[str] = collections.deque(maxlen=keep)
+        self._stream = stream
+        self._thread = threading.Thread(target=self._copy, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _copy(self, proc: subprocess.Popen) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            self.lines.append(line.rstrip())
+            if self._stream is not None:
+                self._stream.write(line)
+                self._stream.flush()
+
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
+
+    def tail(self, n: int = 25) -> str:
+        return "\n".join(list(self.lines)[-n:])
+
+
+@contextmanager
+def _launched(params: Path, stream: TextIO | None) -> Iterator[tuple[subprocess.Popen, _Output]]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        bufsize=1,
+    )
+    out = _Output(proc, stream)
+    try:
+        yield proc, out
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        out.join(1.0)
+
+
+def run_graph_trial(
+    cfg: dict[str, Any],
+    params: Path,
+    progress: TextIO | None = None,
+    node_output: TextIO | None = None,
+) -> tuple[GraphTrial, int]:
+    """Launch the sim graph with ``params`` (``cfg`` is it loaded), run one task, stop the graph.
+
+    Returns the trial and the supervisor's exit code. Raises DemoError when the task could
+    not run (the message ends with the last lines of the nodes' output).
+    """
+    import rclpy
+    from avo_msgs.msg import TaskEvent, TaskState
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+    from std_srvs.srv import Trigger
+
+    from avo_ros.common import latched_qos, reliable_qos
+
+    ros = cfg["ros"]
+    topics = ros["topics"]
+    dcfg = ros["demo"]
+    with _launched(params, node_output) as (proc, out):
+        context = Context()
+        rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+        node = Node("avo_demo", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        states: list[Any] = []
+        events: list[Any] = []
+        diags: list[Any] = []
+        event_wall: list[float] = []
+
+        def on_event(msg: Any) -> None:
+            events.append(msg)
+            event_wall.append(time.monotonic())
+
+        node.create_subscription(TaskState, topics["state"], states.append, reliable_qos(10))
+        node.create_subscription(
+            TaskEvent, topics["events"], on_event, latched_qos(ros["qos"]["events_depth"])
+        )
+        node.create_subscription(DiagnosticArray, topics["diagnostics"], diags.append, reliable_qos(50))
+        start = node.create_client(Trigger, ros["services"]["task_start"])
+
+        def spin_until(cond: Any, timeout: float, what: str) -> None:
+            end = time.monotonic() + timeout
+            while not cond():
+                if proc.poll() is not None:
+                    raise DemoError(f"the graph stopped ({what}): exit code {proc.returncode}\n{out.tail()}")
+                if time.monotonic() > end:
+                    raise DemoError(f"{what} within {timeout:g} s\n{out.tail()}")
+                executor.spin_once(timeout_sec=0.02)
+
+        def say(text: str) -> None:
+            if progress is not None:
+                progress.write(text + "\n")
+                progress.flush()
+
+        try:
+            spin_until(
+                lambda: (
+                    bool(states)
+                    and states[-1].valid
+                    and bool(node.get_publishers_info_by_topic(topics["planner_events"]))
+                    and start.service_is_ready()
+                ),
+                float(dcfg["startup_timeout_s"]),
+                "no valid /avo/state with the planner and the sequencer up",
+            )
+            say("avo demo-ros: graph up, state valid; starting the task")
+            fut = start.call_async(Trigger.Request())
+            spin_until(fut.done, float(dcfg["startup_timeout_s"]), "no answer from /avo/task/start")
+            if not fut.result().success:
+                raise DemoError(f"the sequencer refused to start: {fut.result().message}")
+            first = len(events)
+            spin_until(
+                lambda: any(e.event == TaskEvent.STARTED for e in events[first:]), 10.0, "no STARTED event"
+            )
+            i_start = next(i for i in range(first, len(events)) if events[i].event == TaskEvent.STARTED)
+            reported = 0
+            ended = (TaskEvent.FINISHED, TaskEvent.ABORTED)
+
+            def done() -> bool:
+                nonlocal reported
+                while reported < len(diags):
+                    values = {kv.key: kv.value for kv in diags[reported].status[0].values}
+                    reported += 1
+                    say(
+                        f"  {values.get('subtask', '?')} step {values.get('step', '?')}: solve "
+                        f"{float(values.get('solve_time_s', 'nan')):.2f} s, violation "
+                        f"{float(values.get('constraint_violation', 'nan')):.3g}"
+                    )
+                return any(e.event in ended for e in events[i_start:])
+
+            spin_until(done, float(dcfg["task_timeout_s"]), "the task did not end")
+            i_end = next(i for i in range(i_start, len(events)) if events[i].event in ended)
+            executor.spin_once(timeout_sec=0.1)  # a last diagnostics message in flight
+            done()
+            trial = _result(
+                cfg, events[i_start : i_end + 1], event_wall[i_end] - event_wall[i_start], states, diags
+            )
+        finally:
+            executor.shutdown(timeout_sec=0.5)
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+        proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            code = proc.wait()
+    return trial, int(code)
+
+
+def _stamp(header: Any) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def _result(
+    cfg: dict[str, Any], events: list[Any], wall_s: float, states: list[Any], diags: list[Any]
+) -> GraphTrial:
+    import torch
+    from avo_msgs.msg import TaskEvent
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from avo_core.estimation import tilt_from_vertical
+    from avo_core.eval.metrics import angle_difference
+    from avo_core.task import task_from_config
+
+    task = task_from_config(cfg)
+    last_sub = task.sequence[-1]
+    t0 = _stamp(events[0].header)
+    task_states = [s for s in states if s.valid and _stamp(s.header) >= t0]
+    if not task_states:
+        raise DemoError("no valid /avo/state was received during the task")
+    final = np.asarray(task_states[-1].object_euler, dtype=float)
+    tilts = [
+        float(tilt_from_vertical(np.array([s.object_orientation.x, s.object_orientation.y,
+                                           s.object_orientation.z, s.object_orientation.w])))
+        for s in task_states
+    ]  # fmt: skip
+    solve_s, zeta, warnings, subtasks = [], None, 0, []
+    for d in diags:
+        status = d.status[0]
+        values = {kv.key: kv.value for kv in status.values}
+        solve_s.append(float(values["solve_time_s"]))
+        warnings += status.level == DiagnosticStatus.WARN
+        if values.get("subtask") not in subtasks:
+            subtasks.append(values.get("subtask"))
+        if values.get("subtask") == last_sub.name and "subtask_start_yaw" in values:
+            zeta = float(values["subtask_start_yaw"])
+    end = events[-1]
+    finished = end.event == TaskEvent.FINISHED
+    dropped = any(e.event == TaskEvent.DROPPED for e in events) or max(tilts) > float(
+        cfg["sim"]["drop"]["max_tilt"]
+    )
+    if zeta is None:  # the last sub-task never began (aborted earlier): measure against the start yaw
+        zeta = float(task_states[0].object_euler[2])
+    goal = np.array([last_sub.goal.roll, last_sub.goal.pitch, zeta + last_sub.goal.yaw_offset])
+    angle = float(angle_difference(torch.as_tensor(final), torch.as_tensor(goal)))
+    direction = math.copysign(1.0, last_sub.goal.yaw_offset) if last_sub.goal.yaw_offset else 1.0
+    return GraphTrial(
+        finished=finished,
+        detail=end.detail,
+        actions=len(solve_s),
+        solve_s=solve_s,
+        wall_s=float(wall_s),
+        angle_rad=angle,
+        yaw_turned_rad=direction * float(final[2] - zeta),
+        goal_yaw_rad=float(last_sub.goal.yaw_offset),
+        dropped=bool(dropped),
+        max_tilt_rad=max(tilts),
+        final_euler=[float(v) for v in final],
+        value_warnings=int(warnings),
+        subtasks=[s for s in subtasks if s],
+    )
+
+
+def print_trial(trial: GraphTrial, stream: TextIO) -> None:
+    solve = np.asarray(trial.solve_s) if trial.solve_s else np.zeros(1)
+    rows = [
+        ("result", "finished" if trial.finished else f"aborted: {trial.detail}"),
+        ("angle difference to the goal", f"{math.degrees(trial.angle_rad):.1f} deg"),
+        (
+            "yaw turned",
+            f"{math.degrees(trial.yaw_turned_rad):.1f} deg of {abs(math.degrees(trial.goal_yaw_rad)):.0f}",
+        ),
+        ("dropped", "yes" if trial.dropped else "no"),
+        ("max tilt", f"{math.degrees(trial.max_tilt_rad):.1f} deg"),
+        (
+            "planning per action",
+            f"{solve.mean():.2f} s mean, {solve.max():.2f} s max ({trial.actions} actions)",
+        ),
+        ("wall time per action", f"{trial.wall_per_action_s:.2f} s (solve + action + graph)"),
+        ("sub-tasks", " -> ".join(trial.subtasks)),
+    ]
+    if trial.value_warnings:
+        rows.append(("value-function warnings", f"{trial.value_warnings} solves without J_V"))
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        stream.write(f"  {key:<{width}}  {value}\n")
+    stream.flush()
+
+
+def demo(args: argparse.Namespace) -> int:
+    """``avo demo-ros``: exit codes as in the module docstring."""
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        with tempfile.TemporaryDirectory(prefix="avo_demo_") as tmp:
+            overrides = {
+                "ros": {"planner": {"method": args.method, "budget": args.budget, "seed": args.seed}},
+                "sim": {"node": {"seed": args.seed}},
+            }
+            from avo_core.eval.experiment import build_method
+            from avo_core.task import task_from_config
+
+            try:
+                params, cfg = demo_params(args.params, Path(tmp), overrides)
+                if args.budget not in cfg["solver"]["budgets"]:
+                    raise ConfigError(
+                        f"--budget: unknown budget '{args.budget}'; available: "
+                        + ", ".join(cfg["solver"]["budgets"])
+                    )
+                if args.seed < 0:
+                    raise ConfigError(f"--seed: the seed must be >= 0, got {args.seed}")
+                build_method(args.method, cfg, task_from_config(cfg))
+            except (ConfigError, ValueError) as exc:  # ExperimentError is a ValueError
+                print(f"avo demo-ros: {exc}", file=sys.stderr)
+                return 2
+            print(
+                f"avo demo-ros: method {args.method}, {args.budget} budget, seed {args.seed}; launching the "
+                "sim graph",
+                flush=True,
+            )
+            try:
+                trial, code = run_graph_trial(
+                    cfg, params, progress=sys.stdout, node_output=sys.stderr if args.verbose else None
+                )
+            except DemoError as exc:
+                print(f"avo demo-ros: {exc}", file=sys.stderr)
+                return 1
+            print_trial(trial, sys.stdout)
+            if code != 0:
+                print(
+                    f"avo demo-ros: the graph did not shut down cleanly (launcher exit {code})",
+                    file=sys.stderr,
+                )
+                return 1
+            print("avo demo-ros: graph stopped")
+            return 0 if trial.finished else 1
+    except KeyboardInterrupt:
+        print("\navo demo-ros: interrupted; the graph was stopped", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)

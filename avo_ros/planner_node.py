@@ -1,0 +1,559 @@
+"""Planner node: receding-horizon CSVTO of the current sub-task, one action per step.
+
+The algorithm is :class:`avo_core.planner.SubtaskPlanner` (the offline runner's, same
+seeds: sub-task k of a task planned with seed ``ros.planner.seed * 1000 + k``); this node
+feeds it measured states and executes its actions. It plans only while a task runs
+(between STARTED and FINISHED/ABORTED on ``/avo/events``), for the sub-task of the latest
+``/avo/contact_mode`` of that task (transient local). One step:
+
+1. take the latest valid ``/avo/state`` (at the start of a sub-task: begin the planner,
+   warm-up budget; later steps warm-start from the previous particles);
+2. solve; the action is the first knot's target (``q + dq``, ring held, clamped), or for
+   the pregrasp (every finger regrasping) the plan's final configuration pressed onto the
+   screwdriver with ``runner.pregrasp`` (as :func:`avo_core.eval.runner.run_batch` does);
+3. send it on ``/allegroHand_0/joint_cmd`` and publish the best plan on ``/avo/plan`` and
+   ``/avo/planner/diagnostics`` (solve time, iterations, cost, constraint violation, J_V,
+   value-service status);
+4. wait the action duration in ROS time (sim time under ``/clock``; ``ros.planner.
+   action_duration_s``, null = ``sim.action_duration``) and take the first valid state
+   measured after it;
+5. report on ``/avo/planner/events``: STEP_DONE with the actions executed so far in the
+   sub-task, or FINISHED after the pregrasp's single action; then wait for the sequencer
+   to acknowledge (a contact mode at the next step or sub-task, or the end of the task).
+
+Failures abort the task with an ABORTED event naming the reason (the sequencer then
+commands a hold): no fresh valid state, the ROS clock not advancing, no acknowledgement
+within ``ros.planner.stall_timeout_s``, a contact mode that does not match the task file,
+or a sub-task joined in its middle (a restarted planner has no warm start). A task that
+ends while a solve runs (operator abort, drop) discards the solve: nothing is sent.
+
+Solving runs on a worker thread; the executor thread only stores incoming messages, so
+subscriptions, services and the value-service client stay responsive during a solve.
+
+Value function: with ``ros.planner.remote_value: true`` every sub-task that has a
+``value.modes`` entry gets J_V from ``/avo/value/evaluate`` (:class:`avo_ros.remote_value.
+RemoteValueCost`; policy there: a missing or slow service turns the term off for that
+solve, logged and reported in the diagnostics, never a hang).
+
+Run: ``python -m avo_ros.planner_node --params FILE``.
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
+from avo_msgs.srv import EvaluateValue
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.context import Context
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectoryPoint
+
+from avo_core.estimation import JOINT_NAMES
+from avo_core.eval.experiment import build_method
+from avo_core.eval.runner import Method
+from avo_core.grasp import press_offsets
+from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
+from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state, task_from_config
+from avo_ros.common import latched_qos, node_options, now_s, reliable_qos, run_node
+from avo_ros.remote_value import RemoteValueCost
+
+DIAGNOSTIC_NAME = "avo_planner"
+
+
+class TaskEnded(Exception):
+    """The task finished or was aborted by someone else while the planner worked on it."""
+
+
+class PlannerAbort(Exception):
+    """The planner cannot go on; the message is the ABORTED event's detail."""
+
+
+@dataclass
+class Settings:
+    method: str
+    budget: str
+    seed: int
+    action_duration: float
+    max_state_age: float
+    stall_timeout: float
+    remote_value: bool
+    device: str
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> Settings:
+        p = cfg["ros"]["planner"]
+        duration = p["action_duration_s"]
+        duration = float(cfg["sim"]["action_duration"] if duration is None else duration)
+        if not duration > 0:
+            raise ValueError(f"ros.planner.action_duration_s must be > 0 (or null), got {duration}")
+        budget = str(p["budget"])
+        if budget not in cfg["solver"]["budgets"]:
+            raise ValueError(
+                f"ros.planner.budget '{budget}' is not in solver.budgets "
+                f"({', '.join(cfg['solver']['budgets'])})"
+            )
+        for key in ("max_state_age_s", "stall_timeout_s"):
+            if not float(p[key]) > 0:
+                raise ValueError(f"ros.planner.{key} must be > 0, got {p[key]}")
+        return cls(
+            method=str(p["method"]),
+            budget=budget,
+            seed=int(p["seed"]),
+            action_duration=duration,
+            max_state_age=float(p["max_state_age_s"]),
+            stall_timeout=float(p["stall_timeout_s"]),
+            remote_value=bool(p["remote_value"]),
+            device=str(p["device"]),
+        )
+
+
+class PlannerNode(Node):
+    def __init__(self, cfg: dict[str, Any], context: Context | None = None) -> None:
+        super().__init__("avo_planner", context=context, **node_options(cfg))
+        self.cfg = cfg
+        self.settings = Settings.from_config(cfg)
+        self.task: TaskSpec = task_from_config(cfg)
+        self.method: Method = build_method(self.settings.method, cfg, self.task)
+        ros = cfg["ros"]
+        topics, qos = ros["topics"], ros["qos"]
+        self.cmd_pub = self.create_publisher(
+            JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
+        )
+        self.plan_pub = self.create_publisher(Plan, topics["plan"], reliable_qos(qos["command_depth"]))
+        self.diag_pub = self.create_publisher(
+            DiagnosticArray, topics["diagnostics"], reliable_qos(qos["command_depth"])
+        )
+        self.event_pub = self.create_publisher(
+            TaskEvent, topics["planner_events"], reliable_qos(qos["planner_events_depth"])
+        )
+        self.create_subscription(TaskState, topics["state"], self._on_state, reliable_qos(qos["state_depth"]))
+        self.create_subscription(
+            ContactMode, topics["contact_mode"], self._on_mode, latched_qos(qos["contact_mode_depth"])
+        )
+        self.create_subscription(
+            TaskEvent, topics["events"], self._on_event, latched_qos(qos["events_depth"])
+        )
+        # J_V over the service, one cost object per sub-task with a value-function mode.
+        self.remote: dict[str, RemoteValueCost] = {}
+        if self.settings.remote_value:
+            vcfg = cfg["value"]
+            client = self.create_client(EvaluateValue, ros["services"]["evaluate_value"])
+            for sub in self.task.sequence:
+                spec = vcfg["modes"].get(sub.name)
+                if spec is not None:
+                    self.remote[sub.name] = RemoteValueCost(
+                        client,
+                        sub.name,
+                        float(spec["alpha"]),
+                        float(spec["beta"]),
+                        int(spec["zeta_dim"]),
+                        float(vcfg["service_timeout_s"]),
+                        log=self.get_logger().warning,
+                    )
+        self._cond = threading.Condition()
+        self._state: TaskState | None = None  # latest valid state
+        self._mode: ContactMode | None = None
+        self._running = False
+        self._task_serial = 0
+        self._started_stamp = 0.0
+        self._stop = threading.Event()
+        self.steps_done = 0
+        self._worker = threading.Thread(target=self._work, name="avo_planner_worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"method '{self.settings.method}', budget '{self.settings.budget}', action "
+            f"{self.settings.action_duration:g} s, value term "
+            + (
+                f"over {ros['services']['evaluate_value']} for {sorted(self.remote)}"
+                if self.remote
+                else "none"
+            )
+        )
+
+    # ------------------------------------------------------------- executor side
+    def _on_state(self, msg: TaskState) -> None:
+        if msg.valid:
+            with self._cond:
+                self._state = msg
+                self._cond.notify_all()
+
+    def _on_mode(self, msg: ContactMode) -> None:
+        with self._cond:
+            self._mode = msg
+            self._cond.notify_all()
+
+    def _on_event(self, msg: TaskEvent) -> None:
+        with self._cond:
+            if msg.event == TaskEvent.STARTED:
+                self._running = True
+                self._task_serial += 1
+                self._started_stamp = _stamp(msg.header)
+            elif msg.event in (TaskEvent.FINISHED, TaskEvent.ABORTED):
+                self._running = False
+            self._cond.notify_all()
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        self._worker.join(timeout=1.0)
+        super().destroy_node()
+
+    # --------------------------------------------------------------- worker side
+    def _wait(self, serial: int, ready: Callable[[], Any], timeout: float, what: str) -> Any:
+        """Wait (wall clock) until ``ready()`` returns something truthy; the task must stay running."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                if self._stop.is_set() or not self._running or self._task_serial != serial:
+                    raise TaskEnded
+                value = ready()
+                if value:
+                    return value
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise PlannerAbort(f"{what} within {timeout:g} s")
+                self._cond.wait(min(left, 0.05))
+
+    def _work(self) -> None:
+        served = 0
+        while not self._stop.is_set():
+            with self._cond:
+                self._cond.wait_for(
+                    lambda s=served: self._stop.is_set() or (self._running and self._task_serial != s), 0.2
+                )
+                if self._stop.is_set():
+                    return
+                if not self._running or self._task_serial == served:
+                    continue
+                served = serial = self._task_serial
+            try:
+                self._run_task(serial)
+            except TaskEnded:
+                pass
+            except PlannerAbort as exc:
+                self._report(TaskEvent.ABORTED, *self._position(), str(exc), level="error")
+            except Exception as exc:  # a bug or a solver failure: abort the task, keep the node up
+                if self._stop.is_set():
+                    return
+                self.get_logger().error(f"planning failed: {type(exc).__name__}: {exc}")
+                self._report(TaskEvent.ABORTED, *self._position(), f"planning failed: {exc}", level="error")
+
+    def _position(self) -> tuple[int, int]:
+        with self._cond:
+            m = self._mode
+            return (int(m.subtask_index), int(m.step)) if m is not None else (0, 0)
+
+    def _run_task(self, serial: int) -> None:
+        stall = self.settings.stall_timeout
+        self.get_logger().info("task started")
+        expected: tuple[int, int] | None = None  # (sub-task index, step) the sequencer should show next
+        planner: SubtaskPlanner | None = None
+        planner_index = -1
+        state: TaskState | None = None
+        while True:
+            mode = self._wait(
+                serial,
+                functools.partial(self._mode_ready, expected),
+                stall,
+                "the sequencer did not publish the next contact mode",
+            )
+            index, step = int(mode.subtask_index), int(mode.step)
+            sub = self._check_mode(mode)
+            if step == 0:
+                planner = self._subtask_planner(index)
+                planner_index = index
+                state = state or self._fresh_state(serial, since=None)
+                planner.begin(_tensor_state(state))
+                for cost in self._remote_for(sub.name):
+                    cost.set_context(_zeta(state, cost.zeta_dim), 0)
+            elif planner is None or planner_index != index or planner.step_index != step:
+                raise PlannerAbort(
+                    f"the planner joined sub-task '{sub.name}' at step {step}: it plans a sub-task only "
+                    "from its start (restart the task)"
+                )
+            assert planner is not None and state is not None
+            pregrasp = not any(sub.mode.bits)
+            for cost in self._remote_for(sub.name):
+                cost.begin_solve()
+            stamp = self.get_clock().now()
+            plan = planner.plan(_tensor_state(state))
+            target = self._action(planner, plan, state, pregrasp)
+            with self._cond:
+                if not self._running or self._task_serial != serial or self._stop.is_set():
+                    raise TaskEnded  # ended during the solve: the sequencer holds the hand; send nothing
+            self._send(target)
+            sent = now_s(self)
+            self._publish_plan(plan, sub.name, step, stamp)
+            self._publish_diagnostics(plan, sub.name, step, state)
+            self._wait_ros_time(serial, sent + self.settings.action_duration)
+            state = self._fresh_state(serial, since=sent + self.settings.action_duration)
+            self.steps_done += 1
+            if pregrasp or planner.done:
+                self._report(
+                    TaskEvent.FINISHED if pregrasp else TaskEvent.STEP_DONE,
+                    index,
+                    planner.step_index,
+                    f"{sub.name} done",
+                )
+                expected = (index + 1, 0)
+                planner = None
+            else:
+                self._report(TaskEvent.STEP_DONE, index, planner.step_index)
+                expected = (index, planner.step_index)
+
+    def _mode_ready(self, expected: tuple[int, int] | None) -> ContactMode | None:
+        """The current task's contact mode, if it is at ``expected`` (or any, when None); under the lock."""
+        m = self._mode
+        if m is None or _stamp(m.header) < self._started_stamp:
+            return None
+        if expected is not None and (m.subtask_index, m.step) != expected:
+            return None
+        return m
+
+    def _check_mode(self, mode: ContactMode) -> Any:
+        index = int(mode.subtask_index)
+        if index >= len(self.task.sequence):
+            raise PlannerAbort(
+                f"contact mode names sub-task {index} but the task has {len(self.task.sequence)} sub-tasks"
+            )
+        sub = self.task.sequence[index]
+        bits = tuple(bool(b) for b in sub.mode.bits)
+        if mode.subtask != sub.name or tuple(bool(b) for b in mode.in_contact) != bits:
+            raise PlannerAbort(
+                f"contact mode '{mode.subtask}' {list(mode.in_contact)} at index {index} does not match the "
+                f"task file's '{sub.name}' {list(bits)}: planner and sequencer read different task files"
+            )
+        if int(mode.horizon) + int(mode.step) != int(sub.horizon):
+            raise PlannerAbort(
+                f"contact mode '{sub.name}' has horizon {mode.horizon} at step {mode.step}; the task file's "
+                f"horizon is {sub.horizon}"
+            )
+        return sub
+
+    def _subtask_planner(self, index: int) -> SubtaskPlanner:
+        sub = self.task.sequence[index]
+        factories: list[ExtraCostFactory] = list(self.method.extra_costs.get(sub.name, ()))
+        for cost in self._remote_for(sub.name):
+            factories.append(_remote_factory(cost))
+        return SubtaskPlanner(
+            self.cfg,
+            self.task,
+            sub.name,
+            budget=self.settings.budget,
+            seeds=[self.settings.seed * 1000 + index],
+            extra_costs=factories,
+            initializer=self.method.initializers.get(sub.name),
+            device=self.settings.device,
+        )
+
+    def _remote_for(self, subtask: str) -> list[RemoteValueCost]:
+        cost = self.remote.get(subtask)
+        return [cost] if cost is not None else []
+
+    def _action(
+        self, planner: SubtaskPlanner, plan: PlanStep, state: TaskState, pregrasp: bool
+    ) -> np.ndarray:
+        """Joint targets (16,) for the hand."""
+        if not pregrasp:
+            return plan.q_target[0].detach().cpu().numpy()
+        q = planner.final_configuration(plan.best)
+        press = self.cfg["runner"]["pregrasp"]
+        euler = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3).to(q)
+        q = planner.clamp(
+            q + press_offsets(self.cfg, q, euler, press["fingers"], float(press["press_force"]))
+        )
+        return q[0].detach().cpu().numpy()
+
+    def _fresh_state(self, serial: int, since: float | None) -> TaskState:
+        """The latest valid state, measured at or after ``since`` (ROS time), young enough to plan from."""
+        max_age = self.settings.max_state_age
+
+        def ready() -> TaskState | None:
+            s = self._state
+            if s is None:
+                return None
+            t = _stamp(s.header)
+            if since is not None and t < since:
+                return None
+            if now_s(self) - t > max_age:
+                return None
+            return s
+
+        return self._wait(
+            serial, ready, self.settings.stall_timeout, f"no valid /avo/state younger than {max_age:g} s"
+        )
+
+    def _wait_ros_time(self, serial: int, until: float) -> None:
+        """Sleep until the node's clock reaches ``until``; abort if it stops advancing."""
+        stall = self.settings.stall_timeout
+        last, last_change = now_s(self), time.monotonic()
+        while True:
+            now = now_s(self)
+            if now >= until:
+                return
+            if now != last:
+                last, last_change = now, time.monotonic()
+            elif time.monotonic() - last_change > stall:
+                raise PlannerAbort(f"the ROS clock did not advance for {stall:g} s (is /clock published?)")
+            with self._cond:
+                if self._stop.is_set() or not self._running or self._task_serial != serial:
+                    raise TaskEnded
+                self._cond.wait(0.005)
+
+    # ------------------------------------------------------------------ outputs
+    def _send(self, target: np.ndarray) -> None:
+        if not np.all(np.isfinite(target)):
+            raise PlannerAbort("the planned joint targets are not finite")
+        msg = JointState()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.name = list(JOINT_NAMES)
+        msg.position = [float(v) for v in target]
+        self.cmd_pub.publish(msg)
+
+    def _report(self, kind: int, index: int, step: int, detail: str = "", level: str = "info") -> None:
+        msg = TaskEvent()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.event = int(kind)
+        msg.subtask = self.task.sequence[index].name if index < len(self.task.sequence) else ""
+        msg.subtask_index = int(index)
+        msg.step = int(step)
+        msg.detail = detail
+        try:
+            self.event_pub.publish(msg)
+        except Exception:  # the context is going down
+            if not self._stop.is_set():
+                raise
+            return
+        text = f"report {_EVENT_NAMES.get(kind, kind)} {msg.subtask}[{index}] step {step} {detail}".rstrip()
+        if level == "error":
+            self.get_logger().error(text)
+        else:
+            self.get_logger().info(text)
+
+    def _publish_plan(self, plan: PlanStep, subtask: str, step: int, stamp: Any) -> None:
+        layout = KnotLayout.of(self.task.subtask(subtask).mode)
+        best = plan.best[0].detach().to(torch.float64).cpu()  # (T, nv)
+        ring = self.cfg["scene"]["hand"]["ring_hold"]
+        q = full_joints(best[:, layout.q], ring).numpy()  # (T, 16)
+        msg = Plan()
+        msg.header.stamp = stamp.to_msg()
+        msg.header.frame_id = "world"
+        msg.subtask = subtask
+        msg.step = int(step)
+        msg.joints.header = msg.header
+        msg.joints.joint_names = list(JOINT_NAMES)
+        dt = self.settings.action_duration
+        for t in range(q.shape[0]):
+            point = JointTrajectoryPoint()
+            point.positions = [float(v) for v in q[t]]
+            sec = t * dt
+            point.time_from_start = Duration(sec=int(sec), nanosec=int(round((sec - int(sec)) * 1e9)) % 10**9)
+            msg.joints.points.append(point)
+        msg.object_euler = best[:, layout.o].reshape(-1).numpy()
+        forces = np.zeros((q.shape[0], len(self.task.fingers), 3))
+        for j, finger in enumerate(layout.contact):
+            forces[:, finger] = best[:, layout.force(j)].numpy()
+        msg.contact_forces = forces.reshape(-1)
+        self.plan_pub.publish(msg)
+
+    def _publish_diagnostics(self, plan: PlanStep, subtask: str, step: int, state: TaskState) -> None:
+        res = plan.result
+        b = int(res.best_index[0])
+        remote = self._remote_for(subtask)
+        j_v = 0.0
+        value_status = "none (the method has no remote value term)"
+        level = DiagnosticStatus.OK
+        message = f"{subtask} step {step}: solved"
+        if remote:
+            cost = remote[0]
+            if cost.error is not None:
+                value_status = f"unavailable: {cost.error}; J_V = 0 for this solve"
+                level = DiagnosticStatus.WARN
+                message = f"{subtask} step {step}: solved without the value function ({cost.error})"
+            else:
+                value_status = f"ok ({cost.calls} queries, {cost.query_s:.3f} s)"
+                if cost.last_cost is not None:
+                    j_v = float(cost.last_cost[0, b])
+        values = {
+            "subtask": subtask,
+            "step": str(step),
+            "solve_time_s": f"{plan.plan_s:.6f}",
+            "iterations": str(plan.iterations),
+            "cost": f"{float(res.cost[0, b]):.9g}",
+            "constraint_violation": f"{float(res.violation[0, b]):.9g}",
+            "J_V": f"{j_v:.9g}",
+            "value_service": value_status,
+            "fallbacks": str(res.fallbacks),
+        }
+        if step == 0:  # the goal's reference: the yaw the sub-task started from
+            values["subtask_start_yaw"] = f"{planner_zeta(state):.9g}"
+        status = DiagnosticStatus(
+            level=level,
+            name=DIAGNOSTIC_NAME,
+            message=message,
+            hardware_id="",
+            values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        )
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [status]
+        self.diag_pub.publish(arr)
+
+
+_EVENT_NAMES = {
+    TaskEvent.STARTED: "STARTED",
+    TaskEvent.SUBTASK_SWITCHED: "SUBTASK_SWITCHED",
+    TaskEvent.STEP_DONE: "STEP_DONE",
+    TaskEvent.DROPPED: "DROPPED",
+    TaskEvent.FINISHED: "FINISHED",
+    TaskEvent.ABORTED: "ABORTED",
+}
+
+
+def _stamp(header: Any) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def _tensor_state(state: TaskState) -> torch.Tensor:
+    """A TaskState as the planner state (1, 15)."""
+    q = torch.as_tensor(np.asarray(state.position, dtype=float)).reshape(1, 16)
+    e = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3)
+    return planner_state(q, e)
+
+
+def planner_zeta(state: TaskState) -> float:
+    """Start yaw of a sub-task begun from ``state`` (the planner's zeta, the goal's reference)."""
+    return float(state.object_euler[2])
+
+
+def _zeta(state: TaskState, dim: int) -> torch.Tensor | None:
+    if dim == 0:
+        return None
+    return torch.full((1, dim), planner_zeta(state), dtype=torch.float64)
+
+
+def _remote_factory(cost: RemoteValueCost) -> ExtraCostFactory:
+    def make(problem: Any, knot_offset: int) -> RemoteValueCost:
+        cost.set_context(cost.zeta, knot_offset)
+        return cost
+
+    return make
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_node(PlannerNode, argv, "avo_ros.planner_node")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,288 @@
+"""The planner node in the launched sim graph, and its value-service client.
+
+The graph test runs a whole task (pregrasp, regrasp, turn: 1 + 12 + 12 actions) through
+the real sim bridge, state estimator, sequencer, value server and planner, with one CSVTO
+iteration per solve, two particles and 0.3 s actions so it takes well under a minute (such
+plans tip the screwdriver over, so the sequencer's drop abort is switched off here). It
+plans with ``remote_value: true`` against a value server that has no checkpoint, so every
+query is refused: the planner must report that and still finish the task.
+
+The RemoteValueCost tests call a real value server (a small ensemble made in the test; its
+J_V must equal the in-process ValueCost), a service that does not exist, one that refuses
+and one that is too slow, from a worker thread while the test thread spins the client.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
+from avo_msgs.srv import EvaluateValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from avo_core.config import load_config
+from avo_core.estimation import JOINT_NAMES
+from avo_core.robots import allegro
+from avo_core.value import ValueCost, ValueEnsemble
+from avo_ros.common import latched_qos, reliable_qos
+from avo_ros.remote_value import RemoteValueCost
+from avo_ros.value_server import ValueServerNode
+
+pytestmark = pytest.mark.ros
+
+CFG = load_config()
+TOPICS = CFG["ros"]["topics"]
+SERVICES = CFG["ros"]["services"]
+
+TINY = """\
+solver:
+  num_particles: 2
+  budgets:
+    low:
+      pregrasp: {first: 1, online: 0}
+      regrasp: {first: 1, online: 1}
+      turn: {first: 1, online: 1}
+ros:
+  planner:
+    budget: low
+    remote_value: true
+    action_duration_s: 0.3
+  # One-iteration plans tip the screwdriver over (in-process too): this test checks the
+  # protocol and the topics, so the sequencer's drop abort is off.
+  sequencer: {drop_tilt_rad: 3.2}
+"""
+
+
+def _collect(lines: list[str], proc: subprocess.Popen) -> threading.Thread:
+    def run() -> None:
+        assert proc.stdout is not None
+        for ln in proc.stdout:
+            lines.append(ln.rstrip())
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+@pytest.fixture
+def launched(tmp_path: Path):
+    params = tmp_path / "tiny.yaml"
+    params.write_text(TINY, encoding="utf-8")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines: list[str] = []
+    _collect(lines, proc)
+    yield proc, lines
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.slow
+def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
+    proc, lines = launched
+    io = graph.node("test_planner_graph")
+    states: list[TaskState] = []
+    events: list[TaskEvent] = []
+    modes: list[ContactMode] = []
+    plans: list[Plan] = []
+    diags: list[DiagnosticArray] = []
+    cmds: list[JointState] = []
+    io.create_subscription(TaskState, TOPICS["state"], states.append, reliable_qos(10))
+    io.create_subscription(TaskEvent, TOPICS["events"], events.append, latched_qos(50))
+    io.create_subscription(ContactMode, TOPICS["contact_mode"], modes.append, latched_qos(1))
+    io.create_subscription(Plan, TOPICS["plan"], plans.append, reliable_qos(50))
+    io.create_subscription(DiagnosticArray, TOPICS["diagnostics"], diags.append, reliable_qos(50))
+    io.create_subscription(JointState, TOPICS["joint_cmd"], cmds.append, reliable_qos(50))
+    start = io.create_client(Trigger, SERVICES["task_start"])
+
+    def tail() -> str:
+        return "\n".join(lines[-40:])
+
+    # the planner is up (its publishers exist) and the estimator reports a valid state
+    assert graph.spin_until(
+        lambda: (
+            bool(io.get_publishers_info_by_topic(TOPICS["plan"]))
+            and bool(io.get_publishers_info_by_topic(TOPICS["diagnostics"]))
+            and bool(states)
+            and states[-1].valid
+        ),
+        timeout=120,
+    ), tail()
+    assert any("[avo_ros.planner_node]" in ln and "ready" in ln for ln in lines), tail()
+    types = dict(io.get_topic_names_and_types())
+    assert types[TOPICS["plan"]] == ["avo_msgs/msg/Plan"]
+    assert types[TOPICS["diagnostics"]] == ["diagnostic_msgs/msg/DiagnosticArray"]
+    assert types[TOPICS["planner_events"]] == ["avo_msgs/msg/TaskEvent"]
+
+    assert graph.spin_until(start.service_is_ready, timeout=10)
+    fut = start.call_async(Trigger.Request())
+    assert graph.spin_until(fut.done) and fut.result().success, fut.result()
+
+    ended = (TaskEvent.FINISHED, TaskEvent.ABORTED)
+    assert graph.spin_until(lambda: any(e.event in ended for e in events), timeout=150), tail()
+    graph.spin_for(0.3)  # the last plan / diagnostics / commands in flight
+    kinds = [e.event for e in events]
+    assert kinds[-1] == TaskEvent.FINISHED, [(e.event, e.subtask, e.step, e.detail) for e in events[-5:]]
+
+    # the sequencer walked pregrasp -> regrasp -> turn on the planner's reports
+    switches = [e.detail for e in events if e.event == TaskEvent.SUBTASK_SWITCHED]
+    assert switches == ["pregrasp -> regrasp", "regrasp -> turn"]
+    steps = [(e.subtask, e.step) for e in events if e.event == TaskEvent.STEP_DONE]
+    assert steps == [("regrasp", k) for k in range(1, 13)] + [("turn", k) for k in range(1, 13)]
+    assert kinds.count(TaskEvent.STARTED) == 1 and TaskEvent.ABORTED not in kinds
+
+    # one command, one plan and one diagnostics message per executed action
+    assert len(plans) == len(diags) == 25, (len(plans), len(diags))
+    assert [(p.subtask, p.step) for p in plans] == (
+        [("pregrasp", 0)] + [("regrasp", k) for k in range(12)] + [("turn", k) for k in range(12)]
+    )
+    horizons = [len(p.joints.points) for p in plans]
+    assert horizons == [4] + list(range(12, 0, -1)) * 2
+    for p in plans:
+        assert list(p.joints.joint_names) == list(JOINT_NAMES)
+        knots = len(p.joints.points)
+        assert len(p.object_euler) == 3 * knots and len(p.contact_forces) == knots * 3 * 3
+        assert np.all(np.isfinite(p.object_euler)) and np.all(np.isfinite(p.contact_forces))
+        assert np.allclose([pt.positions[8:12] for pt in p.joints.points], CFG["scene"]["hand"]["ring_hold"])
+    # the pregrasp plans no forces (every finger regrasps); the turn's planned forces are not all zero
+    assert not np.any(plans[0].contact_forces)
+    assert np.any(plans[-12].contact_forces)
+    planner_cmds = cmds[-25:]
+    assert len(cmds) >= 25
+    lo, hi = (t.numpy() for t in allegro.joint_limits(dtype=torch.float64))
+    for c in planner_cmds:
+        assert list(c.name) == list(JOINT_NAMES)
+        pos = np.asarray(c.position)
+        assert np.all(pos >= lo) and np.all(pos <= hi)
+
+    keys = {"subtask", "step", "solve_time_s", "iterations", "cost", "constraint_violation", "J_V"}
+    for d in diags:
+        (status,) = d.status
+        values = {kv.key: kv.value for kv in status.values}
+        assert keys <= set(values), values
+        assert float(values["solve_time_s"]) > 0 and int(values["iterations"]) == 1
+        assert np.isfinite(float(values["cost"])) and float(values["constraint_violation"]) >= 0
+    # the value server has no checkpoints: regrasp and turn solve without J_V, reported as such
+    by_sub = {}
+    for d in diags:
+        values = {kv.key: kv.value for kv in d.status[0].values}
+        by_sub.setdefault(values["subtask"], []).append((d.status[0].level, values))
+    assert all(v["value_service"].startswith("none") for _, v in by_sub["pregrasp"])
+    for sub in ("regrasp", "turn"):
+        for level, v in by_sub[sub]:
+            assert level == DiagnosticStatus.WARN, level
+            assert "no value-function checkpoint" in v["value_service"] and float(v["J_V"]) == 0.0
+    assert "subtask_start_yaw" in {kv.key for kv in diags[13].status[0].values}
+
+    # Ctrl-C takes the graph (planner included) down cleanly
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=10) == 0, tail()
+    assert any("stopped:" in ln and "avo_ros.planner_node (0)" in ln for ln in lines), tail()
+
+
+# ------------------------------------------------------------------ RemoteValueCost
+def _call_from_worker(graph, cost, x, timeout: float = 20.0):
+    """Run cost(x) on a worker thread while this thread spins the client's node."""
+    out: dict[str, object] = {}
+    t = threading.Thread(target=lambda: out.update(result=cost(x)), daemon=True)
+    t.start()
+    assert graph.spin_until(lambda: not t.is_alive(), timeout=timeout), "RemoteValueCost hung"
+    return out["result"]
+
+
+def _particles(b: int = 1, n: int = 3, t: int = 4, nv: int = 30) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(3)
+    return 0.3 * torch.randn(b, n, t, nv, generator=gen, dtype=torch.float64)
+
+
+def test_remote_cost_equals_the_in_process_value_cost(graph) -> None:
+    gen = torch.Generator().manual_seed(0)
+    ens = ValueEnsemble(4, 8, 15, 1, "turn", generator=gen, dtype=torch.float64)
+    ens.set_normalisation(
+        torch.zeros(17, dtype=torch.float64), torch.ones(17, dtype=torch.float64) * 0.5, 1.0, 2.0
+    )
+    graph.add(ValueServerNode(CFG, context=graph.context, ensembles={"turn": ens}))
+    client = graph.node("planner_side").create_client(EvaluateValue, SERVICES["evaluate_value"])
+    assert graph.spin_until(client.service_is_ready)
+    remote = RemoteValueCost(client, "turn", 3.3, 5.4, 1, timeout_s=5.0)
+    zeta = torch.tensor([[0.7]], dtype=torch.float64)
+    remote.set_context(zeta, 2)
+    local = ValueCost(ens, 3.3, 5.4, zeta=zeta, knot_start=2, state_columns=list(range(15)))
+    x = _particles()
+    cost, grad = _call_from_worker(graph, remote, x)
+    want_cost, want_grad = local(x)
+    assert remote.error is None and remote.calls == 1
+    torch.testing.assert_close(cost, want_cost)
+    torch.testing.assert_close(grad, want_grad)
+    assert torch.all(grad[..., 15:] == 0) and torch.any(grad[..., :15] != 0)
+
+
+def test_remote_cost_without_a_service_is_zero_and_reported(graph) -> None:
+    client = graph.node("planner_side").create_client(EvaluateValue, "/avo_test/no_such_value_service")
+    logged: list[str] = []
+    remote = RemoteValueCost(client, "regrasp", 5.0, 50.0, 0, timeout_s=0.2, log=logged.append)
+    x = _particles()
+    cost, grad = _call_from_worker(graph, remote, x)
+    assert torch.all(cost == 0) and torch.all(grad == 0)
+    assert "not available" in remote.error and remote.failures == 1
+    # the rest of the solve does not ask again; the next solve does
+    _call_from_worker(graph, remote, x)
+    assert remote.calls == 1 and remote.failures == 1
+    remote.begin_solve()
+    assert remote.error is None
+    _call_from_worker(graph, remote, x)
+    assert remote.failures == 2 and len(logged) == 1  # the same reason is logged once
+
+
+def test_remote_cost_refused_and_slow_services(graph) -> None:
+    graph.add(ValueServerNode(CFG, context=graph.context, ensembles={}))  # no checkpoints: refuses
+    side = graph.node("planner_side")
+    client = side.create_client(EvaluateValue, SERVICES["evaluate_value"])
+    assert graph.spin_until(client.service_is_ready)
+    remote = RemoteValueCost(client, "turn", 3.3, 5.4, 1, timeout_s=5.0)
+    remote.set_context(torch.zeros(1, 1, dtype=torch.float64), 0)
+    cost, _ = _call_from_worker(graph, remote, _particles())
+    assert (
+        torch.all(cost == 0) and "refused" in remote.error and "no value-function checkpoint" in remote.error
+    )
+
+    def slow(request, response):
+        time.sleep(0.6)
+        response.success = True
+        return response
+
+    graph.node("slow_value").create_service(EvaluateValue, "/avo_test/slow_value", slow)
+    slow_client = side.create_client(EvaluateValue, "/avo_test/slow_value")
+    assert graph.spin_until(slow_client.service_is_ready)
+    remote = RemoteValueCost(slow_client, "regrasp", 5.0, 50.0, 0, timeout_s=0.1)
+    cost, grad = _call_from_worker(graph, remote, _particles())
+    assert torch.all(cost == 0) and torch.all(grad == 0)
+    assert "did not answer within 0.1 s" in remote.error
+    graph.spin_for(0.8)  # the late answer of the abandoned request is dropped without harm
+
+
+def test_remote_cost_rejects_bad_settings(graph) -> None:
+    client = graph.node("planner_side").create_client(EvaluateValue, SERVICES["evaluate_value"])
+    with pytest.raises(ValueError, match="timeout_s must be > 0"):
+        RemoteValueCost(client, "turn", 1.0, 1.0, 1, timeout_s=0.0)
+    with pytest.raises(ValueError, match="zeta_dim must be >= 0"):
+        RemoteValueCost(client, "turn", 1.0, 1.0, -1, timeout_s=1.0)
