@@ -393,3 +393,22 @@ def test_joint_balance_commands_targets_into_the_object() -> None:
     dq = x[0, 0, 0, lay.dq]
     for j in range(3):
         assert float(normals[j] @ (jac[j] @ dq)) < 0, j
+
+
+@pytest.mark.parametrize("bits", ALL_MODES, ids=lambda b: "".join(map(str, b)))
+def test_equality_jacobian_has_full_row_rank(bits) -> None:
+    """No equality row repeats another (a redundant row makes dC dC^T singular for the solver)."""
+    gen = torch.Generator().manual_seed(11)
+    problem = make_problem(MODES_TASK, "m" + "".join(map(str, bits)), _start(1, gen), CFG)
+    ev = problem.evaluate(_random_particles(problem, 1, gen))
+    t, ne, nv = problem.horizon, problem.num_eq, problem.knot_dim
+    jac = torch.zeros(t * ne, t * nv, dtype=torch.float64)
+    for k in range(t):
+        jac[k * ne : (k + 1) * ne, k * nv : (k + 1) * nv] = ev.eq_jac_cur[0, 0, k]
+        if k:
+            jac[k * ne : (k + 1) * ne, (k - 1) * nv : k * nv] = ev.eq_jac_prev[0, 0, k]
+    jac = jac[jac.abs().sum(1) > 0]  # rows masked at this knot (re-contact before T) are zero
+    sv = torch.linalg.svdvals(jac)
+    assert float(sv[-1]) > 1e-6 * float(sv[0]), (
+        f"mode {bits}: rank deficient, smallest singular value {sv[-1]}"
+    )
