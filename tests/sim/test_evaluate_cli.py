@@ -95,9 +95,9 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
     argv += ["--params", params]
     trials_file = out / "trials.jsonl"
 
-    # 1. Two trials in batches of one; Ctrl-C once the first is written keeps that trial.
+    # 1. Three trials in batches of two; Ctrl-C once the first batch is written keeps its trials.
     proc = subprocess.Popen(
-        [sys.executable, "-m", "avo_core.cli", *argv, "--trials", "2", "--batch", "1"],
+        [sys.executable, "-m", "avo_core.cli", *argv, "--trials", "3", "--batch", "2"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -107,7 +107,7 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
         deadline = time.monotonic() + 240
         while not (trials_file.exists() and trials_file.read_bytes().endswith(b"\n")):
             assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "the first trial did not finish"
+            assert time.monotonic() < deadline, "the first batch did not finish"
             time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
@@ -116,23 +116,23 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
             proc.kill()
             proc.wait()
     assert proc.returncode == 130, err
-    assert "1 of 2 trials are saved" in err
+    assert "2 of 3 trials are saved" in err
     first_bytes = trials_file.read_bytes()
-    (first,) = _lines(trials_file)
-    assert first["seed"] == 3
+    assert [t["seed"] for t in _lines(trials_file)] == [3, 4]
     partial = json.loads((out / "summary.json").read_text())
-    assert partial["complete"] is False and partial["trials"] == 1 and partial["seeds"] == [3, 4]
+    assert partial["complete"] is False and partial["trials"] == 2 and partial["seeds"] == [3, 4, 5]
 
-    # 2. The same command resumes: only seed 4 runs, appended; the first line is untouched.
+    # 2. The same command resumes: only seed 5 runs, appended; the first lines are untouched.
     capsys.readouterr()
-    assert main([*argv, "--trials", "2", "--render-first"]) == 0
+    assert main([*argv, "--trials", "3", "--batch", "2", "--render-first"]) == 0
     captured = capsys.readouterr()
-    assert "1 of 2 trials already in" in captured.out
+    assert "2 of 3 trials already in" in captured.out
     assert f"{ACTIONS_PER_TRIAL}/{ACTIONS_PER_TRIAL}" in captured.err  # the bar counted one trial's actions
-    assert "warning" not in captured.err  # the GIF replay reproduced the recorded trial
+    assert "warning" not in captured.err  # the lone GIF replay reproduced the batched trial
     assert trials_file.read_bytes().startswith(first_bytes)
     trials = _lines(trials_file)
-    assert [t["seed"] for t in trials] == [3, 4]
+    assert [t["seed"] for t in trials] == [3, 4, 5]
+    assert [t["batch_size"] for t in trials] == [2, 2, 1]
     for t in trials:
         assert t["method"] == "to" and t["budget"] == "low"
         assert isinstance(t["dropped"], bool) and 0.0 <= t["angle_deg"] <= 180.0
@@ -141,11 +141,11 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
         assert [len(s["iterations"]) for s in t["subtasks"]] == [1, 12, 12]
         actions = np.load(out / t["actions_file"])
         assert actions.shape == (ACTIONS_PER_TRIAL, 16) and np.isfinite(actions).all()
-    assert trials[0]["config_hash"] == trials[1]["config_hash"]
+    assert len({t["config_hash"] for t in trials}) == 1
 
     summary = json.loads((out / "summary.json").read_text())
     assert SUMMARY_KEYS <= set(summary)
-    assert summary["complete"] is True and summary["seeds"] == [3, 4] and summary["trials"] == 2
+    assert summary["complete"] is True and summary["seeds"] == [3, 4, 5] and summary["trials"] == 3
     for key, value in trial_statistics(trials).items():
         assert summary[key] == pytest.approx(value), key
 
@@ -153,15 +153,15 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
     assert len(frames) > 1 and frames[0].shape[:2] == (48, 64)
 
     # 3. Nothing left to run: the summary is rewritten from the file, no trial added.
-    assert main([*argv, "--trials", "2"]) == 0
-    assert "2 of 2 trials already in" in capsys.readouterr().out
-    assert len(_lines(trials_file)) == 2
+    assert main([*argv, "--trials", "3"]) == 0
+    assert "3 of 3 trials already in" in capsys.readouterr().out
+    assert len(_lines(trials_file)) == 3
 
     # 4. Another configuration may not be mixed into the same directory.
-    assert main(["evaluate", "--budget", "low", "--seed", "3", "--trials", "3", "--out", str(out)]) == 2
+    assert main(["evaluate", "--budget", "low", "--seed", "3", "--trials", "4", "--out", str(out)]) == 2
     assert "--out:" in capsys.readouterr().err
 
-    # 5. The demo runs the same seed in one world and gets the evaluated trial's result.
+    # 5. The demo runs seed 4 alone in one world and gets the result it had in a batch of two.
     assert main(["demo", "--budget", "low", "--seed", "4", "--params", params]) == 0
     text = capsys.readouterr().out
     assert f"{trials[1]['angle_deg']:.1f} deg" in text
