@@ -215,11 +215,11 @@ def run_graph_trial(
                 "no valid /avo/state with the planner and the sequencer up",
             )
             say("avo demo-ros: graph up, state valid; starting the task")
+            first = len(events)  # (a graph that ran a task before has latched events of it)
             fut = start.call_async(Trigger.Request())
             spin_until(fut.done, float(dcfg["startup_timeout_s"]), "no answer from /avo/task/start")
             if not fut.result().success:
                 raise DemoError(f"the sequencer refused to start: {fut.result().message}")
-            first = len(events)
             spin_until(
                 lambda: any(e.event == TaskEvent.STARTED for e in events[first:]), 10.0, "no STARTED event"
             )

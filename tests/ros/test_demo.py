@@ -1,0 +1,74 @@
+"""``avo demo-ros``: a whole task through the launched sim graph, from the command line.
+
+One CSVTO iteration per solve, two particles and 0.3 s actions keep the run short; such
+plans tip the screwdriver over, so the sequencer's drop abort is off (the demo still
+reports the drop from the tilt it observed). Bad arguments are refused before anything
+is launched.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+TINY = """\
+solver:
+  num_particles: 2
+  budgets:
+    low:
+      pregrasp: {first: 1, online: 0}
+      regrasp: {first: 1, online: 1}
+      turn: {first: 1, online: 1}
+ros:
+  planner: {action_duration_s: 0.3}
+  sequencer: {drop_tilt_rad: 3.2}
+"""
+
+
+def _avo(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "avo_core.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.fixture
+def params(tmp_path: Path) -> str:
+    p = tmp_path / "tiny.yaml"
+    p.write_text(TINY, encoding="utf-8")
+    return str(p)
+
+
+@pytest.mark.slow
+def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
+    r = _avo("demo-ros", "--params", params, "--seed", "1")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out = r.stdout
+    assert "graph up, state valid; starting the task" in out
+    assert re.search(r"result\s+finished", out), out
+    angle = float(re.search(r"angle difference to the goal\s+([-\d.]+) deg", out).group(1))
+    yaw = float(re.search(r"yaw turned\s+([-\d.]+) deg of 90", out).group(1))
+    assert 0.0 <= angle <= 180.0 and -360.0 < yaw < 360.0
+    assert re.search(r"dropped\s+(yes|no)", out)
+    m = re.search(r"planning per action\s+([\d.]+) s mean, ([\d.]+) s max \((\d+) actions\)", out)
+    assert m and int(m.group(3)) == 25 and 0 < float(m.group(1)) <= float(m.group(2))
+    assert "pregrasp -> regrasp -> turn" in out
+    assert out.rstrip().endswith("avo demo-ros: graph stopped")
+    # one progress line per executed action
+    assert len(re.findall(r"^  (pregrasp|regrasp|turn) step \d+: solve", out, flags=re.M)) == 25
+
+
+def test_demo_refuses_bad_arguments_before_launching(params, tmp_path: Path) -> None:
+    r = _avo("demo-ros", "--params", params, "--budget", "enormous", timeout=60)
+    assert r.returncode == 2 and "unknown budget 'enormous'" in r.stderr and "launching" not in r.stdout
+    r = _avo("demo-ros", "--params", params, "--method", "nope", timeout=60)
+    assert r.returncode == 2 and "unknown method 'nope'" in r.stderr
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ros:\n  planner: {no_such_key: 1}\n", encoding="utf-8")
+    r = _avo("demo-ros", "--params", str(bad), timeout=60)
+    assert r.returncode == 2 and "no_such_key" in r.stderr
