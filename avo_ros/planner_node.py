@@ -88,6 +88,7 @@ class Settings:
     stall_timeout: float
     remote_value: bool
     device: str
+    torch_threads: int
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> Settings:
@@ -102,6 +103,10 @@ class Settings:
                 f"ros.planner.budget '{budget}' is not in solver.budgets "
                 f"({', '.join(cfg['solver']['budgets'])})"
             )
+        if int(p["torch_threads"]) < 0:
+            raise ValueError(
+                f"ros.planner.torch_threads must be >= 0 (0: torch's default), got {p['torch_threads']}"
+            )
         for key in ("max_state_age_s", "stall_timeout_s"):
             if not float(p[key]) > 0:
                 raise ValueError(f"ros.planner.{key} must be > 0, got {p[key]}")
@@ -114,6 +119,7 @@ class Settings:
             stall_timeout=float(p["stall_timeout_s"]),
             remote_value=bool(p["remote_value"]),
             device=str(p["device"]),
+            torch_threads=int(p["torch_threads"]),
         )
 
 
@@ -122,6 +128,8 @@ class PlannerNode(Node):
         super().__init__("avo_planner", context=context, **node_options(cfg))
         self.cfg = cfg
         self.settings = Settings.from_config(cfg)
+        if self.settings.torch_threads:
+            torch.set_num_threads(self.settings.torch_threads)
         self.task: TaskSpec = task_from_config(cfg)
         self.method: Method = build_method(self.settings.method, cfg, self.task)
         ros = cfg["ros"]

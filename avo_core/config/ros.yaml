@@ -75,8 +75,12 @@ planner:
   # Wall-clock seconds the planner waits for a fresh valid state, for the ROS clock to advance,
   # or for the sequencer to acknowledge a report before it aborts the task.
   stall_timeout_s: 10.0
-  # torch device of the solver.
+  # torch device of the solver, and the CPU threads torch may use in the planner process
+  # (0: torch's default, one per core). One leaves the other cores to the sim and the state
+  # pipeline, whose states must keep arriving while a solve runs (the sequencer aborts after
+  # sequencer.invalid_grace_s without one).
   device: cpu
+  torch_threads: 1
 
 demo:
   # `avo demo-ros`: longest wait for the graph to come up with a valid state (s), and for the
