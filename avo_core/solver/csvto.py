@@ -294,12 +294,31 @@ class CSVTO:
         self._eval_s += time.perf_counter() - t0
         return out
 
-    def _jacobian(self, ev: Evaluation, z: Tensor, ne: int) -> KnotJacobian:
+    def _jacobian(self, ev: Evaluation, z: Tensor, ne: int, held: Tensor | None = None) -> KnotJacobian:
+        """Knot-major float64 Jacobian blocks (T, B*N, m, nv) of the evaluation, slacks z (B, N, T, ni).
+
+        held (B, N, T, nv): variables held at a bound; their Jacobian columns are dropped so
+        that the return step uses the free variables instead of being clamped away.
+        """
         assert ev.eq_jac_cur is not None and ev.ineq_jac_cur is not None
         assert ev.eq_jac_prev is not None and ev.ineq_jac_prev is not None
-        cur = torch.cat([ev.eq_jac_cur, ev.ineq_jac_cur], dim=-2)
-        prev = torch.cat([ev.eq_jac_prev, ev.ineq_jac_prev], dim=-2)
-        return KnotJacobian(cur=cur, prev=prev, z=z, ne=ne)
+        B, N, T, _, nv = ev.eq_jac_cur.shape
+        ni = ev.ineq.shape[-1]
+        m = ne + ni
+        blocks = []
+        for eq_blk, in_blk in ((ev.eq_jac_cur, ev.ineq_jac_cur), (ev.eq_jac_prev, ev.ineq_jac_prev)):
+            out = torch.empty(T, B, N, m, nv, dtype=self.ldtype, device=self.device)
+            out[..., :ne, :].copy_(eq_blk.permute(2, 0, 1, 3, 4))
+            out[..., ne:, :].copy_(in_blk.permute(2, 0, 1, 3, 4))
+            blocks.append(out)
+        cur, prev = blocks
+        prev[0] = 0.0
+        if held is not None:
+            free = (~held).permute(2, 0, 1, 3).unsqueeze(-2).to(self.ldtype)  # (T, B, N, 1, nv)
+            cur *= free
+            prev[1:] *= free[:-1]
+        zt = z.permute(2, 0, 1, 3).reshape(T, B * N, ni)
+        return KnotJacobian(cur=cur.view(T, B * N, m, nv), prev=prev.view(T, B * N, m, nv), z=zt, ne=ne)
 
     def _factor(self, jac: KnotJacobian) -> tuple[BlockCholesky, int]:
         chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries)
@@ -315,12 +334,9 @@ class CSVTO:
         """
         assert ev.cost_grad is not None
         B, N, T, nv = x.shape
-        jac = self._jacobian(ev, z, ne)
-        if held is not None:
-            free = (~held).to(jac.cur.dtype).unsqueeze(-2)  # (B, N, T, 1, nv)
-            jac.cur = jac.cur * free
-            if T > 1:
-                jac.prev = torch.cat([jac.prev[:, :, :1], jac.prev[:, :, 1:] * free[:, :, :-1]], dim=2)
+        ni = z.shape[-1]
+        M = B * N
+        jac = self._jacobian(ev, z, ne, held)
         chol, nfb = self._factor(jac)
         C = torch.cat([ev.eq, ev.ineq + 0.5 * z.square()], dim=-1)  # (B, N, T, m)
 
@@ -337,29 +353,33 @@ class CSVTO:
         Kmat = torch.exp(-sq / h[:, None, None])  # (B, j, i), symmetric
 
         # Round 1: for every particle j, project its columns [x_i - xbar for all i, -grad_j]
-        # and solve A_j^{-1} C_j, with one factorisation and one pair of sweeps.
+        # and solve A_j^{-1} C_j, with one factorisation and one pair of sweeps. Knot-major.
         xc = x - x.mean(dim=1, keepdim=True)  # (B, N, T, nv)
-        cols_x = xc.permute(0, 2, 3, 1).unsqueeze(1)  # (B, 1, T, nv, N_i)
-        g = -ev.cost_grad  # (B, N, T, nv)
-        jx = jac.jvp(cols_x.expand(B, N, T, nv, N).contiguous())  # (B, j, T, m, N_i)
-        jg = jac.jvp(g.unsqueeze(-1))  # (B, j, T, m, 1)
-        w = chol.solve(torch.cat([jx, jg, C.unsqueeze(-1)], dim=-1))  # (B, j, T, m, N + 2)
-        gx, gz = jac.vjp(w)  # (B, j, T, nv, N+2), (B, j, T, ni, N+2)
-        xi = torch.cat([gx[..., N + 1], gz[..., N + 1]], dim=-1)  # (B, N, T, ny)
-        pg = torch.cat([g - gx[..., N], -gz[..., N]], dim=-1)  # P_j (-grad J_j), (B, j, T, ny)
-        px = torch.cat([cols_x - gx[..., :N], -gz[..., :N]], dim=-2)  # P_j (x_i - xbar), (B, j, T, ny, i)
-        px_self = torch.diagonal(px, dim1=1, dim2=-1).permute(0, 3, 1, 2)  # P_j (x_j - xbar), (B, j, T, ny)
+        cols_x = xc.permute(2, 0, 3, 1).unsqueeze(2).expand(T, B, N, nv, N).reshape(T, M, nv, N)
+        g = -ev.cost_grad.permute(2, 0, 1, 3).reshape(T, M, nv, 1)
+        rhs = torch.cat(
+            [jac.jvp(torch.cat([cols_x, g], dim=-1)), C.permute(2, 0, 1, 3).reshape(T, M, -1, 1)], dim=-1
+        )  # (T, M, m, N + 2)
+        w = chol.solve(rhs)
+        gx, gz = jac.vjp(w)  # (T, M, nv, N + 2), (T, M, ni, N + 2)
+        ny = nv + ni
+        xi = torch.cat([gx[..., N + 1], gz[..., N + 1]], dim=-1).view(T, B, N, ny)
+        pg = torch.cat([g[..., 0] - gx[..., N], -gz[..., N]], dim=-1).view(T, B, N, ny)  # P_j (-grad J_j)
+        px = torch.cat([cols_x - gx[..., :N], -gz[..., :N]], dim=-2).view(T, B, N, ny, N)  # P_j (x_i - xbar)
+        px_self = torch.diagonal(px, dim1=2, dim2=-1).permute(0, 1, 3, 2)  # P_j (x_j - xbar), (T, B, j, ny)
 
         # S_i = sum_j k_ji [gamma P_j(-grad J_j) + (2/h) P_j (x_i - x_j)]
-        S = gamma * torch.einsum("bji,bjty->bity", Kmat, pg)
-        rep = torch.einsum("bji,bjtyi->bity", Kmat, px) - torch.einsum("bji,bjty->bity", Kmat, px_self)
-        S = S + (2.0 / h)[:, None, None, None] * rep
+        coef = (2.0 / h)[:, None, None]
+        S = torch.einsum("bji,tbjy->tbiy", gamma * Kmat, pg)
+        S += torch.einsum("bji,tbjyi->tbiy", Kmat * coef, px)
+        S -= torch.einsum("bji,tbjy->tbiy", Kmat * coef, px_self)
+        S = S.reshape(T, M, ny, 1)
 
         # Round 2: phi_i = (1/N) P_i S_i.
-        ppx, ppz = project(jac, chol, S[..., :nv].unsqueeze(-1), S[..., nv:].unsqueeze(-1))
-        phi = torch.cat([ppx, ppz], dim=-2).squeeze(-1) / N
+        ppx, ppz = project(jac, chol, S[:, :, :nv], S[:, :, nv:])
+        phi = torch.cat([ppx, ppz], dim=-2).view(T, B, N, ny) / N
 
-        d = -self.alpha_J * phi + self.alpha_C * xi
+        d = (-self.alpha_J * phi + self.alpha_C * xi).permute(1, 2, 0, 3)  # (B, N, T, ny)
         if self.clip_per == "knot":
             norm = d.norm(dim=-1, keepdim=True)  # (B, N, T, 1)
         else:
@@ -388,11 +408,14 @@ class CSVTO:
             )
         idx = torch.stack(idx_list)
         noise = torch.stack(noise_list)
-        jac = self._jacobian(ev, z, ne).select(idx)
+        flat = (idx + N * torch.arange(B, device=idx.device)[:, None]).reshape(-1)  # (B*N,)
+        jac = self._jacobian(ev, z, ne).select(flat)
         chol, _ = self._factor(jac)
-        nx, nz = project(jac, chol, noise[..., :nv].unsqueeze(-1), noise[..., nv:].unsqueeze(-1))
-        xs = _gather(x, idx) + nx.squeeze(-1)
-        zs = _gather(z, idx) + nz.squeeze(-1)
+        nt = noise.permute(2, 0, 1, 3).reshape(T, B * N, nv + ni, 1)
+        nx, nz = project(jac, chol, nt[:, :, :nv], nt[:, :, nv:])
+        proj = torch.cat([nx, nz], dim=-2).view(T, B, N, nv + ni).permute(1, 2, 0, 3)
+        xs = _gather(x, idx) + proj[..., :nv]
+        zs = _gather(z, idx) + proj[..., nv:]
         return xs, zs
 
 

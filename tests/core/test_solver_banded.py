@@ -21,14 +21,20 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-def random_jacobian(lead=(2, 3), T=5, ne=3, ni=4, nv=6, seed=0) -> KnotJacobian:
+def random_jacobian(M=6, T=5, ne=3, ni=4, nv=6, seed=0) -> KnotJacobian:
     g = torch.Generator().manual_seed(seed)
     m = ne + ni
-    cur = torch.randn(*lead, T, m, nv, generator=g, dtype=F64)
-    prev = torch.randn(*lead, T, m, nv, generator=g, dtype=F64)
-    prev[..., 0, :, :] = 0
-    z = torch.randn(*lead, T, ni, generator=g, dtype=F64)
+    cur = torch.randn(T, M, m, nv, generator=g, dtype=F64)
+    prev = torch.randn(T, M, m, nv, generator=g, dtype=F64)
+    prev[0] = 0
+    z = torch.randn(T, M, ni, generator=g, dtype=F64)
     return KnotJacobian(cur=cur, prev=prev, z=z, ne=ne)
+
+
+def to_particle_major(v: torch.Tensor) -> torch.Tensor:
+    """(T, M, r, K) knot-major blocks -> (M, T * r, K) stacked per particle."""
+    T, M, r, K = v.shape
+    return v.permute(1, 0, 2, 3).reshape(M, T * r, K)
 
 
 def test_gram_blocks_equal_dense_product() -> None:
@@ -38,13 +44,11 @@ def test_gram_blocks_equal_dense_product() -> None:
     diag, sub = jac.gram(1e-6)
     T, m = jac.horizon, jac.rows
     for t in range(T):
-        torch.testing.assert_close(diag[..., t, :, :], A[..., t * m : (t + 1) * m, t * m : (t + 1) * m])
+        torch.testing.assert_close(diag[t], A[:, t * m : (t + 1) * m, t * m : (t + 1) * m])
         if t > 0:
-            torch.testing.assert_close(
-                sub[..., t - 1, :, :], A[..., t * m : (t + 1) * m, (t - 1) * m : t * m]
-            )
+            torch.testing.assert_close(sub[t - 1], A[:, t * m : (t + 1) * m, (t - 1) * m : t * m])
     # Blocks two or more knots apart are zero: A is block tridiagonal.
-    assert A[..., 2 * m : 3 * m, 0:m].abs().max() == 0
+    assert A[:, 2 * m : 3 * m, 0:m].abs().max() == 0
 
 
 def test_jvp_vjp_equal_dense_products() -> None:
@@ -52,15 +56,14 @@ def test_jvp_vjp_equal_dense_products() -> None:
     D = dense_jacobian(jac)
     g = torch.Generator().manual_seed(1)
     T, nv, ni, K = 5, 6, 4, 3
-    vx = torch.randn(2, 3, T, nv, K, generator=g, dtype=F64)
-    vz = torch.randn(2, 3, T, ni, K, generator=g, dtype=F64)
-    v = torch.cat([vx, vz], dim=-2).reshape(2, 3, T * (nv + ni), K)
-    torch.testing.assert_close(jac.jvp(vx, vz).reshape(2, 3, -1, K), D @ v)
-    w = torch.randn(2, 3, T, jac.rows, K, generator=g, dtype=F64)
+    vx = torch.randn(T, 6, nv, K, generator=g, dtype=F64)
+    vz = torch.randn(T, 6, ni, K, generator=g, dtype=F64)
+    v = to_particle_major(torch.cat([vx, vz], dim=-2))
+    torch.testing.assert_close(to_particle_major(jac.jvp(vx, vz)), D @ v)
+    w = torch.randn(T, 6, jac.rows, K, generator=g, dtype=F64)
     gx, gz = jac.vjp(w)
-    ref = (D.transpose(-1, -2) @ w.reshape(2, 3, -1, K)).reshape(2, 3, T, nv + ni, K)
-    torch.testing.assert_close(gx, ref[..., :nv, :])
-    torch.testing.assert_close(gz, ref[..., nv:, :])
+    ref = D.transpose(-1, -2) @ to_particle_major(w)
+    torch.testing.assert_close(to_particle_major(torch.cat([gx, gz], dim=-2)), ref)
 
 
 @pytest.mark.parametrize("T", [1, 2, 7])
@@ -69,10 +72,10 @@ def test_block_cholesky_solve_equals_dense_solve(T: int) -> None:
     D = dense_jacobian(jac)
     A = D @ D.transpose(-1, -2) + 1e-6 * torch.eye(D.shape[-2], dtype=F64)
     chol = factor_gram(jac, 1e-6)
-    r = torch.randn(2, 3, T, jac.rows, 4, generator=torch.Generator().manual_seed(2), dtype=F64)
-    u = chol.solve(r)
-    ref = torch.linalg.solve(A, r.reshape(2, 3, -1, 4)).reshape(u.shape)
-    torch.testing.assert_close(u, ref, rtol=1e-8, atol=1e-8)
+    r = torch.randn(T, 6, jac.rows, 4, generator=torch.Generator().manual_seed(2), dtype=F64)
+    u = chol.solve(r.clone())
+    ref = torch.linalg.solve(A, to_particle_major(r))
+    torch.testing.assert_close(to_particle_major(u), ref, rtol=1e-8, atol=1e-8)
 
 
 def test_projection_is_the_dense_tangent_projector() -> None:
@@ -83,11 +86,11 @@ def test_projection_is_the_dense_tangent_projector() -> None:
     P = torch.eye(n, dtype=F64) - D.transpose(-1, -2) @ torch.linalg.solve(A, D)
     chol = factor_gram(jac, 1e-6)
     g = torch.Generator().manual_seed(3)
-    vx = torch.randn(2, 3, 5, 6, 2, generator=g, dtype=F64)
-    vz = torch.randn(2, 3, 5, 2, 2, generator=g, dtype=F64)
+    vx = torch.randn(5, 6, 6, 2, generator=g, dtype=F64)
+    vz = torch.randn(5, 6, 2, 2, generator=g, dtype=F64)
     px, pz = project(jac, chol, vx, vz)
-    ref = (P @ torch.cat([vx, vz], dim=-2).reshape(2, 3, n, 2)).reshape(2, 3, 5, 8, 2)
-    torch.testing.assert_close(torch.cat([px, pz], dim=-2), ref, rtol=1e-8, atol=1e-8)
+    ref = P @ to_particle_major(torch.cat([vx, vz], dim=-2))
+    torch.testing.assert_close(to_particle_major(torch.cat([px, pz], dim=-2)), ref, rtol=1e-8, atol=1e-8)
     # Projected directions leave the linearised constraints unchanged: dC P v ~ 0.
     assert jac.jvp(px, pz).abs().max() < 1e-5
 
@@ -95,19 +98,19 @@ def test_projection_is_the_dense_tangent_projector() -> None:
 def test_failed_factorisation_falls_back_to_more_regularisation(caplog: pytest.LogCaptureFixture) -> None:
     # Two identical rows of size ~1e8: their Gram block is ~1e16 [[1, 1], [1, 1]], so the
     # regularisation 1e-6 vanishes in rounding and the second pivot of particle 1 is not positive.
-    jac = random_jacobian(lead=(1, 2), T=3, ne=3, ni=2, nv=4)
+    jac = random_jacobian(M=2, T=3, ne=3, ni=2, nv=4)
     for block in (jac.cur, jac.prev):
-        block[0, 1, :, 1] = block[0, 1, :, 0] * 1e8
-        block[0, 1, :, 2] = block[0, 1, :, 1]
+        block[:, 1, 1] = block[:, 1, 0] * 1e8
+        block[:, 1, 2] = block[:, 1, 1]
     with caplog.at_level(logging.WARNING, logger="avo_core.solver.banded"):
         chol = factor_gram(jac, 1e-6)
-    assert chol.reg[0, 0] == 1e-6  # the healthy particle kept the nominal regularisation
-    assert chol.reg[0, 1] > 1e-6
+    assert chol.reg[0] == 1e-6  # the healthy particle kept the nominal regularisation
+    assert chol.reg[1] > 1e-6
     assert "retried with regularisation" in caplog.text
     D = dense_jacobian(jac)
-    r = torch.randn(1, 2, 3, 5, 1, generator=torch.Generator().manual_seed(4), dtype=F64)
+    r = torch.randn(3, 2, 5, 1, generator=torch.Generator().manual_seed(4), dtype=F64)
     u = chol.solve(r)
-    A = D @ D.transpose(-1, -2) + chol.reg[..., None, None] * torch.eye(D.shape[-2], dtype=F64)
-    resid = A @ u.reshape(1, 2, -1, 1) - r.reshape(1, 2, -1, 1)
+    A = D @ D.transpose(-1, -2) + chol.reg[:, None, None] * torch.eye(D.shape[-2], dtype=F64)
+    resid = A @ to_particle_major(u) - to_particle_major(r)
     assert torch.isfinite(u).all()
-    assert resid[0, 0].abs().max() < 1e-8
+    assert resid[0].abs().max() < 1e-8

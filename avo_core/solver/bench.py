@@ -1,0 +1,97 @@
+"""``avo bench`` figures of the CSVTO solver.
+
+- ``solver_synthetic``: the solver's own time per iteration (everything but the problem's
+  ``evaluate``) on a random block-bidiagonal problem of the screwdriver turn problem's size
+  (T = 12, nv = 40, 28 equality + 32 inequality rows per knot), N = 8 particles, for one
+  problem and for B = 32 problems batched.
+- ``csvto``: whole iterations (solver + screwdriver problem evaluation) on the turn problem
+  of ``avo_core.task`` (float32 problem, float64 linear algebra), N = 8, T = 12: one problem
+  (``csvto_iter_ms``) and 32 problems batched (``csvto_problem_iter_ms_batched``).
+
+Each figure is the median over repeats of (wall time of a solve / iterations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+from typing import Any
+
+import torch
+
+from avo_core.config import load_config
+from avo_core.solver.csvto import CSVTO, make_generators
+from avo_core.solver.synthetic import SyntheticProblem
+
+N, T, ITERS, REPEATS = 8, 12, 10, 3
+
+
+def _time_solves(
+    solver: CSVTO, problem: Any, iterations: int = ITERS, repeats: int = REPEATS
+) -> dict[str, float]:
+    """Median per-iteration wall times (ms): total, evaluate, solver."""
+    gens = lambda: make_generators(range(problem.batch_size), solver.device)  # noqa: E731
+    solver.solve(problem, 2, generators=gens())  # warm-up
+    runs = []
+    for _ in range(repeats):
+        if solver.device.type == "cuda":
+            torch.cuda.synchronize()
+        res = solver.solve(problem, iterations, generators=gens())
+        if solver.device.type == "cuda":
+            torch.cuda.synchronize()
+        # One extra values-only evaluation is in the totals; spread over the iterations.
+        runs.append({k: v * 1e3 / iterations for k, v in res.timing.items()})
+    return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+
+
+def solver_synthetic(args: argparse.Namespace) -> dict[str, float]:
+    device = getattr(args, "device", "cpu") or "cpu"
+    cfg = load_config()["solver"]
+    solver = CSVTO(cfg, device=device)
+    out: dict[str, float] = {}
+    for B, suffix in ((1, ""), (32, "_batched")):
+        prob = SyntheticProblem(
+            batch_size=B, horizon=T, knot_dim=40, num_eq=28, num_ineq=32, device=device, dtype=torch.float32
+        )
+        t = _time_solves(solver, prob)
+        if B == 1:
+            out["solver_only_iter_ms"] = round(t["solver"], 2)
+            out["synthetic_iter_ms"] = round(t["total"], 2)
+        else:
+            out["solver_only_problem_iter_ms_batched"] = round(t["solver"] / B, 3)
+            out["solver_only_iter_ms_batched_total"] = round(t["solver"], 1)
+            out["synthetic_problem_iter_ms" + suffix] = round(t["total"] / B, 3)
+    return out
+
+
+def csvto(args: argparse.Namespace) -> dict[str, float]:
+    from avo_core.task.problem import make_problem, planner_state
+    from avo_core.task.spec import task_from_config
+
+    device = getattr(args, "device", "cpu") or "cpu"
+    cfg = load_config()
+    task = task_from_config(cfg)
+    solver = CSVTO(cfg["solver"], device=device)
+    out: dict[str, float] = {}
+    for B in (1, 32):
+        gen = torch.Generator().manual_seed(0)
+        nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
+        q = nominal + 0.05 * torch.randn(B, 16, generator=gen, dtype=torch.float64)
+        tilt = 0.02 * torch.randn(B, 2, generator=gen, dtype=torch.float64)
+        yaw = 2 * math.pi * torch.rand(B, 1, generator=gen, dtype=torch.float64)
+        start = planner_state(q, torch.cat([tilt, yaw], -1)).to(device=device, dtype=torch.float32)
+        problem = make_problem(task, "turn", start, cfg, horizon=T)
+        t = _time_solves(solver, problem)
+        if B == 1:
+            out["csvto_iter_ms"] = round(t["total"], 2)
+            out["csvto_solver_only_iter_ms"] = round(t["solver"], 2)
+            out["csvto_evaluate_iter_ms"] = round(t["evaluate"], 2)
+        else:
+            out["csvto_problem_iter_ms_batched"] = round(t["total"] / B, 3)
+            out["csvto_solver_only_problem_iter_ms_batched"] = round(t["solver"] / B, 3)
+            out["csvto_evaluate_problem_iter_ms_batched"] = round(t["evaluate"] / B, 3)
+    return out
+
+
+BENCHMARKS = {"solver_synthetic": solver_synthetic, "csvto": csvto}
