@@ -45,15 +45,27 @@ class KnotJacobian:
     """Block-bidiagonal Jacobian of the slack-augmented constraints, knot-major.
 
     cur:  (T, M, m, nv)  d c_t / d x_t
-    prev: (T, M, m, nv)  d c_t / d x_{t-1} (block 0 is ignored)
+    prev: (T, M, m, p)   d c_t / d x_{t-1}[prev_cols] (block 0 is ignored)
     z:    (T, M, ni)     slack variables; d c_t / d z_t = [0; diag(z_t)]
     ne:   number of equality rows per knot (the first ne of the m rows)
+    prev_cols: (p,) the columns of x_{t-1} the rows depend on (None: all nv, p = nv).
+        With p < nv the coupling blocks A[t, t-1] have rank <= p and are kept factored.
     """
 
     cur: Tensor
     prev: Tensor
     z: Tensor
     ne: int
+    prev_cols: Tensor | None = None
+
+    def _cur_prev_cols(self) -> Tensor:
+        """cur restricted to the coupled columns, (T, M, m, p)."""
+        return self.cur if self.prev_cols is None else self.cur.index_select(-1, self.prev_cols)
+
+    @property
+    def low_rank(self) -> bool:
+        """Whether the coupling blocks are kept as low-rank factors (p <= m / 2)."""
+        return self.prev_cols is not None and 2 * self.prev.shape[-1] <= self.rows
 
     @property
     def horizon(self) -> int:
@@ -65,13 +77,16 @@ class KnotJacobian:
 
     def select(self, index: Tensor) -> KnotJacobian:
         """The particles ``index`` (M',) of the batch."""
-        return KnotJacobian(self.cur[:, index], self.prev[:, index], self.z[:, index], self.ne)
+        return KnotJacobian(
+            self.cur[:, index], self.prev[:, index], self.z[:, index], self.ne, self.prev_cols
+        )
 
     def jvp(self, vx: Tensor, vz: Tensor | None = None) -> Tensor:
         """dC v for v = (vx (T, M, nv, K), vz (T, M, ni, K) or None = 0) -> (T, M, m, K)."""
         out = self.cur @ vx
         if self.horizon > 1:
-            out[1:] += self.prev[1:] @ vx[:-1]
+            v_prev = vx[:-1] if self.prev_cols is None else vx[:-1].index_select(-2, self.prev_cols)
+            out[1:] += self.prev[1:] @ v_prev
         if vz is not None:
             out[:, :, self.ne :, :] += self.z.unsqueeze(-1) * vz
         return out
@@ -80,20 +95,27 @@ class KnotJacobian:
         """dC^T w for w (T, M, m, K) -> (gx (T, M, nv, K), gz (T, M, ni, K))."""
         gx = self.cur.transpose(-1, -2) @ w
         if self.horizon > 1:
-            gx[:-1] += self.prev[1:].transpose(-1, -2) @ w[1:]
+            g_prev = self.prev[1:].transpose(-1, -2) @ w[1:]
+            if self.prev_cols is None:
+                gx[:-1] += g_prev
+            else:
+                gx[:-1].index_add_(-2, self.prev_cols, g_prev)
         gz = self.z.unsqueeze(-1) * w[:, :, self.ne :, :]
         return gx, gz
 
     def gram(self, reg: float | Tensor) -> tuple[Tensor, Tensor]:
         """Blocks of A = dC dC^T + reg I, reg a float or (M,) per particle.
 
-        Returns diag (T, M, m, m) and sub (T-1, M, m, m) with sub[t-1] = A[t, t-1].
+        Returns diag (T, M, m, m) and sub (T-1, M, m, m) with sub[t-1] = A[t, t-1]; when
+        ``low_rank``, sub is instead the right factor cur[t-1][:, prev_cols] (T-1, M, m, p) of
+        A[t, t-1] = prev[t] sub[t-1]^T.
         """
         cur, prev = self.cur, self.prev
         diag = cur @ cur.transpose(-1, -2)
         if self.horizon > 1:
             diag[1:] += prev[1:] @ prev[1:].transpose(-1, -2)
-            sub = prev[1:] @ cur[:-1].transpose(-1, -2)
+            right = self._cur_prev_cols()[:-1]
+            sub = right if self.low_rank else prev[1:] @ right.transpose(-1, -2)
         else:
             sub = cur.new_zeros(0, *cur.shape[1:2], self.rows, self.rows)
         d = torch.diagonal(diag, dim1=-2, dim2=-1)  # (T, M, m), a view
@@ -110,34 +132,51 @@ class BlockCholesky:
     A = L L^T with L block lower bidiagonal: diagonal blocks G[t] (lower triangular) and
     sub-diagonal blocks L[t, t-1] = WT[t-1]^T (stored transposed).
     G:   (T, M, m, m)
-    WT:  (T-1, M, m, m)
+    WT:  (T-1, M, m, m); or, low rank, WT[t-1] = V[t-1] U[t]^T with V (T-1, M, m, p) stored in WT
+         and U = the Jacobian's prev blocks (T, M, m, p)
     reg: (M,) regularisation actually used for each particle (after any fallback)
     """
 
     G: Tensor
     WT: Tensor
     reg: Tensor
+    U: Tensor | None = None
 
     def select(self, index: Tensor) -> BlockCholesky:
-        return BlockCholesky(self.G[:, index], self.WT[:, index], self.reg[index])
+        U = None if self.U is None else self.U[:, index]
+        return BlockCholesky(self.G[:, index], self.WT[:, index], self.reg[index], U)
 
     def solve(self, r: Tensor) -> Tensor:
         """A^{-1} r for r (T, M, m, K) -> (T, M, m, K)."""
-        G, WT = self.G, self.WT
+        G, WT, U = self.G, self.WT, self.U
         T = G.shape[0]
         y = torch.empty_like(r)
         for t in range(T):
-            rhs = r[t] if t == 0 else torch.baddbmm(r[t], WT[t - 1].transpose(-1, -2), y[t - 1], alpha=-1.0)
+            if t == 0:
+                rhs = r[t]
+            elif U is None:
+                rhs = torch.baddbmm(r[t], WT[t - 1].transpose(-1, -2), y[t - 1], alpha=-1.0)
+            else:  # L[t, t-1] = U[t] V[t-1]^T
+                rhs = torch.baddbmm(r[t], U[t], WT[t - 1].transpose(-1, -2) @ y[t - 1], alpha=-1.0)
             torch.linalg.solve_triangular(G[t], rhs, upper=False, out=y[t])
         u = y  # overwritten in place from the last knot backwards
         for t in range(T - 1, -1, -1):
-            rhs = y[t] if t == T - 1 else torch.baddbmm(y[t], WT[t], u[t + 1], alpha=-1.0)
+            if t == T - 1:
+                rhs = y[t]
+            elif U is None:
+                rhs = torch.baddbmm(y[t], WT[t], u[t + 1], alpha=-1.0)
+            else:
+                rhs = torch.baddbmm(y[t], WT[t], U[t + 1].transpose(-1, -2) @ u[t + 1], alpha=-1.0)
             torch.linalg.solve_triangular(G[t].transpose(-1, -2), rhs, upper=True, out=u[t])
         return u
 
 
-def _factor_once(diag: Tensor, sub: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """One block-Cholesky pass. Returns (G, W, ok (M,) bool)."""
+def _factor_once(diag: Tensor, sub: Tensor, U: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """One block-Cholesky pass. Returns (G, WT, ok (M,) bool).
+
+    Low rank (U given, sub = the right factors R): A[t, t-1] = U[t] R[t-1]^T, so
+    L[t, t-1] = U[t] V^T with V = G[t-1]^{-1} R[t-1], stored in WT.
+    """
     T = diag.shape[0]
     G = torch.empty_like(diag)
     WT = torch.empty_like(sub)
@@ -146,9 +185,16 @@ def _factor_once(diag: Tensor, sub: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     for t in range(T):
         S = diag[t]
         if t > 0:
-            # L[t, t-1] G[t-1]^T = A[t, t-1]  <=>  G[t-1] WT = A[t, t-1]^T with WT = L[t, t-1]^T
-            torch.linalg.solve_triangular(G[t - 1], sub[t - 1].transpose(-1, -2), upper=False, out=WT[t - 1])
-            S = torch.baddbmm(S, WT[t - 1].transpose(-1, -2), WT[t - 1], alpha=-1.0)
+            if U is None:
+                # L[t, t-1] G[t-1]^T = A[t, t-1]  <=>  G[t-1] WT = A[t, t-1]^T with WT = L[t, t-1]^T
+                torch.linalg.solve_triangular(
+                    G[t - 1], sub[t - 1].transpose(-1, -2), upper=False, out=WT[t - 1]
+                )
+                S = torch.baddbmm(S, WT[t - 1].transpose(-1, -2), WT[t - 1], alpha=-1.0)
+            else:
+                V = torch.linalg.solve_triangular(G[t - 1], sub[t - 1], upper=False, out=WT[t - 1])
+                core = V.transpose(-1, -2) @ V  # (M, p, p)
+                S = torch.baddbmm(S, U[t] @ core, U[t].transpose(-1, -2), alpha=-1.0)
         torch.linalg.cholesky_ex(S, out=(G[t], info))
         ok &= info == 0
     return G, WT, ok
@@ -167,7 +213,8 @@ def factor_gram(
     M = jac.cur.shape[1]
     regs = torch.full((M,), float(reg), dtype=jac.cur.dtype, device=jac.cur.device)
     diag, sub = jac.gram(regs)
-    G, WT, ok = _factor_once(diag, sub)
+    U = jac.prev if jac.low_rank else None
+    G, WT, ok = _factor_once(diag, sub, U)
     tries = 0
     while not bool(ok.all()):
         bad = (~ok).nonzero().squeeze(-1)
@@ -179,8 +226,9 @@ def factor_gram(
             )
         tries += 1
         regs[bad] *= fallback_factor
-        d2, s2 = jac.select(bad).gram(regs[bad])
-        G2, W2, ok2 = _factor_once(d2, s2)
+        sel = jac.select(bad)
+        d2, s2 = sel.gram(regs[bad])
+        G2, W2, ok2 = _factor_once(d2, s2, sel.prev if sel.low_rank else None)
         G[:, bad] = G2
         WT[:, bad] = W2
         ok[bad] = ok2
@@ -192,7 +240,7 @@ def factor_gram(
             tries,
             max_tries,
         )
-    return BlockCholesky(G=G, WT=WT, reg=regs)
+    return BlockCholesky(G=G, WT=WT, reg=regs, U=U)
 
 
 def project(jac: KnotJacobian, chol: BlockCholesky, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
@@ -219,5 +267,6 @@ def dense_jacobian(jac: KnotJacobian) -> Tensor:
         D[:, r, t * ny : t * ny + nv] = cur[t]
         D[:, r, t * ny + nv : (t + 1) * ny][:, jac.ne :, :] = torch.diag_embed(z[t])
         if t > 0:
-            D[:, r, (t - 1) * ny : (t - 1) * ny + nv] = prev[t]
+            cols = torch.arange(nv) if jac.prev_cols is None else jac.prev_cols.cpu()
+            D[:, r, (t - 1) * ny + cols] = prev[t]
     return D

@@ -305,20 +305,30 @@ class CSVTO:
         B, N, T, _, nv = ev.eq_jac_cur.shape
         ni = ev.ineq.shape[-1]
         m = ne + ni
-        blocks = []
-        for eq_blk, in_blk in ((ev.eq_jac_cur, ev.ineq_jac_cur), (ev.eq_jac_prev, ev.ineq_jac_prev)):
-            out = torch.empty(T, B, N, m, nv, dtype=self.ldtype, device=self.device)
-            out[..., :ne, :].copy_(eq_blk.permute(2, 0, 1, 3, 4))
-            out[..., ne:, :].copy_(in_blk.permute(2, 0, 1, 3, 4))
-            blocks.append(out)
-        cur, prev = blocks
+        # Columns of x_{t-1} that some row of some knot t >= 1 depends on (exact zeros elsewhere).
+        used = torch.zeros(nv, dtype=torch.bool, device=ev.eq_jac_prev.device)
+        if T > 1:
+            for blk in (ev.eq_jac_prev, ev.ineq_jac_prev):
+                if blk.shape[-2]:
+                    used |= blk[:, :, 1:].ne(0).flatten(0, -2).any(dim=0)
+        cols = None if bool(used.all()) else used.nonzero().squeeze(-1)
+        cur = torch.empty(T, B, N, m, nv, dtype=self.ldtype, device=self.device)
+        cur[..., :ne, :].copy_(ev.eq_jac_cur.permute(2, 0, 1, 3, 4))
+        cur[..., ne:, :].copy_(ev.ineq_jac_cur.permute(2, 0, 1, 3, 4))
+        p = nv if cols is None else int(cols.numel())
+        prev = torch.empty(T, B, N, m, p, dtype=self.ldtype, device=self.device)
+        for rows, blk in ((slice(0, ne), ev.eq_jac_prev), (slice(ne, m), ev.ineq_jac_prev)):
+            src = blk if cols is None else blk.index_select(-1, cols)
+            prev[..., rows, :].copy_(src.permute(2, 0, 1, 3, 4))
         prev[0] = 0.0
         if held is not None:
             free = (~held).permute(2, 0, 1, 3).unsqueeze(-2).to(self.ldtype)  # (T, B, N, 1, nv)
             cur *= free
-            prev[1:] *= free[:-1]
+            prev[1:] *= free[:-1] if cols is None else free[:-1].index_select(-1, cols)
         zt = z.permute(2, 0, 1, 3).reshape(T, B * N, ni)
-        return KnotJacobian(cur=cur.view(T, B * N, m, nv), prev=prev.view(T, B * N, m, nv), z=zt, ne=ne)
+        return KnotJacobian(
+            cur=cur.view(T, B * N, m, nv), prev=prev.view(T, B * N, m, p), z=zt, ne=ne, prev_cols=cols
+        )
 
     def _factor(self, jac: KnotJacobian) -> tuple[BlockCholesky, int]:
         chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries)

@@ -31,6 +31,13 @@ def random_jacobian(M=6, T=5, ne=3, ni=4, nv=6, seed=0) -> KnotJacobian:
     return KnotJacobian(cur=cur, prev=prev, z=z, ne=ne)
 
 
+def low_rank_jacobian(M=4, T=6, ne=3, ni=5, nv=7, seed=5) -> KnotJacobian:
+    """Rows of knot t depend on only 2 of the 7 variables of knot t-1 (columns 1 and 4)."""
+    jac = random_jacobian(M=M, T=T, ne=ne, ni=ni, nv=nv, seed=seed)
+    cols = torch.tensor([1, 4])
+    return KnotJacobian(jac.cur, jac.prev[..., cols].contiguous(), jac.z, ne, prev_cols=cols)
+
+
 def to_particle_major(v: torch.Tensor) -> torch.Tensor:
     """(T, M, r, K) knot-major blocks -> (M, T * r, K) stacked per particle."""
     T, M, r, K = v.shape
@@ -76,6 +83,32 @@ def test_block_cholesky_solve_equals_dense_solve(T: int) -> None:
     u = chol.solve(r.clone())
     ref = torch.linalg.solve(A, to_particle_major(r))
     torch.testing.assert_close(to_particle_major(u), ref, rtol=1e-8, atol=1e-8)
+
+
+def test_low_rank_coupling_solve_and_projection_equal_dense() -> None:
+    jac = low_rank_jacobian()
+    assert jac.low_rank
+    D = dense_jacobian(jac)
+    A = D @ D.transpose(-1, -2) + 1e-6 * torch.eye(D.shape[-2], dtype=F64)
+    chol = factor_gram(jac, 1e-6)
+    g = torch.Generator().manual_seed(6)
+    r = torch.randn(6, 4, jac.rows, 3, generator=g, dtype=F64)
+    u = chol.solve(r.clone())
+    torch.testing.assert_close(
+        to_particle_major(u), torch.linalg.solve(A, to_particle_major(r)), rtol=1e-8, atol=1e-8
+    )
+    vx = torch.randn(6, 4, 7, 2, generator=g, dtype=F64)
+    vz = torch.randn(6, 4, 5, 2, generator=g, dtype=F64)
+    v = to_particle_major(torch.cat([vx, vz], dim=-2))
+    torch.testing.assert_close(to_particle_major(jac.jvp(vx, vz)), D @ v)
+    w = torch.randn(6, 4, jac.rows, 2, generator=g, dtype=F64)
+    gx, gz = jac.vjp(w)
+    torch.testing.assert_close(
+        to_particle_major(torch.cat([gx, gz], dim=-2)), D.transpose(-1, -2) @ to_particle_major(w)
+    )
+    P = torch.eye(D.shape[-1], dtype=F64) - D.transpose(-1, -2) @ torch.linalg.solve(A, D)
+    px, pz = project(jac, chol, vx, vz)
+    torch.testing.assert_close(to_particle_major(torch.cat([px, pz], dim=-2)), P @ v, rtol=1e-7, atol=1e-7)
 
 
 def test_projection_is_the_dense_tangent_projector() -> None:
