@@ -286,3 +286,123 @@ def test_remote_cost_rejects_bad_settings(graph) -> None:
         RemoteValueCost(client, "turn", 1.0, 1.0, 1, timeout_s=0.0)
     with pytest.raises(ValueError, match="zeta_dim must be >= 0"):
         RemoteValueCost(client, "turn", 1.0, 1.0, -1, timeout_s=1.0)
+
+
+# ------------------------------------------------- the protocol, without the simulator
+def _tiny(**extra) -> dict:
+    """The shipped config with one-iteration budgets, 0.2 s actions, wall-clock time."""
+    overrides = {
+        "solver": {
+            "num_particles": 2,
+            "budgets": {
+                "low": {
+                    "pregrasp": {"first": 1, "online": 0},
+                    "regrasp": {"first": 1, "online": 1},
+                    "turn": {"first": 1, "online": 1},
+                }
+            },
+        },
+        "ros": {"planner": {"budget": "low", "action_duration_s": 0.2, "stall_timeout_s": 5.0}},
+    }
+    for key, value in extra.items():
+        overrides[key] = {**overrides.get(key, {}), **value}
+    return load_config(overrides=overrides)
+
+
+class HandAtRest:
+    """Publishes a valid /avo/state at the nominal grasp, upright screwdriver, 50 Hz (a hand at rest)."""
+
+    def __init__(self, graph, cfg: dict) -> None:
+        self.node = graph.node("hand_at_rest")
+        self.pub = self.node.create_publisher(TaskState, TOPICS["state"], reliable_qos(1))
+        self.q = np.asarray(cfg["scene"]["hand"]["nominal_grasp"], dtype=float)
+        self.node.create_timer(0.02, self.publish)
+
+    def publish(self) -> None:
+        msg = TaskState()
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.header.frame_id = "world"
+        msg.joint_names = list(JOINT_NAMES)
+        msg.position = self.q
+        msg.velocity = np.zeros(16)
+        msg.object_orientation.w = 1.0
+        msg.object_euler = np.array([0.0, 0.0, 0.3])
+        msg.valid = True
+        self.pub.publish(msg)
+
+
+def _observer(graph):
+    io = graph.node("observer")
+    seen = {"events": [], "plans": [], "cmds": []}
+    io.create_subscription(TaskEvent, TOPICS["events"], seen["events"].append, latched_qos(50))
+    io.create_subscription(Plan, TOPICS["plan"], seen["plans"].append, reliable_qos(50))
+    io.create_subscription(JointState, TOPICS["joint_cmd"], seen["cmds"].append, reliable_qos(50))
+    start = io.create_client(Trigger, SERVICES["task_start"])
+    abort = io.create_client(Trigger, SERVICES["task_abort"])
+
+    def call(client) -> Trigger.Response:
+        assert graph.spin_until(client.service_is_ready, timeout=10)
+        fut = client.call_async(Trigger.Request())
+        assert graph.spin_until(fut.done, timeout=10)
+        return fut.result()
+
+    return seen, lambda: call(start), lambda: call(abort)
+
+
+def test_operator_abort_stops_the_planner_and_a_new_task_plans_from_the_start(graph) -> None:
+    from avo_ros.planner_node import PlannerNode
+    from avo_ros.sequencer import SequencerNode
+
+    cfg = _tiny()
+    HandAtRest(graph, cfg)
+    graph.add(SequencerNode(cfg, context=graph.context))
+    planner = graph.add(PlannerNode(cfg, context=graph.context))
+    seen, start, abort = _observer(graph)
+    graph.spin_for(0.3)  # a valid state reaches the sequencer
+    assert start().success
+    events = seen["events"]
+
+    def step_done(sub: str, step: int) -> bool:
+        return any(e.event == TaskEvent.STEP_DONE and (e.subtask, e.step) == (sub, step) for e in events)
+
+    assert graph.spin_until(lambda: step_done("regrasp", 2), timeout=60), [
+        (e.event, e.detail) for e in events
+    ]
+    assert [e.detail for e in events if e.event == TaskEvent.SUBTASK_SWITCHED] == ["pregrasp -> regrasp"]
+    assert abort().success
+    graph.spin_for(1.0)  # a solve or an action in flight ends; nothing more is sent
+    plans, cmds, done = len(seen["plans"]), len(seen["cmds"]), planner.steps_done
+    graph.spin_for(1.0)
+    assert (len(seen["plans"]), len(seen["cmds"]), planner.steps_done) == (plans, cmds, done)
+    assert events[-1].event == TaskEvent.ABORTED
+
+    # the next task starts over with the pregrasp (warm start discarded)
+    n = len(seen["plans"])
+    assert start().success
+    assert graph.spin_until(lambda: len(seen["plans"]) > n and step_done("regrasp", 1), timeout=60)
+    assert (seen["plans"][n].subtask, seen["plans"][n].step) == ("pregrasp", 0)
+    assert [e.event for e in events].count(TaskEvent.STARTED) == 2
+
+
+def test_planner_refuses_a_contact_sequence_it_does_not_share_with_the_sequencer(graph) -> None:
+    from avo_ros.planner_node import PlannerNode
+    from avo_ros.sequencer import SequencerNode
+
+    cfg = _tiny()
+    other = [dict(s) for s in cfg["task"]["sequence"]]
+    other[0]["horizon"] = 3  # the planner's task file has another pregrasp horizon
+    cfg_planner = _tiny(task={"sequence": other})
+    HandAtRest(graph, cfg)
+    graph.add(SequencerNode(cfg, context=graph.context))
+    graph.add(PlannerNode(cfg_planner, context=graph.context))
+    seen, start, _ = _observer(graph)
+    graph.spin_for(0.3)
+    assert start().success
+    events = seen["events"]
+    assert graph.spin_until(lambda: any(e.event == TaskEvent.ABORTED for e in events), timeout=30)
+    (aborted,) = [e for e in events if e.event == TaskEvent.ABORTED]
+    assert "planner aborted" in aborted.detail and "horizon" in aborted.detail, aborted.detail
+    assert not seen["plans"]  # nothing was planned or sent for the mismatched sub-task
+    assert graph.spin_until(lambda: len(seen["cmds"]) >= 1)
+    graph.spin_for(0.3)
+    assert len(seen["cmds"]) == 1  # only the sequencer's hold
