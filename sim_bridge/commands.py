@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from avo_core.config import ConfigError, load_config
-from sim_bridge import experiment_cli
+from sim_bridge import collect_cli, experiment_cli
 
 
 def _render(args: argparse.Namespace) -> int:
@@ -52,3 +52,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_render)
 
     experiment_cli.register(sub)
+    collect_cli.register(sub)

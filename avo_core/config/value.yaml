@@ -29,9 +29,46 @@ modes:
     beta: 50.0
     checkpoint: null
 
+# Data collection (`avo collect`, avo_core/data/collect.py): T.O. trials of the whole task.
+collect:
+  # Iteration budget of solver.budgets the trials run with.
+  budget: collect
+  # Trials per shard (one batch of worlds planned in one tensor pass). Default for --batch.
+  batch: 8
+  # Torch threads per shard, in-process and in every Ray task alike (the same seeds then give
+  # the same shards either way). Use --ray to run one shard per core.
+  torch_threads: 1
+  # A trial's pregrasp counts as a stable grasp (pregrasp_ok) when every grasp fingertip is
+  # within max_tip_distance (m) of the surface after it and the tilt stayed below max_tilt (rad).
+  pregrasp_check:
+    max_tip_distance: 0.005
+    max_tilt: 0.3
+  # How the shards are run; not part of the dataset's config hash (may change on resume).
+  execution:
+    # CPUs Ray reserves per shard task, and how often Ray retries a task whose worker died.
+    ray_num_cpus: 1
+    ray_max_retries: 2
+    # Stop the collection when more shards than this failed (a failed shard is retried by the
+    # next run of the same command).
+    max_failed_shards: 3
+
+# Training (`avo train`, avo_core/value/train.py).
 train:
   lr: 1.0e-3
   batch_size: 100
+  # Passes over the training samples; the checkpoint keeps each member's weights of the
+  # epoch with its lowest validation loss.
+  epochs: 100
+  # Fraction of the trajectories (trials) held out for validation, split by trial.
+  val_fraction: 0.1
+  # Train only on trials whose pregrasp left a stable grasp (FORMULATION section 7, step 3).
+  require_pregrasp_ok: true
+
+# The single-VF ablation (method single_vf): member `member` of each mode's ensemble
+# checkpoint alone (M = 1), with J_V = alpha * mu (alpha of the mode) + beta * sigma^2.
+single_vf:
+  member: 0
+  beta: 0.0
 
 # Seconds the planner waits for /avo/value/evaluate before it gives up on that query.
 service_timeout_s: 0.5

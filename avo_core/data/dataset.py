@@ -1,0 +1,318 @@
+"""The data-collection dataset: sharded per-sub-task trajectories with rho labels (FORMULATION section 7).
+
+A dataset is a directory::
+
+    DIR/manifest.json        what made it and which shards are complete
+    DIR/shard_00000.npz      one batch of trials (one shard per batch of worlds)
+    DIR/shard_00001.npz
+    ...
+
+Trial ``k`` of a collection with ``--seed S`` uses seed ``S + k`` (the seed fixes the start
+state, as in ``avo evaluate``); shard ``i`` holds trials ``i * batch .. (i + 1) * batch - 1``.
+
+Shard format (``FORMAT`` / ``VERSION``): a NumPy ``.npz`` archive, readable with
+``np.load(path, allow_pickle=False)``. ``B`` trials, ``A_s`` executed actions of sub-task ``s``
+(1 for the pregrasp, which executes only its final configuration; else its horizon ``H_s``),
+``nv_s`` knot-vector size of sub-task ``s`` (``avo_core.task.KnotLayout``):
+
+    meta                     0-d str: JSON {format, version, index, seeds, config_hash, subtasks:
+                             [{name, horizon, actions, knot_dim, mode}], rho_max, wall_s, worker}
+    seeds                    (B,) int64
+    final_euler, goal_euler  (B, 3) object XYZ Euler angles at the end of the WHOLE task and the
+                             last sub-task's goal (yaw unwrapped)
+    rho                      (B,) min(|final_euler - goal_euler|^2, rho_max), rad^2 (the label of
+                             every state of every sub-task of the trial)
+    angle, yaw_turned        (B,) rad: the evaluation metrics of the trial
+    dropped                  (B,) bool: the drop criterion of FORMULATION section 9
+    pregrasp_ok              (B,) bool: after the pregrasp every grasp fingertip was within
+                             value.collect.pregrasp_check.max_tip_distance of the surface and the
+                             tilt below its max_tilt (trials failing it are kept but flagged)
+    max_tilt                 (B,) rad, final_tip_distance (B, 4) m (index, middle, ring, thumb)
+    tip_distance, tilt       (B, 1 + sum_s A_s, 4) and (B, 1 + sum_s A_s): after the reset and
+                             after every executed action
+    <s>/states               (B, A_s + 1, 15) measured planner states, the sub-task's start first
+    <s>/targets              (B, A_s, 16) joint targets sent
+    <s>/planned              (B, A_s, H_s + 1, 15) at each planner step k: the executed prefix
+                             (states 0..k) followed by the planned remainder (the best plan's
+                             states), i.e. the whole trajectory as believed at step k
+    <s>/plan_knots           (B, A_s, H_s, nv_s) float32: the best plan of step k in its first
+                             H_s - k rows (the pregrasp: all H_s), NaN after
+    <s>/zeta                 (B,) the yaw at the sub-task's start (the turn's zeta; a value
+                             function of a mode with value.modes.<mode>.zeta_dim = 0 ignores it)
+    <s>/violation            (B, A_s) constraint violation of the executed best particle
+    <s>/iterations           (A_s,) int, <s>/plan_s (A_s,) s: solver iterations and batch planning time
+
+Value-function convention: state ``<s>/states[:, i]`` for ``i = 1..H_s`` (the state reached by
+the i-th action) has knot index ``t = i - 1``: the index of the same state as knot ``t`` of the
+plan made at the sub-task's first step. At planner step k, plan knot j therefore has t = k + j,
+which is ``ValueCost(knot_start=k)``. The start state (i = 0) is fixed data, not a knot.
+
+Shards are written to a temporary name and renamed, so a file under a shard's name is either
+complete or absent; :func:`read_shard` still checks every array's CRC and the metadata, so a
+file damaged later (a cut copy) is rejected and redone on resume, never mistaken for data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "avo-dataset"
+VERSION = 1
+MANIFEST = "manifest.json"
+SHARD_PATTERN = "shard_{:05d}.npz"
+
+
+class DatasetError(ValueError):
+    """A dataset directory or shard is missing, damaged, or not what the caller expects."""
+
+
+def shard_name(index: int) -> str:
+    return SHARD_PATTERN.format(int(index))
+
+
+def rho_labels(final_euler: np.ndarray, goal_euler: np.ndarray, rho_max: float) -> np.ndarray:
+    """rho = min(|o_T - o_g|^2, rho_max): final (B, 3), goal (B, 3) XYZ Euler angles -> (B,)."""
+    final = np.asarray(final_euler, dtype=np.float64)
+    goal = np.asarray(goal_euler, dtype=np.float64)
+    if final.shape != goal.shape or final.ndim != 2 or final.shape[-1] != 3:
+        raise ValueError(f"rho_labels: final and goal must both be (B, 3), got {final.shape}, {goal.shape}")
+    if not rho_max > 0:
+        raise ValueError(f"rho_labels: rho_max must be > 0, got {rho_max}")
+    return np.minimum(((final - goal) ** 2).sum(-1), float(rho_max))
+
+
+def planned_trajectories(states: np.ndarray, plans: Sequence[np.ndarray], horizon: int) -> np.ndarray:
+    """Executed prefix + planned suffix at every planner step.
+
+    states (B, A + 1, 15) executed, plans[k] (B, L_k, nv) best plan of step k (its first 15
+    columns are knot states) -> (B, A, horizon + 1, 15) where row k is states[:, :k + 1]
+    followed by plans[k]'s states; k + 1 + L_k must equal horizon + 1.
+    """
+    b, a1, s = states.shape
+    out = np.empty((b, len(plans), horizon + 1, s), dtype=np.float64)
+    for k, plan in enumerate(plans):
+        if k + 1 + plan.shape[1] != horizon + 1:
+            raise ValueError(
+                f"planned_trajectories: step {k} has {plan.shape[1]} planned knots after {k + 1} executed "
+                f"states; expected a total of {horizon + 1}"
+            )
+        out[:, k, : k + 1] = states[:, : k + 1]
+        out[:, k, k + 1 :] = plan[:, :, :s]
+    return out
+
+
+def padded_plans(plans: Sequence[np.ndarray], horizon: int) -> np.ndarray:
+    """plans[k] (B, L_k, nv) -> (B, A, horizon, nv) float32, NaN after each plan's L_k knots."""
+    b, _, nv = plans[0].shape
+    out = np.full((b, len(plans), horizon, nv), np.nan, dtype=np.float32)
+    for k, plan in enumerate(plans):
+        out[:, k, : plan.shape[1]] = plan
+    return out
+
+
+# ---------------------------------------------------------------------- shards
+def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
+    """Write a shard atomically: a temporary file in the same directory, fsync, rename."""
+    path = Path(path)
+    if "meta" in arrays:
+        raise ValueError("write_shard: 'meta' is reserved for the metadata")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta=np.array(json.dumps(dict(meta))), **dict(arrays))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+@dataclass
+class Shard:
+    path: Path
+    meta: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def seeds(self) -> list[int]:
+        return [int(s) for s in self.arrays["seeds"]]
+
+    def subtask(self, name: str, key: str) -> np.ndarray:
+        full = f"{name}/{key}"
+        if full not in self.arrays:
+            have = sorted({k.split("/")[0] for k in self.arrays if "/" in k})
+            raise DatasetError(f"{self.path}: no '{full}'; sub-tasks in this shard: {', '.join(have)}")
+        return self.arrays[full]
+
+
+def read_shard(
+    path: str | Path,
+    keys: Sequence[str] | None = None,
+    expect_seeds: Sequence[int] | None = None,
+    expect_config_hash: str | None = None,
+) -> Shard:
+    """Read (and CRC-check) a shard; ``keys`` limits the arrays loaded (None: all).
+
+    Raises DatasetError naming the file when it is unreadable, of another format or version,
+    or holds other seeds / another configuration than expected.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            meta = json.loads(str(npz["meta"].item()))
+            wanted = npz.files if keys is None else [k for k in npz.files if k in set(keys) or k == "seeds"]
+            arrays = {k: npz[k] for k in wanted if k != "meta"}
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: shard not found") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: damaged or not a shard ({type(exc).__name__}: {exc})") from None
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise DatasetError(
+            f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}; this code reads "
+            f"{FORMAT!r} version {VERSION}"
+        )
+    if keys is not None:
+        missing = sorted(set(keys) - set(arrays))
+        if missing:
+            raise DatasetError(f"{path}: missing arrays {missing}")
+    shard = Shard(path, meta, arrays)
+    if expect_seeds is not None and shard.seeds != [int(s) for s in expect_seeds]:
+        raise DatasetError(f"{path}: holds seeds {shard.seeds[:4]}..., expected {list(expect_seeds)[:4]}...")
+    if expect_config_hash is not None and meta.get("config_hash") != expect_config_hash:
+        raise DatasetError(
+            f"{path}: made with config {meta.get('config_hash')}, expected {expect_config_hash}"
+        )
+    return shard
+
+
+# ---------------------------------------------------------------------- manifest
+def write_manifest(out_dir: str | Path, manifest: Mapping[str, Any]) -> Path:
+    path = Path(out_dir) / MANIFEST
+    tmp = path.with_name(f".{MANIFEST}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(dict(manifest), indent=1, default=str) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def read_manifest(data_dir: str | Path) -> dict[str, Any]:
+    path = Path(data_dir) / MANIFEST
+    if not path.is_file():
+        raise DatasetError(
+            f"{path}: no dataset manifest here; make a dataset with `avo collect --out {data_dir}`"
+        )
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: unreadable manifest ({exc})") from None
+    if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
+        raise DatasetError(
+            f"{path}: format {manifest.get('format')!r} version {manifest.get('version')!r}; this code reads "
+            f"{FORMAT!r} version {VERSION}"
+        )
+    return manifest
+
+
+# ---------------------------------------------------------------------- reading trajectories
+@dataclass
+class SubtaskTrajectories:
+    """One sub-task's executed trajectories over the trials of a dataset (n trials).
+
+    states (n, A + 1, 15), zeta (n,), rho (n,), seeds (n,), dropped (n,), pregrasp_ok (n,).
+    """
+
+    name: str
+    states: np.ndarray
+    zeta: np.ndarray
+    rho: np.ndarray
+    seeds: np.ndarray
+    dropped: np.ndarray
+    pregrasp_ok: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    def select(self, mask: np.ndarray) -> SubtaskTrajectories:
+        m = np.asarray(mask)
+        return SubtaskTrajectories(
+            self.name,
+            self.states[m],
+            self.zeta[m],
+            self.rho[m],
+            self.seeds[m],
+            self.dropped[m],
+            self.pregrasp_ok[m],
+        )
+
+    def samples(self, zeta_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every (state, t) of every trajectory, with the value convention of the module docstring.
+
+        -> states (K, 15), knots (K,), zeta (K, zeta_dim), targets rho (K,), trajectory index (K,),
+        K = n * A (the start state of each trajectory is not a sample).
+        """
+        n, a1, s = self.states.shape
+        a = a1 - 1
+        states = self.states[:, 1:].reshape(n * a, s)
+        knots = np.tile(np.arange(a, dtype=np.float64), n)
+        if zeta_dim not in (0, 1):
+            raise ValueError(f"zeta_dim must be 0 or 1 (the sub-task's start yaw), got {zeta_dim}")
+        zeta = np.repeat(self.zeta, a).reshape(n * a, 1)[:, :zeta_dim]
+        targets = np.repeat(self.rho, a)
+        traj = np.repeat(np.arange(n), a)
+        return states, knots, zeta, targets, traj
+
+
+def complete_shards(data_dir: str | Path) -> list[Path]:
+    """The shard files the manifest lists as complete, in shard order."""
+    manifest = read_manifest(data_dir)
+    return [Path(data_dir) / s["file"] for s in sorted(manifest.get("shards", []), key=lambda s: s["index"])]
+
+
+def load_subtask(data_dir: str | Path, subtask: str, rho_max: float | None = None) -> SubtaskTrajectories:
+    """Concatenate one sub-task's trajectories over every complete shard of a dataset.
+
+    rho is recomputed from the stored final and goal orientations with ``rho_max`` (None: the
+    labels as collected).
+    """
+    files = complete_shards(data_dir)
+    if not files:
+        raise DatasetError(f"{data_dir}: the dataset has no complete shard yet")
+    keys = [
+        f"{subtask}/states",
+        f"{subtask}/zeta",
+        "rho",
+        "final_euler",
+        "goal_euler",
+        "dropped",
+        "pregrasp_ok",
+    ]
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("states", "zeta", "rho", "seeds", "dropped", "ok")}
+    for f in files:
+        sh = read_shard(f, keys=keys)
+        parts["states"].append(sh.arrays[f"{subtask}/states"])
+        parts["zeta"].append(sh.arrays[f"{subtask}/zeta"])
+        rho = sh.arrays["rho"]
+        if rho_max is not None:
+            rho = rho_labels(sh.arrays["final_euler"], sh.arrays["goal_euler"], rho_max)
+        parts["rho"].append(rho)
+        parts["seeds"].append(sh.arrays["seeds"])
+        parts["dropped"].append(sh.arrays["dropped"])
+        parts["ok"].append(sh.arrays["pregrasp_ok"])
+    return SubtaskTrajectories(
+        subtask,
+        np.concatenate(parts["states"]),
+        np.concatenate(parts["zeta"]),
+        np.concatenate(parts["rho"]),
+        np.concatenate(parts["seeds"]),
+        np.concatenate(parts["dropped"]),
+        np.concatenate(parts["ok"]),
+    )

@@ -1,0 +1,297 @@
+"""``avo collect`` (T.O. trials into a value-function dataset) and ``avo grid-search`` (alpha, beta).
+
+``avo collect --trials 2000 --out data/screwdriver --ray`` runs trials 0..1999 as shards of
+``--batch`` worlds (:mod:`avo_core.data.collect`), one Ray task per shard on this machine's
+cores (``--ray ADDRESS``: an existing cluster; no ``--ray``: in-process, one shard at a time).
+Rerunning the same command after an interrupt runs only the missing shards.
+
+``avo grid-search --mode turn --alphas 1,3.3,10 --betas 0,5.4,50 --trials 5 --out runs/grid``
+evaluates method ``avo`` with each (alpha, beta) of one mode (the other mode keeps its
+configured weights) on the same seeds through ``avo_core.eval.experiment.evaluate``, one
+resumable evaluation directory per cell, and writes ``grid.json`` with the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import signal
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from avo_core.config import ConfigError, load_config
+
+
+def _fail(command: str, message: str, code: int = 2) -> int:
+    print(f"avo {command}: {message}", file=sys.stderr)
+    return code
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt inside (finished shards are kept, as with Ctrl-C)."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def make_env(cfg: Any, num_worlds: int) -> Any:
+    """The simulator for one shard (module level, so Ray can ship it by reference)."""
+    from sim_bridge.batched import BatchedScrewdriverEnv
+
+    return BatchedScrewdriverEnv(cfg, num_worlds)
+
+
+_COLLECT_FLAGS = {"trials": "--trials", "seed": "--seed", "batch": "--batch", "out": "--out", "ray": "--ray"}
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from avo_core.data.collect import CollectError, prepare_collection, run_collection
+
+    try:
+        cfg = load_config(args.params)
+    except ConfigError as exc:
+        return _fail("collect", f"--params: {exc}")
+    try:
+        plan = prepare_collection(cfg, args.out, args.trials, args.seed, args.batch)
+    except CollectError as exc:
+        flag = _COLLECT_FLAGS.get(exc.field or "", "--params" if exc.field == "params" else "")
+        return _fail("collect", f"{flag}: {exc}" if flag else str(exc))
+    if args.ray is not None:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            return _fail("collect", "--ray: the ray package is not installed: pip install 'avo[ray]'")
+    where = (
+        "in-process"
+        if args.ray is None
+        else (f"on the Ray cluster at {args.ray}" if args.ray else "on local Ray")
+    )
+    total = len(plan.shards)
+    have = total - len(plan.missing)
+    print(
+        f"avo collect: seeds {args.seed}..{args.seed + args.trials - 1}, shards of "
+        f"{len(plan.shards[0])}: {have} of {total} shards already in {plan.out}, running "
+        f"{len(plan.missing)} ({plan.trials_missing} trials) {where}"
+        + (f"; redoing damaged {', '.join(plan.redone)}" if plan.redone else ""),
+        flush=True,
+    )
+    try:
+        with _sigterm_as_interrupt():
+            summary = run_collection(
+                plan, make_env, ray=None if args.ray is None else args.ray, progress=not args.no_progress
+            )
+    except KeyboardInterrupt:
+        print(
+            f"\navo collect: interrupted; the complete shards are kept in {plan.out} (manifest.json). "
+            "Run the same command again to collect the rest.",
+            file=sys.stderr,
+        )
+        return 130
+    except (CollectError, RuntimeError, ValueError, OSError) as exc:
+        return _fail("collect", f"stopped: {exc} (complete shards are kept in {plan.out})")
+    rate = summary.trials_per_hour
+    print(
+        f"avo collect: {summary.trials_done} of {summary.trials} trials in {plan.out}; this run: "
+        f"{summary.trials_run} trials in {summary.wall_s:.0f} s"
+        + (f" ({rate:.1f} trials per hour)" if summary.trials_run else "")
+    )
+    if summary.failed:
+        for index, error in sorted(summary.failed.items()):
+            print(f"avo collect: shard {index} failed: {error}", file=sys.stderr)
+        return _fail("collect", "some shards failed; run the same command again to retry them", 1)
+    return 0
+
+
+def _floats(text: str, flag: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+    if not values or any(v < 0 for v in values):
+        raise ValueError(f"{flag}: expected one or more numbers >= 0, got {text!r}")
+    return values
+
+
+def cell_name(alpha: float, beta: float) -> str:
+    return f"alpha_{alpha:g}_beta_{beta:g}"
+
+
+def grid_search(
+    cfg: dict[str, Any],
+    mode: str,
+    alphas: list[float],
+    betas: list[float],
+    seeds: list[int],
+    budget: str,
+    out_dir: str | Path,
+    method: str = "avo",
+    batch: int | None = None,
+    progress: Any = None,
+) -> list[dict[str, Any]]:
+    """Evaluate ``method`` for every (alpha, beta) of ``mode`` on the same seeds; one row per cell,
+    best first (lowest drop rate, then lowest median angle difference). Writes DIR/grid.json."""
+    from avo_core.eval.experiment import evaluate
+
+    if mode not in cfg["value"]["modes"]:
+        raise ValueError(f"--mode: unknown mode '{mode}'; configured: {', '.join(cfg['value']['modes'])}")
+    out = Path(out_dir)
+    rows = []
+    for alpha in alphas:
+        for beta in betas:
+            cell = copy.deepcopy(cfg)
+            cell["value"]["modes"][mode]["alpha"] = float(alpha)
+            cell["value"]["modes"][mode]["beta"] = float(beta)
+            summary = evaluate(
+                cell,
+                method,
+                budget,
+                seeds,
+                out / cell_name(alpha, beta),
+                make_env,
+                batch=batch,
+                progress=progress,
+            )
+            rows.append(
+                {
+                    "alpha": float(alpha),
+                    "beta": float(beta),
+                    "dir": cell_name(alpha, beta),
+                    **{
+                        k: summary.get(k)
+                        for k in ("trials", "drop_rate", "median_angle_deg", "mean_plan_s_per_action")
+                    },
+                }
+            )
+    rows.sort(key=lambda r: (r["drop_rate"], r["median_angle_deg"]))
+    out.mkdir(parents=True, exist_ok=True)
+    record = {"mode": mode, "method": method, "budget": budget, "seeds": seeds, "cells": rows}
+    (out / "grid.json").write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
+    return rows
+
+
+def _grid_search(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from avo_core.eval.experiment import ExperimentError, actions_per_trial, trial_seeds
+    from avo_core.task import task_from_config
+
+    try:
+        cfg = load_config(args.params)
+    except ConfigError as exc:
+        return _fail("grid-search", f"--params: {exc}")
+    try:
+        alphas = _floats(args.alphas, "--alphas")
+        betas = _floats(args.betas, "--betas")
+        seeds = trial_seeds(args.seed, args.trials)
+        per_trial = actions_per_trial(task_from_config(cfg))
+    except (ValueError, ExperimentError) as exc:
+        return _fail("grid-search", str(exc))
+    total = len(alphas) * len(betas) * len(seeds) * per_trial
+    try:
+        with (
+            _sigterm_as_interrupt(),
+            tqdm(
+                total=total, desc=f"grid {args.mode}", unit="action", dynamic_ncols=True, mininterval=1.0
+            ) as bar,
+        ):
+            rows = grid_search(
+                cfg,
+                args.mode,
+                alphas,
+                betas,
+                seeds,
+                args.budget,
+                args.out,
+                method=args.method,
+                batch=args.batch,
+                progress=lambda trials, sub, step: bar.update(trials),
+            )
+    except KeyboardInterrupt:
+        print(
+            f"\navo grid-search: interrupted; finished trials are kept under {args.out}; run the same "
+            "command again to finish",
+            file=sys.stderr,
+        )
+        return 130
+    except ExperimentError as exc:
+        return _fail("grid-search", f"--{exc.field}: {exc}" if exc.field else str(exc))
+    except (ValueError, RuntimeError, OSError) as exc:
+        return _fail("grid-search", str(exc))
+    print(
+        f"avo grid-search: {args.mode}, method {args.method}, {args.budget} budget, "
+        f"{len(seeds)} seeds per cell"
+    )
+    print(f"  {'alpha':>8} {'beta':>8} {'drops':>7} {'median angle':>13} {'s/action':>9}")
+    for r in rows:
+        print(
+            f"  {r['alpha']:>8g} {r['beta']:>8g} {100 * r['drop_rate']:>6.0f}% "
+            f"{r['median_angle_deg']:>11.1f} deg {r['mean_plan_s_per_action']:>8.2f}"
+        )
+    best = rows[0]
+    print(
+        f"avo grid-search: best value.modes.{args.mode}: alpha {best['alpha']:g}, beta {best['beta']:g}; "
+        f"wrote {Path(args.out) / 'grid.json'}"
+    )
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``avo collect`` and ``avo grid-search``."""
+    p = sub.add_parser(
+        "collect",
+        help="run T.O. trials (pregrasp, regrasp, turn) and write a sharded value-function dataset",
+        description="Trial k uses seed S + k; one shard per batch of B worlds. Rerunning the same command "
+        "after an interrupt skips the complete shards and redoes damaged ones. "
+        "Format: avo_core/data/dataset.py.",
+    )
+    p.add_argument("--trials", type=int, required=True, help="number of trials N")
+    p.add_argument(
+        "--out", required=True, metavar="DIR", help="dataset directory (created; resumed if it exists)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the first trial (default 0)")
+    p.add_argument("--batch", type=int, default=None, help="trials per shard (default value.collect.batch)")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run the shards as Ray tasks: on a local Ray instance without ADDRESS, else on the cluster at "
+        "ADDRESS ('auto': the one RAY_ADDRESS names); needs pip install 'avo[ray]'",
+    )
+    p.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_collect)
+
+    g = sub.add_parser(
+        "grid-search",
+        help="evaluate a value-guided method over a grid of (alpha, beta) for one mode",
+        description="Each cell is an `avo evaluate` of the same seeds into DIR/alpha_A_beta_B (resumable); "
+        "DIR/grid.json holds the table, best first (drop rate, then median angle difference).",
+    )
+    g.add_argument("--mode", required=True, help="the mode whose weights vary (regrasp, turn)")
+    g.add_argument("--alphas", required=True, help="comma-separated alpha values")
+    g.add_argument("--betas", required=True, help="comma-separated beta values")
+    g.add_argument("--trials", type=int, default=5, help="seeds per cell (default 5)")
+    g.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    g.add_argument("--budget", default="low", help="iteration budget (default low)")
+    g.add_argument("--method", default="avo", help="method (default avo; single_vf also takes alpha)")
+    g.add_argument("--batch", type=int, default=None, help="worlds per batch (default: all seeds of a cell)")
+    g.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    g.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
+    g.set_defaults(func=_grid_search)
