@@ -187,6 +187,12 @@ class CSVTO:
         """
         t_start = time.perf_counter()
         self._eval_s = 0.0
+        declared = getattr(problem, "prev_columns", None)
+        self._prev_columns = (
+            None
+            if declared is None
+            else torch.as_tensor(list(declared), dtype=torch.long, device=self.device)
+        )
         B, T = int(problem.batch_size), int(problem.horizon)
         nv, ne = int(problem.knot_dim), int(problem.num_eq)
         if iterations < 0:
@@ -305,13 +311,16 @@ class CSVTO:
         B, N, T, _, nv = ev.eq_jac_cur.shape
         ni = ev.ineq.shape[-1]
         m = ne + ni
-        # Columns of x_{t-1} that some row of some knot t >= 1 depends on (exact zeros elsewhere).
-        used = torch.zeros(nv, dtype=torch.bool, device=ev.eq_jac_prev.device)
-        if T > 1:
+        # Columns of x_{t-1} that the rows of knot t depend on: declared by the problem
+        # (optional attribute prev_columns) or detected (exact zeros elsewhere).
+        cols = self._prev_columns
+        if cols is None and T > 1:
+            used = torch.zeros(nv, dtype=torch.long, device=ev.eq_jac_prev.device)
             for blk in (ev.eq_jac_prev, ev.ineq_jac_prev):
                 if blk.shape[-2]:
-                    used |= blk[:, :, 1:].ne(0).flatten(0, -2).any(dim=0)
-        cols = None if bool(used.all()) else used.nonzero().squeeze(-1)
+                    used += torch.count_nonzero(blk[:, :, 1:], dim=(0, 1, 2, 3))
+            if not bool((used > 0).all()):
+                cols = (used > 0).nonzero().squeeze(-1)
         cur = torch.empty(T, B, N, m, nv, dtype=self.ldtype, device=self.device)
         cur[..., :ne, :].copy_(ev.eq_jac_cur.permute(2, 0, 1, 3, 4))
         cur[..., ne:, :].copy_(ev.ineq_jac_cur.permute(2, 0, 1, 3, 4))

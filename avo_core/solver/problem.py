@@ -72,6 +72,12 @@ class TrajectoryProblem(Protocol):
         ...
 
 
+# Optional attribute of a problem: ``prev_columns: Sequence[int]``, the columns of x[t-1]
+# that the rows of knot t may depend on (e.g. the state part of the knot vector). The
+# solver then reads only those columns of eq_jac_prev / ineq_jac_prev and keeps the
+# knot-coupling blocks of dC dC^T as low-rank factors; without it, it detects the columns
+# that are exactly zero in every evaluation.
+
 # An extra cost term (value function, contact cost): x (B, N, T, nv) -> (cost (B, N),
 # grad (B, N, T, nv)). Used through the solver's hook, never by editing the problem.
 ExtraCost = Callable[[Tensor], tuple[Tensor, Tensor]]

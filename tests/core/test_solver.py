@@ -268,3 +268,19 @@ def test_wrong_initial_shape_is_refused() -> None:
     p = CircleProblem(torch.ones(2, 2, dtype=F64))
     with pytest.raises(ValueError, match=r"shape \(B=2, N, T=1, nv=2\)"):
         solver().solve(p, 1, x0=torch.zeros(1, 4, 1, 2, dtype=F64))
+
+
+def test_declared_prev_columns_give_the_same_solve_as_detection() -> None:
+    g = torch.Generator().manual_seed(1)
+    args = (
+        torch.randn(1, 4, 3, generator=g, dtype=F64),
+        torch.zeros(1, 4, dtype=F64),
+        torch.zeros(1, 3, dtype=F64),
+    )
+
+    class Declared(ChainQP):
+        prev_columns = (0, 1)  # "flow" and "rise" read x_{t-1}[0] and x_{t-1}[1] only
+
+    a = solver().solve(ChainQP(*args), 20)
+    b = solver().solve(Declared(*args), 20)
+    torch.testing.assert_close(a.particles, b.particles, rtol=0, atol=1e-12)
