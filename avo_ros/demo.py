@@ -173,7 +173,7 @@ def run_graph_trial(
         node = Node("avo_demo", context=context)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
-        states: list[Any] = []
+        states = _StateTrack()
         events: list[Any] = []
         diags: list[Any] = []
         event_wall: list[float] = []
@@ -182,7 +182,7 @@ def run_graph_trial(
             events.append(msg)
             event_wall.append(time.monotonic())
 
-        node.create_subscription(TaskState, topics["state"], states.append, reliable_qos(10))
+        node.create_subscription(TaskState, topics["state"], states.on_state, reliable_qos(10))
         node.create_subscription(
             TaskEvent, topics["events"], on_event, latched_qos(ros["qos"]["events_depth"])
         )
@@ -206,8 +206,8 @@ def run_graph_trial(
         try:
             spin_until(
                 lambda: (
-                    bool(states)
-                    and states[-1].valid
+                    states.last is not None
+                    and states.last.valid
                     and bool(node.get_publishers_info_by_topic(topics["planner_events"]))
                     and start.service_is_ready()
                 ),
@@ -224,6 +224,7 @@ def run_graph_trial(
                 lambda: any(e.event == TaskEvent.STARTED for e in events[first:]), 10.0, "no STARTED event"
             )
             i_start = next(i for i in range(first, len(events)) if events[i].event == TaskEvent.STARTED)
+            states.since = _stamp(events[i_start].header)
             reported = 0
             ended = (TaskEvent.FINISHED, TaskEvent.ABORTED)
 
@@ -263,29 +264,46 @@ def _stamp(header: Any) -> float:
     return header.stamp.sec + header.stamp.nanosec * 1e-9
 
 
+class _StateTrack:
+    """The latest /avo/state, and over the valid states stamped at or after ``since``: the
+    first and last object Euler angles and the largest tilt (without keeping every message)."""
+
+    def __init__(self) -> None:
+        self.last: Any = None
+        self.since: float | None = None
+        self.first_euler: np.ndarray | None = None
+        self.last_euler: np.ndarray | None = None
+        self.max_tilt = 0.0
+
+    def on_state(self, msg: Any) -> None:
+        from avo_core.estimation import tilt_from_vertical
+
+        self.last = msg
+        if not msg.valid or self.since is None or _stamp(msg.header) < self.since:
+            return
+        euler = np.asarray(msg.object_euler, dtype=float)
+        if self.first_euler is None:
+            self.first_euler = euler
+        self.last_euler = euler
+        q = msg.object_orientation
+        self.max_tilt = max(self.max_tilt, float(tilt_from_vertical(np.array([q.x, q.y, q.z, q.w]))))
+
+
 def _result(
-    cfg: dict[str, Any], events: list[Any], wall_s: float, states: list[Any], diags: list[Any]
+    cfg: dict[str, Any], events: list[Any], wall_s: float, states: _StateTrack, diags: list[Any]
 ) -> GraphTrial:
     import torch
     from avo_msgs.msg import TaskEvent
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    from avo_core.estimation import tilt_from_vertical
     from avo_core.eval.metrics import angle_difference
     from avo_core.task import task_from_config
 
     task = task_from_config(cfg)
     last_sub = task.sequence[-1]
-    t0 = _stamp(events[0].header)
-    task_states = [s for s in states if s.valid and _stamp(s.header) >= t0]
-    if not task_states:
+    if states.last_euler is None or states.first_euler is None:
         raise DemoError("no valid /avo/state was received during the task")
-    final = np.asarray(task_states[-1].object_euler, dtype=float)
-    tilts = [
-        float(tilt_from_vertical(np.array([s.object_orientation.x, s.object_orientation.y,
-                                           s.object_orientation.z, s.object_orientation.w])))
-        for s in task_states
-    ]  # fmt: skip
+    final = states.last_euler
     solve_s, zeta, warnings, subtasks = [], None, 0, []
     for d in diags:
         status = d.status[0]
@@ -298,11 +316,11 @@ def _result(
             zeta = float(values["subtask_start_yaw"])
     end = events[-1]
     finished = end.event == TaskEvent.FINISHED
-    dropped = any(e.event == TaskEvent.DROPPED for e in events) or max(tilts) > float(
+    dropped = any(e.event == TaskEvent.DROPPED for e in events) or states.max_tilt > float(
         cfg["sim"]["drop"]["max_tilt"]
     )
     if zeta is None:  # the last sub-task never began (aborted earlier): measure against the start yaw
-        zeta = float(task_states[0].object_euler[2])
+        zeta = float(states.first_euler[2])
     goal = np.array([last_sub.goal.roll, last_sub.goal.pitch, zeta + last_sub.goal.yaw_offset])
     angle = float(angle_difference(torch.as_tensor(final), torch.as_tensor(goal)))
     direction = math.copysign(1.0, last_sub.goal.yaw_offset) if last_sub.goal.yaw_offset else 1.0
@@ -316,7 +334,7 @@ def _result(
         yaw_turned_rad=direction * float(final[2] - zeta),
         goal_yaw_rad=float(last_sub.goal.yaw_offset),
         dropped=bool(dropped),
-        max_tilt_rad=max(tilts),
+        max_tilt_rad=states.max_tilt,
         final_euler=[float(v) for v in final],
         value_warnings=int(warnings),
         subtasks=[s for s in subtasks if s],
