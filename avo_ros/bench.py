@@ -115,6 +115,8 @@ def bench_ros_overhead(args: argparse.Namespace) -> dict[str, float]:
         "ros_per_action_s": ros_s,
         "inprocess_per_action_s": inproc_s,
         "ros_overhead_s_per_action": ros_s - inproc_s,
+        # The same span in sim time: below ros_per_action_s when the sim falls behind real time.
+        "ros_sim_time_per_action_s": trial.ros_s / max(trial.actions, 1),
         "ros_solve_s_per_action": float(np.mean(trial.solve_s)),
         "inprocess_solve_s_per_action": inproc_solve_s,
         "ros_action_duration_s": duration,

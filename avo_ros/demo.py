@@ -54,6 +54,7 @@ class GraphTrial:
     actions: int
     solve_s: list[float]  # per action, the planner's diagnostics
     wall_s: float  # STARTED -> FINISHED / ABORTED, wall clock at the observer
+    ros_s: float  # the same span in ROS time (the events' stamps: sim time under /clock)
     angle_rad: float
     yaw_turned_rad: float
     goal_yaw_rad: float
@@ -330,6 +331,7 @@ def _result(
         actions=len(solve_s),
         solve_s=solve_s,
         wall_s=float(wall_s),
+        ros_s=_stamp(end.header) - _stamp(events[0].header),
         angle_rad=angle,
         yaw_turned_rad=direction * float(final[2] - zeta),
         goal_yaw_rad=float(last_sub.goal.yaw_offset),
