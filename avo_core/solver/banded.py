@@ -58,9 +58,26 @@ class KnotJacobian:
     ne: int
     prev_cols: Tensor | None = None
 
+    def __post_init__(self) -> None:
+        # A contiguous run of columns is handled by slicing (views) instead of gathers.
+        self._span: slice | None = None
+        if self.prev_cols is not None and self.prev_cols.numel():
+            c = self.prev_cols
+            lo, n = int(c[0]), int(c.numel())
+            if int(c[-1]) - lo + 1 == n and bool((c[1:] - c[:-1] == 1).all()):
+                self._span = slice(lo, lo + n)
+
+    def _pick(self, t: Tensor, dim: int) -> Tensor:
+        """t restricted to the coupled columns along dim."""
+        if self.prev_cols is None:
+            return t
+        if self._span is not None:
+            return t.narrow(dim, self._span.start, self._span.stop - self._span.start)
+        return t.index_select(dim, self.prev_cols)
+
     def _cur_prev_cols(self) -> Tensor:
         """cur restricted to the coupled columns, (T, M, m, p)."""
-        return self.cur if self.prev_cols is None else self.cur.index_select(-1, self.prev_cols)
+        return self._pick(self.cur, -1)
 
     @property
     def low_rank(self) -> bool:
@@ -85,8 +102,7 @@ class KnotJacobian:
         """dC v for v = (vx (T, M, nv, K), vz (T, M, ni, K) or None = 0) -> (T, M, m, K)."""
         out = self.cur @ vx
         if self.horizon > 1:
-            v_prev = vx[:-1] if self.prev_cols is None else vx[:-1].index_select(-2, self.prev_cols)
-            out[1:] += self.prev[1:] @ v_prev
+            out[1:] += self.prev[1:] @ self._pick(vx[:-1], -2)
         if vz is not None:
             out[:, :, self.ne :, :] += self.z.unsqueeze(-1) * vz
         return out
@@ -98,6 +114,8 @@ class KnotJacobian:
             g_prev = self.prev[1:].transpose(-1, -2) @ w[1:]
             if self.prev_cols is None:
                 gx[:-1] += g_prev
+            elif self._span is not None:
+                gx[:-1, :, self._span] += g_prev
             else:
                 gx[:-1].index_add_(-2, self.prev_cols, g_prev)
         gz = self.z.unsqueeze(-1) * w[:, :, self.ne :, :]

@@ -326,14 +326,23 @@ class CSVTO:
         cur[..., ne:, :].copy_(ev.ineq_jac_cur.permute(2, 0, 1, 3, 4))
         p = nv if cols is None else int(cols.numel())
         prev = torch.empty(T, B, N, m, p, dtype=self.ldtype, device=self.device)
+        span = _span(cols)
         for rows, blk in ((slice(0, ne), ev.eq_jac_prev), (slice(ne, m), ev.ineq_jac_prev)):
-            src = blk if cols is None else blk.index_select(-1, cols)
+            if cols is None:
+                src = blk
+            elif span is not None:
+                src = blk[..., span]
+            else:
+                src = blk.index_select(-1, cols)
             prev[..., rows, :].copy_(src.permute(2, 0, 1, 3, 4))
         prev[0] = 0.0
         if held is not None:
             free = (~held).permute(2, 0, 1, 3).unsqueeze(-2).to(self.ldtype)  # (T, B, N, 1, nv)
             cur *= free
-            prev[1:] *= free[:-1] if cols is None else free[:-1].index_select(-1, cols)
+            if cols is None:
+                prev[1:] *= free[:-1]
+            else:
+                prev[1:] *= free[:-1][..., span] if span is not None else free[:-1].index_select(-1, cols)
         zt = z.permute(2, 0, 1, 3).reshape(T, B * N, ni)
         return KnotJacobian(
             cur=cur.view(T, B * N, m, nv), prev=prev.view(T, B * N, m, p), z=zt, ne=ne, prev_cols=cols
@@ -436,6 +445,16 @@ class CSVTO:
         xs = _gather(x, idx) + proj[..., :nv]
         zs = _gather(z, idx) + proj[..., nv:]
         return xs, zs
+
+
+def _span(cols: Tensor | None) -> slice | None:
+    """cols as a slice when they are a contiguous increasing run, else None."""
+    if cols is None or cols.numel() == 0:
+        return None
+    lo, n = int(cols[0]), int(cols.numel())
+    if int(cols[-1]) - lo + 1 == n and bool((cols[1:] - cols[:-1] == 1).all()):
+        return slice(lo, lo + n)
+    return None
 
 
 def _default_init(problem: TrajectoryProblem, n: int, generators: Sequence[torch.Generator]) -> Tensor:
