@@ -63,12 +63,17 @@ def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
     assert len(re.findall(r"^  (pregrasp|regrasp|turn) step \d+: solve", out, flags=re.M)) == 25
 
 
-def test_demo_refuses_bad_arguments_before_launching(params, tmp_path: Path) -> None:
-    r = _avo("demo-ros", "--params", params, "--budget", "enormous", timeout=60)
-    assert r.returncode == 2 and "unknown budget 'enormous'" in r.stderr and "launching" not in r.stdout
-    r = _avo("demo-ros", "--params", params, "--method", "nope", timeout=60)
-    assert r.returncode == 2 and "unknown method 'nope'" in r.stderr
+def test_demo_refuses_bad_arguments_before_launching(params, tmp_path: Path, capsys) -> None:
+    from avo_core.cli import main
+
+    assert main(["demo-ros", "--params", params, "--budget", "enormous"]) == 2
+    cap = capsys.readouterr()
+    assert "unknown budget 'enormous'" in cap.err and "launching" not in cap.out
+    assert main(["demo-ros", "--params", params, "--method", "nope"]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
+    assert main(["demo-ros", "--params", params, "--seed", "-1"]) == 2
+    assert "the seed must be >= 0" in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"
     bad.write_text("ros:\n  planner: {no_such_key: 1}\n", encoding="utf-8")
-    r = _avo("demo-ros", "--params", str(bad), timeout=60)
-    assert r.returncode == 2 and "no_such_key" in r.stderr
+    assert main(["demo-ros", "--params", str(bad)]) == 2
+    assert "no_such_key" in capsys.readouterr().err
