@@ -39,7 +39,8 @@ class CircleProblem:
         self.target = target.to(dtype)
         self.batch_size = target.shape[0]
         self.horizon, self.knot_dim, self.num_eq, self.num_ineq = 1, 2, 1, 0
-        self.eq_names, self.ineq_names = ["circle"], []
+        self.eq_names: list[str] = ["circle"]
+        self.ineq_names: list[str] = []
         self.scale, self.mode, self.init_std = scale, mode, init_std
         self.device, self.dtype = torch.device("cpu"), dtype
 
