@@ -16,8 +16,6 @@ from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
 
-import torch
-
 Benchmark = Callable[[argparse.Namespace], dict[str, Any]]
 
 
@@ -35,6 +33,8 @@ def collect_benchmarks() -> dict[str, Benchmark]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch  # here, not at import: `avo --help` must not pay for torch
+
     benches = collect_benchmarks()
     if args.list:
         for name in sorted(benches):

@@ -60,7 +60,7 @@ class SubtaskRecord:
     states: np.ndarray  # (B, T + 1, 15) measured planner states, start first
     targets: np.ndarray  # (B, T, 16) joint targets sent
     plans: list[np.ndarray]  # per step: best plan (B, T - k, nv) when made
-    plan_s: list[float]  # per step, wall-clock seconds for the whole batch
+    plan_s: list[float]  # per step, wall-clock seconds of the batch's solve divided by B (per trial)
     iterations: list[int]
     violation: np.ndarray  # (B, T) constraint violation of the executed best particle per step
     zeta: np.ndarray  # (B,) start yaw of the sub-task
@@ -77,7 +77,7 @@ class BatchOutcome:
     dropped: np.ndarray  # (B,) bool
     max_tilt: np.ndarray  # (B,)
     final_tip_distance: np.ndarray  # (B, 4)
-    plan_s_per_action: float  # mean wall-clock planning seconds per action of ONE trial
+    plan_s_per_action: float  # mean planning seconds per action per trial (batch wall-clock / B)
 
     def trials(self, method: str, budget: str) -> list[dict[str, Any]]:
         """One JSON-ready dict per trial."""
@@ -128,6 +128,9 @@ def run_batch(
 ) -> BatchOutcome:
     """Run the whole task (every sub-task of ``task.sequence`` in order) for len(seeds) trials.
 
+    Planning times are amortised: one batched solve for B trials counts as its wall-clock
+    time divided by B for each trial. With B = 1 they are the latency a single hand sees.
+
     The first sub-task with all fingers regrasping (the pregrasp) executes only its final
     configuration; every other sub-task executes each planned action.
     """
@@ -167,7 +170,7 @@ def run_batch(
             states.append(state.numpy().copy())
             targets.append(q_target.numpy().copy())
             plans.append(step.best.numpy().copy())
-            plan_s.append(step.plan_s)
+            plan_s.append(step.plan_s / len(seeds))
             iters.append(step.iterations)
             viol.append(step.result.violation[torch.arange(len(seeds)), step.result.best_index].numpy())
             if on_step:
@@ -180,7 +183,7 @@ def run_batch(
                 states.append(state.numpy().copy())
                 targets.append(step.q_target.numpy().copy())
                 plans.append(step.best.numpy().copy())
-                plan_s.append(step.plan_s)
+                plan_s.append(step.plan_s / len(seeds))
                 iters.append(step.iterations)
                 viol.append(step.result.violation[torch.arange(len(seeds)), step.result.best_index].numpy())
                 if on_step:
