@@ -125,7 +125,13 @@ _REQUIRED = (
 
 
 class CSVTO:
-    """The solver. Construct from ``cfg["solver"]``; call :meth:`solve`."""
+    """The solver. Construct from ``cfg["solver"]``; call :meth:`solve`.
+
+    device: where the particles and all solver tensors live. dtype: the particles' and
+    slacks' storage dtype between iterations; the linear algebra and the step are computed
+    in ``cfg["linalg_dtype"]`` (float64) whatever dtype is, and the problem is evaluated in
+    its own dtype.
+    """
 
     def __init__(
         self,
@@ -213,14 +219,15 @@ class CSVTO:
                 f"initial particles must have shape (B={B}, N, T={T}, nv={nv}), got {tuple(x.shape)}"
             )
         lo, hi = problem.bounds()
-        lo = lo.to(self.device, self.ldtype).unsqueeze(1)
-        hi = hi.to(self.device, self.ldtype).unsqueeze(1)
-        x = torch.clamp(x.to(self.device, self.ldtype), lo, hi)
+        lo = lo.to(self.device, self.dtype).unsqueeze(1)
+        hi = hi.to(self.device, self.dtype).unsqueeze(1)
+        x = torch.clamp(x.to(self.device, self.dtype), lo, hi)
 
         ev = self._evaluate(problem, x, jacobians=resample, extra_costs=extra_costs)
-        z = torch.sqrt(2.0 * ev.ineq.abs()).clamp_(max=self.slack_clamp)
+        z = torch.sqrt(2.0 * ev.ineq.abs()).clamp_(max=self.slack_clamp).to(self.dtype)
         if resample:
-            x, z = self._resample(ev, x, z, generators, ne)
+            xr, zr = self._resample(ev, x.to(self.ldtype), z.to(self.ldtype), generators, ne)
+            x, z = xr.to(self.dtype), zr.to(self.dtype)
             x = torch.clamp(x, lo, hi)
             z = z.clamp(-self.slack_clamp, self.slack_clamp)
 
@@ -234,7 +241,8 @@ class CSVTO:
             ev = self._evaluate(problem, x, jacobians=True, extra_costs=extra_costs)
             _record(hist, ev)
             gamma = (k / (iterations - 1)) if anneal else 1.0
-            d, nfb = self._direction(ev, x, z, gamma, ne, held)
+            dl, nfb = self._direction(ev, x.to(self.ldtype), z.to(self.ldtype), gamma, ne, held)
+            d = dl.to(self.dtype)
             fallbacks += nfb
             x_new = x - self.step_size * d[..., :nv]
             if self.freeze_at_bounds:

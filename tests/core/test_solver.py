@@ -284,3 +284,15 @@ def test_declared_prev_columns_give_the_same_solve_as_detection() -> None:
     a = solver().solve(ChainQP(*args), 20)
     b = solver().solve(Declared(*args), 20)
     torch.testing.assert_close(a.particles, b.particles, rtol=0, atol=1e-12)
+
+
+def test_float32_particle_storage_still_solves_the_qp() -> None:
+    g = torch.Generator().manual_seed(3)
+    a = torch.randn(1, 4, 3, generator=g, dtype=F64)
+    p = ChainQP(a, torch.full((1, 4), 0.2, dtype=F64), torch.zeros(1, 3, dtype=F64), scale=1e4)
+    cfg = copy.deepcopy(load_config()["solver"])
+    cfg["alpha_J"] = 20.0 / 1e4
+    res = CSVTO(cfg, dtype=torch.float32).solve(p, 200)
+    assert res.particles.dtype == F64  # returned in the problem's dtype
+    assert (res.best - p.reference_optimum()).abs().max() < 1e-2
+    assert res.violation.min() < 1e-4
