@@ -54,4 +54,28 @@ def bench_batched(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-BENCHMARKS = {"sim_single": bench_single, "sim_batched": bench_batched}
+def bench_plan(args: argparse.Namespace) -> dict[str, Any]:
+    """T.O. planning time per action of one trial (B = 1, seed 0), at the low and high budgets.
+
+    The latency one hand sees: each action's problem build + CSVTO solve, averaged over
+    the trial's actions (pregrasp, regrasp, turn). The simulator's time is not counted.
+    """
+    import torch
+
+    from avo_core.eval.runner import run_batch
+    from avo_core.task import task_from_config
+
+    cfg = load_config(getattr(args, "params", None))
+    task = task_from_config(cfg)
+    device = getattr(args, "device", "cpu")
+    out: dict[str, Any] = {}
+    for budget in ("low", "high"):
+        with BatchedScrewdriverEnv(cfg, 1) as env:
+            outcome = run_batch(env, cfg, task, [0], budget=budget, device=device, dtype=torch.float64)
+        plan = [s for r in outcome.records for s in r.plan_s]
+        out[f"plan_s_per_action_{budget}"] = round(float(np.mean(plan)), 3)
+        out[f"plan_s_per_action_{budget}_max"] = round(float(np.max(plan)), 3)
+    return out
+
+
+BENCHMARKS = {"sim_single": bench_single, "sim_batched": bench_batched, "plan_to": bench_plan}
