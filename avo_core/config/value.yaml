@@ -61,6 +61,9 @@ train:
   epochs: 100
   # Fraction of the trajectories (trials) held out for validation, split by trial.
   val_fraction: 0.1
+  # Torch threads while training (0: torch's default). One thread is fastest for these small
+  # layers on a shared machine (several threads spin against each other).
+  torch_threads: 1
   # Train only on trials whose pregrasp left a stable grasp (FORMULATION section 7, step 3).
   require_pregrasp_ok: true
 

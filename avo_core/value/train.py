@@ -132,12 +132,37 @@ def train_ensemble(
         raise TrainingError(f"the number of epochs must be >= 1, got {epochs}", "epochs")
     if bool(tcfg["require_pregrasp_ok"]):
         traj = traj.select(traj.pregrasp_ok)
-    zeta_dim = int(vcfg["modes"][mode]["zeta_dim"])
     gen = torch.Generator().manual_seed(int(seed))
     train_idx, val_idx = split_by_trajectory(len(traj), float(tcfg["val_fraction"]), gen)
+
+    threads = int(tcfg["torch_threads"])
+    previous = torch.get_num_threads()
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        return _fit(cfg, mode, traj, epochs, seed, num_members, progress, dtype, gen, train_idx, val_idx)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _fit(
+    cfg: Mapping[str, Any],
+    mode: str,
+    traj: SubtaskTrajectories,
+    epochs: int,
+    seed: int,
+    num_members: int | None,
+    progress: bool,
+    dtype: torch.dtype,
+    gen: torch.Generator,
+    train_idx: Tensor,
+    val_idx: Tensor,
+) -> TrainResult:
+    vcfg = cfg["value"]
+    tcfg = vcfg["train"]
+    zeta_dim = int(vcfg["modes"][mode]["zeta_dim"])
     s_tr, k_tr, z_tr, y_tr = _samples(traj, train_idx, zeta_dim, dtype)
     s_va, k_va, z_va, y_va = _samples(traj, val_idx, zeta_dim, dtype)
-
     ens = ensemble_from_config(cfg, mode, generator=gen, dtype=dtype)
     if num_members is not None:  # same sizes, another M
         ens = ValueEnsemble(

@@ -1,0 +1,155 @@
+"""Value-ensemble training (avo_core.value.train) and ``avo train`` on datasets in the real format."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from avo_core.cli import main
+from avo_core.config import load_config
+from avo_core.data.dataset import (
+    FORMAT,
+    VERSION,
+    SubtaskTrajectories,
+    shard_name,
+    write_manifest,
+    write_shard,
+)
+from avo_core.value import load_checkpoint
+from avo_core.value.train import split_by_trajectory, train_ensemble
+
+EPOCHS = 20
+
+
+def learnable(n: int, actions: int = 6, seed: int = 0) -> SubtaskTrajectories:
+    """Trajectories wandering around a centre c; rho = min(|c_roll,pitch,yaw|^2, 5) is a function of the
+    states (the same for every state of a trajectory, as a task cost label is)."""
+    rng = np.random.default_rng(seed)
+    centre = rng.normal(size=(n, 1, 15)) * 0.05
+    centre[..., 12:15] *= 12.0
+    states = centre + 0.02 * rng.normal(size=(n, actions + 1, 15))
+    rho = np.minimum((centre[:, 0, 12:15] ** 2).sum(-1), 5.0)
+    ok = np.ones(n, bool)
+    ok[:3] = False  # three trials whose pregrasp failed: never trained on
+    return SubtaskTrajectories("turn", states, rng.uniform(0, 6, n), rho, np.arange(100, 100 + n), ~ok, ok)
+
+
+def test_split_is_by_trajectory_and_seeded():
+    a_tr, a_va = split_by_trajectory(50, 0.2, torch.Generator().manual_seed(3))
+    b_tr, b_va = split_by_trajectory(50, 0.2, torch.Generator().manual_seed(3))
+    assert torch.equal(a_tr, b_tr) and torch.equal(a_va, b_va)
+    assert len(a_va) == 10 and not set(a_tr.tolist()) & set(a_va.tolist())
+    assert sorted(a_tr.tolist() + a_va.tolist()) == list(range(50))
+    c_tr, _ = split_by_trajectory(50, 0.2, torch.Generator().manual_seed(4))
+    assert not torch.equal(a_tr, c_tr)
+    with pytest.raises(ValueError, match="at least 2 trajectories"):
+        split_by_trajectory(1, 0.2, torch.Generator())
+
+
+def test_training_learns_a_learnable_target_and_is_deterministic():
+    cfg = load_config(overrides={"value": {"train": {"lr": 1.0e-2}}})  # few epochs in a test
+    traj = learnable(200)
+    res = train_ensemble(cfg, "turn", traj, epochs=EPOCHS, seed=7)
+    m = cfg["value"]["num_members"]
+    assert res.val_loss.shape == (EPOCHS, m) and res.train_loss.shape == (EPOCHS,)
+    assert res.train_trajectories + res.val_trajectories == 197  # the 3 failed pregrasps are left out
+    # No trajectory (trial seed) in both sets: the validation seeds are not among the training samples'.
+    val_seeds = set(res.extra["val_seeds"])
+    assert val_seeds and val_seeds.isdisjoint({100, 101, 102})
+    assert res.train_samples == res.train_trajectories * 6
+    # Every member learns: its best validation loss is well below its first epoch's and below
+    # the z-scored variance of the targets (1, what predicting the mean scores).
+    best = res.best_val_loss
+    assert (best < 0.6 * res.val_loss[0]).all(), (best, res.val_loss[0])
+    assert float(np.median(best)) < 0.35
+    assert res.train_loss[-1] < 0.5 * res.train_loss[0]
+    # The members differ (initialisation) but answer alike where the data is.
+    ens = res.ensemble
+    with torch.no_grad():
+        st = ens.evaluate(torch.as_tensor(traj.states[5:10, 3], dtype=torch.float32), 2, torch.ones(5, 1))
+    assert (st.variance > 0).all()
+    # Deterministic under the seed; another seed gives other weights.
+    again = train_ensemble(cfg, "turn", traj, epochs=EPOCHS, seed=7)
+    for k, v in ens.state_dict().items():
+        assert torch.equal(v, again.ensemble.state_dict()[k]), k
+    other = train_ensemble(cfg, "turn", traj, epochs=2, seed=8)
+    assert not torch.equal(other.ensemble.w1, ens.w1)
+
+
+def _write_dataset(path, traj: SubtaskTrajectories, per_shard: int = 20) -> None:
+    """A dataset directory in the collection's format holding ``traj`` as the turn (and regrasp)."""
+    shards = []
+    for i, start in enumerate(range(0, len(traj), per_shard)):
+        sl = slice(start, start + per_shard)
+        b = len(traj.seeds[sl])
+        final = np.zeros((b, 3))
+        final[:, 2] = np.sqrt(traj.rho[sl])
+        arrays = {
+            "seeds": traj.seeds[sl],
+            "rho": traj.rho[sl],
+            "final_euler": final,
+            "goal_euler": np.zeros((b, 3)),
+            "dropped": traj.dropped[sl],
+            "pregrasp_ok": traj.pregrasp_ok[sl],
+            "turn/states": traj.states[sl],
+            "turn/zeta": traj.zeta[sl],
+            "regrasp/states": traj.states[sl],
+            "regrasp/zeta": traj.zeta[sl],
+        }
+        meta = {"format": FORMAT, "version": VERSION, "index": i, "seeds": [int(s) for s in traj.seeds[sl]]}
+        write_shard(path / shard_name(i), arrays, meta)
+        shards.append({"index": i, "file": shard_name(i), "trials": b})
+    write_manifest(
+        path,
+        {
+            "format": FORMAT,
+            "version": VERSION,
+            "subtasks": ["pregrasp", "regrasp", "turn"],
+            "config_hash": "test",
+            "seed": 100,
+            "shards": shards,
+        },
+    )
+
+
+def test_avo_train_writes_a_checkpoint_curve_and_record(tmp_path, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    _write_dataset(data, learnable(60, seed=1))
+    out = tmp_path / "models" / "regrasp.pt"
+    argv = [
+        "train",
+        "--data",
+        str(data),
+        "--mode",
+        "regrasp",
+        "--out",
+        str(out),
+        "--epochs",
+        "3",
+        "--seed",
+        "2",
+    ]
+    assert main([*argv, "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "validation MSE (z-scored) per member" in printed
+    ens = load_checkpoint(out, expected_state_dim=15, expected_zeta_dim=0, expected_mode="regrasp")
+    assert ens.num_members == 16 and ens.hidden == 24  # value.yaml: M and the regrasp width
+    png = out.with_suffix(".curve.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert len(record["val_loss"]) == 3 and len(record["val_loss"][0]) == 16
+    assert record["dataset_trials"] == 60 and record["train_trajectories"] + record["val_trajectories"] == 57
+    assert record["command"].startswith("avo train --data")
+    payload = torch.load(out, weights_only=True)
+    assert payload["metadata"]["train_seed"] == 2 and len(payload["metadata"]["best_val_loss"]) == 16
+
+    assert main(["train", "--data", str(data), "--mode", "spin", "--out", str(out)]) == 2
+    assert "--mode: unknown mode 'spin'" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path / "nothing"), "--mode", "turn", "--out", str(out)]) == 2
+    assert "no dataset manifest" in capsys.readouterr().err
+    assert main([*argv[:-4], "--epochs", "0"]) == 2
+    assert "--epochs: the number of epochs must be >= 1" in capsys.readouterr().err
