@@ -382,8 +382,8 @@ def demo(args: argparse.Namespace) -> int:
                 "ros": {"planner": {"method": args.method, "budget": args.budget, "seed": args.seed}},
                 "sim": {"node": {"seed": args.seed}},
             }
-            from avo_core.eval.experiment import build_method
             from avo_core.task import task_from_config
+            from avo_ros.planner_node import resolve_method
 
             try:
                 params, cfg = demo_params(args.params, Path(tmp), overrides)
@@ -394,7 +394,7 @@ def demo(args: argparse.Namespace) -> int:
                     )
                 if args.seed < 0:
                     raise ConfigError(f"--seed: the seed must be >= 0, got {args.seed}")
-                build_method(args.method, cfg, task_from_config(cfg))
+                resolve_method(cfg, task_from_config(cfg))
             except (ConfigError, ValueError) as exc:  # ExperimentError is a ValueError
                 print(f"avo demo-ros: {exc}", file=sys.stderr)
                 return 2

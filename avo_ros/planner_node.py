@@ -30,10 +30,12 @@ ends while a solve runs (operator abort, drop) discards the solve: nothing is se
 Solving runs on a worker thread; the executor thread only stores incoming messages, so
 subscriptions, services and the value-service client stay responsive during a solve.
 
-Value function: with ``ros.planner.remote_value: true`` every sub-task that has a
-``value.modes`` entry gets J_V from ``/avo/value/evaluate`` (:class:`avo_ros.remote_value.
-RemoteValueCost`; policy there: a missing or slow service turns the term off for that
-solve, logged and reported in the diagnostics, never a hang).
+Value function (:func:`resolve_method`): a value-guided method of
+:data:`avo_core.eval.methods.VALUE_METHODS` with ``ros.planner.value_source: service`` gets
+J_V for every sub-task with a ``value.modes`` entry from ``/avo/value/evaluate``
+(:class:`avo_ros.remote_value.RemoteValueCost`; policy there: a missing or slow service turns
+the term off for that solve, logged and reported in the diagnostics, never a hang); with
+``local`` the method's own builder loads the checkpoints into this process.
 
 Run: ``python -m avo_ros.planner_node --params FILE``.
 """
@@ -60,6 +62,7 @@ from trajectory_msgs.msg import JointTrajectoryPoint
 
 from avo_core.estimation import JOINT_NAMES
 from avo_core.eval.experiment import build_method
+from avo_core.eval.methods import VALUE_METHODS
 from avo_core.eval.runner import Method
 from avo_core.grasp import press_offsets
 from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
@@ -86,7 +89,7 @@ class Settings:
     action_duration: float
     max_state_age: float
     stall_timeout: float
-    remote_value: bool
+    value_source: str
     device: str
     torch_threads: int
 
@@ -117,7 +120,7 @@ class Settings:
             action_duration=duration,
             max_state_age=float(p["max_state_age_s"]),
             stall_timeout=float(p["stall_timeout_s"]),
-            remote_value=bool(p["remote_value"]),
+            value_source=str(p["value_source"]),
             device=str(p["device"]),
             torch_threads=int(p["torch_threads"]),
         )
@@ -131,7 +134,7 @@ class PlannerNode(Node):
         if self.settings.torch_threads:
             torch.set_num_threads(self.settings.torch_threads)
         self.task: TaskSpec = task_from_config(cfg)
-        self.method: Method = build_method(self.settings.method, cfg, self.task)
+        self.method, remote_subtasks = resolve_method(cfg, self.task)
         ros = cfg["ros"]
         topics, qos = ros["topics"], ros["qos"]
         self.cmd_pub = self.create_publisher(
@@ -153,21 +156,20 @@ class PlannerNode(Node):
         )
         # J_V over the service, one cost object per sub-task with a value-function mode.
         self.remote: dict[str, RemoteValueCost] = {}
-        if self.settings.remote_value:
+        if remote_subtasks:
             vcfg = cfg["value"]
             client = self.create_client(EvaluateValue, ros["services"]["evaluate_value"])
-            for sub in self.task.sequence:
-                spec = vcfg["modes"].get(sub.name)
-                if spec is not None:
-                    self.remote[sub.name] = RemoteValueCost(
-                        client,
-                        sub.name,
-                        float(spec["alpha"]),
-                        float(spec["beta"]),
-                        int(spec["zeta_dim"]),
-                        float(vcfg["service_timeout_s"]),
-                        log=self.get_logger().warning,
-                    )
+            for name in remote_subtasks:
+                spec = vcfg["modes"][name]
+                self.remote[name] = RemoteValueCost(
+                    client,
+                    name,
+                    float(spec["alpha"]),
+                    float(spec["beta"]),
+                    int(spec["zeta_dim"]),
+                    float(vcfg["service_timeout_s"]),
+                    log=self.get_logger().warning,
+                )
         self._cond = threading.Condition()
         self._state: TaskState | None = None  # latest valid state
         self._mode: ContactMode | None = None
@@ -517,6 +519,30 @@ class PlannerNode(Node):
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [status]
         self.diag_pub.publish(arr)
+
+
+def resolve_method(cfg: dict[str, Any], task: TaskSpec) -> tuple[Method, list[str]]:
+    """The planner's method (extra costs, initialisers) and the sub-tasks whose J_V the service gives.
+
+    ``ros.planner.method`` names an entry of the experiment registry or of
+    :data:`avo_core.eval.methods.VALUE_METHODS`. A value-guided method with
+    ``value_source: service`` is AVO's J_V (alpha, beta of ``value.modes``) over the service,
+    so no checkpoint is loaded here; single VF needs its member selection, which the server
+    does not offer, so it runs only with ``value_source: local``. Raises ValueError naming
+    the setting.
+    """
+    p = cfg["ros"]["planner"]
+    name, source = str(p["method"]), str(p["value_source"])
+    if source not in ("service", "local"):
+        raise ValueError(f"ros.planner.value_source must be 'service' or 'local', got '{source}'")
+    if name in VALUE_METHODS and source == "service":
+        if name != "avo":
+            raise ValueError(
+                f"ros.planner.method '{name}' cannot take its value function from the service (the server "
+                "evaluates whole ensembles); set ros.planner.value_source: local"
+            )
+        return Method(name), [s.name for s in task.sequence if s.name in cfg["value"]["modes"]]
+    return build_method(name, cfg, task), []
 
 
 _EVENT_NAMES = {

@@ -9,8 +9,8 @@ response while the caller waits on it.
 
 Policy for a missing, slow or refusing service (never a hang):
 
-- each query waits at most ``timeout_s`` (``value.service_timeout_s``); a service with no
-  server is not waited for at all;
+- each query waits at most ``timeout_s`` (``value.service_timeout_s``) for a server to be
+  discovered and at most ``timeout_s`` for its answer;
 - on the first failure within a solve the term is switched off for the rest of that solve
   (cost 0, gradient 0: the solve continues as plain trajectory optimisation, J_V = 0), the
   reason is kept in :attr:`error` and logged once per distinct reason;
@@ -116,7 +116,10 @@ class RemoteValueCost:
         or answers with the wrong sizes.
         """
         name = self.client.service_name
-        if not self.client.service_is_ready():
+        # (discovery of a server that just came up can take a moment: wait for it within the timeout)
+        if not self.client.service_is_ready() and not self.client.wait_for_service(
+            timeout_sec=self.timeout_s
+        ):
             raise ValueServiceError(f"service {name} is not available (is the value server running?)")
         req = EvaluateValue.Request()
         req.mode = self.mode

@@ -62,10 +62,12 @@ planner:
   method: to
   budget: high
   seed: 0
-  # true: every sub-task with a value.modes entry gets the J_V term from the value server
-  # (services.evaluate_value), each query waiting at most value.service_timeout_s; a failed
-  # query switches the term off for the rest of that solve (logged, reported in diagnostics).
-  remote_value: false
+  # Where a value-guided method (avo) gets J_V. service: from the value server
+  # (services.evaluate_value) for every sub-task with a value.modes entry, each query waiting
+  # at most value.service_timeout_s; a failed query switches the term off for the rest of that
+  # solve (logged, reported in the diagnostics). local: the method loads the checkpoints in the
+  # planner process. Methods without a value function (to) ignore it.
+  value_source: service
   # How long one action is held before the next state is measured, in ROS time (sim time under
   # /clock). null: sim.action_duration, so the sim graph executes actions like the offline
   # runner; set seconds here for the hardware.

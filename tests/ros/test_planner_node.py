@@ -4,8 +4,8 @@ The graph test runs a whole task (pregrasp, regrasp, turn: 1 + 12 + 12 actions) 
 the real sim bridge, state estimator, sequencer, value server and planner, with one CSVTO
 iteration per solve, two particles and 0.3 s actions so it takes well under a minute (such
 plans tip the screwdriver over, so the sequencer's drop abort is switched off here). It
-plans with ``remote_value: true`` against a value server that has no checkpoint, so every
-query is refused: the planner must report that and still finish the task.
+plans with method ``avo`` (J_V from the value service) against a value server that has no
+checkpoint, so every query is refused: the planner must report that and still finish the task.
 
 The RemoteValueCost tests call a real value server (a small ensemble made in the test; its
 J_V must equal the in-process ValueCost), a service that does not exist, one that refuses
@@ -55,7 +55,7 @@ solver:
 ros:
   planner:
     budget: low
-    remote_value: true
+    method: avo
     action_duration_s: 0.3
   # One-iteration plans tip the screwdriver over (in-process too): this test checks the
   # protocol and the topics, so the sequencer's drop abort is off.
@@ -124,10 +124,10 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
             and bool(io.get_publishers_info_by_topic(TOPICS["diagnostics"]))
             and bool(states)
             and states[-1].valid
+            and any("[avo_ros.planner_node]" in ln and "ready" in ln for ln in lines)
         ),
         timeout=120,
     ), tail()
-    assert any("[avo_ros.planner_node]" in ln and "ready" in ln for ln in lines), tail()
     types = dict(io.get_topic_names_and_types())
     assert types[TOPICS["plan"]] == ["avo_msgs/msg/Plan"]
     assert types[TOPICS["diagnostics"]] == ["diagnostic_msgs/msg/DiagnosticArray"]
@@ -139,7 +139,9 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
 
     ended = (TaskEvent.FINISHED, TaskEvent.ABORTED)
     assert graph.spin_until(lambda: any(e.event in ended for e in events), timeout=150), tail()
-    graph.spin_for(0.3)  # the last plan / diagnostics / commands in flight
+    # every plan / diagnostics message of the 25 actions arrives (the observer may lag behind)
+    graph.spin_until(lambda: len(plans) >= 25 and len(diags) >= 25, timeout=10)
+    graph.spin_for(0.3)
     kinds = [e.event for e in events]
     assert kinds[-1] == TaskEvent.FINISHED, [(e.event, e.subtask, e.step, e.detail) for e in events[-5:]]
 
@@ -190,7 +192,11 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     for sub in ("regrasp", "turn"):
         for level, v in by_sub[sub]:
             assert level == DiagnosticStatus.WARN, level
-            assert "no value-function checkpoint" in v["value_service"] and float(v["J_V"]) == 0.0
+            assert v["value_service"].startswith("unavailable") and float(v["J_V"]) == 0.0, v
+    # (the first queries may find the server not yet discovered; by the turn it answers, refusing)
+    assert all("no value-function checkpoint" in v["value_service"] for _, v in by_sub["turn"]), [
+        v["value_service"][:70] for _, v in by_sub["turn"]
+    ]
     assert "subtask_start_yaw" in {kv.key for kv in diags[13].status[0].values}
 
     # Ctrl-C takes the graph (planner included) down cleanly
@@ -406,3 +412,21 @@ def test_planner_refuses_a_contact_sequence_it_does_not_share_with_the_sequencer
     assert graph.spin_until(lambda: len(seen["cmds"]) >= 1)
     graph.spin_for(0.3)
     assert len(seen["cmds"]) == 1  # only the sequencer's hold
+
+
+def test_method_resolution_value_source() -> None:
+    from avo_core.task import task_from_config
+    from avo_ros.planner_node import resolve_method
+
+    def resolve(**planner):
+        cfg = load_config(overrides={"ros": {"planner": planner}})
+        return resolve_method(cfg, task_from_config(cfg))
+
+    method, remote = resolve(method="to")
+    assert method.name == "to" and remote == [] and not method.extra_costs
+    method, remote = resolve(method="avo", value_source="service")  # no checkpoint is loaded here
+    assert method.name == "avo" and remote == ["regrasp", "turn"] and not method.extra_costs
+    with pytest.raises(ValueError, match="value_source: local"):
+        resolve(method="single_vf", value_source="service")
+    with pytest.raises(ValueError, match="'service' or 'local'"):
+        resolve(method="avo", value_source="cloud")
