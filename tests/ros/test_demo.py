@@ -8,6 +8,7 @@ is launched.
 
 from __future__ import annotations
 
+import math
 import re
 import subprocess
 import sys
@@ -53,7 +54,7 @@ def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
     assert re.search(r"result\s+finished", out), out
     angle = float(re.search(r"angle difference to the goal\s+([-\d.]+) deg", out).group(1))
     yaw = float(re.search(r"yaw turned\s+([-\d.]+) deg of 90", out).group(1))
-    assert 0.0 <= angle <= 180.0 and -360.0 < yaw < 360.0
+    assert 0.0 <= angle <= 180.0 and math.isfinite(yaw)  # (a fallen screwdriver may spin past 360)
     assert re.search(r"dropped\s+(yes|no)", out)
     m = re.search(r"planning per action\s+([\d.]+) s mean, ([\d.]+) s max \((\d+) actions\)", out)
     assert m and int(m.group(3)) == 25 and 0 < float(m.group(1)) <= float(m.group(2))
