@@ -1,0 +1,184 @@
+"""``avo collect`` through the real runner and pybullet worlds, resume, Ray, and collect -> train -> AVO.
+
+Budgets are one CSVTO iteration per solve with two particles, horizons are cut to 2 / 2 / 3
+knots and an action lasts 0.25 s, so a trial takes about a second; everything else is shipped.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from avo_core.cli import main
+from avo_core.config import load_config
+from avo_core.data.collect import collect, collection_config
+from avo_core.data.dataset import load_subtask, read_manifest, read_shard, rho_labels
+from avo_core.eval.experiment import config_hash
+from sim_bridge.collect_cli import make_env
+
+TINY = """\
+solver:
+  num_particles: 2
+  budgets:
+    collect:
+      pregrasp: {first: 1, online: 0}
+      regrasp: {first: 1, online: 1}
+      turn: {first: 1, online: 1}
+    low:
+      pregrasp: {first: 1, online: 0}
+      regrasp: {first: 1, online: 1}
+      turn: {first: 1, online: 1}
+sim:
+  action_duration: 0.25
+task:
+  sequence:
+    - {name: pregrasp, mode: [0, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
+    - {name: regrasp, mode: [1, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
+    - {name: turn, mode: [1, 1, 1], horizon: 3,
+       goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5707963267948966}}
+"""
+TIMING = {"pregrasp/plan_s", "regrasp/plan_s", "turn/plan_s"}
+
+
+@pytest.fixture(scope="module")
+def params(tmp_path_factory):
+    p = tmp_path_factory.mktemp("params") / "tiny.yaml"
+    p.write_text(TINY, encoding="utf-8")
+    return p
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory, params):
+    """4 trials (seeds 20..23) in shards of 2, through the CLI, in-process."""
+    out = tmp_path_factory.mktemp("data") / "ds"
+    argv = [
+        "collect",
+        "--trials",
+        "4",
+        "--batch",
+        "2",
+        "--seed",
+        "20",
+        "--out",
+        str(out),
+        "--params",
+        str(params),
+    ]
+    assert main([*argv, "--no-progress"]) == 0
+    return out, argv
+
+
+def _same_shards(a, b, names):
+    for name in names:
+        sa, sb = read_shard(a / name), read_shard(b / name)
+        assert set(sa.arrays) == set(sb.arrays)
+        for k in sa.arrays:
+            if k not in TIMING:
+                np.testing.assert_array_equal(sa.arrays[k], sb.arrays[k], err_msg=f"{name}: {k}")
+        assert {k: v for k, v in sa.meta.items() if k not in ("wall_s", "worker")} == {
+            k: v for k, v in sb.meta.items() if k not in ("wall_s", "worker")
+        }
+
+
+def test_collected_dataset_holds_whole_task_labels(collected, params):
+    out, _ = collected
+    cfg = load_config(params)
+    manifest = read_manifest(out)
+    assert manifest["complete"] and manifest["trials_done"] == 4
+    assert [s["file"] for s in manifest["shards"]] == ["shard_00000.npz", "shard_00001.npz"]
+    assert manifest["config_hash"] == config_hash(collection_config(cfg))
+    assert manifest["config"]["task"]["sequence"][2]["horizon"] == 3
+    assert manifest["git_commit"] and manifest["code_version"]
+    sh = read_shard(out / "shard_00001.npz")
+    assert sh.seeds == [22, 23]
+    a = sh.arrays
+    assert a["turn/states"].shape == (2, 4, 15) and a["regrasp/planned"].shape == (2, 2, 3, 15)
+    # The task's final orientation is the last measured state of the turn; rho is measured from it
+    # against the turn's goal (start yaw of the turn - pi/2).
+    np.testing.assert_allclose(a["final_euler"], a["turn/states"][:, -1, 12:15])
+    np.testing.assert_allclose(a["goal_euler"][:, 2], a["turn/zeta"] - np.pi / 2)
+    np.testing.assert_allclose(a["rho"], rho_labels(a["final_euler"], a["goal_euler"], 5.0))
+    np.testing.assert_allclose(
+        a["turn/zeta"], a["regrasp/states"][:, -1, 14]
+    )  # the turn starts where the regrasp ends
+    regrasp = load_subtask(out, "regrasp")
+    assert list(regrasp.seeds) == [20, 21, 22, 23]
+    np.testing.assert_allclose(regrasp.rho[2:], a["rho"])  # regrasp states carry the whole task's cost
+
+
+def test_resume_skips_complete_shards_and_redoes_a_torn_one(collected, tmp_path, capsys):
+    out, argv = collected
+    keep = out / "shard_00000.npz"
+    torn = out / "shard_00001.npz"
+    before = (keep.stat().st_mtime_ns, keep.read_bytes())
+    original = read_shard(torn)
+    torn.write_bytes(torn.read_bytes()[: torn.stat().st_size // 2])  # a cut copy
+    (out / ".shard_00001.npz.tmp-999").write_bytes(b"left by a killed writer")
+    capsys.readouterr()
+    assert main([*argv, "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "1 of 2 shards already" in printed and "redoing damaged shard_00001.npz" in printed
+    assert (keep.stat().st_mtime_ns, keep.read_bytes()) == before
+    assert not list(out.glob(".shard_*"))
+    redone = read_shard(torn)
+    for k, v in original.arrays.items():  # the same seeds give the same trials
+        if k not in TIMING:
+            np.testing.assert_array_equal(redone.arrays[k], v, err_msg=k)
+    assert main([*argv, "--no-progress"]) == 0
+    assert "2 of 2 shards already" in capsys.readouterr().out
+    # Another seed in the same directory is refused before any work.
+    assert main([*argv[:5], "--seed", "21", *argv[7:], "--no-progress"]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+def test_ray_local_cluster_makes_the_same_shards(collected, params, tmp_path):
+    ray = pytest.importorskip("ray")
+    out, _ = collected
+    cfg = load_config(params)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        summary = collect(cfg, tmp_path / "ray", 2, 20, 2, make_env, ray=True, progress=False)
+    finally:
+        ray.shutdown()
+    assert summary.complete and summary.shards_run == [0] and summary.trials_run == 2
+    workers = {s["worker"]["pid"] for s in read_manifest(tmp_path / "ray")["shards"]}
+    assert os.getpid() not in workers  # the shards ran in Ray worker processes
+    _same_shards(out, tmp_path / "ray", ["shard_00000.npz"])
+
+
+def test_collect_then_train_then_evaluate_avo(collected, params, tmp_path, capsys):
+    out, _ = collected
+    models = tmp_path / "models"
+    for mode in ("regrasp", "turn"):
+        argv = [
+            "train",
+            "--data",
+            str(out),
+            "--mode",
+            mode,
+            "--out",
+            str(models / f"{mode}.pt"),
+            "--epochs",
+            "2",
+        ]
+        assert main([*argv, "--params", str(params), "--no-progress"]) == 0
+    avo_params = tmp_path / "avo.yaml"
+    avo_params.write_text(
+        params.read_text()
+        + "value:\n  train: {require_pregrasp_ok: false}\n  modes:\n"
+        + f"    regrasp: {{checkpoint: {models / 'regrasp.pt'}}}\n"
+        + f"    turn: {{checkpoint: {models / 'turn.pt'}}}\n",
+        encoding="utf-8",
+    )
+    from avo_core.eval.experiment import run_trials
+    from avo_core.eval.methods import avo_method
+    from avo_core.task import task_from_config
+
+    cfg = load_config(avo_params)
+    task = task_from_config(cfg)
+    method = avo_method(cfg, task)
+    with make_env(cfg, 1) as env:
+        outcome = run_trials(env, cfg, task, method, "low", [40])
+    assert np.isfinite(outcome.angle).all() and len(outcome.records) == 3
