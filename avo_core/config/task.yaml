@@ -32,12 +32,13 @@ constraints:
   pyramid_sides: 4
   # Pivot force cone: |f_e tangential| <= pivot_mu_factor * friction_mu * f_e,z.
   pivot_mu_factor: 0.5
-  # Minimum normal force (N) of each finger while in contact. Ours: index 3 N, not the
-  # reference's 1e-4. During the regrasp the index alone holds the screwdriver upright by
-  # pressing the cap; with a weak press the release of the thumb and middle (squeezing at
-  # 0.4 N until they leave) tips it over. Measured (low budget, seeds 0-7, sim): index 1e-4
-  # drops 6/6, 1 N 4/6, 2 N 4/8, 3 N 0/8.
-  min_normal_force: {index: 3.0, middle: 0.1, thumb: 0.1}
+  # Minimum normal force (N) of each finger while in contact. Ours, not the reference's
+  # (index 1e-4, middle/thumb 0.1): during the regrasp the index alone holds the screwdriver
+  # upright by pressing the cap, and with a weak press the release of middle and thumb tips it
+  # over; during the turn a firmer squeeze keeps the handle from slipping. Measured on seeds
+  # 0-7 in the sim (drops / 8): index 1e-4 -> 6/6 (low budget), 2 N -> 4/8, 3 N -> 0/8;
+  # then at the high budget middle/thumb 0.1 N -> 2/8, 0.3 N -> 2/8, 0.5 N -> 1/8.
+  min_normal_force: {index: 3.0, middle: 0.5, thumb: 0.5}
   # Regrasping fingers keep this signed distance (m) from the object until the last knot.
   avoid_contact_distance: 0.015
   # The finger that rests on the free-spinning cap: its contact point stays within

@@ -33,7 +33,7 @@ def test_shipped_screwdriver_task() -> None:
     assert task.subtask("regrasp").goal.yaw_offset == 0.0
     c = task.constraints
     assert (c.friction_mu, c.avoid_contact_distance, c.cap_region_radius) == (0.95, 0.015, 0.02)
-    assert c.min_normal_force == {"index": 3.0, "middle": 0.1, "thumb": 0.1}
+    assert c.min_normal_force == {"index": 3.0, "middle": 0.5, "thumb": 0.5}
     assert c.dq_bound == pytest.approx(math.pi / 5)
     assert task.subtask("turn").costs.upright == 500.0
 
