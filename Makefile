@@ -1,4 +1,4 @@
-# Two user-facing targets: `make test` and `make demo`. Each creates the local virtual
+# Two user-facing targets: `make test` (ruff, mypy on avo_core, pytest) and `make demo`. Each creates the local virtual
 # environment (.venv) from scratch when it is missing and is quick when it is there.
 
 PYTHON ?= python3
@@ -15,7 +15,12 @@ MSGS   := $(wildcard msgs_schemas/msg/*.msg msgs_schemas/srv/*.srv) msgs_schemas
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 	$(BIN)/pytest
+
+# The main job: the whole node graph against the pybullet sim, one full task, the result printed.
+demo: $(STAMP)
+	$(BIN)/avo demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -2,7 +2,7 @@
 
 The same trial (start seed, planner seeds, budget, action duration) twice:
 
-- through the graph: ``avo demo-ros``'s run (:func:`avo_ros.demo.run_graph_trial`): the
+- through the graph: ``avo demo``'s run (:func:`avo_ros.demo.run_graph_trial`): the
   launched sim bridge, estimator, sequencer, value server and planner; per action = wall
   time from the STARTED to the FINISHED event at an observer node / actions;
 - in-process: :func:`avo_core.eval.runner.run_batch` on one pybullet world, each action

@@ -1,4 +1,4 @@
-"""Sub-commands of ``avo`` provided by avo_ros: launch, topic, bag, demo-ros.
+"""Sub-commands of ``avo`` provided by avo_ros: launch, topic, bag, demo.
 
 ROS is imported when a command runs, not when ``avo --help`` builds the parser.
 """
@@ -53,7 +53,7 @@ def _bag(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``avo launch``, ``avo topic``, ``avo bag`` and ``avo demo-ros`` to the ``avo`` parser."""
+    """Add ``avo launch``, ``avo topic``, ``avo bag`` and ``avo demo`` to the ``avo`` parser."""
     p = sub.add_parser("launch", help="start the ROS node graph against the sim or the hardware")
     p.add_argument("target", choices=["sim", "hardware"], help="which graph (ros.launcher.targets)")
     p.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
@@ -104,9 +104,9 @@ def _demo_ros(args: argparse.Namespace) -> int:
 
 
 def register_demo(sub: argparse._SubParsersAction) -> None:
-    """``avo demo-ros``: one task through the launched sim graph (``avo demo`` is the in-process trial)."""
+    """``avo demo``: one task through the launched sim graph (``avo trial`` is the in-process one)."""
     d = sub.add_parser(
-        "demo-ros",
+        "demo",
         help="launch the sim node graph, run one task through it, print the result, shut down",
     )
     d.add_argument("--method", default="to", help="planning method (avo_core.eval.experiment registry)")

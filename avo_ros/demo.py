@@ -1,4 +1,4 @@
-"""``avo demo-ros``: one task through the whole ROS node graph against the pybullet sim.
+"""``avo demo``: one task through the whole ROS node graph against the pybullet sim.
 
 Launches ``avo launch sim`` (the supervisor, as a child process) with the user's parameter
 file plus the demo's choices (``ros.planner.method/budget/seed``, ``sim.node.seed``), waits
@@ -215,7 +215,7 @@ def run_graph_trial(
                 float(dcfg["startup_timeout_s"]),
                 "no valid /avo/state with the planner and the sequencer up",
             )
-            say("avo demo-ros: graph up, state valid; starting the task")
+            say("avo demo: graph up, state valid; starting the task")
             first = len(events)  # (a graph that ran a task before has latched events of it)
             fut = start.call_async(Trigger.Request())
             spin_until(fut.done, float(dcfg["startup_timeout_s"]), "no answer from /avo/task/start")
@@ -370,7 +370,7 @@ def print_trial(trial: GraphTrial, stream: TextIO) -> None:
 
 
 def demo(args: argparse.Namespace) -> int:
-    """``avo demo-ros``: exit codes as in the module docstring."""
+    """``avo demo``: exit codes as in the module docstring."""
 
     def interrupt(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
@@ -396,10 +396,10 @@ def demo(args: argparse.Namespace) -> int:
                     raise ConfigError(f"--seed: the seed must be >= 0, got {args.seed}")
                 resolve_method(cfg, task_from_config(cfg))
             except (ConfigError, ValueError) as exc:  # ExperimentError is a ValueError
-                print(f"avo demo-ros: {exc}", file=sys.stderr)
+                print(f"avo demo: {exc}", file=sys.stderr)
                 return 2
             print(
-                f"avo demo-ros: method {args.method}, {args.budget} budget, seed {args.seed}; launching the "
+                f"avo demo: method {args.method}, {args.budget} budget, seed {args.seed}; launching the "
                 "sim graph",
                 flush=True,
             )
@@ -408,19 +408,19 @@ def demo(args: argparse.Namespace) -> int:
                     cfg, params, progress=sys.stdout, node_output=sys.stderr if args.verbose else None
                 )
             except DemoError as exc:
-                print(f"avo demo-ros: {exc}", file=sys.stderr)
+                print(f"avo demo: {exc}", file=sys.stderr)
                 return 1
             print_trial(trial, sys.stdout)
             if code != 0:
                 print(
-                    f"avo demo-ros: the graph did not shut down cleanly (launcher exit {code})",
+                    f"avo demo: the graph did not shut down cleanly (launcher exit {code})",
                     file=sys.stderr,
                 )
                 return 1
-            print("avo demo-ros: graph stopped")
+            print("avo demo: graph stopped")
             return 0 if trial.finished else 1
     except KeyboardInterrupt:
-        print("\navo demo-ros: interrupted; the graph was stopped", file=sys.stderr)
+        print("\navo demo: interrupted; the graph was stopped", file=sys.stderr)
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -1,4 +1,4 @@
-"""Sub-commands of ``avo`` provided by sim_bridge: ``avo render``, ``avo evaluate``, ``avo demo``."""
+"""Sub-commands of ``avo`` provided by sim_bridge: ``avo render``, ``avo evaluate``, ``avo trial``."""
 
 from __future__ import annotations
 

@@ -1,9 +1,9 @@
-"""``avo evaluate`` and ``avo demo``: the task in the pybullet worlds, from the command line.
+"""``avo evaluate`` and ``avo trial``: the task in the pybullet worlds, from the command line.
 
 ``avo evaluate --method to --budget high --trials 50 --seed 0 --out runs/to_high`` runs
 trials S..S+N-1 in batches of worlds (:mod:`avo_core.eval.experiment`), appending each
 finished batch to ``runs/to_high/trials.jsonl``; rerunning the same command after an
-interrupt runs only the missing seeds. ``avo demo`` runs one trial in one world and prints it.
+interrupt runs only the missing seeds. ``avo trial`` runs one trial in one world and prints it.
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def _demo(args: argparse.Namespace) -> int:
     from avo_core.eval.paper import method_label
     from avo_core.task import task_from_config
 
-    cfg = _load("demo", args.params)
+    cfg = _load("trial", args.params)
     if isinstance(cfg, int):
         return cfg
     try:
@@ -183,11 +183,11 @@ def _demo(args: argparse.Namespace) -> int:
             )
     except ExperimentError as exc:
         flag = _FLAGS.get(exc.field or "", "")
-        return _fail("demo", f"{flag}: {exc}" if flag else str(exc))
+        return _fail("trial", f"{flag}: {exc}" if flag else str(exc))
     except ValueError as exc:
-        return _fail("demo", str(exc))
+        return _fail("trial", str(exc))
     goal_deg = abs(degrees(task.sequence[-1].goal.yaw_offset))
-    print(f"avo demo: {method_label(args.method)}, {args.budget} budget, seed {seed}", flush=True)
+    print(f"avo trial: {method_label(args.method)}, {args.budget} budget, seed {seed}", flush=True)
     try:
         with (
             _sigterm_as_interrupt(),
@@ -196,10 +196,10 @@ def _demo(args: argparse.Namespace) -> int:
         ):
             outcome = run_trials(env, cfg, task, method, args.budget, [seed], bar)
     except KeyboardInterrupt:
-        print("\navo demo: interrupted", file=sys.stderr)
+        print("\navo trial: interrupted", file=sys.stderr)
         return 130
     except (ValueError, RuntimeError, OSError) as exc:
-        return _fail("demo", str(exc))
+        return _fail("trial", str(exc))
     (trial,) = outcome.trials(args.method, args.budget)
     plan_s = np.asarray(trial["plan_s"])
     rows = [
@@ -241,7 +241,7 @@ def _add_common(p: argparse.ArgumentParser, budget_default: str | None, seed_hel
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``avo evaluate`` and ``avo demo``."""
+    """Add ``avo evaluate`` and ``avo trial``."""
     p = sub.add_parser(
         "evaluate",
         help="run N seeded trials of a method and budget in the sim; writes trials.jsonl and summary.json",
@@ -258,6 +258,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.set_defaults(func=_evaluate)
 
-    d = sub.add_parser("demo", help="run one trial in-process and print the result")
+    d = sub.add_parser("trial", help="run one trial in-process (no ROS) and print the result")
     _add_common(d, "low", "start-state seed (default 0)")
     d.set_defaults(func=_demo)

@@ -54,10 +54,18 @@ class TrajectoryProblem(Protocol):
     knot_dim: int  # nv
     num_eq: int  # ne rows per knot
     num_ineq: int  # ni rows per knot
-    eq_names: Sequence[str]  # family name of each equality row (len ne), for error messages
-    ineq_names: Sequence[str]  # family name of each inequality row (len ni)
     device: torch.device
     dtype: torch.dtype
+
+    @property
+    def eq_names(self) -> Sequence[str]:
+        """Family name of each equality row (len ne), for error messages."""
+        ...
+
+    @property
+    def ineq_names(self) -> Sequence[str]:
+        """Family name of each inequality row (len ni)."""
+        ...
 
     def evaluate(self, x: Tensor, jacobians: bool = True) -> Evaluation:
         """x: (B, N, T, nv) -> Evaluation."""

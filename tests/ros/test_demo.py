@@ -1,4 +1,4 @@
-"""``avo demo-ros``: a whole task through the launched sim graph, from the command line.
+"""``avo demo``: a whole task through the launched sim graph, from the command line.
 
 One CSVTO iteration per solve, two particles and 0.3 s actions keep the run short; such
 plans tip the screwdriver over, so the sequencer's drop abort is off (the demo still
@@ -47,7 +47,7 @@ def params(tmp_path: Path) -> str:
 
 @pytest.mark.slow
 def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
-    r = _avo("demo-ros", "--params", params, "--seed", "1")
+    r = _avo("demo", "--params", params, "--seed", "1")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = r.stdout
     assert "graph up, state valid; starting the task" in out
@@ -59,7 +59,7 @@ def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
     m = re.search(r"planning per action\s+([\d.]+) s mean, ([\d.]+) s max \((\d+) actions\)", out)
     assert m and int(m.group(3)) == 25 and 0 < float(m.group(1)) <= float(m.group(2))
     assert "pregrasp -> regrasp -> turn" in out
-    assert out.rstrip().endswith("avo demo-ros: graph stopped")
+    assert out.rstrip().endswith("avo demo: graph stopped")
     # one progress line per executed action
     assert len(re.findall(r"^  (pregrasp|regrasp|turn) step \d+: solve", out, flags=re.M)) == 25
 
@@ -67,14 +67,14 @@ def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
 def test_demo_refuses_bad_arguments_before_launching(params, tmp_path: Path, capsys) -> None:
     from avo_core.cli import main
 
-    assert main(["demo-ros", "--params", params, "--budget", "enormous"]) == 2
+    assert main(["demo", "--params", params, "--budget", "enormous"]) == 2
     cap = capsys.readouterr()
     assert "unknown budget 'enormous'" in cap.err and "launching" not in cap.out
-    assert main(["demo-ros", "--params", params, "--method", "nope"]) == 2
+    assert main(["demo", "--params", params, "--method", "nope"]) == 2
     assert "unknown method 'nope'" in capsys.readouterr().err
-    assert main(["demo-ros", "--params", params, "--seed", "-1"]) == 2
+    assert main(["demo", "--params", params, "--seed", "-1"]) == 2
     assert "the seed must be >= 0" in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"
     bad.write_text("ros:\n  planner: {no_such_key: 1}\n", encoding="utf-8")
-    assert main(["demo-ros", "--params", str(bad)]) == 2
+    assert main(["demo", "--params", str(bad)]) == 2
     assert "no_such_key" in capsys.readouterr().err

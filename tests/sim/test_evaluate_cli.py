@@ -1,4 +1,4 @@
-"""``avo evaluate`` and ``avo demo`` through the real runner and the real pybullet worlds.
+"""``avo evaluate`` and ``avo trial`` through the real runner and the real pybullet worlds.
 
 The budgets are cut to one CSVTO iteration per solve and two particles so a trial takes
 seconds; the horizons (25 actions per trial) and everything else are the shipped ones.
@@ -162,7 +162,7 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
     assert "--out:" in capsys.readouterr().err
 
     # 5. The demo runs seed 4 alone in one world and gets the result it had in a batch of two.
-    assert main(["demo", "--budget", "low", "--seed", "4", "--params", params]) == 0
+    assert main(["trial", "--budget", "low", "--seed", "4", "--params", params]) == 0
     text = capsys.readouterr().out
     assert f"{trials[1]['angle_deg']:.1f} deg" in text
     assert "yaw turned" in text and ("dropped" in text)
