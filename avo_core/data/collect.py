@@ -29,10 +29,12 @@ this module never imports pybullet.
 from __future__ import annotations
 
 import datetime
+import functools
 import importlib.metadata
 import math
 import os
 import platform
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
@@ -80,6 +82,15 @@ def code_version() -> str:
         return importlib.metadata.version("avo")
     except importlib.metadata.PackageNotFoundError:
         return "unknown"
+
+
+@functools.lru_cache(maxsize=1)
+def process_git_state() -> tuple[str | None, bool | None]:
+    """(commit, dirty) of the checkout when this process first asked: the code it has imported,
+    even if the checkout moves on during a long collection."""
+    from avo_core.eval.experiment import git_state
+
+    return git_state()
 
 
 def shard_seeds(trials: int, seed: int, batch: int) -> list[list[int]]:
@@ -213,8 +224,6 @@ def run_shard(
 
     The same function runs in-process and as a Ray task.
     """
-    from avo_core.eval.experiment import git_state
-
     threads = int(cfg["value"]["collect"]["torch_threads"])
     previous = torch.get_num_threads()
     if threads > 0:
@@ -234,7 +243,7 @@ def run_shard(
         arrays = shard_arrays(outcome, recorder, cfg, task)
     finally:
         torch.set_num_threads(previous)
-    commit, dirty = git_state()
+    commit, dirty = process_git_state()
     meta = {
         "format": FORMAT,
         "version": VERSION,
@@ -284,7 +293,7 @@ def prepare_collection(
     cfg: Mapping[str, Any], out_dir: str | Path, trials: int, seed: int = 0, batch: int | None = None
 ) -> CollectionPlan:
     """Check the settings and read what ``out_dir`` holds, before any trial runs."""
-    from avo_core.eval.experiment import check_output_dir, config_hash, git_state
+    from avo_core.eval.experiment import check_output_dir, config_hash
 
     batch = int(cfg["value"]["collect"]["batch"]) if batch is None else int(batch)
     shards = shard_seeds(trials, seed, batch)
@@ -338,7 +347,7 @@ def prepare_collection(
             missing.append(i)
             continue
         kept.append(recorded.get(i) or _shard_entry(i, seeds, sh.meta))
-    commit, dirty = git_state()
+    commit, dirty = process_git_state()
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
@@ -397,6 +406,7 @@ class _Driver:
 
     def __init__(self, plan: CollectionPlan) -> None:
         self.plan = plan
+        self.warned = False
         self.summary = CollectSummary(
             plan.out,
             trials=sum(len(s) for s in plan.shards),
@@ -421,6 +431,16 @@ class _Driver:
                 f"shard {index} came back with seeds {arrays['seeds'][:4]}..., expected {seeds[:4]}..."
             )
         write_shard(self.plan.out / shard_name(index), arrays, meta)
+        theirs = meta.get("worker", {}).get("git_commit")
+        if theirs != self.plan.manifest["git_commit"] and not self.warned:
+            self.warned = True
+            print(
+                f"avo collect: warning: shard {index} was made by code at commit {theirs} on "
+                f"{meta.get('worker', {}).get('host')}, this checkout is at "
+                f"{self.plan.manifest['git_commit']} (the manifest's shard entries record each "
+                "worker's commit)",
+                file=sys.stderr,
+            )
         self.plan.manifest["shards"].append(_shard_entry(index, seeds, meta))
         write_manifest(self.plan.out, self._manifest())
         self.summary.trials_done += len(seeds)
@@ -503,7 +523,7 @@ def _run_ray(plan: CollectionPlan, make_env: EnvFactory, driver: _Driver, addres
         task = ray.remote(num_cpus=float(ccfg["ray_num_cpus"]), max_retries=int(ccfg["ray_max_retries"]))(
             _ray_shard
         )
-        cfg_ref = ray.put(dict(plan.cfg))
+        cfg_ref: Any = ray.put(dict(plan.cfg))
         pending = {
             task.remote(cfg_ref, plan.shards[i], make_env, i, plan.manifest["config_hash"]): i
             for i in plan.missing

@@ -127,7 +127,8 @@ def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mappin
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, meta=np.array(json.dumps(dict(meta))), **dict(arrays))
+            payload: dict[str, Any] = {"meta": np.array(json.dumps(dict(meta))), **arrays}
+            np.savez_compressed(fh, **payload)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
