@@ -234,7 +234,7 @@ def _grid_search(args: argparse.Namespace) -> int:
         return _fail("grid-search", str(exc))
     print(
         f"avo grid-search: {args.mode}, method {args.method}, {args.budget} budget, "
-        f"{len(seeds)} seeds per cell"
+        f"{len(seeds)} seed(s) per cell"
     )
     print(f"  {'alpha':>8} {'beta':>8} {'drops':>7} {'median angle':>13} {'s/action':>9}")
     for r in rows:

@@ -267,9 +267,34 @@ def run_shard(
 
 
 def _ray_shard(
-    cfg: Mapping[str, Any], seeds: list[int], make_env: EnvFactory, index: int, config_hash: str
+    cfg: Mapping[str, Any],
+    seeds: list[int],
+    make_env: EnvFactory,
+    index: int,
+    config_hash: str,
+    reporter: Any = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    return run_shard(cfg, seeds, make_env, index=index, config_hash=config_hash)
+    """A shard as a Ray task; ``reporter`` (an actor handle) hears of every executed action."""
+
+    def report(actions: int) -> None:
+        if reporter is not None:
+            reporter.add.remote(index, actions)
+
+    return run_shard(cfg, seeds, make_env, index=index, config_hash=config_hash, progress=report)
+
+
+class _ActionCounter:
+    """Ray actor: executed actions per shard index since the driver last asked."""
+
+    def __init__(self) -> None:
+        self.counts: dict[int, int] = {}
+
+    def add(self, index: int, actions: int) -> None:
+        self.counts[index] = self.counts.get(index, 0) + int(actions)
+
+    def take(self) -> dict[int, int]:
+        counts, self.counts = self.counts, {}
+        return counts
 
 
 @dataclass
@@ -524,22 +549,32 @@ def _run_ray(plan: CollectionPlan, make_env: EnvFactory, driver: _Driver, addres
             _ray_shard
         )
         cfg_ref: Any = ray.put(dict(plan.cfg))
+        counter: Any = ray.remote(num_cpus=0)(_ActionCounter).remote()
         pending = {
-            task.remote(cfg_ref, plan.shards[i], make_env, i, plan.manifest["config_hash"]): i
+            task.remote(cfg_ref, plan.shards[i], make_env, i, plan.manifest["config_hash"], counter): i
             for i in plan.missing
         }
+        shown = dict.fromkeys(plan.missing, 0)  # actions of each shard already on the bar
+
+        def show(index: int, actions: int) -> None:
+            bar.update(actions)
+            shown[index] += actions
+
         try:
             while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
+                for index, actions in ray.get(counter.take.remote()).items():
+                    show(index, actions)
                 for ref in ready:
                     index = pending.pop(ref)
                     try:
                         arrays, meta = ray.get(ref)
                     except (ray.exceptions.RayError, RuntimeError, ValueError, OSError) as exc:
+                        show(index, -shown[index])
                         driver.failed(index, exc)
                         continue
                     driver.finished(index, arrays, meta)
-                    bar.update(len(plan.shards[index]) * plan.actions_per_trial)
+                    show(index, len(plan.shards[index]) * plan.actions_per_trial - shown[index])
                     bar.set_postfix_str(
                         f"{driver.summary.trials_done}/{driver.summary.trials} trials", refresh=False
                     )
