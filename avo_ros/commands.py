@@ -12,7 +12,7 @@ import sys
 def _launch(args: argparse.Namespace) -> int:
     from avo_ros.launcher import launch
 
-    return launch(args.target, args.params)
+    return launch(args.target, args.params, args.emulate)
 
 
 def _guard(fn):  # noqa: ANN001, ANN202 - a small decorator for the tool commands
@@ -57,6 +57,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("launch", help="start the ROS node graph against the sim or the hardware")
     p.add_argument("target", choices=["sim", "hardware"], help="which graph (ros.launcher.targets)")
     p.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
+    p.add_argument(
+        "--emulate",
+        action="store_true",
+        help="hardware only: a dry run, the CAN driver and the Vicon adapter against emulators",
+    )
     p.set_defaults(func=_launch)
 
     def common(q: argparse.ArgumentParser) -> None:

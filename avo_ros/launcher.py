@@ -84,7 +84,9 @@ class NodeProcess:
 class Launcher:
     """Start, supervise and stop the nodes of one target."""
 
-    def __init__(self, target: str, params: str | Path | None = None, out: TextIO | None = None) -> None:
+    def __init__(
+        self, target: str, params: str | Path | None = None, out: TextIO | None = None, emulate: bool = False
+    ) -> None:
         self.out = out or sys.stdout
         self._lock = threading.Lock()
         try:
@@ -96,28 +98,45 @@ class Launcher:
         if target not in targets:
             raise LaunchError(f"unknown launch target '{target}'; targets: {', '.join(targets)}")
         self.target = target
-        self.modules: list[str] = list(targets[target]["nodes"])
+        if emulate and not targets[target]["hardware_bridges"]:
+            raise LaunchError(
+                f"--emulate runs the hardware bridges against emulators; target '{target}' has none"
+            )
+        self.sigint_timeout = float(lcfg["sigint_timeout_s"])
+        self.sigterm_timeout = float(lcfg["sigterm_timeout_s"])
+        self.poll = float(lcfg["poll_period_s"])
+        # The nodes' parameter file: the user's overrides + this target's sim-time switch
+        # (+ the hardware bridges' dry-run switch with --emulate).
+        user: dict[str, Any] = {}
+        if params is not None:
+            user = yaml.safe_load(Path(params).read_text(encoding="utf-8")) or {}
+        user.setdefault("ros", {})["use_sim_time"] = bool(targets[target]["use_sim_time"])
+        if emulate:
+            user.setdefault("hardware", {})["emulate"] = True
+        self._tmp = tempfile.TemporaryDirectory(prefix="avo_launch_")
+        self.params_file = Path(self._tmp.name) / f"{target}_params.yaml"
+        self.params_file.write_text(yaml.safe_dump(user, sort_keys=False), encoding="utf-8")
+        try:
+            node_cfg = load_config(self.params_file)
+        except ConfigError as exc:
+            raise LaunchError(str(exc)) from None
+        # Hardware targets start the bridges the lab's configuration names (direct CAN or
+        # Wonik's stack, + the Vicon adapter), then the graph's own nodes.
+        bridges: list[str] = []
+        if targets[target]["hardware_bridges"]:
+            from hardware_bridge.launch_plan import bridge_modules
+
+            try:
+                bridges = bridge_modules(node_cfg)
+            except ValueError as exc:
+                raise LaunchError(str(exc)) from None
+        self.modules: list[str] = bridges + list(targets[target]["nodes"])
         missing = [m for m in self.modules if _no_module(m)]
         if missing:
             raise LaunchError(
                 f"target '{target}' lists node modules that are not installed: {', '.join(missing)} "
                 "(edit ros.launcher.targets in your parameter file)"
             )
-        self.sigint_timeout = float(lcfg["sigint_timeout_s"])
-        self.sigterm_timeout = float(lcfg["sigterm_timeout_s"])
-        self.poll = float(lcfg["poll_period_s"])
-        # The nodes' parameter file: the user's overrides + this target's sim-time switch.
-        user: dict[str, Any] = {}
-        if params is not None:
-            user = yaml.safe_load(Path(params).read_text(encoding="utf-8")) or {}
-        user.setdefault("ros", {})["use_sim_time"] = bool(targets[target]["use_sim_time"])
-        self._tmp = tempfile.TemporaryDirectory(prefix="avo_launch_")
-        self.params_file = Path(self._tmp.name) / f"{target}_params.yaml"
-        self.params_file.write_text(yaml.safe_dump(user, sort_keys=False), encoding="utf-8")
-        try:
-            load_config(self.params_file)
-        except ConfigError as exc:
-            raise LaunchError(str(exc)) from None
         self.nodes: list[NodeProcess] = []
         self._stop_requested = threading.Event()
 
@@ -200,9 +219,9 @@ def _no_module(module: str) -> bool:
         return True
 
 
-def launch(target: str, params: str | None) -> int:
+def launch(target: str, params: str | None, emulate: bool = False) -> int:
     try:
-        launcher = Launcher(target, params)
+        launcher = Launcher(target, params, emulate=emulate)
     except LaunchError as exc:
         print(f"avo launch: {exc}", file=sys.stderr)
         return 2
@@ -213,8 +232,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Launch the avo node graph (sim or hardware)")
     parser.add_argument("target", help="launch target in ros.launcher.targets (sim, hardware)")
     parser.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
+    parser.add_argument("--emulate", action="store_true", help="hardware: run the bridges against emulators")
     args = parser.parse_args(argv)
-    return launch(args.target, args.params)
+    return launch(args.target, args.params, args.emulate)
 
 
 if __name__ == "__main__":

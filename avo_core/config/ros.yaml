@@ -100,6 +100,9 @@ launcher:
   targets:
     sim:
       use_sim_time: true
+      # true: first start the hardware bridges that hardware.bridge names (allegro_can or
+      # wonik_adapter, + vicon_adapter; hardware_bridge.launch_plan), emulated with --emulate.
+      hardware_bridges: false
       nodes:
         - sim_bridge.node
         - avo_ros.state_estimator
@@ -108,9 +111,8 @@ launcher:
         - avo_ros.planner_node
     hardware:
       use_sim_time: false
+      hardware_bridges: true
       nodes:
-        - hardware_bridge.allegro_can
-        - hardware_bridge.vicon_adapter
         - avo_ros.state_estimator
         - avo_ros.sequencer
         - avo_ros.value_server
