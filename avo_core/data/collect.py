@@ -224,6 +224,7 @@ def run_shard(
 
     The same function runs in-process and as a Ray task.
     """
+    commit, dirty = process_git_state()  # before any work: the code this process has imported
     threads = int(cfg["value"]["collect"]["torch_threads"])
     previous = torch.get_num_threads()
     if threads > 0:
@@ -243,7 +244,6 @@ def run_shard(
         arrays = shard_arrays(outcome, recorder, cfg, task)
     finally:
         torch.set_num_threads(previous)
-    commit, dirty = process_git_state()
     meta = {
         "format": FORMAT,
         "version": VERSION,
