@@ -182,3 +182,30 @@ def test_collect_then_train_then_evaluate_avo(collected, params, tmp_path, capsy
     with make_env(cfg, 1) as env:
         outcome = run_trials(env, cfg, task, method, "low", [40])
     assert np.isfinite(outcome.angle).all() and len(outcome.records) == 3
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--trials", "0"], "--trials: the number of trials must be >= 1, got 0"),
+        (["--seed", "-2"], "--seed: the seed must be >= 0, got -2"),
+        (["--batch", "0"], "--batch: the batch size must be >= 1, got 0"),
+    ],
+)
+def test_bad_collect_settings_are_refused_before_any_work(tmp_path, capsys, argv, expected):
+    out = tmp_path / "ds"
+    assert main(["collect", "--trials", "2", "--out", str(out), *argv]) == 2
+    assert expected in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_bad_params_and_unwritable_output_are_refused(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("value:\n  collect:\n    bacth: 3\n")
+    assert main(["collect", "--trials", "2", "--out", str(tmp_path / "ds"), "--params", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "--params" in err and "bacth" in err
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["collect", "--trials", "2", "--out", str(blocker / "ds")]) == 2
+    assert "--out: output directory" in capsys.readouterr().err
