@@ -34,7 +34,9 @@ collect:
   # Iteration budget of solver.budgets the trials run with.
   budget: collect
   # Trials per shard (one batch of worlds planned in one tensor pass). Default for --batch.
-  batch: 8
+  # Measured on the 2-core development machine with --ray (two shards at once), collect budget:
+  # batch 2: 119 trials/h, 8: 227, 16: 352; the simulator takes ~94% of a shard's time at 16.
+  batch: 16
   # Torch threads per shard, in-process and in every Ray task alike (the same seeds then give
   # the same shards either way). Use --ray to run one shard per core.
   torch_threads: 1
