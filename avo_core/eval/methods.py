@@ -71,9 +71,13 @@ def value_cost_factory(ensemble: ValueEnsemble, alpha: float, beta: float) -> Ex
 
 
 def load_value_functions(
-    cfg: Mapping[str, Any], task: TaskSpec, dtype: torch.dtype = torch.float64
+    cfg: Mapping[str, Any], task: TaskSpec, dtype: torch.dtype = torch.float32
 ) -> dict[str, ValueEnsemble]:
-    """Each configured mode's checkpoint, for every mode in value.modes (all must name one)."""
+    """Each configured mode's checkpoint, for every mode in value.modes (all must name one).
+
+    float32 by default: a value query is dispatch-bound either way, and ValueCost answers in the
+    solver's dtype.
+    """
     vcfg = cfg["value"]
     missing = [m for m, mc in vcfg["modes"].items() if not mc.get("checkpoint")]
     if missing:
