@@ -279,7 +279,8 @@ def render_markdown(
     parts = [markdown_table(evaluations), ""]
     parts.append(
         "Paper: simulation, 50 trials per row (FORMULATION section 9); its planning times are from a GPU "
-        "workstation, ours are wall-clock seconds per action of one batch of worlds planned together on CPU. "
+        "workstation, ours are CPU seconds per action amortised over a batch of worlds planned together "
+        "(the batch's wall-clock time / its size; `avo bench` reports the single-trial latency). "
         "The paper gives median angle differences only in a figure."
     )
     if command:
