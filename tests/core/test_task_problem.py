@@ -350,7 +350,8 @@ def test_squeezing_grasp_is_feasible_and_pulling_is_not() -> None:
     x[..., :15] = start
     tips = problem.hand.fingertip_positions(full_joints(start[:, :12], RING))[0, [0, 1, 3]]
     normals = problem.screwdriver.sphere_contact_world(tips, start[0, 12:15], problem.hand.tip_radius).normal
-    push = torch.tensor([0.05, 2.0, 2.0], dtype=torch.float64)
+    fmin = TASK.constraints.min_normal_force
+    push = torch.tensor([fmin[f] + 0.5 for f in ("index", "middle", "thumb")], dtype=torch.float64)
     for j in range(3):
         x[..., lay.force(j)] = -push[j] * normals[j]
     ev = problem.evaluate(x, jacobians=False)
