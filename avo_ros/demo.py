@@ -217,10 +217,18 @@ def run_graph_trial(
             )
             say("avo demo: graph up, state valid; starting the task")
             first = len(events)  # (a graph that ran a task before has latched events of it)
-            fut = start.call_async(Trigger.Request())
-            spin_until(fut.done, float(dcfg["startup_timeout_s"]), "no answer from /avo/task/start")
-            if not fut.result().success:
-                raise DemoError(f"the sequencer refused to start: {fut.result().message}")
+            # The sequencer judges the state by what it has received itself, which may lag the
+            # demo's view by a few samples under load: a refusal is retried until the start-up
+            # timeout, then reported with the sequencer's reason.
+            give_up = time.monotonic() + float(dcfg["startup_timeout_s"])
+            while True:
+                fut = start.call_async(Trigger.Request())
+                spin_until(fut.done, float(dcfg["startup_timeout_s"]), "no answer from /avo/task/start")
+                if fut.result().success:
+                    break
+                if time.monotonic() > give_up:
+                    raise DemoError(f"the sequencer refused to start: {fut.result().message}")
+                time.sleep(0.5)
             spin_until(
                 lambda: any(e.event == TaskEvent.STARTED for e in events[first:]), 10.0, "no STARTED event"
             )
