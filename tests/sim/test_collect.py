@@ -6,6 +6,7 @@ knots and an action lasts 0.25 s, so a trial takes about a second; everything el
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -167,21 +168,25 @@ def test_collect_then_train_then_evaluate_avo(collected, params, tmp_path, capsy
     avo_params = tmp_path / "avo.yaml"
     avo_params.write_text(
         params.read_text()
-        + "value:\n  train: {require_pregrasp_ok: false}\n  modes:\n"
+        + "value:\n  modes:\n"
         + f"    regrasp: {{checkpoint: {models / 'regrasp.pt'}}}\n"
         + f"    turn: {{checkpoint: {models / 'turn.pt'}}}\n",
         encoding="utf-8",
     )
-    from avo_core.eval.experiment import run_trials
-    from avo_core.eval.methods import avo_method
-    from avo_core.task import task_from_config
-
-    cfg = load_config(avo_params)
-    task = task_from_config(cfg)
-    method = avo_method(cfg, task)
-    with make_env(cfg, 1) as env:
-        outcome = run_trials(env, cfg, task, method, "low", [40])
-    assert np.isfinite(outcome.angle).all() and len(outcome.records) == 3
+    common = ["--budget", "low", "--trials", "1", "--seed", "40", "--params", str(avo_params)]
+    ev = tmp_path / "ev"
+    assert main(["evaluate", "--method", "avo", *common, "--out", str(ev)]) == 0
+    summary = json.loads((ev / "summary.json").read_text())
+    assert summary["method"] == "avo" and summary["trials"] == 1 and summary["complete"]
+    assert main(["evaluate", "--method", "single_vf", *common, "--out", str(tmp_path / "single")]) == 0
+    grid = tmp_path / "grid"
+    argv = ["grid-search", "--mode", "turn", "--alphas", "0,30", "--betas", "0", *common, "--out", str(grid)]
+    assert main(argv) == 0
+    assert "best value.modes.turn" in capsys.readouterr().out
+    record = json.loads((grid / "grid.json").read_text())
+    assert {(c["alpha"], c["beta"]) for c in record["cells"]} == {(0.0, 0.0), (30.0, 0.0)}
+    for cell in record["cells"]:
+        assert json.loads((grid / cell["dir"] / "summary.json").read_text())["trials"] == 1
 
 
 @pytest.mark.parametrize(
