@@ -36,7 +36,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) $(MSGS)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c $(CONSTRAINTS) \
 	    torch numpy "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces
 	$(BIN)/python msgs_schemas/build_env.py
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c $(CONSTRAINTS) -e ".[dev]"
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c $(CONSTRAINTS) -e ".[dev,ray]"
 	@touch $(STAMP)
 
 clean-env:

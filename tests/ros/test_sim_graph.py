@@ -1,10 +1,10 @@
-"""The launched sim graph (sim bridge + estimator + sequencer + value server) end to end.
+"""The whole sim graph launched as processes: every topic of the ROS graph table, a task, a bag.
 
-The planner node is not part of the graph yet (a later issue), so this checks everything
-that runs without it: the sim bridge's topics reach a valid /avo/state, the task starts,
-the contact mode and events are latched, the value service refuses without checkpoints,
-an operator abort commands a hold the sim accepts, a bag of the graph reads back, and the
-launcher takes everything down on SIGINT.
+`avo launch sim` with small budgets: the sim bridge's topics reach a valid /avo/state, the task
+starts and the planner executes a few steps (/avo/plan, /avo/planner/diagnostics, joint
+commands), every topic of the table is there with its type, /avo/state comes at a plausible
+rate, a bag of the running graph reads back, the value service refuses clearly (no checkpoints
+ship), an operator abort holds the hand, and SIGINT takes everything down.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from avo_msgs.msg import ContactMode, TaskEvent, TaskState
+from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
 from avo_msgs.srv import EvaluateValue
 from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import JointState
@@ -41,13 +41,33 @@ EXPECTED_TYPES = {
     TOPICS["events"]: "avo_msgs/msg/TaskEvent",
     TOPICS["planner_events"]: "avo_msgs/msg/TaskEvent",
     TOPICS["clock"]: "rosgraph_msgs/msg/Clock",
+    TOPICS["plan"]: "avo_msgs/msg/Plan",
+    TOPICS["diagnostics"]: "diagnostic_msgs/msg/DiagnosticArray",
 }
 
 
+# Small budgets so a few planned steps take seconds; the test checks the graph, not the plans,
+# so the sequencer's tilt abort is off (one-iteration plans can tip the screwdriver).
+SMALL = """\
+solver:
+  num_particles: 2
+  budgets:
+    low:
+      pregrasp: {first: 2, online: 0}
+      regrasp: {first: 2, online: 1}
+      turn: {first: 2, online: 1}
+ros:
+  planner: {budget: low, action_duration_s: 0.3}
+  sequencer: {drop_tilt_rad: 3.2}
+"""
+
+
 @pytest.fixture(scope="module")
-def launched():
+def launched(tmp_path_factory):
+    params = tmp_path_factory.mktemp("graph") / "small.yaml"
+    params.write_text(SMALL)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "avo_core.cli", "launch", "sim"],
+        [sys.executable, "-m", "avo_core.cli", "launch", "sim", "--params", str(params)],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -89,14 +109,6 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
     assert abs(s.object_euler[0]) < 0.3 and abs(s.object_euler[1]) < 0.3
     assert 0.0 <= s.object_age <= CFG["ros"]["estimator"]["max_mocap_age_s"]
 
-    # every topic of the table that exists without the planner, with its type
-    assert graph.spin_until(
-        lambda: all(t in dict(io.get_topic_names_and_types()) for t in EXPECTED_TYPES), timeout=10
-    )
-    types = dict(io.get_topic_names_and_types())
-    for topic, typ in EXPECTED_TYPES.items():
-        assert types[topic] == [typ], topic
-
     # a plausible /avo/state rate (joint_states at 333 Hz of sim time, real-time factor 1)
     n0, t0 = len(states), time.monotonic()
     graph.spin_for(2.0)
@@ -110,6 +122,21 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
     assert graph.spin_until(lambda: bool(modes) and bool(events))
     assert modes[-1].subtask == "pregrasp" and list(modes[-1].in_contact) == [False, False, False]
     assert events[0].event == TaskEvent.STARTED
+
+    # the planner executes a few steps: plans and joint commands flow, the sequencer advances
+    plans: list[Plan] = []
+    io.create_subscription(Plan, TOPICS["plan"], plans.append, reliable_qos(10))
+    assert graph.spin_until(lambda: len(plans) >= 3 and len(cmds) >= 3, timeout=90), "\n".join(lines[-30:])
+    assert graph.spin_until(lambda: any(m.subtask == "regrasp" for m in modes), timeout=30)
+    assert len(plans[-1].joints.points) >= 1 and len(plans[-1].joints.joint_names) == 16
+
+    # every topic of the table, with its type
+    assert graph.spin_until(
+        lambda: all(t in dict(io.get_topic_names_and_types()) for t in EXPECTED_TYPES), timeout=10
+    )
+    types = dict(io.get_topic_names_and_types())
+    for topic, typ in EXPECTED_TYPES.items():
+        assert types[topic] == [typ], topic
 
     # no checkpoints ship yet: the value service refuses clearly
     assert graph.spin_until(value.service_is_ready, timeout=10)
@@ -130,6 +157,7 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
             TOPICS["state"],
             TOPICS["events"],
             TOPICS["joint_states"],
+            TOPICS["plan"],
             "--duration",
             "2.0",
         ]

@@ -61,7 +61,7 @@ def _lines(path):
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
-        (["--method", "avo"], "--method: unknown method 'avo'; available: to"),
+        (["--method", "diffusion"], "--method: unknown method 'diffusion'; available: avo, single_vf, to"),
         (["--budget", "medium"], "--budget: unknown budget 'medium'; available: collect, high, low"),
         (["--trials", "0"], "--trials: the number of trials must be >= 1, got 0"),
         (["--seed", "-1"], "--seed: the seed must be >= 0"),
