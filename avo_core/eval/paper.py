@@ -6,7 +6,8 @@ and the relative median-angle claims. The paper gives median angle differences o
 box-plot figure, never as numbers, so there is no absolute median angle to compare with.
 
 Method keys are the names of the ``avo evaluate --method`` registry
-(:data:`avo_core.eval.experiment.METHODS`), including the methods not implemented yet.
+(:data:`avo_core.eval.experiment.METHODS`), plus the paper's diffusion baselines, which have no
+method in this project yet.
 """
 
 from __future__ import annotations
