@@ -59,7 +59,9 @@ ros:
     action_duration_s: 0.3
   # One-iteration plans tip the screwdriver over (in-process too): this test checks the
   # protocol and the topics, so the sequencer's drop abort is off.
-  sequencer: {drop_tilt_rad: 3.2}
+  # On a loaded 2-core CI machine the state stream can pause for a second or two while
+  # the planner process warms up; the grace before an invalid-state abort is widened too.
+  sequencer: {drop_tilt_rad: 3.2, invalid_grace_s: 5.0}
 """
 
 
