@@ -103,6 +103,11 @@ def run_node(
             executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except Exception:
+            # A callback that was running when Ctrl-C / SIGTERM shut the context down fails on its
+            # next publish ("context is invalid"): that is the shutdown, not a fault of the node.
+            if context.ok():
+                raise
         finally:
             executor.shutdown(timeout_sec=0.5)
     finally:

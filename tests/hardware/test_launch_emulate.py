@@ -93,7 +93,8 @@ def test_launch_hardware_emulate_brings_the_graph_up_and_down(tmp_path: Path) ->
         stopped = [ln for ln in lines if ln.startswith("[launcher] stopped: ")]
         assert stopped, lines[-8:]
         for module in GRAPH:
-            assert f"{module} (0)" in stopped[0], stopped[0]
+            own = [ln for ln in lines if ln.startswith(f"[{module}]")]
+            assert f"{module} (0)" in stopped[0], stopped[0] + "\n" + "\n".join(own[-15:])
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -173,7 +173,12 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
     fut = abort.call_async(Trigger.Request())
     assert graph.spin_until(fut.done) and fut.result().success
     assert graph.spin_until(lambda: bool(cmds) and events[-1].event == TaskEvent.ABORTED)
-    assert np.allclose(cmds[-1].position, states[-1].position, atol=0.05)
+    # the hold is the joints measured when the sequencer aborted (the hand may still have been
+    # moving under the last planned action, so compare with the state of that moment)
+    t_abort = events[-1].header.stamp.sec + 1e-9 * events[-1].header.stamp.nanosec
+    before = [st for st in states if st.header.stamp.sec + 1e-9 * st.header.stamp.nanosec <= t_abort]
+    assert before, "no state before the abort"
+    assert np.allclose(cmds[-1].position, before[-1].position, atol=0.05)
     graph.spin_for(0.5)
     assert not any("refused" in ln and "sim_bridge" in ln for ln in lines), lines[-10:]
     assert states[-1].valid
