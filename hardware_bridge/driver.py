@@ -50,7 +50,7 @@ import numpy as np
 
 from hardware_bridge import protocol as P
 from hardware_bridge.checks import CommandResult, check_joint_command
-from hardware_bridge.joints import JOINT_NAMES, N_JOINTS, joint_limits
+from hardware_bridge.joints import JOINT_NAMES, N_JOINTS, effort_limits, joint_limits
 
 _LOG = logging.getLogger("hardware_bridge.driver")
 STARTUP_TIMEOUT = 1.0  # s without any complete position set after start: the hand is not there
@@ -121,6 +121,14 @@ class AllegroDriver:
             raise ValueError("hardware.driver.home is outside the joint limits; fix the config")
         if np.any(self.pwm_limit <= 0) or np.any(self.p < 0) or np.any(self.d < 0):
             raise ValueError("hardware.driver: pwm_limit must be > 0 and gains >= 0")
+        # A configuration may lower the clamps, never raise them above the hand's own.
+        ceiling = effort_limits() * self.pwm_per_nm
+        above = np.flatnonzero(self.pwm_limit > ceiling + 1e-6)
+        if above.size:
+            detail = ", ".join(f"{JOINT_NAMES[i]} {self.pwm_limit[i]:g} > {ceiling[i]:g}" for i in above)
+            raise ValueError(
+                f"hardware.driver.pwm_limit above the hand's clamps (URDF effort x pwm_per_nm): {detail}"
+            )
         for key, value in (
             ("driver.period_ms", self.period),
             ("command.max_step", self.max_step),

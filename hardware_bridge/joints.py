@@ -24,3 +24,24 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
     if lower.shape != (N_JOINTS,) or upper.shape != (N_JOINTS,) or not np.all(lower < upper):
         raise ValueError(f"robot model joint limits malformed: lower {lower}, upper {upper}")
     return lower, upper
+
+
+def effort_limits() -> np.ndarray:
+    """Per-joint torque limits (16,) in Nm, joint_0.0..joint_15.0, from the URDF's ``<limit effort>``.
+
+    The URDF's efforts are the hand's published PWM clamps / 1200 (HARDWARE.md): the ceiling a
+    configuration may lower, never raise.
+    """
+    import xml.etree.ElementTree as ET
+
+    from avo_core.robots.allegro import URDF_PATH
+
+    efforts = {}
+    for joint in ET.parse(URDF_PATH).getroot().iter("joint"):
+        limit = joint.find("limit")
+        if joint.get("name") in JOINT_INDEX and limit is not None:
+            efforts[joint.get("name")] = float(limit.get("effort", "nan"))
+    missing = [n for n in JOINT_NAMES if n not in efforts]
+    if missing or not all(np.isfinite(v) and v > 0 for v in efforts.values()):
+        raise ValueError(f"{URDF_PATH}: effort limits missing or not positive for {missing or 'some joints'}")
+    return np.array([efforts[n] for n in JOINT_NAMES], dtype=np.float64)

@@ -216,3 +216,25 @@ def test_lost_interface_is_a_fault_within_20_ms(rig_factory):
     (t_fault, _, msg), *_ = [e for e in rig.driver.events if e[1] == "fault"]
     assert 0.0 < t_fault - t0 < 0.020 and "CAN read failed" in msg and "servos off" in msg
     assert not rig.driver.lib_cmd("pdControl").accepted
+
+
+def test_config_cannot_raise_the_pwm_clamps_above_the_hands():
+    import can
+
+    from hardware_bridge.driver import AllegroDriver
+
+    cfg = load_config(
+        overrides={"hardware": {"driver": {"pwm_limit": [375, 675, 450, 285] * 3 + [525, 405, 270, 900]}}}
+    )
+    bus = can.Bus(interface="virtual", channel="clamp_ceiling_test")
+    try:
+        with pytest.raises(ValueError, match=r"pwm_limit above the hand's clamps .*joint_15\.0 900 > 270"):
+            AllegroDriver(cfg, bus=bus)
+    finally:
+        bus.shutdown()
+    lowered = load_config(overrides={"hardware": {"driver": {"pwm_limit": [100] * 16}}})
+    bus = can.Bus(interface="virtual", channel="clamp_ceiling_test")
+    try:
+        AllegroDriver(lowered, bus=bus).stop()  # lowering is fine
+    finally:
+        bus.shutdown()
