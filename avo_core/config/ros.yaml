@@ -46,8 +46,11 @@ estimator:
   watchdog_period_s: 0.05
 
 sequencer:
-  # An invalid /avo/state (or none at all) for longer than this during a task aborts it.
-  invalid_grace_s: 0.5
+  # An invalid /avo/state (or none at all) for longer than this during a task aborts it (and the
+  # hand holds). The planner never acts on an invalid state, so waiting is safe; 0.5 s aborted a
+  # first `make demo` on a fresh 2-core clone, whose graph paused its state stream for 2 s while
+  # the planner's first solve started.
+  invalid_grace_s: 3.0
   # Screwdriver axis tilt from vertical above this is a drop (FORMULATION.md section 9).
   drop_tilt_rad: 0.5
   # Period of the watchdog that checks the state's age and validity during a task.
