@@ -16,37 +16,17 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import signal
 import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from avo_core.config import ConfigError, load_config
+from sim_bridge.experiment_cli import sigterm_as_interrupt
 
 
 def _fail(command: str, message: str, code: int = 2) -> int:
     print(f"avo {command}: {message}", file=sys.stderr)
     return code
-
-
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM raises KeyboardInterrupt inside (finished shards are kept, as with Ctrl-C)."""
-
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def make_env(cfg: Any, num_worlds: int) -> Any:
@@ -91,7 +71,7 @@ def _collect(args: argparse.Namespace) -> int:
         flush=True,
     )
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             summary = run_collection(
                 plan, make_env, ray=None if args.ray is None else args.ray, progress=not args.no_progress
             )
@@ -204,7 +184,7 @@ def _grid_search(args: argparse.Namespace) -> int:
     total = len(alphas) * len(betas) * len(seeds) * per_trial
     try:
         with (
-            _sigterm_as_interrupt(),
+            sigterm_as_interrupt(),
             tqdm(
                 total=total, desc=f"grid {args.mode}", unit="action", dynamic_ncols=True, mininterval=1.0
             ) as bar,

@@ -37,8 +37,8 @@ def _fail(command: str, message: str) -> int:
 
 
 @contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM raises KeyboardInterrupt while inside (finished trials are kept, like Ctrl-C)."""
+def sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt while inside, so finished work is kept as with Ctrl-C."""
 
     def handler(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
@@ -129,7 +129,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     )
     try:
         with (
-            _sigterm_as_interrupt(),
+            sigterm_as_interrupt(),
             _progress_bar(plan.total_actions, f"{plan.method}/{plan.budget}") as bar,
         ):
             summary = run_evaluation(plan, _env_factory, progress=bar)
@@ -190,7 +190,7 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"avo trial: {method_label(args.method)}, {args.budget} budget, seed {seed}", flush=True)
     try:
         with (
-            _sigterm_as_interrupt(),
+            sigterm_as_interrupt(),
             _env_factory(cfg, 1) as env,
             _progress_bar(actions_per_trial(task), "trial") as bar,
         ):
