@@ -26,7 +26,16 @@ object:
   # Lateral friction is scene.friction.fingertip_object (mu): pybullet multiplies the two
   # bodies' coefficients, so the tips and the screwdriver each get sqrt(mu).
   rolling_friction: 0.0
-  spinning_friction: 0.0
+  # Torsional (soft-finger) friction of every fingertip contact on the screwdriver (m: pybullet
+  # limits the contact's torque about its normal to this times the normal force). Ours, not the
+  # point contact of pybullet's default: with 0, the index pressing the free-spinning cap off
+  # its axis is a swivel, the handle tilts under it with the cap spinning, and the index alone
+  # cannot hold the screwdriver upright while middle and thumb regrasp (the planner's model, a
+  # cap that does not turn under the index, assumes it can). The Allegro's silicone tips have
+  # such friction; 2 mm is a contact patch of a few mm with mu ~ 1. T.O., high budget, seeds
+  # 0-49: 0 -> 22 % dropped (11 of them: 4 in the regrasp, 6 early in the turn with the
+  # handle tilted), median yaw 40.9 deg; 0.002 -> 2 % dropped, median yaw 47.4 deg.
+  spinning_friction: 0.002
 
 reset:
   # Joint noise (rad) around scene.hand.nominal_grasp for the planned fingers; the ring is

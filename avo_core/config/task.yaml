@@ -36,8 +36,9 @@ constraints:
   # (index 1e-4, middle/thumb 0.1): during the regrasp the index alone holds the screwdriver
   # upright by pressing the cap, and with a weak press the release of middle and thumb tips it
   # over; during the turn a firmer squeeze keeps the handle from slipping. Measured on seeds
-  # 0-7 in the sim (drops / 8): index 1e-4 -> 6/6 (low budget), 2 N -> 4/8, 3 N -> 0/8;
-  # then at the high budget middle/thumb 0.1 N -> 2/8, 0.3 N -> 2/8, 0.5 N -> 1/8.
+  # 0-7 in the sim, before sim.object.spinning_friction (drops / 8): index 1e-4 -> 6/6 (low
+  # budget), 2 N -> 4/8, 3 N -> 0/8; then at the high budget middle/thumb 0.1 N -> 2/8,
+  # 0.3 N -> 2/8, 0.5 N -> 1/8.
   min_normal_force: {index: 3.0, middle: 0.5, thumb: 0.5}
   # Regrasping fingers keep this signed distance (m) from the object until the last knot.
   avoid_contact_distance: 0.015
