@@ -54,6 +54,19 @@ class ValueStats:
     variance_grad: Tensor | None = None
 
 
+@dataclass
+class _PackedWeights:
+    """All members side by side: w1 (D, M * H), b1 (1, M * H), w2 (M * H, M) block diagonal,
+    b2 (1, M), w12 (M * H, S) = w1 of the state inputs times w2, scale (S,) target/input std."""
+
+    w1: Tensor
+    b1: Tensor
+    w2: Tensor
+    b2: Tensor
+    w12: Tensor
+    scale: Tensor
+
+
 class ValueEnsemble(nn.Module):
     """M one-hidden-layer ReLU MLPs evaluated as one batched tensor op.
 
@@ -109,6 +122,8 @@ class ValueEnsemble(nn.Module):
         self.register_buffer("input_std", torch.ones(d, **kw))
         self.register_buffer("target_mean", torch.zeros((), **kw))
         self.register_buffer("target_std", torch.ones((), **kw))
+        # (tensor versions, packed weights) of the last query; see _packed.
+        self._packed_cache: tuple[tuple[tuple[int, int], ...], _PackedWeights] | None = None
 
     @property
     def input_dim(self) -> int:
@@ -207,11 +222,17 @@ class ValueEnsemble(nn.Module):
         return torch.cat(parts, dim=-1)
 
     def forward_normalised(self, u: Tensor) -> tuple[Tensor, Tensor]:
-        """Raw inputs u (K, D) -> (z-scored outputs (M, K), hidden pre-activations (M, K, H))."""
+        """Raw inputs u (K, D) -> (z-scored outputs (M, K), hidden pre-activations (K, M * H)).
+
+        Every member's hidden layer is one GEMM: the members' first-layer weights side by
+        side as a (D, M * H) matrix (an einsum over members would copy the inputs M times).
+        """
         un = (u - self.input_mean) / self.input_std
-        pre = torch.einsum("kd,mdh->mkh", un, self.w1) + self.b1.unsqueeze(1)
-        y = torch.einsum("mkh,mh->mk", torch.relu(pre), self.w2) + self.b2.unsqueeze(1)
-        return y, pre
+        m, h = self.num_members, self.hidden
+        w1 = self.w1.permute(1, 0, 2).reshape(self.input_dim, m * h)
+        pre = torch.addmm(self.b1.reshape(1, m * h), un, w1)  # (K, M * H)
+        y = (torch.relu(pre) * self.w2.reshape(1, m * h)).reshape(-1, m, h).sum(-1) + self.b2
+        return y.transpose(0, 1), pre
 
     def forward(self, states: Tensor, knots: Tensor | int, zeta: Tensor | None = None) -> Tensor:
         """Every member's prediction in target units: states (..., S) -> (M, ...)."""
@@ -231,24 +252,57 @@ class ValueEnsemble(nn.Module):
         with torch.no_grad():
             return self._evaluate(states, knots, zeta, gradients)
 
+    def _packed(self) -> _PackedWeights:
+        """The inference layout of the weights, rebuilt only when a parameter or buffer changed."""
+        tensors = (self.w1, self.b1, self.w2, self.b2, self.input_std, self.target_std)
+        key = tuple((t.data_ptr(), t._version) for t in tensors)
+        if self._packed_cache is not None and self._packed_cache[0] == key:
+            return self._packed_cache[1]
+        s, m, h = self.state_dim, self.num_members, self.hidden
+        with torch.no_grad():
+            w1 = self.w1.permute(1, 0, 2).reshape(self.input_dim, m * h).contiguous()
+            w2 = torch.zeros(m * h, m, dtype=self.w2.dtype, device=self.w2.device)
+            rows = torch.arange(m * h, device=self.w2.device)
+            w2[rows, rows // h] = self.w2.reshape(-1)  # block diagonal: member m's column
+            w12 = (self.w1[:, :s, :] * self.w2.unsqueeze(1)).permute(0, 2, 1).reshape(m * h, s).contiguous()
+            packed = _PackedWeights(
+                w1=w1,
+                b1=self.b1.reshape(1, m * h).clone(),
+                w2=w2,
+                b2=self.b2.reshape(1, m).clone(),
+                w12=w12,
+                scale=self.target_std / self.input_std[:s],
+            )
+        self._packed_cache = (key, packed)
+        return packed
+
     def _evaluate(
         self, states: Tensor, knots: Tensor | int, zeta: Tensor | None, gradients: bool
     ) -> ValueStats:
+        # The same network as forward_normalised, arranged for few passes over the (K, M * H)
+        # hidden activations (the cost of a query, memory-bound on a CPU): the members' output
+        # weights are a block-diagonal (M * H, M) matrix, so the output layer is one GEMM.
         u = self.assemble_inputs(states, knots, zeta)
         lead = u.shape[:-1]
-        y, pre = self.forward_normalised(u.reshape(-1, self.input_dim))
-        values = y * self.target_std + self.target_mean  # (M, K)
-        mean = values.mean(0)
-        dev = values - mean
-        variance = (dev * dev).mean(0)
+        s, m, h = self.state_dim, self.num_members, self.hidden
+        pk = self._packed()
+        un = (u.reshape(-1, self.input_dim) - self.input_mean) / self.input_std
+        pre = torch.addmm(pk.b1, un, pk.w1)  # (K, M * H)
+        active = pre > 0
+        y = torch.addmm(pk.b2, pre.clamp_min_(0.0), pk.w2)  # (K, M)
+        values = y * self.target_std + self.target_mean
+        mean = values.mean(1)
+        dev = values - mean.unsqueeze(1)
+        variance = (dev * dev).mean(1)
         if not gradients:
             return ValueStats(mean.reshape(lead), variance.reshape(lead))
-        s = self.state_dim
-        # dV_m/ds_d = target_std * sum_h w2[m,h] 1[pre>0] w1[m,d,h] / input_std[d]
-        active = (pre > 0).to(pre.dtype) * self.w2.unsqueeze(1)  # (M, K, H)
-        g = torch.einsum("mkh,mdh->mkd", active, self.w1[:, :s, :]) * (self.target_std / self.input_std[:s])
-        mean_grad = g.mean(0)
-        variance_grad = 2.0 * torch.einsum("mk,mkd->kd", dev, g) / self.num_members
+        # dV_m/ds_d = target_std / input_std[d] * sum_h 1[pre > 0] w2[m,h] w1[m,d,h]. The mean's
+        # and the variance's gradients weight these by c_m = 1/M and c_m = 2 (V_m - mean) / M:
+        # fold w2 into the first-layer weights and contract over (member, hidden) at once.
+        gate = active.to(pre.dtype)  # (K, M * H)
+        mean_grad = (gate @ pk.w12) * (pk.scale / m)
+        weighted = gate.view(-1, m, h).mul_(dev.unsqueeze(-1) * (2.0 / m)).view(-1, m * h)
+        variance_grad = (weighted @ pk.w12) * pk.scale
         return ValueStats(
             mean.reshape(lead),
             variance.reshape(lead),
