@@ -31,11 +31,13 @@ modes:
 
 # Data collection (`avo collect`, avo_core/data/collect.py): T.O. trials of the whole task.
 collect:
-  # Iteration budget of solver.budgets the trials run with.
-  budget: collect
+  # Iteration budget of solver.budgets the trials run with. Ours: the high budget T.O. is
+  # evaluated at (so the value function learns the outcomes of the planner it will guide),
+  # not the reference code's `collect` budget, which costs twice the iterations per trial.
+  budget: high
   # Trials per shard (one batch of worlds planned in one tensor pass). Default for --batch.
-  # Measured on the 2-core development machine with --ray (two shards at once), collect budget:
-  # batch 2: 119 trials/h, 8: 227, 16: 352; the simulator takes ~94% of a shard's time at 16.
+  # Measured on the 2-core development machine in-process with the `collect` budget: batch
+  # 2: 119 trials/h, 8: 227, 16: 352 (407 with --ray, two shards at once).
   batch: 16
   # Torch threads per shard, in-process and in every Ray task alike (the same seeds then give
   # the same shards either way). Use --ray to run one shard per core.
