@@ -163,7 +163,7 @@ def run_graph_trial(
     from rclpy.signals import SignalHandlerOptions
     from std_srvs.srv import Trigger
 
-    from avo_ros.common import latched_qos, reliable_qos
+    from avo_rclpy import latched_qos, reliable_qos
 
     ros = cfg["ros"]
     topics = ros["topics"]

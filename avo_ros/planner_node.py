@@ -67,7 +67,8 @@ from avo_core.eval.runner import Method
 from avo_core.grasp import press_offsets
 from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
 from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state, task_from_config
-from avo_ros.common import latched_qos, node_options, now_s, reliable_qos, run_node
+from avo_rclpy import latched_qos, reliable_qos, run_node
+from avo_ros.common import node_options, now_s
 from avo_ros.remote_value import RemoteValueCost
 
 DIAGNOSTIC_NAME = "avo_planner"
@@ -586,7 +587,7 @@ def _remote_factory(cost: RemoteValueCost) -> ExtraCostFactory:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_node(PlannerNode, argv, "avo_ros.planner_node")
+    return run_node(lambda cfg, args, ctx: PlannerNode(cfg, context=ctx), argv, "avo_ros.planner_node")
 
 
 if __name__ == "__main__":

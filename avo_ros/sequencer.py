@@ -30,7 +30,8 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avo_core.estimation import JOINT_NAMES, tilt_from_vertical
-from avo_ros.common import latched_qos, node_options, now_s, reliable_qos, run_node
+from avo_rclpy import latched_qos, reliable_qos, run_node
+from avo_ros.common import node_options, now_s
 from avo_ros.sequencing import Event, SequenceError, TaskSequencer, read_sequence
 
 
@@ -210,7 +211,7 @@ class SequencerNode(Node):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_node(SequencerNode, argv, "avo_ros.sequencer")
+    return run_node(lambda cfg, args, ctx: SequencerNode(cfg, context=ctx), argv, "avo_ros.sequencer")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from avo_core.estimation import JOINT_NAMES, EstimatorConfig, FusedState, StateFuser
-from avo_ros.common import node_options, now_s, reliable_qos, run_node, sensor_qos
+from avo_rclpy import reliable_qos, run_node, sensor_qos
+from avo_ros.common import node_options, now_s
 
 
 def to_message(est: FusedState, stamp: Any) -> TaskState:
@@ -94,7 +95,9 @@ class StateEstimatorNode(Node):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_node(StateEstimatorNode, argv, "avo_ros.state_estimator")
+    return run_node(
+        lambda cfg, args, ctx: StateEstimatorNode(cfg, context=ctx), argv, "avo_ros.state_estimator"
+    )
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ from rclpy.context import Context
 from rclpy.node import Node
 
 from avo_core.value import ValueEnsemble, load_mode_ensembles
-from avo_ros.common import node_options, run_node
+from avo_rclpy import run_node
+from avo_ros.common import node_options
 
 
 class ValueServerNode(Node):
@@ -114,7 +115,7 @@ class ValueServerNode(Node):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_node(ValueServerNode, argv, "avo_ros.value_server")
+    return run_node(lambda cfg, args, ctx: ValueServerNode(cfg, context=ctx), argv, "avo_ros.value_server")
 
 
 if __name__ == "__main__":

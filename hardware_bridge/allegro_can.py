@@ -25,10 +25,11 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from avo_rclpy import qos, run_node, to_time
 from hardware_bridge.driver import AllegroDriver, DriverState
 from hardware_bridge.emulator import HandEmulator
 from hardware_bridge.joints import JOINT_NAMES
-from hardware_bridge.rosnode import qos, ros_logger, run_node, to_time
+from hardware_bridge.rosnode import ros_logger
 
 
 def open_bus(cfg: dict[str, Any], emulate: bool) -> can.BusABC:

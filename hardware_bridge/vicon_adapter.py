@@ -35,7 +35,7 @@ from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.context import Context
 from rclpy.node import Node
 
-from hardware_bridge.rosnode import qos, run_node, to_time
+from avo_rclpy import qos, run_node, to_time
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

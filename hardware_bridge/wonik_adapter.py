@@ -27,9 +27,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from avo_rclpy import qos, run_node
 from hardware_bridge.checks import check_joint_command
 from hardware_bridge.joints import JOINT_INDEX, JOINT_NAMES, N_JOINTS, joint_limits
-from hardware_bridge.rosnode import qos, run_node
 
 # Wonik finger digit -> our finger block (index 0, middle 1, ring 2, thumb 3)
 _WONIK_FINGER_TO_OURS = {0: 3, 1: 0, 2: 1, 3: 2}

@@ -17,8 +17,6 @@ Run: ``python -m sim_bridge.node --params FILE``.
 
 from __future__ import annotations
 
-import argparse
-import signal
 import sys
 import threading
 import time
@@ -26,36 +24,17 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import rclpy
 from avo_msgs.srv import ResetSim
-from builtin_interfaces.msg import Time
 from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from avo_core.config import ConfigError, load_config
+from avo_rclpy import qos, run_node, to_time
 from sim_bridge.env import JOINT_NAMES, InfeasibleStartError, ScrewdriverEnv
 from sim_bridge.joint_command import validate_joint_command
 from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
-
-
-def _qos(depth: int, reliable: bool) -> QoSProfile:
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=int(depth),
-        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.VOLATILE,
-    )
-
-
-def to_time(t: float) -> Time:
-    sec = int(t)
-    return Time(sec=sec, nanosec=min(999_999_999, round((t - sec) * 1e9)))
 
 
 class SimBridgeNode(Node):
@@ -92,16 +71,16 @@ class SimBridgeNode(Node):
         self._parent, self._child = str(v["parent_frame"]), str(v["child_frame"])
         self._pivot = np.asarray(cfg["scene"]["screwdriver"]["pivot_pos"], dtype=float)
         self._cmd_cfg = node_cfg["commands"]
-        topics, qos = ros["topics"], ros["qos"]
+        topics, depths = ros["topics"], ros["qos"]
         self.js_pub = self.create_publisher(
-            JointState, topics["joint_states"], _qos(qos["sensor_depth"], False)
+            JointState, topics["joint_states"], qos(depths["sensor_depth"], False)
         )
         self.mocap_pub = self.create_publisher(
-            TransformStamped, topics["mocap"], _qos(qos["sensor_depth"], False)
+            TransformStamped, topics["mocap"], qos(depths["sensor_depth"], False)
         )
-        self.clock_pub = self.create_publisher(Clock, topics["clock"], _qos(1, True))
+        self.clock_pub = self.create_publisher(Clock, topics["clock"], qos(1, True))
         self.create_subscription(
-            JointState, topics["joint_cmd"], self._on_cmd, _qos(qos["command_depth"], True)
+            JointState, topics["joint_cmd"], self._on_cmd, qos(depths["command_depth"], True)
         )
         self.create_service(ResetSim, str(node_cfg["reset_service"]), self._on_reset)
         self._prev = self._sample()
@@ -224,43 +203,15 @@ class SimBridgeNode(Node):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="pybullet sim bridge (hand driver + Vicon emulation)")
-    parser.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
-    args, _ = parser.parse_known_args(argv)
-    try:
-        cfg = load_config(args.params)
-    except ConfigError as exc:
-        print(f"sim_bridge.node: {exc}", file=sys.stderr)
-        return 2
-    # Our own SIGINT/SIGTERM handlers and a polling spin: this node has no ROS timers (the physics
-    # thread publishes), and a blocking spin() with nothing to wake it never saw rclpy's handler.
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    context = Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node: SimBridgeNode | None = None
-    try:
-        try:
-            node = SimBridgeNode(cfg, context=context)
-        except (ValueError, OSError, InfeasibleStartError) as exc:
-            print(f"sim_bridge.node: cannot start: {exc}", file=sys.stderr)
-            return 2
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        try:
-            while not stop.is_set() and context.ok():
-                executor.spin_once(timeout_sec=0.05)
-        except ExternalShutdownException:
-            pass
-        finally:
-            executor.shutdown(timeout_sec=0.5)
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        for s, h in previous.items():
-            signal.signal(s, h)
-    return 0
+    # poll: this node has no ROS timers (the physics thread publishes), so a blocking spin()
+    # would never see a signal.
+    return run_node(
+        lambda cfg, args, ctx: SimBridgeNode(cfg, context=ctx),
+        argv,
+        "sim_bridge.node",
+        startup_errors=(ValueError, OSError, InfeasibleStartError),
+        poll=True,
+    )
 
 
 if __name__ == "__main__":

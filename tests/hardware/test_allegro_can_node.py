@@ -13,9 +13,9 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
 from avo_core.config import load_config  # noqa: E402
+from avo_rclpy import qos  # noqa: E402
 from hardware_bridge.allegro_can import AllegroCanNode  # noqa: E402
 from hardware_bridge.joints import JOINT_NAMES  # noqa: E402
-from hardware_bridge.rosnode import qos  # noqa: E402
 
 
 def test_node_publishes_states_and_follows_commands(ros_graph):

@@ -15,8 +15,8 @@ from geometry_msgs.msg import TransformStamped  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
 from avo_core.config import load_config  # noqa: E402
+from avo_rclpy import qos  # noqa: E402
 from hardware_bridge.launch_plan import bridge_modules, node_commands  # noqa: E402
-from hardware_bridge.rosnode import qos  # noqa: E402
 
 
 def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp_path):

@@ -16,7 +16,7 @@ pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PoseStamped, TransformStamped  # noqa: E402
 
-from hardware_bridge.rosnode import qos  # noqa: E402
+from avo_rclpy import qos  # noqa: E402
 from hardware_bridge.vicon_adapter import MocapFilter, ViconAdapterNode, quat_angle  # noqa: E402
 
 S2 = math.sqrt(0.5)

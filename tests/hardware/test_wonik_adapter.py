@@ -13,8 +13,8 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from avo_core.config import load_config  # noqa: E402
+from avo_rclpy import qos  # noqa: E402
 from hardware_bridge.joints import JOINT_NAMES, joint_limits  # noqa: E402
-from hardware_bridge.rosnode import qos  # noqa: E402
 from hardware_bridge.wonik_adapter import WONIK_NAMES, WonikAdapterNode, our_name, wonik_name  # noqa: E402
 
 LOWER, UPPER = joint_limits()

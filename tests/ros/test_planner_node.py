@@ -34,7 +34,7 @@ from avo_core.config import load_config
 from avo_core.estimation import JOINT_NAMES
 from avo_core.robots import allegro
 from avo_core.value import ValueCost, ValueEnsemble
-from avo_ros.common import latched_qos, reliable_qos
+from avo_rclpy import latched_qos, reliable_qos
 from avo_ros.remote_value import RemoteValueCost
 from avo_ros.value_server import ValueServerNode
 

@@ -10,7 +10,7 @@ from std_srvs.srv import Trigger
 
 from avo_core.config import load_config
 from avo_core.estimation import JOINT_NAMES, euler_xyz_to_quat
-from avo_ros.common import latched_qos, reliable_qos
+from avo_rclpy import latched_qos, reliable_qos
 from avo_ros.sequencer import SequencerNode
 from avo_ros.sequencing import EventKind
 

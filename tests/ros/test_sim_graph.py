@@ -26,7 +26,7 @@ from std_srvs.srv import Trigger
 
 from avo_core.cli import main as avo
 from avo_core.config import load_config
-from avo_ros.common import latched_qos, reliable_qos
+from avo_rclpy import latched_qos, reliable_qos
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

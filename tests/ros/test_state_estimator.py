@@ -12,7 +12,7 @@ from sensor_msgs.msg import JointState
 
 from avo_core.config import load_config
 from avo_core.estimation import JOINT_NAMES, euler_xyz_to_quat
-from avo_ros.common import reliable_qos, sensor_qos
+from avo_rclpy import reliable_qos, sensor_qos
 from avo_ros.state_estimator import StateEstimatorNode
 
 pytestmark = pytest.mark.ros

@@ -17,8 +17,8 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from avo_core.cli import main as avo
+from avo_rclpy import latched_qos, reliable_qos
 from avo_ros.bag import bag_summary
-from avo_ros.common import latched_qos, reliable_qos
 
 pytestmark = pytest.mark.ros
 

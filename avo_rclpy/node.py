@@ -1,0 +1,106 @@
+"""``run_node``: parse ``--params FILE``, load the configuration, build the node, spin it.
+
+Every node process of the graph is ``main(argv) = run_node(factory, argv, description)``. It
+exits 0 on Ctrl-C or SIGTERM and 2, with the reason on stderr, on a bad configuration or a
+node that cannot start; an unexpected exception propagates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+from avo_core.config import ConfigError, load_config
+
+NodeFactory = Callable[[dict[str, Any], argparse.Namespace, Context], Node]
+
+
+def run_node(
+    factory: NodeFactory,
+    argv: Sequence[str] | None,
+    description: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    *,
+    startup_errors: tuple[type[BaseException], ...] = (ValueError, OSError),
+    poll: bool = False,
+) -> int:
+    """Run ``factory(cfg, args, context)`` until Ctrl-C or SIGTERM.
+
+    ``add_arguments`` adds flags beside ``--params``; ROS arguments (``--ros-args ...``) pass
+    through untouched. An exception of ``startup_errors`` raised while the node is built (a bad
+    setting, a missing device, an unreadable checkpoint) exits 2 with its message.
+
+    ``poll``: for a node with no ROS timers or subscriptions to wake the executor (the sim
+    bridge publishes from its own thread): our own signal handlers set a flag that a polling
+    ``spin_once`` loop checks, since a blocking ``spin()`` would never return.
+    """
+    parser = argparse.ArgumentParser(prog=description, description=description)
+    parser.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
+    if add_arguments is not None:
+        add_arguments(parser)
+    args, _ = parser.parse_known_args(argv)
+    try:
+        cfg = load_config(args.params)
+    except ConfigError as exc:
+        print(f"{description}: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    if poll:
+        previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+        handlers = SignalHandlerOptions.NO
+    else:
+        # rclpy's handlers shut the context down, then call the previous handler: make that a
+        # no-op, so a Ctrl-C cannot raise KeyboardInterrupt in the middle of the clean-up.
+        previous = {signal.SIGINT: signal.signal(signal.SIGINT, lambda *_: None)}
+        # rclpy installs its SIGINT/SIGTERM handlers only for the default context unless asked:
+        # without them SIGTERM kills the process with no clean-up (no servo-off on the hand).
+        handlers = SignalHandlerOptions.ALL
+    context = Context()
+    rclpy.init(context=context, signal_handler_options=handlers)
+    node: Node | None = None
+    try:
+        try:
+            node = factory(cfg, args, context)
+        except Exception as exc:
+            if not context.ok() or stop.is_set():  # stopped while starting up: a clean exit
+                return 0
+            if isinstance(exc, startup_errors):
+                print(f"{description}: cannot start: {exc}", file=sys.stderr)
+                return 2
+            raise
+        node.get_logger().info("ready")
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            if poll:
+                while not stop.is_set() and context.ok():
+                    executor.spin_once(timeout_sec=0.05)
+            else:
+                executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except Exception:
+            # A callback that was running when Ctrl-C / SIGTERM shut the context down fails on its
+            # next publish ("context is invalid"): that is the shutdown, not a fault of the node.
+            if context.ok() and not stop.is_set():
+                raise
+        finally:
+            executor.shutdown(timeout_sec=0.5)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        if poll:
+            for s, h in previous.items():
+                signal.signal(s, h)
+    return 0
