@@ -15,6 +15,7 @@ from sim_bridge.env import ScrewdriverEnv
 _HOLD_ACTIONS = 10
 _BATCH_WORLDS = 8
 _BATCH_ACTIONS = 3
+_PLAN_REPEATS = 2
 
 
 def bench_single(args: argparse.Namespace) -> dict[str, Any]:
@@ -78,4 +79,64 @@ def bench_plan(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-BENCHMARKS = {"sim_single": bench_single, "sim_batched": bench_batched, "plan_to": bench_plan}
+def _avo_method(cfg: dict[str, Any], task: Any) -> tuple[Any, str]:
+    """The AVO method, and whether its ensembles are the configured checkpoints or untrained."""
+    from avo_core.eval.methods import avo_method, value_cost_factory
+    from avo_core.eval.runner import Method
+    from avo_core.value.ensemble import ensemble_from_config
+
+    modes = cfg["value"]["modes"]
+    if all(mc.get("checkpoint") for mc in modes.values()):
+        return avo_method(cfg, task), "trained"
+    # No checkpoints: untrained ensembles of the configured sizes. A query costs the same
+    # whatever the weights, so the timing holds; the plans it makes are not AVO's.
+    extra = {
+        m: [value_cost_factory(ensemble_from_config(cfg, m), mc["alpha"], mc["beta"])]
+        for m, mc in modes.items()
+    }
+    return Method("avo", extra_costs=extra), "untrained"
+
+
+def bench_plan_avo(args: argparse.Namespace) -> dict[str, Any]:
+    """AVO planning time per action of one trial (B = 1, seed 0), and its ratio to T.O.'s.
+
+    ``value_overhead_ratio``: AVO / T.O. mean per-action planning time at the low budget
+    (``_high``: at the high budget), the two methods alternating over repeats so that a
+    change of load hits both. With no trained checkpoints configured, the ensembles are
+    untrained ones of the configured sizes (``value_checkpoints: untrained``).
+    """
+    import torch
+
+    from avo_core.eval.runner import Method, run_batch
+    from avo_core.task import task_from_config
+
+    cfg = load_config(getattr(args, "params", None))
+    task = task_from_config(cfg)
+    device = getattr(args, "device", "cpu")
+    avo, checkpoints = _avo_method(cfg, task)
+    out: dict[str, Any] = {"value_checkpoints": checkpoints}
+    for budget in ("low", "high"):
+        times: dict[str, list[float]] = {"to": [], "avo": []}
+        for _ in range(_PLAN_REPEATS):
+            for method in (Method("to"), avo):
+                with BatchedScrewdriverEnv(cfg, 1) as env:
+                    outcome = run_batch(
+                        env, cfg, task, [0], method=method, budget=budget, device=device, dtype=torch.float64
+                    )
+                times[method.name].extend(s for r in outcome.records for s in r.plan_s)
+        ratio = float(np.mean(times["avo"]) / np.mean(times["to"]))
+        if budget == "low":
+            out["plan_s_per_action_low_avo"] = round(float(np.mean(times["avo"])), 3)
+            out["value_overhead_ratio"] = round(ratio, 3)
+        else:
+            out["plan_s_per_action_high_avo"] = round(float(np.mean(times["avo"])), 3)
+            out["value_overhead_ratio_high"] = round(ratio, 3)
+    return out
+
+
+BENCHMARKS = {
+    "sim_single": bench_single,
+    "sim_batched": bench_batched,
+    "plan_to": bench_plan,
+    "plan_avo": bench_plan_avo,
+}
