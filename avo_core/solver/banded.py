@@ -50,6 +50,8 @@ class KnotJacobian:
     ne:   number of equality rows per knot (the first ne of the m rows)
     prev_cols: (p,) the columns of x_{t-1} the rows depend on (None: all nv, p = nv).
         With p < nv the coupling blocks A[t, t-1] have rank <= p and are kept factored.
+    joint: optional (T, M, m, nv + p) buffer [cur | prev] of which cur and prev are views; the
+        diagonal Gram blocks are then one product joint joint^T (prev[0] must be zero).
     """
 
     cur: Tensor
@@ -57,6 +59,7 @@ class KnotJacobian:
     z: Tensor
     ne: int
     prev_cols: Tensor | None = None
+    joint: Tensor | None = None
 
     def __post_init__(self) -> None:
         # A contiguous run of columns is handled by slicing (views) instead of gathers.
@@ -94,6 +97,12 @@ class KnotJacobian:
 
     def select(self, index: Tensor) -> KnotJacobian:
         """The particles ``index`` (M',) of the batch."""
+        if self.joint is not None:
+            joint = self.joint[:, index]
+            nv = self.cur.shape[-1]
+            return KnotJacobian(
+                joint[..., :nv], joint[..., nv:], self.z[:, index], self.ne, self.prev_cols, joint
+            )
         return KnotJacobian(
             self.cur[:, index], self.prev[:, index], self.z[:, index], self.ne, self.prev_cols
         )
@@ -129,9 +138,13 @@ class KnotJacobian:
         A[t, t-1] = prev[t] sub[t-1]^T.
         """
         cur, prev = self.cur, self.prev
-        diag = cur @ cur.transpose(-1, -2)
+        if self.joint is not None:  # [cur | prev] [cur | prev]^T, prev[0] = 0
+            diag = self.joint @ self.joint.transpose(-1, -2)
+        else:
+            diag = cur @ cur.transpose(-1, -2)
+            if self.horizon > 1:
+                diag[1:] += prev[1:] @ prev[1:].transpose(-1, -2)
         if self.horizon > 1:
-            diag[1:] += prev[1:] @ prev[1:].transpose(-1, -2)
             right = self._cur_prev_cols()[:-1]
             sub = right if self.low_rank else prev[1:] @ right.transpose(-1, -2)
         else:
@@ -168,7 +181,7 @@ class BlockCholesky:
         """A^{-1} r for r (T, M, m, K) -> (T, M, m, K)."""
         G, WT, U = self.G, self.WT, self.U
         T = G.shape[0]
-        y = torch.empty_like(r)
+        y = _col_major(r)
         for t in range(T):
             if t == 0:
                 rhs = r[t]
@@ -189,6 +202,15 @@ class BlockCholesky:
         return u
 
 
+def _col_major(like: Tensor) -> Tensor:
+    """An uninitialised tensor shaped like ``like`` whose matrices (last two dims) are column-major.
+
+    LAPACK works on column-major matrices: ``cholesky_ex`` and ``solve_triangular`` write into
+    such an ``out=`` in place, where a row-major one costs them a temporary and a copy.
+    """
+    return like.new_empty(*like.shape[:-2], like.shape[-1], like.shape[-2]).transpose(-1, -2)
+
+
 def _factor_once(diag: Tensor, sub: Tensor, U: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """One block-Cholesky pass. Returns (G, WT, ok (M,) bool).
 
@@ -196,8 +218,8 @@ def _factor_once(diag: Tensor, sub: Tensor, U: Tensor | None = None) -> tuple[Te
     L[t, t-1] = U[t] V^T with V = G[t-1]^{-1} R[t-1], stored in WT.
     """
     T = diag.shape[0]
-    G = torch.empty_like(diag)
-    WT = torch.empty_like(sub)
+    G = _col_major(diag)
+    WT = _col_major(sub)
     info = torch.empty(diag.shape[1], dtype=torch.int32, device=diag.device)
     ok = torch.ones(diag.shape[1], dtype=torch.bool, device=diag.device)
     for t in range(T):

@@ -277,32 +277,32 @@ class CSVTO:
     def _evaluate(
         self, problem: TrajectoryProblem, x: Tensor, jacobians: bool, extra_costs: Sequence[ExtraCost]
     ) -> Evaluation:
-        """Evaluate the problem (+ extra costs) and convert everything to the linalg dtype."""
+        """Evaluate the problem (+ extra costs); values and the cost gradient in the linalg dtype,
+        the constraint Jacobians in the problem's dtype."""
         t0 = time.perf_counter()
         xp = x.to(problem.dtype)
         ev = problem.evaluate(xp, jacobians=jacobians)
         ld = self.ldtype
 
-        def cv(t: Tensor | None) -> Tensor | None:
-            return None if t is None else t.to(ld)
-
         cost = ev.cost.to(ld)
-        grad = cv(ev.cost_grad)
+        grad = None if ev.cost_grad is None else ev.cost_grad.to(ld)
         for i, extra in enumerate(extra_costs):
             c_extra, g_extra = extra(xp)
             _check_finite_extra(c_extra, g_extra, i)
             cost = cost + c_extra.to(ld)
             if jacobians:
                 grad = g_extra.to(ld) if grad is None else grad + g_extra.to(ld)
+        # The Jacobian blocks stay in the problem's dtype: _jacobian converts them while it copies
+        # them into the knot-major blocks (one pass instead of two).
         out = Evaluation(
             cost=cost,
             cost_grad=grad if jacobians else None,
             eq=ev.eq.to(ld),
-            eq_jac_prev=cv(ev.eq_jac_prev) if jacobians else None,
-            eq_jac_cur=cv(ev.eq_jac_cur) if jacobians else None,
+            eq_jac_prev=ev.eq_jac_prev if jacobians else None,
+            eq_jac_cur=ev.eq_jac_cur if jacobians else None,
             ineq=ev.ineq.to(ld),
-            ineq_jac_prev=cv(ev.ineq_jac_prev) if jacobians else None,
-            ineq_jac_cur=cv(ev.ineq_jac_cur) if jacobians else None,
+            ineq_jac_prev=ev.ineq_jac_prev if jacobians else None,
+            ineq_jac_cur=ev.ineq_jac_cur if jacobians else None,
         )
         _check_finite(out, problem, jacobians)
         self._eval_s += time.perf_counter() - t0
@@ -329,11 +329,13 @@ class CSVTO:
                     used += torch.count_nonzero(blk[:, :, 1:], dim=(0, 1, 2, 3))
             if not bool((used > 0).all()):
                 cols = (used > 0).nonzero().squeeze(-1)
-        cur = torch.empty(T, B, N, m, nv, dtype=self.ldtype, device=self.device)
+        p = nv if cols is None else int(cols.numel())
+        # cur and prev side by side in one buffer [cur | prev] (T, B, N, m, nv + p), so that the
+        # diagonal Gram blocks are one product (KnotJacobian.joint).
+        both = torch.empty(T, B, N, m, nv + p, dtype=self.ldtype, device=self.device)
+        cur, prev = both[..., :nv], both[..., nv:]
         cur[..., :ne, :].copy_(ev.eq_jac_cur.permute(2, 0, 1, 3, 4))
         cur[..., ne:, :].copy_(ev.ineq_jac_cur.permute(2, 0, 1, 3, 4))
-        p = nv if cols is None else int(cols.numel())
-        prev = torch.empty(T, B, N, m, p, dtype=self.ldtype, device=self.device)
         span = _span(cols)
         for rows, blk in ((slice(0, ne), ev.eq_jac_prev), (slice(ne, m), ev.ineq_jac_prev)):
             if cols is None:
@@ -352,9 +354,8 @@ class CSVTO:
             else:
                 prev[1:] *= free[:-1][..., span] if span is not None else free[:-1].index_select(-1, cols)
         zt = z.permute(2, 0, 1, 3).reshape(T, B * N, ni)
-        return KnotJacobian(
-            cur=cur.view(T, B * N, m, nv), prev=prev.view(T, B * N, m, p), z=zt, ne=ne, prev_cols=cols
-        )
+        flat = both.view(T, B * N, m, nv + p)
+        return KnotJacobian(cur=flat[..., :nv], prev=flat[..., nv:], z=zt, ne=ne, prev_cols=cols, joint=flat)
 
     def _factor(self, jac: KnotJacobian) -> tuple[BlockCholesky, int]:
         chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries)

@@ -136,6 +136,9 @@ class ContactTrajectoryProblem:
         last = torch.zeros(self.horizon, dtype=torch.bool, device=device)
         last[-1] = True
         self._last = last
+        # The rows of knot t read the previous knot's state part only (solver.problem): the solver
+        # then takes just these columns of the prev blocks instead of scanning them for zeros.
+        self.prev_columns = tuple(range(STATE_DIM))
 
     # ---------------------------------------------------------------- protocol
 
