@@ -39,6 +39,11 @@ collect:
   # Measured on the 2-core development machine in-process with the `collect` budget: batch
   # 2: 119 trials/h, 8: 227, 16: 352 (407 with --ray, two shards at once).
   batch: 16
+  # Also store each planner step's best plan (<s>/plan_knots, and <s>/planned: the executed
+  # prefix + the planned states) in the shards. Diagnostics only (training reads the executed
+  # states), but 85 % of a shard's bytes: ~50 kB per trial with, ~7 kB without, which is what
+  # lets a 2,000-trial dataset live in the repository. Not part of the config hash.
+  store_plans: false
   # Torch threads per shard, in-process and in every Ray task alike (the same seeds then give
   # the same shards either way). Use --ray to run one shard per core.
   torch_threads: 1

@@ -108,15 +108,18 @@ def shard_seeds(trials: int, seed: int, batch: int) -> list[list[int]]:
 # Sections that decide what a trial does; the rest (ROS, hardware, value-function training and
 # weights) may change between the runs of one collection.
 TRIAL_SECTIONS = ("runner", "scene", "sim", "solver", "task")
+# value.collect settings that change neither the trials nor the labels.
+OUTPUT_SETTINGS = ("execution", "store_plans")
 
 
 def collection_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """The part of the configuration the dataset's config hash covers: the sections that decide
-    a trial, value.rho_max and value.collect without its ``execution`` settings."""
+    a trial, value.rho_max and value.collect without the settings of how shards are run and
+    what they keep (``OUTPUT_SETTINGS``), which may change on resume."""
     missing = [s for s in (*TRIAL_SECTIONS, "value") if s not in cfg]
     if missing:
         raise CollectError(f"the configuration lacks section(s) {', '.join(missing)}", "params")
-    collect = {k: v for k, v in cfg["value"]["collect"].items() if k != "execution"}
+    collect = {k: v for k, v in cfg["value"]["collect"].items() if k not in OUTPUT_SETTINGS}
     return {
         **{s: cfg[s] for s in TRIAL_SECTIONS},
         "value": {"rho_max": cfg["value"]["rho_max"], "collect": collect},
@@ -190,8 +193,9 @@ def shard_arrays(
         s = sub.name
         arrays[f"{s}/states"] = rec.states.astype(np.float64)
         arrays[f"{s}/targets"] = rec.targets.astype(np.float64)
-        arrays[f"{s}/planned"] = planned_trajectories(rec.states, rec.plans, h)
-        arrays[f"{s}/plan_knots"] = padded_plans(rec.plans, h)
+        if vcfg["collect"]["store_plans"]:
+            arrays[f"{s}/planned"] = planned_trajectories(rec.states, rec.plans, h)
+            arrays[f"{s}/plan_knots"] = padded_plans(rec.plans, h)
         arrays[f"{s}/zeta"] = np.asarray(rec.zeta, dtype=np.float64)
         arrays[f"{s}/violation"] = np.asarray(rec.violation, dtype=np.float64)
         arrays[f"{s}/iterations"] = np.asarray(rec.iterations, dtype=np.int64)

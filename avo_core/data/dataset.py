@@ -32,7 +32,8 @@ Shard format (``FORMAT`` / ``VERSION``): a NumPy ``.npz`` archive, readable with
                              after every executed action
     <s>/states               (B, A_s + 1, 15) measured planner states, the sub-task's start first
     <s>/targets              (B, A_s, 16) joint targets sent
-    <s>/planned              (B, A_s, H_s + 1, 15) at each planner step k: the executed prefix
+    <s>/planned              only with value.collect.store_plans (the next two arrays):
+                             (B, A_s, H_s + 1, 15) at each planner step k: the executed prefix
                              (states 0..k) followed by the planned remainder (the best plan's
                              states), i.e. the whole trajectory as believed at step k
     <s>/plan_knots           (B, A_s, H_s, nv_s) float32: the best plan of step k in its first

@@ -22,6 +22,7 @@ from avo_core.data.dataset import (
     write_manifest,
     write_shard,
 )
+from avo_core.eval.experiment import config_hash
 from avo_core.eval.runner import BatchOutcome, SubtaskRecord
 from avo_core.task import task_from_config
 
@@ -130,7 +131,7 @@ def _record(name, b, actions, horizon, nv, rng, zeta):
 
 def test_shard_labels_every_subtask_with_the_whole_tasks_final_state(tmp_path):
     """rho comes from the end of the turn, so the regrasp's states carry the turn's cost."""
-    cfg = load_config()
+    cfg = load_config(None, {"value": {"collect": {"store_plans": True}}})
     task = task_from_config(cfg)
     rng = np.random.default_rng(3)
     b = 3
@@ -169,6 +170,15 @@ def test_shard_labels_every_subtask_with_the_whole_tasks_final_state(tmp_path):
     assert np.isnan(arrays["turn/plan_knots"][:, 5, 7:]).all()
     assert not np.isnan(arrays["turn/plan_knots"][:, 5, :7]).any()
     np.testing.assert_array_equal(arrays["turn/zeta"], [0.5, 1.0, 2.0])
+    # The shipped setting keeps the executed trajectories and labels only, with the same hash.
+    lean = shard_arrays(outcome, rec, load_config(), task)
+    assert not any(k.endswith(("/planned", "/plan_knots")) for k in lean)
+    assert set(arrays) - set(lean) == {
+        f"{s}/{k}" for s in ("pregrasp", "regrasp", "turn") for k in ("planned", "plan_knots")
+    }
+    for k, v in lean.items():
+        np.testing.assert_array_equal(v, arrays[k])
+    assert config_hash(collection_config(load_config())) == config_hash(collection_config(cfg))
 
     write_shard(tmp_path / shard_name(0), arrays, _meta([10, 11, 12]))
     write_manifest(

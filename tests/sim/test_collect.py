@@ -95,7 +95,7 @@ def test_collected_dataset_holds_whole_task_labels(collected, params):
     sh = read_shard(out / "shard_00001.npz")
     assert sh.seeds == [22, 23]
     a = sh.arrays
-    assert a["turn/states"].shape == (2, 4, 15) and a["regrasp/planned"].shape == (2, 2, 3, 15)
+    assert a["turn/states"].shape == (2, 4, 15) and "regrasp/planned" not in a  # value.collect.store_plans
     # The task's final orientation is the last measured state of the turn; rho is measured from it
     # against the turn's goal (start yaw of the turn - pi/2).
     np.testing.assert_allclose(a["final_euler"], a["turn/states"][:, -1, 12:15])
