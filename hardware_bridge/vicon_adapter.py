@@ -35,22 +35,8 @@ from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.context import Context
 from rclpy.node import Node
 
+from avo_core.estimation import quat_multiply
 from avo_rclpy import qos, run_node, to_time
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (x, y, z, w) quaternions (..., 4)."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -60,7 +46,7 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     vq = np.concatenate([v, np.zeros(v.shape[:-1] + (1,))], axis=-1)
-    return quat_mul(quat_mul(q, vq), quat_conj(q))[..., :3]
+    return quat_multiply(quat_multiply(q, vq), quat_conj(q))[..., :3]
 
 
 def quat_angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -97,11 +83,11 @@ class MocapFilter:
         self.rejected: dict[str, int] = {"quaternion": 0, "position": 0, "jump": 0}
 
     def to_world(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return quat_rotate(self.q_cal, p) + self.t_cal, quat_mul(self.q_cal, q)
+        return quat_rotate(self.q_cal, p) + self.t_cal, quat_multiply(self.q_cal, q)
 
     def to_mocap(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         inv = quat_conj(self.q_cal)
-        return quat_rotate(inv, p - self.t_cal), quat_mul(inv, q)
+        return quat_rotate(inv, p - self.t_cal), quat_multiply(inv, q)
 
     def age(self, now: float) -> float:
         """Seconds since the last good sample (inf before the first)."""
