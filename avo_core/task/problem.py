@@ -151,37 +151,47 @@ class ContactTrajectoryProblem:
             [self.start_state[:, None, None, :].expand(b, n, 1, STATE_DIM), x[:, :, :-1, :STATE_DIM]], dim=2
         )
         last = self._last.expand(b, n, t)
+        # Knots are evaluated knot-major (rows ordered t, b, n): the solver wants the Jacobian
+        # blocks as (T, B*N, ...), and copies these permuted views contiguously.
         kc = self.constraints.evaluate(
-            prev.reshape(-1, STATE_DIM), x.reshape(-1, nv), last.reshape(-1), jacobians=jacobians
+            prev.permute(2, 0, 1, 3).reshape(-1, STATE_DIM),
+            x.permute(2, 0, 1, 3).reshape(-1, nv),
+            last.permute(2, 0, 1).reshape(-1),
+            jacobians=jacobians,
         )
-        ne, ni = self.num_eq, self.num_ineq
+
+        def bnt(v: Tensor) -> Tensor:
+            """(T*B*N, ...) knot-major -> a (B, N, T, ...) view."""
+            u = v.view(t, b, n, *v.shape[1:])
+            return u.permute(1, 2, 0, *range(3, u.dim()))
+
         cost, grad = trajectory_cost(x, self.start_state, self.goal, self.weights, self.layout)
         if not jacobians:
             return Evaluation(
                 cost=cost,
                 cost_grad=None,
-                eq=kc.eq.reshape(b, n, t, ne),
+                eq=bnt(kc.eq),
                 eq_jac_prev=None,
                 eq_jac_cur=None,
-                ineq=kc.ineq.reshape(b, n, t, ni),
+                ineq=bnt(kc.ineq),
                 ineq_jac_prev=None,
                 ineq_jac_cur=None,
             )
         assert kc.eq_jac_prev is not None and kc.ineq_jac_prev is not None
-        ejp = kc.eq_jac_prev.reshape(b, n, t, ne, nv)
-        ijp = kc.ineq_jac_prev.reshape(b, n, t, ni, nv)
+        ejp = bnt(kc.eq_jac_prev)
+        ijp = bnt(kc.ineq_jac_prev)
         ejp[:, :, 0] = 0.0  # knot 1's previous state is the fixed start state
         ijp[:, :, 0] = 0.0
         assert kc.eq_jac_cur is not None and kc.ineq_jac_cur is not None
         return Evaluation(
             cost=cost,
             cost_grad=grad,
-            eq=kc.eq.reshape(b, n, t, ne),
+            eq=bnt(kc.eq),
             eq_jac_prev=ejp,
-            eq_jac_cur=kc.eq_jac_cur.reshape(b, n, t, ne, nv),
-            ineq=kc.ineq.reshape(b, n, t, ni),
+            eq_jac_cur=bnt(kc.eq_jac_cur),
+            ineq=bnt(kc.ineq),
             ineq_jac_prev=ijp,
-            ineq_jac_cur=kc.ineq_jac_cur.reshape(b, n, t, ni, nv),
+            ineq_jac_cur=bnt(kc.ineq_jac_cur),
         )
 
     def bounds(self) -> tuple[Tensor, Tensor]:
