@@ -94,4 +94,41 @@ def csvto(args: argparse.Namespace) -> dict[str, float]:
     return out
 
 
-BENCHMARKS = {"solver_synthetic": solver_synthetic, "csvto": csvto}
+def value_overhead(args: argparse.Namespace) -> dict[str, float]:
+    """The value term's own cost: the same turn problem (B = 1, N = 8, T = 12) solved for 25
+    iterations with and without J_V (an ensemble of the configured sizes), alternating.
+
+    ``value_overhead_ratio_solve`` is the ratio of the median solve times. Unlike the trial
+    figures of ``plan_avo`` it has no other difference between the two runs (their plans and
+    states are not the same trajectories there), so it isolates the compute of the queries.
+    """
+    from avo_core.eval.methods import value_cost_factory
+    from avo_core.task.problem import make_problem, planner_state
+    from avo_core.task.spec import task_from_config
+    from avo_core.value.ensemble import ensemble_from_config
+
+    device = getattr(args, "device", "cpu") or "cpu"
+    cfg = load_config()
+    task = task_from_config(cfg)
+    solver = CSVTO(cfg["solver"], device=device, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(0)
+    nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
+    q = nominal + 0.05 * torch.randn(1, 16, generator=gen, dtype=torch.float64)
+    start = planner_state(q, torch.tensor([[0.01, -0.01, 1.0]], dtype=torch.float64)).to(device)
+    problem = make_problem(task, "turn", start, cfg, horizon=T, device=device, dtype=torch.float64)
+    mode = cfg["value"]["modes"]["turn"]
+    extra = [
+        value_cost_factory(ensemble_from_config(cfg, "turn", device=device), mode["alpha"], mode["beta"])(
+            problem, 0
+        )
+    ]
+    times: dict[str, list[float]] = {"to": [], "avo": []}
+    for _ in range(6):
+        for name, ex in (("to", []), ("avo", extra)):
+            res = solver.solve(problem, 25, generators=make_generators([0], solver.device), extra_costs=ex)
+            times[name].append(res.timing["total"])
+    ratio = statistics.median(times["avo"]) / statistics.median(times["to"])
+    return {"value_overhead_ratio_solve": round(ratio, 3)}
+
+
+BENCHMARKS = {"solver_synthetic": solver_synthetic, "csvto": csvto, "value_overhead": value_overhead}
