@@ -55,13 +55,14 @@ def run_node(
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
+    previous: dict[int, Any] = {}  # handlers to restore on exit (poll mode)
     if poll:
         previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
         handlers = SignalHandlerOptions.NO
     else:
         # rclpy's handlers shut the context down, then call the previous handler: make that a
         # no-op, so a Ctrl-C cannot raise KeyboardInterrupt in the middle of the clean-up.
-        previous = {signal.SIGINT: signal.signal(signal.SIGINT, lambda *_: None)}
+        signal.signal(signal.SIGINT, lambda *_: None)
         # rclpy installs its SIGINT/SIGTERM handlers only for the default context unless asked:
         # without them SIGTERM kills the process with no clean-up (no servo-off on the hand).
         handlers = SignalHandlerOptions.ALL
@@ -100,7 +101,6 @@ def run_node(
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
-        if poll:
-            for s, h in previous.items():
-                signal.signal(s, h)
+        for s, h in previous.items():
+            signal.signal(s, h)
     return 0

@@ -65,8 +65,20 @@ def solver_synthetic(args: argparse.Namespace) -> dict[str, float]:
     return out
 
 
-def csvto(args: argparse.Namespace) -> dict[str, float]:
+def _turn_problem(cfg: Any, task: Any, batch: int, device: str, dtype: torch.dtype) -> Any:
+    """The turn problem (T knots) from B random grasps near the nominal one, seeded."""
     from avo_core.task.problem import make_problem, planner_state
+
+    gen = torch.Generator().manual_seed(0)
+    nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
+    q = nominal + 0.05 * torch.randn(batch, 16, generator=gen, dtype=torch.float64)
+    tilt = 0.02 * torch.randn(batch, 2, generator=gen, dtype=torch.float64)
+    yaw = 2 * math.pi * torch.rand(batch, 1, generator=gen, dtype=torch.float64)
+    start = planner_state(q, torch.cat([tilt, yaw], -1)).to(device=device, dtype=dtype)
+    return make_problem(task, "turn", start, cfg, horizon=T, device=device, dtype=dtype)
+
+
+def csvto(args: argparse.Namespace) -> dict[str, float]:
     from avo_core.task.spec import task_from_config
 
     device = getattr(args, "device", "cpu") or "cpu"
@@ -75,13 +87,7 @@ def csvto(args: argparse.Namespace) -> dict[str, float]:
     solver = CSVTO(cfg["solver"], device=device)
     out: dict[str, float] = {}
     for B in (1, 32):
-        gen = torch.Generator().manual_seed(0)
-        nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
-        q = nominal + 0.05 * torch.randn(B, 16, generator=gen, dtype=torch.float64)
-        tilt = 0.02 * torch.randn(B, 2, generator=gen, dtype=torch.float64)
-        yaw = 2 * math.pi * torch.rand(B, 1, generator=gen, dtype=torch.float64)
-        start = planner_state(q, torch.cat([tilt, yaw], -1)).to(device=device, dtype=torch.float32)
-        problem = make_problem(task, "turn", start, cfg, horizon=T)
+        problem = _turn_problem(cfg, task, B, device, torch.float32)
         t = _time_solves(solver, problem)
         if B == 1:
             out["csvto_iter_ms"] = round(t["total"], 2)
@@ -103,7 +109,6 @@ def value_overhead(args: argparse.Namespace) -> dict[str, float]:
     states are not the same trajectories there), so it isolates the compute of the queries.
     """
     from avo_core.eval.methods import value_cost_factory
-    from avo_core.task.problem import make_problem, planner_state
     from avo_core.task.spec import task_from_config
     from avo_core.value.ensemble import ensemble_from_config
 
@@ -111,11 +116,7 @@ def value_overhead(args: argparse.Namespace) -> dict[str, float]:
     cfg = load_config()
     task = task_from_config(cfg)
     solver = CSVTO(cfg["solver"], device=device, dtype=torch.float64)
-    gen = torch.Generator().manual_seed(0)
-    nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
-    q = nominal + 0.05 * torch.randn(1, 16, generator=gen, dtype=torch.float64)
-    start = planner_state(q, torch.tensor([[0.01, -0.01, 1.0]], dtype=torch.float64)).to(device)
-    problem = make_problem(task, "turn", start, cfg, horizon=T, device=device, dtype=torch.float64)
+    problem = _turn_problem(cfg, task, 1, device, torch.float64)
     mode = cfg["value"]["modes"]["turn"]
     extra = [
         value_cost_factory(ensemble_from_config(cfg, "turn", device=device), mode["alpha"], mode["beta"])(
