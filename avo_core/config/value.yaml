@@ -75,6 +75,11 @@ train:
   torch_threads: 1
   # Train only on trials whose pregrasp left a stable grasp (FORMULATION section 7, step 3).
   require_pregrasp_ok: true
+  # Trials whose seed is in [first, first + count) are never trained on: the seeds `avo evaluate
+  # --seed 0 --trials 50` tests every method on. The collection's seeds (0..N-1) include them,
+  # so without this the value functions would have seen T.O.'s outcome from every test start.
+  # count: 0 trains on everything.
+  holdout_seeds: {first: 0, count: 50}
 
 # The single-VF ablation (method single_vf): member `member` of each mode's ensemble
 # checkpoint alone (M = 1), with J_V = alpha * mu (alpha of the mode) + beta * sigma^2.

@@ -8,7 +8,8 @@ target of each is the trial's rho = min(|o_T - o_g|^2, value.rho_max) from the f
 the whole task. Inputs and targets are z-scored with the training split's statistics
 (``ValueEnsemble.fit_normalisation``), which travel in the checkpoint.
 
-The split is by trajectory: a trial's trajectory is either wholly in the training set or
+Trials whose seed lies in ``value.train.holdout_seeds`` (the evaluation's seeds) and, with
+``require_pregrasp_ok``, trials whose pregrasp failed are left out first. The split is by trajectory: a trial's trajectory is either wholly in the training set or
 wholly in the validation set. All M members train at once on the same mini-batches (they
 differ by initialisation, FORMULATION section 6) with Adam on the z-scored MSE; Adam is
 elementwise, so this is M independent trainings in one tensor pass. After every epoch each
@@ -132,6 +133,9 @@ def train_ensemble(
         raise TrainingError(f"the number of epochs must be >= 1, got {epochs}", "epochs")
     if bool(tcfg["require_pregrasp_ok"]):
         traj = traj.select(traj.pregrasp_ok)
+    first, count = int(tcfg["holdout_seeds"]["first"]), int(tcfg["holdout_seeds"]["count"])
+    held_out = (traj.seeds >= first) & (traj.seeds < first + count)
+    traj = traj.select(~held_out)
     gen = torch.Generator().manual_seed(int(seed))
     train_idx, val_idx = split_by_trajectory(len(traj), float(tcfg["val_fraction"]), gen)
 
@@ -140,9 +144,12 @@ def train_ensemble(
     if threads > 0:
         torch.set_num_threads(threads)
     try:
-        return _fit(cfg, mode, traj, epochs, seed, num_members, progress, dtype, gen, train_idx, val_idx)
+        result = _fit(cfg, mode, traj, epochs, seed, num_members, progress, dtype, gen, train_idx, val_idx)
     finally:
         torch.set_num_threads(previous)
+    result.extra["held_out_seeds"] = [first, first + count]
+    result.extra["held_out_trials"] = int(held_out.sum())
+    return result
 
 
 def _fit(
@@ -299,6 +306,8 @@ def train_from_dataset(
         "epochs": int(len(result.train_loss)),
         "train_trajectories": result.train_trajectories,
         "val_trajectories": result.val_trajectories,
+        "held_out_seeds": result.extra["held_out_seeds"],
+        "held_out_trials": result.extra["held_out_trials"],
         "best_val_loss": [float(v) for v in result.best_val_loss],
         "rho_max": float(cfg["value"]["rho_max"]),
         "command": command or "",

@@ -49,6 +49,19 @@ def test_split_is_by_trajectory_and_seeded():
         split_by_trajectory(1, 0.2, torch.Generator())
 
 
+def test_evaluation_seeds_are_held_out_of_training():
+    # Seeds 100..159, of which 110..129 are "evaluation seeds": never in the training or validation set.
+    cfg = load_config(overrides={"value": {"train": {"holdout_seeds": {"first": 110, "count": 20}}}})
+    res = train_ensemble(cfg, "turn", learnable(60), epochs=1, seed=0, num_members=2)
+    assert res.extra["held_out_trials"] == 20 and res.extra["held_out_seeds"] == [110, 130]
+    assert res.train_trajectories + res.val_trajectories == 60 - 3 - 20
+    assert not set(res.extra["val_seeds"]) & set(range(110, 130))
+    off = load_config(overrides={"value": {"train": {"holdout_seeds": {"first": 0, "count": 0}}}})
+    assert train_ensemble(off, "turn", learnable(60), epochs=1, seed=0, num_members=2).extra[
+        "held_out_trials"
+    ] == 0
+
+
 def test_training_learns_a_learnable_target_and_is_deterministic():
     cfg = load_config(overrides={"value": {"train": {"lr": 1.0e-2}}})  # few epochs in a test
     traj = learnable(200)
