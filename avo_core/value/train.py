@@ -9,8 +9,9 @@ the whole task. Inputs and targets are z-scored with the training split's statis
 (``ValueEnsemble.fit_normalisation``), which travel in the checkpoint.
 
 Trials whose seed lies in ``value.train.holdout_seeds`` (the evaluation's seeds) and, with
-``require_pregrasp_ok``, trials whose pregrasp failed are left out first. The split is by trajectory: a trial's trajectory is either wholly in the training set or
-wholly in the validation set. All M members train at once on the same mini-batches (they
+``require_pregrasp_ok``, trials whose pregrasp failed are left out first. The split is by
+trajectory: a trial's trajectory is either wholly in the training set or wholly in the
+validation set. All M members train at once on the same mini-batches (they
 differ by initialisation, FORMULATION section 6) with Adam on the z-scored MSE; Adam is
 elementwise, so this is M independent trainings in one tensor pass. After every epoch each
 member's validation loss is measured, and the checkpoint keeps each member's weights from
