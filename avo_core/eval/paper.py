@@ -57,12 +57,49 @@ RESULTS: tuple[PaperResult, ...] = (
     PaperResult("to", None, "hardware", 10, 0.30),
 )
 
-# Relative median-angle-difference claims of the discussion, as stated (percent).
-ANGLE_CLAIMS: tuple[str, ...] = (
-    "AVO (high) 42.86 % closer to the goal than the next best method, Diffusion+T.O. (high)",
-    "AVO (low) 22.58 % lower median angle difference than T.O. (low)",
-    "AVO (low) 14.29 % lower median angle difference than the best high-budget baseline",
+
+@dataclass(frozen=True)
+class AngleClaim:
+    """A relative median-angle-difference claim of the paper's discussion, as stated.
+
+    ``reference`` is ``"same_budget_to"`` (T.O. at the claim's budget) or ``"best_high_baseline"``
+    (the high-budget method other than AVO with the lowest median angle difference).
+    """
+
+    method: str
+    budget: str
+    reference: str
+    percent: float
+    text: str
+
+
+ANGLE_CLAIMS: tuple[AngleClaim, ...] = (
+    AngleClaim(
+        "avo",
+        "high",
+        "best_high_baseline",
+        42.86,
+        "42.86 % closer to the goal than the next best method, Diffusion+T.O. (high)",
+    ),
+    AngleClaim(
+        "avo", "low", "same_budget_to", 22.58, "22.58 % lower median angle difference than T.O. (low)"
+    ),
+    AngleClaim(
+        "avo",
+        "low",
+        "best_high_baseline",
+        14.29,
+        "14.29 % lower median angle difference than the best high-budget baseline",
+    ),
 )
+
+
+def angle_claim(method: str, budget: str, reference: str) -> AngleClaim | None:
+    """The paper's claim for ``method`` under ``budget`` against ``reference``, or ``None``."""
+    for c in ANGLE_CLAIMS:
+        if (c.method, c.budget, c.reference) == (method, budget, reference):
+            return c
+    return None
 
 
 def paper_result(method: str, budget: str, setting: str = "simulation") -> PaperResult | None:

@@ -14,6 +14,7 @@ from avo_core.eval.report import (
     README_BEGIN,
     README_END,
     ReportError,
+    angle_comparisons,
     load_evaluation,
     markdown_table,
     read_trials,
@@ -118,6 +119,30 @@ def test_table_has_ours_and_the_papers_numbers_in_order(evals):
     assert by[("T.O.", "high")][4] == "4.0 %" and by[("T.O.", "high")][8] == "4.74"
     assert by[("T.O.", "low")][4] == "8.0 %" and by[("T.O.", "low")][8] == "2.38"
     assert by[("AVO", "high")][4] == "4.0 %" and by[("AVO", "high")][8] == "5.07"
+
+
+def test_avo_is_compared_with_to_and_the_best_high_budget_baseline(evals, tmp_path):
+    rng = np.random.default_rng(3)
+    avo_low = _write_eval(tmp_path / "avo_low", _trials("avo", "low", 50, 0, rng, 1, 33.0, 0.35))
+    loaded = {k: load_evaluation(d) for k, (d, _) in evals.items()} | {"avo_low": load_evaluation(avo_low)}
+    lines = angle_comparisons(list(loaded.values()))
+
+    def expected(ours, theirs):
+        a, b = (loaded[k].stats["median_angle_deg"] for k in (ours, theirs))
+        per_seed = {t["seed"]: t["angle_deg"] for t in loaded[theirs].trials}
+        lower = sum(t["angle_deg"] < per_seed[t["seed"]] for t in loaded[ours].trials)
+        return f"{a:.1f} vs {b:.1f} deg, {100 * (1 - a / b):.1f} % lower; lower on {lower} of the 50 seeds"
+
+    # T.O. high is both AVO high's same-budget baseline and the best high-budget one: one line
+    assert len(lines) == 3, lines
+    assert lines[0].startswith("- AVO (high) vs T.O. (high), the best high-budget baseline: ")
+    assert expected("avo_high", "to_high") in lines[0] and "Paper: 42.86 % closer" in lines[0]
+    assert lines[1].startswith("- AVO (low) vs T.O. (low): ") and expected("avo_low", "to_low") in lines[1]
+    assert "Paper: 22.58 %" in lines[1]
+    assert lines[2].startswith("- AVO (low) vs T.O. (high), the best high-budget baseline: ")
+    assert expected("avo_low", "to_high") in lines[2] and "Paper: 14.29 %" in lines[2]
+    # no AVO row, nothing to compare
+    assert angle_comparisons([loaded["to_high"], loaded["to_low"]]) == []
 
 
 def test_paper_data_matches_formulation():
