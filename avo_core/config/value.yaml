@@ -16,18 +16,23 @@ modes:
     hidden: 32
     # zeta = psi_0, the yaw at the start of the turn.
     zeta_dim: 1
-    # J_V = alpha * mu + beta * sigma^2, summed over knots.
-    alpha: 3.3
+    # J_V = alpha * mu + beta * sigma^2, summed over knots. Ours: alpha 100 (reference 3.3),
+    # from `avo grid-search` (results/grid_turn/grid.json, seeds 2000..2015, high budget):
+    # the turn's own costs (state_to_final above all) hold T.O.'s plans to well short of the
+    # goal, and a stronger pull of the learned cost-to-go turns further. (A first grid, with
+    # ensembles of the first 1,088 trials: alpha 300 dropped 2 of the 16.)
+    alpha: 100.0
     beta: 5.4
     # Trained ensemble checkpoint (absolute, or relative to the working directory or,
     # failing that, to the avo_core package directory). null: no value function for the mode.
-    checkpoint: null
+    # The shipped ones: avo_core/models/README.md.
+    checkpoint: models/turn.pt
   regrasp:
     hidden: 24
     zeta_dim: 0
     alpha: 5.0
     beta: 50.0
-    checkpoint: null
+    checkpoint: models/regrasp.pt
 
 # Data collection (`avo collect`, avo_core/data/collect.py): T.O. trials of the whole task.
 collect:

@@ -1,7 +1,7 @@
 """``avo train``: fit a value-function ensemble to a collected dataset (no simulator needed).
 
-``avo train --data DIR --mode turn --out models/turn.pt --seed 0`` writes the checkpoint,
-``models/turn.curve.png`` (learning curves) and ``models/turn.json`` (losses, dataset, command).
+``avo train --data DIR --mode turn --out runs/turn.pt --seed 0`` writes the checkpoint,
+``runs/turn.curve.png`` (learning curves) and ``runs/turn.json`` (losses, dataset, command).
 Imports here stay light so ``avo --help`` does not load torch.
 """
 

@@ -1,6 +1,6 @@
 """Training a value-function ensemble on a collected dataset (FORMULATION section 6).
 
-    result = train_from_dataset(cfg, "data/screwdriver", "turn", "models/turn.pt", seed=0)
+    result = train_from_dataset(cfg, "data/screwdriver", "turn", "runs/turn.pt", seed=0)
 
 Samples are every (state, t) of every executed trajectory of the mode's sub-task (the knot
 convention of :mod:`avo_core.data.dataset`), plus zeta for modes with ``zeta_dim`` 1; the

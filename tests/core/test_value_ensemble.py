@@ -198,10 +198,16 @@ def test_config_sizes_and_mode_loading(tmp_path: Path) -> None:
     )
     turn = ensemble_from_config(cfg, "turn")
     assert (turn.num_members, turn.hidden, turn.input_dim) == (16, 32, 17)
-    assert load_mode_ensembles(cfg) == {}  # nothing shipped yet: no checkpoints configured
+    # the shipped checkpoints load, with the configured sizes
+    shipped = load_mode_ensembles(cfg)
+    assert sorted(shipped) == ["regrasp", "turn"]
+    assert [(e.num_members, e.hidden, e.input_dim) for e in (shipped["turn"], shipped["regrasp"])] == [
+        (16, 32, 17),
+        (16, 24, 16),
+    ]
     path = save_checkpoint(turn, tmp_path / "turn.pt")
-    cfg2 = load_config(overrides={"value": {"modes": {"turn": {"checkpoint": str(path)}}}})
-    loaded = load_mode_ensembles(cfg2)
+    modes = {"turn": {"checkpoint": str(path)}, "regrasp": {"checkpoint": None}}
+    loaded = load_mode_ensembles(load_config(overrides={"value": {"modes": modes}}))
     assert list(loaded) == ["turn"] and loaded["turn"].hidden == 32
     cfg3 = load_config(overrides={"value": {"modes": {"regrasp": {"checkpoint": str(path)}}}})
     with pytest.raises(CheckpointError, match="zeta size 1, the configuration expects 0"):

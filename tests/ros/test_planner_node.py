@@ -4,8 +4,8 @@ The graph test runs a whole task (pregrasp, regrasp, turn: 1 + 12 + 12 actions) 
 the real sim bridge, state estimator, sequencer, value server and planner, with one CSVTO
 iteration per solve, two particles and 0.3 s actions so it takes well under a minute (such
 plans tip the screwdriver over, so the sequencer's drop abort is switched off here). It
-plans with method ``avo`` (J_V from the value service) against a value server that has no
-checkpoint, so every query is refused: the planner must report that and still finish the task.
+plans with method ``avo``: J_V of every regrasp and turn solve comes from the value service,
+which serves the shipped ensembles.
 
 The RemoteValueCost tests call a real value server (a small ensemble made in the test; its
 J_V must equal the in-process ValueCost), a service that does not exist, one that refuses
@@ -185,20 +185,20 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
         assert keys <= set(values), values
         assert float(values["solve_time_s"]) > 0 and int(values["iterations"]) == 1
         assert np.isfinite(float(values["cost"])) and float(values["constraint_violation"]) >= 0
-    # the value server has no checkpoints: regrasp and turn solve without J_V, reported as such
+    # the shipped ensembles answer over the service: the turn's solves all have J_V from it
+    # (the first regrasp queries may find the server not yet discovered: J_V 0 and a warning)
     by_sub = {}
     for d in diags:
         values = {kv.key: kv.value for kv in d.status[0].values}
         by_sub.setdefault(values["subtask"], []).append((d.status[0].level, values))
     assert all(v["value_service"].startswith("none") for _, v in by_sub["pregrasp"])
-    for sub in ("regrasp", "turn"):
-        for level, v in by_sub[sub]:
-            assert level == DiagnosticStatus.WARN, level
-            assert v["value_service"].startswith("unavailable") and float(v["J_V"]) == 0.0, v
-    # (the first queries may find the server not yet discovered; by the turn it answers, refusing)
-    assert all("no value-function checkpoint" in v["value_service"] for _, v in by_sub["turn"]), [
-        v["value_service"][:70] for _, v in by_sub["turn"]
-    ]
+    for level, v in by_sub["regrasp"] + by_sub["turn"]:
+        ok = v["value_service"].startswith("ok")
+        assert level == (DiagnosticStatus.OK if ok else DiagnosticStatus.WARN), (level, v)
+        assert ok or (v["value_service"].startswith("unavailable") and float(v["J_V"]) == 0.0), v
+    for _, v in by_sub["turn"]:
+        assert v["value_service"].startswith("ok"), v["value_service"][:70]
+        assert np.isfinite(float(v["J_V"])) and float(v["J_V"]) != 0.0, v
     assert "subtask_start_yaw" in {kv.key for kv in diags[13].status[0].values}
 
     # Ctrl-C takes the graph (planner included) down cleanly

@@ -3,8 +3,9 @@
 `avo launch sim` with small budgets: the sim bridge's topics reach a valid /avo/state, the task
 starts and the planner executes a few steps (/avo/plan, /avo/planner/diagnostics, joint
 commands), every topic of the table is there with its type, /avo/state comes at a plausible
-rate, a bag of the running graph reads back, the value service refuses clearly (no checkpoints
-ship), an operator abort holds the hand, and SIGINT takes everything down.
+rate, a bag of the running graph reads back, the value service answers with the shipped
+turn ensemble (what the in-process ensemble gives), an operator abort holds the hand, and
+SIGINT takes everything down.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
 from avo_msgs.srv import EvaluateValue
 from rosbags.rosbag2 import Reader
@@ -26,6 +28,7 @@ from std_srvs.srv import Trigger
 
 from avo_core.cli import main as avo
 from avo_core.config import load_config
+from avo_core.value import load_checkpoint
 from avo_rclpy import latched_qos, reliable_qos
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -138,13 +141,20 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
     for topic, typ in EXPECTED_TYPES.items():
         assert types[topic] == [typ], topic
 
-    # no checkpoints ship yet: the value service refuses clearly
+    # the value service answers with the shipped turn ensemble, as the in-process one does
     assert graph.spin_until(value.service_is_ready, timeout=10)
+    states = np.array([[0.0] * 12 + [0.0, 0.0, 0.3], [0.1] * 12 + [0.01, -0.01, -0.5]])
     req = EvaluateValue.Request()
-    req.mode, req.states, req.knot_indices, req.zeta = "turn", np.zeros(15), [0], [0.0]
+    req.mode, req.states, req.knot_indices, req.zeta = "turn", states.reshape(-1), [0, 5], [0.3, 0.3]
     fut = value.call_async(req)
     assert graph.spin_until(fut.done)
-    assert not fut.result().success and "no value-function checkpoint" in fut.result().message
+    resp = fut.result()
+    assert resp.success, resp.message
+    ref = load_checkpoint(CFG["value"]["modes"]["turn"]["checkpoint"], dtype=torch.float64).evaluate(
+        torch.as_tensor(states), torch.tensor([0.0, 5.0], dtype=torch.float64), torch.full((2, 1), 0.3)
+    )
+    assert resp.ensemble_size == CFG["value"]["num_members"]
+    assert np.allclose(resp.mean, ref.mean.numpy()) and np.allclose(resp.variance, ref.variance.numpy())
 
     # a bag of the running graph, read back
     bag = tmp_path / "bag"

@@ -27,7 +27,9 @@ def server(graph, tmp_path: Path):
         torch.zeros(17, dtype=torch.float64), torch.ones(17, dtype=torch.float64) * 0.5, 1.0, 2.0
     )
     path = save_checkpoint(ens, tmp_path / "turn.pt")
-    cfg = load_config(overrides={"value": {"modes": {"turn": {"checkpoint": str(path)}}}})
+    # regrasp without a checkpoint (the shipped one is replaced): its queries must be refused
+    modes = {"turn": {"checkpoint": str(path)}, "regrasp": {"checkpoint": None}}
+    cfg = load_config(overrides={"value": {"modes": modes}})
     node = graph.add(ValueServerNode(cfg, context=graph.context))
     client = graph.node("planner_stub").create_client(EvaluateValue, cfg["ros"]["services"]["evaluate_value"])
     assert graph.spin_until(client.service_is_ready)
