@@ -57,9 +57,10 @@ def test_evaluation_seeds_are_held_out_of_training():
     assert res.train_trajectories + res.val_trajectories == 60 - 3 - 20
     assert not set(res.extra["val_seeds"]) & set(range(110, 130))
     off = load_config(overrides={"value": {"train": {"holdout_seeds": {"first": 0, "count": 0}}}})
-    assert train_ensemble(off, "turn", learnable(60), epochs=1, seed=0, num_members=2).extra[
-        "held_out_trials"
-    ] == 0
+    assert (
+        train_ensemble(off, "turn", learnable(60), epochs=1, seed=0, num_members=2).extra["held_out_trials"]
+        == 0
+    )
 
 
 def test_training_learns_a_learnable_target_and_is_deterministic():
