@@ -26,6 +26,9 @@ METHOD_LABELS: dict[str, str] = {
 
 BUDGET_ORDER: tuple[str, ...] = ("high", "low")
 
+# The paper's baselines (what AVO is compared with); Single VF is an ablation of AVO, not one.
+BASELINES: tuple[str, ...] = ("to", "diffusion_to", "diffusion_to_contact", "hybrid")
+
 
 @dataclass(frozen=True)
 class PaperResult:
@@ -63,7 +66,7 @@ class AngleClaim:
     """A relative median-angle-difference claim of the paper's discussion, as stated.
 
     ``reference`` is ``"same_budget_to"`` (T.O. at the claim's budget) or ``"best_high_baseline"``
-    (the high-budget method other than AVO with the lowest median angle difference).
+    (the high-budget baseline of :data:`BASELINES` with the lowest median angle difference).
     """
 
     method: str

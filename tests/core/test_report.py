@@ -124,23 +124,30 @@ def test_table_has_ours_and_the_papers_numbers_in_order(evals):
 def test_avo_is_compared_with_to_and_the_best_high_budget_baseline(evals, tmp_path):
     rng = np.random.default_rng(3)
     avo_low = _write_eval(tmp_path / "avo_low", _trials("avo", "low", 50, 0, rng, 1, 33.0, 0.35))
-    loaded = {k: load_evaluation(d) for k, (d, _) in evals.items()} | {"avo_low": load_evaluation(avo_low)}
+    # the ablation is better than T.O. here, yet it is no baseline
+    svf = _write_eval(tmp_path / "svf_high", _trials("single_vf", "high", 50, 0, rng, 4, 20.0, 0.7))
+    loaded = {k: load_evaluation(d) for k, (d, _) in evals.items()}
+    loaded |= {"avo_low": load_evaluation(avo_low), "svf_high": load_evaluation(svf)}
     lines = angle_comparisons(list(loaded.values()))
 
     def expected(ours, theirs):
         a, b = (loaded[k].stats["median_angle_deg"] for k in (ours, theirs))
         per_seed = {t["seed"]: t["angle_deg"] for t in loaded[theirs].trials}
         lower = sum(t["angle_deg"] < per_seed[t["seed"]] for t in loaded[ours].trials)
-        return f"{a:.1f} vs {b:.1f} deg, {100 * (1 - a / b):.1f} % lower; lower on {lower} of the 50 seeds"
+        change = 100 * (1 - a / b)
+        how = f"{change:.1f} % lower" if change >= 0 else f"{-change:.1f} % higher"
+        return f"{a:.1f} vs {b:.1f} deg, {how}; lower on {lower} of the 50 seeds"
 
     # T.O. high is both AVO high's same-budget baseline and the best high-budget one: one line
-    assert len(lines) == 3, lines
+    assert len(lines) == 4, lines
     assert lines[0].startswith("- AVO (high) vs T.O. (high), the best high-budget baseline: ")
     assert expected("avo_high", "to_high") in lines[0] and "Paper: 42.86 % closer" in lines[0]
-    assert lines[1].startswith("- AVO (low) vs T.O. (low): ") and expected("avo_low", "to_low") in lines[1]
-    assert "Paper: 22.58 %" in lines[1]
-    assert lines[2].startswith("- AVO (low) vs T.O. (high), the best high-budget baseline: ")
-    assert expected("avo_low", "to_high") in lines[2] and "Paper: 14.29 %" in lines[2]
+    assert lines[1].startswith("- AVO (high) vs Single VF (high): ") and "Paper" not in lines[1]
+    assert expected("avo_high", "svf_high") in lines[1] and "% higher" in lines[1]
+    assert lines[2].startswith("- AVO (low) vs T.O. (low): ") and expected("avo_low", "to_low") in lines[2]
+    assert "Paper: 22.58 %" in lines[2]
+    assert lines[3].startswith("- AVO (low) vs T.O. (high), the best high-budget baseline: ")
+    assert expected("avo_low", "to_high") in lines[3] and "Paper: 14.29 %" in lines[3]
     # no AVO row, nothing to compare
     assert angle_comparisons([loaded["to_high"], loaded["to_low"]]) == []
 
