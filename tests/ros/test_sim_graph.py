@@ -143,15 +143,15 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
 
     # the value service answers with the shipped turn ensemble, as the in-process one does
     assert graph.spin_until(value.service_is_ready, timeout=10)
-    states = np.array([[0.0] * 12 + [0.0, 0.0, 0.3], [0.1] * 12 + [0.01, -0.01, -0.5]])
+    query = np.array([[0.0] * 12 + [0.0, 0.0, 0.3], [0.1] * 12 + [0.01, -0.01, -0.5]])
     req = EvaluateValue.Request()
-    req.mode, req.states, req.knot_indices, req.zeta = "turn", states.reshape(-1), [0, 5], [0.3, 0.3]
+    req.mode, req.states, req.knot_indices, req.zeta = "turn", query.reshape(-1), [0, 5], [0.3, 0.3]
     fut = value.call_async(req)
     assert graph.spin_until(fut.done)
     resp = fut.result()
     assert resp.success, resp.message
     ref = load_checkpoint(CFG["value"]["modes"]["turn"]["checkpoint"], dtype=torch.float64).evaluate(
-        torch.as_tensor(states), torch.tensor([0.0, 5.0], dtype=torch.float64), torch.full((2, 1), 0.3)
+        torch.as_tensor(query), torch.tensor([0.0, 5.0], dtype=torch.float64), torch.full((2, 1), 0.3)
     )
     assert resp.ensemble_size == CFG["value"]["num_members"]
     assert np.allclose(resp.mean, ref.mean.numpy()) and np.allclose(resp.variance, ref.variance.numpy())

@@ -152,6 +152,11 @@ def test_ray_local_cluster_makes_the_same_shards(collected, params, tmp_path):
 def test_collect_then_train_then_evaluate_avo(collected, params, tmp_path, capsys):
     out, _ = collected
     models = tmp_path / "models"
+    # hold out the seed this test evaluates on (40), as the shipped config holds out 0..49
+    train_params = tmp_path / "train.yaml"
+    train_params.write_text(
+        params.read_text() + "value:\n  train:\n    holdout_seeds: {first: 40, count: 1}\n", encoding="utf-8"
+    )
     for mode in ("regrasp", "turn"):
         argv = [
             "train",
@@ -164,7 +169,7 @@ def test_collect_then_train_then_evaluate_avo(collected, params, tmp_path, capsy
             "--epochs",
             "2",
         ]
-        assert main([*argv, "--params", str(params), "--no-progress"]) == 0
+        assert main([*argv, "--params", str(train_params), "--no-progress"]) == 0
     avo_params = tmp_path / "avo.yaml"
     avo_params.write_text(
         params.read_text()
