@@ -17,10 +17,13 @@ modes:
     # zeta = psi_0, the yaw at the start of the turn.
     zeta_dim: 1
     # J_V = alpha * mu + beta * sigma^2, summed over knots. Ours: alpha 100 (reference 3.3),
-    # from `avo grid-search` (results/grid_turn/grid.json, seeds 2000..2015, high budget):
-    # the turn's own costs (state_to_final above all) hold T.O.'s plans to well short of the
-    # goal, and a stronger pull of the learned cost-to-go turns further. (A first grid, with
-    # ensembles of the first 1,088 trials: alpha 300 dropped 2 of the 16.)
+    # from `avo grid-search` at the high budget on seeds outside the dataset and the
+    # evaluation: results/grid_turn (alpha 30, 100 x beta 5.4, 50; seeds 2000..2015) and
+    # results/grid_turn48 (alpha 100 x beta 5.4, 50, 200; seeds 2000..2047: one drop in 48
+    # for each, as for T.O., and beta 5.4 the lowest median angle). The turn's own costs
+    # (state_to_final above all) hold T.O.'s plans well short of the goal; the learned
+    # cost-to-go pulls further. (A first grid, with ensembles of the first 1,088 trials:
+    # alpha 300 dropped 2 of 16.)
     alpha: 100.0
     beta: 5.4
     # Trained ensemble checkpoint (absolute, or relative to the working directory or,
