@@ -72,7 +72,6 @@ class AngleClaim:
     method: str
     budget: str
     reference: str
-    percent: float
     text: str
 
 
@@ -81,17 +80,13 @@ ANGLE_CLAIMS: tuple[AngleClaim, ...] = (
         "avo",
         "high",
         "best_high_baseline",
-        42.86,
         "42.86 % closer to the goal than the next best method, Diffusion+T.O. (high)",
     ),
-    AngleClaim(
-        "avo", "low", "same_budget_to", 22.58, "22.58 % lower median angle difference than T.O. (low)"
-    ),
+    AngleClaim("avo", "low", "same_budget_to", "22.58 % lower median angle difference than T.O. (low)"),
     AngleClaim(
         "avo",
         "low",
         "best_high_baseline",
-        14.29,
         "14.29 % lower median angle difference than the best high-budget baseline",
     ),
 )
