@@ -141,9 +141,9 @@ class PlannerNode(Node):
         self.cmd_pub = self.create_publisher(
             JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
         )
-        self.plan_pub = self.create_publisher(Plan, topics["plan"], reliable_qos(qos["command_depth"]))
+        self.plan_pub = self.create_publisher(Plan, topics["plan"], latched_qos(qos["plan_depth"]))
         self.diag_pub = self.create_publisher(
-            DiagnosticArray, topics["diagnostics"], reliable_qos(qos["command_depth"])
+            DiagnosticArray, topics["diagnostics"], latched_qos(qos["plan_depth"])
         )
         self.event_pub = self.create_publisher(
             TaskEvent, topics["planner_events"], reliable_qos(qos["planner_events_depth"])

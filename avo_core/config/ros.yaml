@@ -27,6 +27,10 @@ qos:
   sensor_depth: 5
   state_depth: 1
   command_depth: 10
+  # /avo/plan and the planner's /avo/diagnostics are reliable and transient local: a subscriber
+  # that joins (or is matched by discovery) late still gets the last plan_depth of them, a
+  # whole task's worth (1 + 12 + 12 actions).
+  plan_depth: 25
   contact_mode_depth: 1
   events_depth: 20
   planner_events_depth: 20

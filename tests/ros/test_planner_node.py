@@ -111,8 +111,10 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     io.create_subscription(TaskState, TOPICS["state"], states.append, reliable_qos(10))
     io.create_subscription(TaskEvent, TOPICS["events"], events.append, latched_qos(50))
     io.create_subscription(ContactMode, TOPICS["contact_mode"], modes.append, latched_qos(1))
-    io.create_subscription(Plan, TOPICS["plan"], plans.append, reliable_qos(50))
-    io.create_subscription(DiagnosticArray, TOPICS["diagnostics"], diags.append, reliable_qos(50))
+    # Plans and diagnostics are latched, so the first (the pregrasp's) arrives even when discovery
+    # matches the planner's writers to these readers only after it was published.
+    io.create_subscription(Plan, TOPICS["plan"], plans.append, latched_qos(50))
+    io.create_subscription(DiagnosticArray, TOPICS["diagnostics"], diags.append, latched_qos(50))
     io.create_subscription(JointState, TOPICS["joint_cmd"], cmds.append, reliable_qos(50))
     start = io.create_client(Trigger, SERVICES["task_start"])
 
@@ -155,7 +157,10 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     assert kinds.count(TaskEvent.STARTED) == 1 and TaskEvent.ABORTED not in kinds
 
     # one command, one plan and one diagnostics message per executed action
-    assert len(plans) == len(diags) == 25, (len(plans), len(diags))
+    assert len(plans) == len(diags) == 25, (
+        [(p.subtask, p.step) for p in plans],
+        [tuple(kv.value for kv in d.status[0].values if kv.key in ("subtask", "step")) for d in diags],
+    )
     assert [(p.subtask, p.step) for p in plans] == (
         [("pregrasp", 0)] + [("regrasp", k) for k in range(12)] + [("turn", k) for k in range(12)]
     )
