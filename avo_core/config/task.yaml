@@ -51,6 +51,9 @@ constraints:
   force_bound: 10.0
   dq_bound: 0.6283185307179586
   joint_limit_margin: 0.05
+  # Trust region on the object: |o_t - o_{t-1}| <= max_object_step (rad per knot, the norm of
+  # the Euler-angle change) in every mode with a finger in contact; null: no such rows.
+  max_object_step: null
   # Gravity (m/s^2) on the planner's object mass scene.screwdriver.planner_mass; 0 disables the
   # gravity force and torque in the object balance.
   gravity: 9.81

@@ -25,7 +25,9 @@ equalities  contact (sd = 0), rolling (2 tangential components of the relative c
 inequalities friction (k-sided pyramid on f in the contact frame), min_force, pivot_cone,
             index_region (cap finger within a radius of the cap centre; for a regrasping cap
             finger at the last knot only), avoid_contact (sd >= delta before the last knot),
-            joint_limits (the commanded q_{t-1} + dq_{t-1} inside the joint limits).
+            joint_limits (the commanded q_{t-1} + dq_{t-1} inside the joint limits),
+            object_step (|o_t - o_{t-1}| <= max_object_step; only with a finger in contact
+            and max_object_step set).
 
 The contact point on the finger is p_c = p - r n (tip centre p, tip radius r, outward
 object normal n) and its Jacobian J_c = J_v + r [n]x J_w (the finger's material point).
@@ -199,6 +201,9 @@ class ModeConstraints:
         if self.cap is not None:
             ineq_names += ["index_region"]
         ineq_names += ["avoid_contact"] * nr + ["joint_limits"] * (4 * nc)
+        self.object_step = params.max_object_step is not None and nc > 0
+        if self.object_step:
+            ineq_names += ["object_step"]
         self.eq_names = tuple(eq_names)
         self.ineq_names = tuple(ineq_names)
 
@@ -479,6 +484,16 @@ class ModeConstraints:
                     ijc[:, rs, finger_dq(fi)] = d
                     ijp[:, rs, sl] = d
             irow += 4 * nc
+
+        # the object turns by at most max_object_step (rad, Euler-vector norm) per knot
+        if self.object_step:
+            assert self.params.max_object_step is not None
+            step = o - o_prev
+            ineq[:, irow] = _dot(step, step) - self.params.max_object_step**2
+            if jacobians:
+                ijc[:, irow, O] = 2.0 * step
+                ijp[:, irow, O] = -2.0 * step
+            irow += 1
 
         assert row == self.num_eq and irow == self.num_ineq, (row, irow)
         if not jacobians:

@@ -61,6 +61,7 @@ class ConstraintParams:
     dq_bound: float
     joint_limit_margin: float
     gravity: float
+    max_object_step: float | None = None
 
 
 @dataclass(frozen=True)
@@ -214,6 +215,9 @@ def task_from_dict(data: Any, source: str = "<task>") -> TaskSpec:
         dq_bound=r.number(c["dq_bound"], "constraints.dq_bound", 0.0, strict=True),
         joint_limit_margin=r.number(c["joint_limit_margin"], "constraints.joint_limit_margin", 0.0),
         gravity=r.number(c["gravity"], "constraints.gravity", 0.0),
+        max_object_step=None
+        if c["max_object_step"] is None
+        else r.number(c["max_object_step"], "constraints.max_object_step", 0.0, strict=True),
     )
 
     ini = r.mapping(top["init"], "init", _INIT_KEYS, _INIT_KEYS)

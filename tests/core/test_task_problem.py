@@ -31,9 +31,10 @@ RING = CFG["scene"]["hand"]["ring_hold"]
 ALL_MODES = list(itertools.product((0, 1), repeat=3))
 
 
-def _all_modes_task():
+def _all_modes_task(max_object_step: float | None = None):
     """The shipped task with one sub-task per contact mode (all 8), horizon 3."""
     data = yaml.safe_load((CONFIG_DIR / "task.yaml").read_text(encoding="utf-8"))
+    data["constraints"]["max_object_step"] = max_object_step
     data["sequence"] = [
         {
             "name": "m" + "".join(map(str, bits)),
@@ -124,6 +125,30 @@ def test_jacobians_match_finite_differences_every_mode(bits) -> None:
     assert expected <= set(rel), rel
     bad = {k: v for k, v in rel.items() if not v <= 1e-5}
     assert not bad, f"mode {bits}: relative Jacobian errors above 1e-5: {bad}"
+
+
+def test_object_step_trust_region_rows() -> None:
+    """max_object_step adds one row per knot, |o_t - o_{t-1}|^2 - max^2, in every mode with a contact."""
+    task = _all_modes_task(max_object_step=0.05)
+    gen = torch.Generator().manual_seed(3)
+    for bits in ALL_MODES:
+        name = "m" + "".join(map(str, bits))
+        problem = make_problem(task, name, _start(2, gen), CFG)
+        plain = make_problem(MODES_TASK, name, problem.start_state, CFG)
+        if not any(bits):  # the object is held still there: no trust region rows
+            assert "object_step" not in problem.ineq_names and problem.num_ineq == plain.num_ineq
+            continue
+        assert problem.ineq_names == (*plain.ineq_names, "object_step")
+        x = _random_particles(problem, 2, gen)
+        row = problem.ineq_names.index("object_step")
+        o = x[..., problem.layout.o]
+        o_prev = torch.cat([problem.start_state[:, None, None, 12:15].expand(2, 2, 1, 3), o[:, :, :-1]], 2)
+        expected = (o - o_prev).square().sum(-1) - 0.05**2
+        torch.testing.assert_close(problem.evaluate(x, jacobians=False).ineq[..., row], expected)
+        # the perturbed particles turn the object by ~0.02-0.1 rad per knot: some rows violated, some not
+        assert bool((expected > 0).any()) and bool((expected < 0).any())
+        rel = _fd_check(problem, x)
+        assert rel["object_step"] <= 1e-5, rel
 
 
 @pytest.mark.parametrize("name", ["pregrasp", "regrasp", "turn"])
