@@ -15,7 +15,7 @@ from sim_bridge.env import ScrewdriverEnv
 _HOLD_ACTIONS = 10
 _BATCH_WORLDS = 8
 _BATCH_ACTIONS = 3
-_PLAN_REPEATS = 2
+_PLAN_REPEATS = 3
 
 
 def bench_single(args: argparse.Namespace) -> dict[str, Any]:
@@ -100,10 +100,14 @@ def _avo_method(cfg: dict[str, Any], task: Any) -> tuple[Any, str]:
 def bench_plan_avo(args: argparse.Namespace) -> dict[str, Any]:
     """AVO planning time per action of one trial (B = 1, seed 0), and its ratio to T.O.'s.
 
-    ``value_overhead_ratio``: AVO / T.O. mean per-action planning time at the low budget
-    (``_high``: at the high budget), the two methods alternating over repeats so that a
-    change of load hits both. With no trained checkpoints configured, the ensembles are
-    untrained ones of the configured sizes (``value_checkpoints: untrained``).
+    ``plan_s_per_action_{low,high}_avo``: the mean over every action of every repeat.
+    ``value_overhead_ratio``: AVO / T.O. per-action planning time at the low budget (``_high``:
+    at the high budget). A trial is deterministic, so each repeat solves the same problems:
+    each action's time is its fastest over the repeats (what the compute costs, without the
+    interruptions of other processes), and the ratio is of the means of those over the
+    trial's actions. The two methods alternate over the repeats. With no trained checkpoints
+    configured, the ensembles are untrained ones of the configured sizes
+    (``value_checkpoints: untrained``).
     """
     import torch
 
@@ -116,21 +120,19 @@ def bench_plan_avo(args: argparse.Namespace) -> dict[str, Any]:
     avo, checkpoints = _avo_method(cfg, task)
     out: dict[str, Any] = {"value_checkpoints": checkpoints}
     for budget in ("low", "high"):
-        times: dict[str, list[float]] = {"to": [], "avo": []}
+        times: dict[str, list[list[float]]] = {"to": [], "avo": []}
         for _ in range(_PLAN_REPEATS):
             for method in (Method("to"), avo):
                 with BatchedScrewdriverEnv(cfg, 1) as env:
                     outcome = run_batch(
                         env, cfg, task, [0], method=method, budget=budget, device=device, dtype=torch.float64
                     )
-                times[method.name].extend(s for r in outcome.records for s in r.plan_s)
-        ratio = float(np.mean(times["avo"]) / np.mean(times["to"]))
-        if budget == "low":
-            out["plan_s_per_action_low_avo"] = round(float(np.mean(times["avo"])), 3)
-            out["value_overhead_ratio"] = round(ratio, 3)
-        else:
-            out["plan_s_per_action_high_avo"] = round(float(np.mean(times["avo"])), 3)
-            out["value_overhead_ratio_high"] = round(ratio, 3)
+                times[method.name].append([s for r in outcome.records for s in r.plan_s])
+        fastest = {name: np.min(np.asarray(t), axis=0) for name, t in times.items()}  # per action
+        ratio = float(fastest["avo"].mean() / fastest["to"].mean())
+        suffix = "" if budget == "low" else "_high"
+        out[f"plan_s_per_action_{budget}_avo"] = round(float(np.mean(times["avo"])), 3)
+        out[f"value_overhead_ratio{suffix}"] = round(ratio, 3)
     return out
 
 

@@ -101,14 +101,22 @@ def config_hash(cfg: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:12]
 
 
+# What a run executes: the packages' code, configuration and shipped models. Changes elsewhere
+# (results being replaced, the README) do not make its record "modified".
+RUN_SOURCES = (":/avo_core", ":/sim_bridge")
+
+
 def git_state() -> tuple[str | None, bool | None]:
-    """(commit, tracked files modified) of the checkout holding this package; (None, None) outside git."""
+    """(commit, tracked files of RUN_SOURCES modified) of the checkout holding this package;
+    (None, None) outside git."""
     here = Path(__file__).resolve().parent
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10, check=True
         ).stdout.strip()
-        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD"], cwd=here, capture_output=True, timeout=30)
+        dirty = subprocess.run(
+            ["git", "diff", "--quiet", "HEAD", "--", *RUN_SOURCES], cwd=here, capture_output=True, timeout=30
+        )
     except (OSError, subprocess.SubprocessError):
         return None, None
     return commit or None, dirty.returncode == 1
