@@ -28,8 +28,9 @@ modes:
     # object turns of 30-40 deg in one knot, which the fingers cannot follow without lifting
     # off. (alpha 50, beta 50: 25.8 deg, 1 drop, results/grid_turn48_a50; beta 1000 with the
     # trust region task.constraints.max_object_step 0.3: 22.7 deg, 0 drops,
-    # results/grid_turn48_step03. A first grid, with ensembles of the first 1,088 trials:
-    # alpha 300 dropped 2 of 16.)
+    # results/grid_turn48_step03; beta 3000 with it: 25.1 deg, 1 drop,
+    # results/grid_turn48_b3000_step03. A first grid, with ensembles of the first 1,088
+    # trials: alpha 300 dropped 2 of 16.)
     alpha: 100.0
     beta: 3000.0
     # Trained ensemble checkpoint (absolute, or relative to the working directory or,
