@@ -90,7 +90,7 @@ def test_value_cost_steers_the_plan_deterministically(setup):
     cfg_off["value"]["modes"]["turn"]["checkpoint"] = cfg["value"]["modes"]["turn"]["checkpoint"]
     cfg_off["value"]["modes"]["regrasp"]["checkpoint"] = cfg["value"]["modes"]["regrasp"]["checkpoint"]
     assert torch.equal(_plan(cfg_off, task, state, avo_method(cfg_off, task)).best, to_step.best)
-    # ... towards a lower predicted task cost: J_V of the AVO plan is below the T.O. plan's.
+    # ... towards a lower J_V (alpha mu + beta sigma^2, the weights it plans with) than the T.O. plan's.
     factory = avo.extra_costs["turn"][0]
     from avo_core.task import make_problem
 
@@ -102,8 +102,8 @@ def test_value_cost_steers_the_plan_deterministically(setup):
         avo_step.best[:, None, :, :15],
         torch.arange(float(HORIZON)),
         zeta[:, None, None],
-        1.0,
-        0.0,
+        cost.alpha,
+        cost.beta,
         False,
     )
     j_to, _, _ = trajectory_value_cost(
@@ -111,8 +111,8 @@ def test_value_cost_steers_the_plan_deterministically(setup):
         to_step.best[:, None, :, :15],
         torch.arange(float(HORIZON)),
         zeta[:, None, None],
-        1.0,
-        0.0,
+        cost.alpha,
+        cost.beta,
         False,
     )
     assert (j_avo < j_to).all(), (j_avo, j_to)
