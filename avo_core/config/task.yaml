@@ -55,8 +55,7 @@ constraints:
   # the Euler-angle change) in every mode with a finger in contact; null: no such rows.
   # Off: on seeds 2000..2047 (high budget) 0.3 rad kept T.O. from its one drop (42.3 deg,
   # results/grid_turn48_step03/to) but cost AVO one (25.1 deg against 22.4 deg and no drop,
-  # results/grid_turn48_b3000_step03); it halves how far the screwdriver turns back within
-  # the turn (replayed, median over trials: 18.7 deg against 41.8 deg for AVO beta 1000).
+  # results/grid_turn48_b3000_step03).
   max_object_step: null
   # Gravity (m/s^2) on the planner's object mass scene.screwdriver.planner_mass; 0 disables the
   # gravity force and torque in the object balance.

@@ -24,9 +24,9 @@ modes:
     # (results/grid_turn48_b3000) gave 20.4, 21.5, 22.0, 18.8 and 22.4 deg with 1, 1, 1, 1, 0
     # drops in 48 (T.O. on the same seeds, results/grid_turn48/to: 43.5 deg, 1 drop), and
     # 4, 4, 3, 1, 2 trials ending with a fingertip more than 1 mm off the handle (T.O.: 1).
-    # A weak variance term lets the mean's pull take the plans where the data never went:
-    # object turns of 30-40 deg in one knot, which the fingers cannot follow without lifting
-    # off. (alpha 50, beta 50: 25.8 deg, 1 drop, results/grid_turn48_a50; beta 1000 with the
+    # A weak variance term lets the mean's pull take the plans where the data never went (in
+    # the traced trials: object turns of 30-40 deg in one knot, which the fingers cannot follow
+    # without lifting off). (alpha 50, beta 50: 25.8 deg, 1 drop, results/grid_turn48_a50; beta 1000 with the
     # trust region task.constraints.max_object_step 0.3: 22.7 deg, 0 drops,
     # results/grid_turn48_step03; beta 3000 with it: 25.1 deg, 1 drop,
     # results/grid_turn48_b3000_step03. A first grid, with ensembles of the first 1,088
