@@ -201,8 +201,9 @@ class ModeConstraints:
         if self.cap is not None:
             ineq_names += ["index_region"]
         ineq_names += ["avoid_contact"] * nr + ["joint_limits"] * (4 * nc)
-        self.object_step = params.max_object_step is not None and nc > 0
-        if self.object_step:
+        # The trust region's bound (rad per knot), or None: no object_step row in this mode.
+        self.max_object_step = params.max_object_step if nc else None
+        if self.max_object_step is not None:
             ineq_names += ["object_step"]
         self.eq_names = tuple(eq_names)
         self.ineq_names = tuple(ineq_names)
@@ -486,10 +487,9 @@ class ModeConstraints:
             irow += 4 * nc
 
         # the object turns by at most max_object_step (rad, Euler-vector norm) per knot
-        if self.object_step:
-            assert self.params.max_object_step is not None
+        if self.max_object_step is not None:
             step = o - o_prev
-            ineq[:, irow] = _dot(step, step) - self.params.max_object_step**2
+            ineq[:, irow] = _dot(step, step) - self.max_object_step**2
             if jacobians:
                 ijc[:, irow, O] = 2.0 * step
                 ijp[:, irow, O] = -2.0 * step
