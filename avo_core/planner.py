@@ -43,6 +43,8 @@ class PlanStep:
     iterations: CSVTO iterations run
     plan_s:     wall-clock seconds of this step (problem build + solve)
     step:       0-based step within the sub-task
+    extra_cost_s: the part of plan_s spent on the method's extra cost terms (building them for
+                this step's problem and evaluating them in the solve); 0 for T.O.
     """
 
     q_target: Tensor
@@ -51,6 +53,7 @@ class PlanStep:
     iterations: int
     plan_s: float
     step: int
+    extra_cost_s: float = 0.0
 
 
 class SubtaskPlanner:
@@ -139,7 +142,9 @@ class SubtaskPlanner:
             device=self.device,
             dtype=self.dtype,
         )
+        t_extra = time.perf_counter()
         extra = [factory(problem, self.step_index) for factory in self.extra_cost_factories]
+        build_extra_s = time.perf_counter() - t_extra
         first = self._particles is None
         iterations = self.first_iterations if first else self.online_iterations
         x0 = None if first else shift_particles(self._particles)  # type: ignore[arg-type]
@@ -162,6 +167,7 @@ class SubtaskPlanner:
             iterations=iterations,
             plan_s=time.perf_counter() - t0,
             step=self.step_index,
+            extra_cost_s=build_extra_s + result.timing["extra"] if extra else 0.0,
         )
         self.step_index += 1
         return step

@@ -101,13 +101,23 @@ def bench_plan_avo(args: argparse.Namespace) -> dict[str, Any]:
     """AVO planning time per action of one trial (B = 1, seed 0), and its ratio to T.O.'s.
 
     ``plan_s_per_action_{low,high}_avo``: the mean over every action of every repeat.
-    ``value_overhead_ratio``: AVO / T.O. per-action planning time at the low budget (``_high``:
-    at the high budget). A trial is deterministic, so each repeat solves the same problems:
-    each action's time is its fastest over the repeats (what the compute costs, without the
-    interruptions of other processes), and the ratio is of the means of those over the
-    trial's actions. The two methods alternate over the repeats. With no trained checkpoints
-    configured, the ensembles are untrained ones of the configured sizes
-    (``value_checkpoints: untrained``).
+
+    ``value_overhead_ratio`` (``_high``: at the high budget): AVO / T.O. per-action planning
+    time at the low budget, paired within each action. At a fixed budget the two planners do
+    the same work on a problem (the same iterations, factorisations and evaluations, whatever
+    the values) except for the value term: building it for the step and evaluating it in every
+    iteration (``PlanStep.extra_cost_s``). So each AVO action is also an exact T.O. action once
+    that part is taken out, and the ratio is sum(plan_s) / sum(plan_s - extra_cost_s) over the
+    trial's actions, the median over the repeats. Both parts are timed in the same solve, so a
+    slow spell of the machine scales both.
+
+    ``value_overhead_ratio_trials`` (``_high``): the same ratio from a whole T.O. trial and a
+    whole AVO trial, each action its fastest over the repeats, the methods alternating. The
+    two trials visit different states; on a machine whose speed drifts between minutes (a
+    shared VM) this one carries that drift.
+
+    With no trained checkpoints configured, the ensembles are untrained ones of the configured
+    sizes (``value_checkpoints: untrained``).
     """
     import torch
 
@@ -121,18 +131,35 @@ def bench_plan_avo(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {"value_checkpoints": checkpoints}
     for budget in ("low", "high"):
         times: dict[str, list[list[float]]] = {"to": [], "avo": []}
+        paired: list[float] = []
         for _ in range(_PLAN_REPEATS):
             for method in (Method("to"), avo):
+                steps: list[tuple[float, float]] = []
                 with BatchedScrewdriverEnv(cfg, 1) as env:
-                    outcome = run_batch(
-                        env, cfg, task, [0], method=method, budget=budget, device=device, dtype=torch.float64
+                    run_batch(
+                        env,
+                        cfg,
+                        task,
+                        [0],
+                        method=method,
+                        budget=budget,
+                        device=device,
+                        dtype=torch.float64,
+                        on_step=lambda _name, _k, step, steps=steps: steps.append(
+                            (step.plan_s, step.extra_cost_s)
+                        ),
                     )
-                times[method.name].append([s for r in outcome.records for s in r.plan_s])
+                times[method.name].append([p for p, _ in steps])
+                if method is avo:
+                    total = sum(p for p, _ in steps)
+                    paired.append(total / (total - sum(e for _, e in steps)))
         fastest = {name: np.min(np.asarray(t), axis=0) for name, t in times.items()}  # per action
-        ratio = float(fastest["avo"].mean() / fastest["to"].mean())
         suffix = "" if budget == "low" else "_high"
         out[f"plan_s_per_action_{budget}_avo"] = round(float(np.mean(times["avo"])), 3)
-        out[f"value_overhead_ratio{suffix}"] = round(ratio, 3)
+        out[f"value_overhead_ratio{suffix}"] = round(float(np.median(paired)), 3)
+        out[f"value_overhead_ratio_trials{suffix}"] = round(
+            float(fastest["avo"].mean() / fastest["to"].mean()), 3
+        )
     return out
 
 

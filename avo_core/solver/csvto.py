@@ -54,7 +54,8 @@ class SolveResult:
                  the final state. Names: cost_mean, cost_min, violation_max (worst single
                  row over particles), violation_mean (mean over particles and rows).
     fallbacks:   number of particle-iterations whose Cholesky needed more regularisation
-    timing:      seconds: total, evaluate (problem + extra costs), solver (the rest)
+    timing:      seconds: total, evaluate (problem + extra costs), solver (the rest), and extra:
+                 the part of evaluate spent in the extra cost terms (with adding them in)
     """
 
     particles: Tensor
@@ -193,6 +194,7 @@ class CSVTO:
         """
         t_start = time.perf_counter()
         self._eval_s = 0.0
+        self._extra_s = 0.0
         declared = getattr(problem, "prev_columns", None)
         self._prev_columns = (
             None
@@ -270,7 +272,12 @@ class CSVTO:
             violation=viol,
             history={k: torch.stack(v) for k, v in hist.items()},
             fallbacks=fallbacks,
-            timing={"total": total, "evaluate": self._eval_s, "solver": total - self._eval_s},
+            timing={
+                "total": total,
+                "evaluate": self._eval_s,
+                "solver": total - self._eval_s,
+                "extra": self._extra_s,
+            },
         )
 
     # ------------------------------------------------------------------ internals
@@ -286,12 +293,15 @@ class CSVTO:
 
         cost = ev.cost.to(ld)
         grad = None if ev.cost_grad is None else ev.cost_grad.to(ld)
+        t_extra = time.perf_counter()
         for i, extra in enumerate(extra_costs):
             c_extra, g_extra = extra(xp)
             _check_finite_extra(c_extra, g_extra, i)
             cost = cost + c_extra.to(ld)
             if jacobians:
                 grad = g_extra.to(ld) if grad is None else grad + g_extra.to(ld)
+        if extra_costs:
+            self._extra_s += time.perf_counter() - t_extra
         # The Jacobian blocks stay in the problem's dtype: _jacobian converts them while it copies
         # them into the knot-major blocks (one pass instead of two).
         out = Evaluation(

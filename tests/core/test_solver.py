@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import time
 
 import pytest
 import torch
@@ -183,6 +184,25 @@ def test_extra_cost_moves_the_optimum_and_initializer_is_used() -> None:
     assert calls == [6]
     opt = torch.tensor([1.0, 1.0], dtype=F64) / math.sqrt(2.0)  # min |x-a|^2 + |x-b|^2 on the circle
     assert (res.best[0, 0] - opt).norm() < 1e-3
+
+
+def test_time_in_extra_costs_is_accounted_apart() -> None:
+    """timing["extra"] holds the seconds spent in the extra cost terms (what the value overhead
+    is measured from): at least the time they took, inside the evaluation's time; 0 without them."""
+    p = CircleProblem(torch.tensor([[1.0, 0.0]], dtype=F64))
+    calls = []
+
+    def slow(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 2e-3:
+            pass
+        calls.append(1)
+        return x.new_zeros(x.shape[:2]), torch.zeros_like(x)
+
+    res = solver().solve(p, 5, extra_costs=[slow], num_particles=4)
+    assert len(calls) == 7  # the start (slacks), one per iteration, and the final values
+    assert 7 * 2e-3 <= res.timing["extra"] <= res.timing["evaluate"] <= res.timing["total"]
+    assert solver().solve(p, 5, num_particles=4).timing["extra"] == 0.0
 
 
 def test_slacks_start_at_sqrt_two_abs_h() -> None:
