@@ -53,10 +53,19 @@ constraints:
   joint_limit_margin: 0.05
   # Trust region on the object: |o_t - o_{t-1}| <= max_object_step (rad per knot, the norm of
   # the Euler-angle change) in every mode with a finger in contact; null: no such rows.
-  # Off: on seeds 2000..2047 (high budget) 0.3 rad kept T.O. from its one drop (42.3 deg,
-  # results/grid_turn48_step03/to) but cost AVO one (25.1 deg against 22.4 deg and no drop,
-  # results/grid_turn48_b3000_step03).
-  max_object_step: null
+  # Ours, not in the reference. At the high budget on seeds 2000..2047 (A) and 2048..2095 (B),
+  # outside the dataset and the evaluation, drops and median angle difference per block:
+  #   null: T.O. 1 + 1 of 96, 43.5 / 41.6 deg (results/grid_turn48/to, results/grid_turn48b/to);
+  #         AVO (turn beta 3000) 0 + 4, 22.4 / 21.8 deg (results/grid_turn48_b3000, grid_turn48b)
+  #   0.2:  T.O. 0 + 0, 43.1 / 43.9 deg (results/grid_turn48_step02/to, grid_turn48b_step02/to);
+  #         AVO (beta 1000) 0 + 1, 23.1 / 25.9 deg (results/grid_turn48_step02, grid_turn48b_step02)
+  #   A only: 0.3: T.O. 0, 42.3 deg; AVO beta 1000 0, 22.7 deg; beta 3000 1, 25.1 deg
+  #         (results/grid_turn48_step03*, grid_turn48_b3000_step03); 0.2: AVO beta 3000 1, 23.8 deg
+  #         (grid_turn48_b3000_step02); 0.15: AVO beta 3000 0, 28.0 deg (grid_turn48_b3000_step015).
+  # Without it, in a traced AVO trial, the plans' first knot turned the handle by up to 0.8 rad,
+  # forward and back from step to step, until the fingers lifted off. With 0.2, T.O. ended no trial of the
+  # 96 with a fingertip more than 1 mm off the handle, AVO 4 (it turns farther).
+  max_object_step: 0.2
   # Gravity (m/s^2) on the planner's object mass scene.screwdriver.planner_mass; 0 disables the
   # gravity force and torque in the object balance.
   gravity: 9.81
@@ -76,5 +85,11 @@ costs:
   force: 1.0              # sum_t sum_i |f_i|^2 (finger contact forces)
   env_force: 0.0          # sum_t |f_e|^2 (pivot force)
   object_delta: 1.0       # sum_t |o_t - o_{t-1}|^2
+  # sum_t (roll_t - roll_{t-1})^2 + (pitch_t - pitch_{t-1})^2. Ours: damps the handle's wobble
+  # (in traced AVO trials that lost a fingertip, the pitch flipped sign every action, growing to
+  # ~0.1 rad). Off: 500 (with the trust region at 0.2, AVO beta 1000) gave AVO 1 + 0 drops,
+  # 25.1 / 25.1 deg and T.O. 0 + 0, 45.5 / 44.9 deg (results/grid_turn48*_step02_td500): no fewer
+  # drops than without it, and 2 deg of AVO's angle.
+  tilt_delta: 0.0
   dq: 10.0                # sum_t |dq_t|^2
   state_to_final: 10.0    # sum_{t<T} |s_t - s_T|^2, s = (q, o)

@@ -17,22 +17,19 @@ modes:
     # zeta = psi_0, the yaw at the start of the turn.
     zeta_dim: 1
     # J_V = alpha * mu + beta * sigma^2, summed over knots. Ours: alpha 100 (reference 3.3)
-    # and beta 3000 (reference 5.4), from `avo grid-search` at the high budget on seeds outside
+    # and beta 1000 (reference 5.4), from `avo grid-search` at the high budget on seeds outside
     # the dataset and the evaluation: results/grid_turn (alpha 30, 100 x beta 5.4, 50; seeds
-    # 2000..2015: alpha 100 19 deg, alpha 30 25-27 deg), then on seeds 2000..2047 with alpha
-    # 100: beta 5.4, 50, 200 (results/grid_turn48), 1000 (results/grid_turn48_b1000) and 3000
-    # (results/grid_turn48_b3000) gave 20.4, 21.5, 22.0, 18.8 and 22.4 deg with 1, 1, 1, 1, 0
-    # drops in 48 (T.O. on the same seeds, results/grid_turn48/to: 43.5 deg, 1 drop), and
-    # 4, 4, 3, 1, 2 trials ending with a fingertip more than 1 mm off the handle (T.O.: 1).
-    # A weak variance term lets the mean's pull take the plans where the data never went (in
-    # the traced trials: object turns of 30-40 deg in one knot, which the fingers cannot follow
-    # without lifting off). (alpha 50, beta 50: 25.8 deg, 1 drop, results/grid_turn48_a50; beta 1000 with the
-    # trust region task.constraints.max_object_step 0.3: 22.7 deg, 0 drops,
-    # results/grid_turn48_step03; beta 3000 with it: 25.1 deg, 1 drop,
-    # results/grid_turn48_b3000_step03. A first grid, with ensembles of the first 1,088
-    # trials: alpha 300 dropped 2 of 16.)
+    # 2000..2015: alpha 100 19 deg, alpha 30 25-27 deg); then on seeds 2000..2047 with alpha 100
+    # and no trust region (task.constraints.max_object_step null): beta 5.4, 50, 200
+    # (results/grid_turn48), 1000 (results/grid_turn48_b1000) and 3000 (results/grid_turn48_b3000)
+    # gave 20.4, 21.5, 22.0, 18.8 and 22.4 deg with 1, 1, 1, 1, 0 drops in 48 (alpha 50, beta 50:
+    # 25.8 deg, 1 drop, results/grid_turn48_a50), but beta 3000 dropped 4 of the next 48 seeds
+    # (results/grid_turn48b). With the trust region at 0.2 rad, beta 1000 dropped 0 + 1 of the 96,
+    # 23.1 / 25.9 deg, and beta 3000 1 of the first 48, 23.8 deg: the task.yaml comment at
+    # max_object_step has every cell. (A first grid, with ensembles of the first 1,088 trials:
+    # alpha 300 dropped 2 of 16.)
     alpha: 100.0
-    beta: 3000.0
+    beta: 1000.0
     # Trained ensemble checkpoint (absolute, or relative to the working directory or,
     # failing that, to the avo_core package directory). null: no value function for the mode.
     # The shipped ones: avo_core/models/README.md.

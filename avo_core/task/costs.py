@@ -5,7 +5,9 @@ With o* the goal orientation, s_t = (q_t, o_t) and o_0 the fixed start orientati
     J / scale = goal_final |o_T - o*|^2 + goal_running sum_{t<T} |o_t - o*|^2
               + upright sum_t (roll_t^2 + pitch_t^2)
               + force sum_t sum_i |f_i,t|^2 + env_force sum_t |f_e,t|^2
-              + object_delta sum_t |o_t - o_{t-1}|^2 + dq sum_t |dq_t|^2
+              + object_delta sum_t |o_t - o_{t-1}|^2
+              + tilt_delta sum_t ((roll_t - roll_{t-1})^2 + (pitch_t - pitch_{t-1})^2)
+              + dq sum_t |dq_t|^2
               + state_to_final sum_{t<T} |s_t - s_T|^2
 
 (t = 1..T over the knots). The yaw is continuous (unwrapped), so plain differences are used.
@@ -49,6 +51,11 @@ def trajectory_cost(
     cost = cost + w.object_delta * (d**2).sum((-1, -2))
     grad[..., layout.o] += 2.0 * w.object_delta * d
     grad[..., :-1, layout.o] -= 2.0 * w.object_delta * d[..., 1:, :]
+    if w.tilt_delta:
+        dt = d[..., :2]
+        cost = cost + w.tilt_delta * (dt**2).sum((-1, -2))
+        grad[..., 12:14] += 2.0 * w.tilt_delta * dt
+        grad[..., :-1, 12:14] -= 2.0 * w.tilt_delta * dt[..., 1:, :]
 
     dq = x[..., layout.dq]
     cost = cost + w.dq * (dq**2).sum((-1, -2))

@@ -44,6 +44,7 @@ class CostWeights:
     force: float
     env_force: float
     object_delta: float
+    tilt_delta: float
     dq: float
     state_to_final: float
 

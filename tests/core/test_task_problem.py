@@ -31,10 +31,11 @@ RING = CFG["scene"]["hand"]["ring_hold"]
 ALL_MODES = list(itertools.product((0, 1), repeat=3))
 
 
-def _all_modes_task(max_object_step: float | None = None):
+def _all_modes_task(max_object_step: float | None = None, tilt_delta: float = 0.0):
     """The shipped task with one sub-task per contact mode (all 8), horizon 3."""
     data = yaml.safe_load((CONFIG_DIR / "task.yaml").read_text(encoding="utf-8"))
     data["constraints"]["max_object_step"] = max_object_step
+    data["costs"]["tilt_delta"] = tilt_delta
     data["sequence"] = [
         {
             "name": "m" + "".join(map(str, bits)),
@@ -151,6 +152,22 @@ def test_object_step_trust_region_rows() -> None:
         assert rel["object_step"] <= 1e-5, rel
 
 
+def test_tilt_delta_cost_term() -> None:
+    """costs.tilt_delta adds w sum_t (droll_t^2 + dpitch_t^2) (knot 0 against the start), gradient exact."""
+    task = _all_modes_task(tilt_delta=7.0)
+    gen = torch.Generator().manual_seed(5)
+    problem = make_problem(task, "m111", _start(2, gen), CFG)
+    plain = make_problem(MODES_TASK, "m111", problem.start_state, CFG)
+    x = _random_particles(problem, 2, gen)
+    tilt = x[..., 12:14]
+    prev = torch.cat([problem.start_state[:, None, None, 12:14].expand(2, 2, 1, 2), tilt[:, :, :-1]], 2)
+    expected = task.costs.scale * 7.0 * (tilt - prev).square().sum((-1, -2))
+    extra = problem.evaluate(x, jacobians=False).cost - plain.evaluate(x, jacobians=False).cost
+    torch.testing.assert_close(extra, expected)
+    assert bool((expected > 0).all())
+    assert _fd_check(problem, x)["cost"] <= 1e-5
+
+
 @pytest.mark.parametrize("name", ["pregrasp", "regrasp", "turn"])
 def test_shipped_subtasks_finite_differences(name: str) -> None:
     gen = torch.Generator().manual_seed(7)
@@ -181,6 +198,8 @@ def test_row_families_per_mode() -> None:
         "pivot_cone": k,
         "index_region": 1,
         "joint_limits": 12,
+        # the trust region's row, when the shipped config sets one
+        **({"object_step": 1} if TASK.constraints.max_object_step is not None else {}),
     }
     assert turn.knot_dim == 15 + 12 + 9 + 3
     regrasp = make_problem(TASK, "regrasp", start, CFG)
