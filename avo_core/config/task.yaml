@@ -64,7 +64,9 @@ constraints:
   #         (grid_turn48_b3000_step02); 0.15: AVO beta 3000 0, 28.0 deg (grid_turn48_b3000_step015).
   # Without it, in a traced AVO trial, the plans' first knot turned the handle by up to 0.8 rad,
   # forward and back from step to step, until the fingers lifted off. With 0.2, T.O. ended no trial of the
-  # 96 with a fingertip more than 1 mm off the handle, AVO 4 (it turns farther).
+  # 96 with a fingertip more than 1 mm off the handle, AVO 4 (it turns farther). The price is
+  # at the low budget: AVO there reached 46.5 / 49.6 deg (results/grid_low48_step02/avo,
+  # grid_low48b_step02/avo), above T.O.'s at the high budget.
   max_object_step: 0.2
   # Gravity (m/s^2) on the planner's object mass scene.screwdriver.planner_mass; 0 disables the
   # gravity force and torque in the object balance.
