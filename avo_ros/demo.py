@@ -187,7 +187,11 @@ def run_graph_trial(
         node.create_subscription(
             TaskEvent, topics["events"], on_event, latched_qos(ros["qos"]["events_depth"])
         )
-        node.create_subscription(DiagnosticArray, topics["diagnostics"], diags.append, reliable_qos(50))
+        # Latched like the planner's writer: its first report (the pregrasp's) still arrives when
+        # discovery matches this reader only after it was published.
+        node.create_subscription(
+            DiagnosticArray, topics["diagnostics"], diags.append, latched_qos(ros["qos"]["plan_depth"])
+        )
         start = node.create_client(Trigger, ros["services"]["task_start"])
 
         def spin_until(cond: Any, timeout: float, what: str) -> None:
