@@ -106,9 +106,9 @@ def bench_plan_avo(args: argparse.Namespace) -> dict[str, Any]:
     time at the low budget, paired within each action. At a fixed budget the two planners do
     the same work on a problem (the same iterations, factorisations and evaluations, whatever
     the values) except for the value term: building it for the step and evaluating it in every
-    iteration (``PlanStep.extra_cost_s``). So each AVO action is also an exact T.O. action once
-    that part is taken out, and the ratio is sum(plan_s) / sum(plan_s - extra_cost_s) over the
-    trial's actions, the median over the repeats. Both parts are timed in the same solve, so a
+    iteration (``PlanStep.extra_cost_s``). So an AVO action less that part costs what a T.O.
+    action on the same problem costs, and the ratio is sum(plan_s) / sum(plan_s - extra_cost_s)
+    over the trial's actions, the median over the repeats. Both parts are timed in the same solve, so a
     slow spell of the machine scales both.
 
     ``value_overhead_ratio_trials`` (``_high``): the same ratio from a whole T.O. trial and a
