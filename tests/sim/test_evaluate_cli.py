@@ -54,6 +54,16 @@ def params(tmp_path):
     return str(p)
 
 
+@pytest.fixture
+def params_interruptible(tmp_path):
+    """TINY with 4 online iterations: a batch takes a few seconds, so that Ctrl-C sent when the
+    first batch is written reliably lands inside the second (with 1 iteration the second batch
+    could finish first on a loaded machine)."""
+    p = tmp_path / "interruptible.yaml"
+    p.write_text(TINY.replace("online: 1", "online: 4"), encoding="utf-8")
+    return str(p)
+
+
 def _lines(path):
     return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
 
@@ -89,7 +99,8 @@ def test_unwritable_output_and_bad_params_are_refused(tmp_path, capsys):
     assert "--params" in err and "num_particels" in err
 
 
-def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
+def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params_interruptible, capsys):
+    params = params_interruptible
     out = tmp_path / "ev"
     argv = ["evaluate", "--method", "to", "--budget", "low", "--seed", "3", "--out", str(out)]
     argv += ["--params", params]
@@ -108,7 +119,7 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
         while not (trials_file.exists() and trials_file.read_bytes().endswith(b"\n")):
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "the first batch did not finish"
-            time.sleep(0.2)
+            time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
