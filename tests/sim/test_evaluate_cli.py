@@ -54,16 +54,6 @@ def params(tmp_path):
     return str(p)
 
 
-@pytest.fixture
-def params_interruptible(tmp_path):
-    """TINY with 4 online iterations: a batch takes a few seconds, so that Ctrl-C sent when the
-    first batch is written reliably lands inside the second (with 1 iteration the second batch
-    could finish first on a loaded machine)."""
-    p = tmp_path / "interruptible.yaml"
-    p.write_text(TINY.replace("online: 1", "online: 4"), encoding="utf-8")
-    return str(p)
-
-
 def _lines(path):
     return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
 
@@ -99,8 +89,7 @@ def test_unwritable_output_and_bad_params_are_refused(tmp_path, capsys):
     assert "--params" in err and "num_particels" in err
 
 
-def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params_interruptible, capsys):
-    params = params_interruptible
+def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
     out = tmp_path / "ev"
     argv = ["evaluate", "--method", "to", "--budget", "low", "--seed", "3", "--out", str(out)]
     argv += ["--params", params]
@@ -113,13 +102,17 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params_interruptibl
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # A shell runs a background job (`make test &`, `nohup .ci/run &`) with SIGINT ignored,
+        # and Python then installs no KeyboardInterrupt handler: give the child the default
+        # disposition, so that the Ctrl-C below is one.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 240
         while not (trials_file.exists() and trials_file.read_bytes().endswith(b"\n")):
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "the first batch did not finish"
-            time.sleep(0.05)
+            time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
