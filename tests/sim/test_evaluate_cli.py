@@ -102,10 +102,6 @@ def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        # A shell runs a background job (`make test &`, `nohup .ci/run &`) with SIGINT ignored,
-        # and Python then installs no KeyboardInterrupt handler: give the child the default
-        # disposition, so that the Ctrl-C below is one.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 240
