@@ -300,10 +300,10 @@ class PlannerNode(Node):
             stamp = self.get_clock().now()
             plan = planner.plan(_tensor_state(state))
             target = self._action(planner, plan, state, pregrasp)
-            with self._cond:
+            with self._cond:  # sent under the lock, so an ABORTED that arrives now waits for it
                 if not self._running or self._task_serial != serial or self._stop.is_set():
                     raise TaskEnded  # ended during the solve: the sequencer holds the hand; send nothing
-            self._send(target)
+                self._send(target)
             sent = now_s(self)
             self._publish_plan(plan, sub.name, step, stamp)
             self._publish_diagnostics(plan, sub.name, step, state)

@@ -115,7 +115,7 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     # matches the planner's writers to these readers only after it was published.
     io.create_subscription(Plan, TOPICS["plan"], plans.append, latched_qos(50))
     io.create_subscription(DiagnosticArray, TOPICS["diagnostics"], diags.append, latched_qos(50))
-    io.create_subscription(JointState, TOPICS["joint_cmd"], cmds.append, reliable_qos(50))
+    cmd_sub = io.create_subscription(JointState, TOPICS["joint_cmd"], cmds.append, reliable_qos(50))
     start = io.create_client(Trigger, SERVICES["task_start"])
 
     def tail() -> str:
@@ -132,6 +132,9 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
         ),
         timeout=120,
     ), tail()
+    # Joint commands are not latched: the reader must be matched to both writers (the planner's
+    # and the sequencer's) before the task starts, or the pregrasp's command can be missed.
+    assert graph.spin_until(lambda: cmd_sub.get_publisher_count() >= 2, timeout=30), cmd_sub.get_publisher_count()
     types = dict(io.get_topic_names_and_types())
     assert types[TOPICS["plan"]] == ["avo_msgs/msg/Plan"]
     assert types[TOPICS["diagnostics"]] == ["diagnostic_msgs/msg/DiagnosticArray"]

@@ -182,13 +182,22 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
     # operator abort: ABORTED and a hold at the measured joints, accepted by the sim bridge
     fut = abort.call_async(Trigger.Request())
     assert graph.spin_until(fut.done) and fut.result().success
-    assert graph.spin_until(lambda: bool(cmds) and events[-1].event == TaskEvent.ABORTED)
+    assert graph.spin_until(lambda: events[-1].event == TaskEvent.ABORTED)
+
+    def stamp(msg) -> float:
+        return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+    # The hold is the sequencer's command stamped at the abort. It comes from another writer than
+    # the planner's commands and than the event, so it may arrive after the ABORTED event and
+    # after a command the planner sent just before the abort: pick it out by its stamp.
+    t_abort = stamp(events[-1])
+    assert graph.spin_until(lambda: any(stamp(c) >= t_abort for c in cmds)), [stamp(c) for c in cmds[-5:]]
+    hold = next(c for c in cmds if stamp(c) >= t_abort)
     # the hold is the joints measured when the sequencer aborted (the hand may still have been
     # moving under the last planned action, so compare with the state of that moment)
-    t_abort = events[-1].header.stamp.sec + 1e-9 * events[-1].header.stamp.nanosec
-    before = [st for st in states if st.header.stamp.sec + 1e-9 * st.header.stamp.nanosec <= t_abort]
+    before = [st for st in states if stamp(st) <= t_abort]
     assert before, "no state before the abort"
-    assert np.allclose(cmds[-1].position, before[-1].position, atol=0.05)
+    assert np.allclose(hold.position, before[-1].position, atol=0.05)
     graph.spin_for(0.5)
     assert not any("refused" in ln and "sim_bridge" in ln for ln in lines), lines[-10:]
     assert states[-1].valid
