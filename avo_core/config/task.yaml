@@ -56,17 +56,18 @@ constraints:
   # Ours, not in the reference. At the high budget on seeds 2000..2047 (A) and 2048..2095 (B),
   # outside the dataset and the evaluation, drops and median angle difference per block:
   #   null: T.O. 1 + 1 of 96, 43.5 / 41.6 deg (results/grid_turn48/to, results/grid_turn48b/to);
-  #         AVO (turn beta 3000) 0 + 4, 22.4 / 21.8 deg (results/grid_turn48_b3000, grid_turn48b)
+  #         AVO (alpha 100, beta 3000) 0 + 4, 22.4 / 21.8 deg (results/grid_turn48_b3000, grid_turn48b)
   #   0.2:  T.O. 0 + 0, 43.1 / 43.9 deg (results/grid_turn48_step02/to, grid_turn48b_step02/to);
-  #         AVO (beta 1000) 0 + 1, 23.1 / 25.9 deg (results/grid_turn48_step02, grid_turn48b_step02)
-  #   A only: 0.3: T.O. 0, 42.3 deg; AVO beta 1000 0, 22.7 deg; beta 3000 1, 25.1 deg
+  #         AVO (alpha 100, beta 1000) 0 + 1, 23.1 / 25.9 deg (results/grid_turn48_step02, grid_turn48b_step02)
+  #   A only, alpha 100: 0.3: T.O. 0, 42.3 deg; AVO beta 1000 0, 22.7 deg; beta 3000 1, 25.1 deg
   #         (results/grid_turn48_step03*, grid_turn48_b3000_step03); 0.2: AVO beta 3000 1, 23.8 deg
   #         (grid_turn48_b3000_step02); 0.15: AVO beta 3000 0, 28.0 deg (grid_turn48_b3000_step015).
   # Without it, in a traced AVO trial, the plans' first knot turned the handle by up to 0.8 rad,
   # forward and back from step to step, until the fingers lifted off. With 0.2, T.O. ended no trial of the
-  # 96 with a fingertip more than 1 mm off the handle, AVO 4 (it turns farther). The price is
-  # at the low budget: AVO there reached 46.5 / 49.6 deg (results/grid_low48_step02/avo,
-  # grid_low48b_step02/avo), above T.O.'s at the high budget.
+  # 96 with a fingertip more than 1 mm off the handle, AVO 4 (it turns farther). The price was
+  # at the low budget: AVO with turn alpha 100 reached 46.5 / 49.6 deg there
+  # (results/grid_low48_step02/avo, grid_low48b_step02/avo), above T.O.'s at the high budget;
+  # alpha 300 (value.yaml) gives 35.9 / 37.7 deg.
   max_object_step: 0.2
   # Gravity (m/s^2) on the planner's object mass scene.screwdriver.planner_mass; 0 disables the
   # gravity force and torque in the object balance.

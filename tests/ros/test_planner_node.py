@@ -134,7 +134,8 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     ), tail()
     # Joint commands are not latched: the reader must be matched to both writers (the planner's
     # and the sequencer's) before the task starts, or the pregrasp's command can be missed.
-    assert graph.spin_until(lambda: cmd_sub.get_publisher_count() >= 2, timeout=30), cmd_sub.get_publisher_count()
+    matched = lambda: cmd_sub.get_publisher_count() >= 2  # noqa: E731
+    assert graph.spin_until(matched, timeout=30), cmd_sub.get_publisher_count()
     types = dict(io.get_topic_names_and_types())
     assert types[TOPICS["plan"]] == ["avo_msgs/msg/Plan"]
     assert types[TOPICS["diagnostics"]] == ["diagnostic_msgs/msg/DiagnosticArray"]
