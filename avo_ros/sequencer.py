@@ -12,7 +12,9 @@
 - Safety, while a task runs: a screwdriver tilt above ``drop_tilt_rad`` is a drop; a state
   that stays invalid (or stops) for more than ``invalid_grace_s`` aborts. On any abort the
   hand is commanded to hold: one JointState on ``/allegroHand_0/joint_cmd`` with the last
-  valid measured positions of all 16 joints (the driver then keeps that target).
+  valid measured positions of all 16 joints (the driver then keeps that target). A command of
+  another node that arrives within ``rehold_window_s`` after the abort (the planner's action
+  of a solve that ended as the task did) is answered with the same hold again.
 
 Run: ``python -m avo_ros.sequencer --params FILE``.
 """
@@ -65,6 +67,10 @@ class SequencerNode(Node):
         )
         self.create_subscription(TaskState, topics["state"], self._on_state, reliable_qos(qos["state_depth"]))
         self.create_subscription(
+            JointState, topics["joint_cmd"], self._on_joint_cmd, reliable_qos(qos["command_depth"])
+        )
+        self.rehold_window = float(scfg["rehold_window_s"])
+        self.create_subscription(
             TaskEvent,
             topics["planner_events"],
             self._on_planner_event,
@@ -77,6 +83,8 @@ class SequencerNode(Node):
         self.last_valid_time: float | None = None
         self.last_valid_position: np.ndarray | None = None
         self.holds_sent = 0
+        self.held_position: np.ndarray | None = None  # the last hold's targets
+        self.held_at: float | None = None  # its time (ROS clock)
 
     # ------------------------------------------------------------------ inputs
     def _on_state(self, msg: TaskState) -> None:
@@ -92,6 +100,24 @@ class SequencerNode(Node):
                 self._abort(
                     f"screwdriver dropped: tilt {tilt:.3f} rad > {self.drop_tilt:.3f} rad", dropped=True
                 )
+
+    def _on_joint_cmd(self, msg: JointState) -> None:
+        # The planner checks for the end of the task before it sends, but its node hears the
+        # ABORTED event only after this node sent the hold: a solve that ended in between can
+        # still send its action. Inside the window after an abort such a command gets the hold
+        # again (this node's own holds come back here too; they match the held targets).
+        if self.held_position is None or self.held_at is None or (self.seq is not None and self.seq.running):
+            return
+        if now_s(self) - self.held_at > self.rehold_window:
+            return
+        pos = np.asarray(msg.position, dtype=float)
+        if pos.shape == self.held_position.shape and np.array_equal(pos, self.held_position):
+            return
+        self.get_logger().warning(
+            "a joint command arrived after the abort (a planner action already on its way); "
+            "sending the hold again"
+        )
+        self._send_hold(self.held_position)
 
     def _on_planner_event(self, msg: TaskEvent) -> None:
         if self.seq is None:
@@ -173,13 +199,18 @@ class SequencerNode(Node):
         if self.last_valid_position is None or not np.all(np.isfinite(self.last_valid_position)):
             self.get_logger().error("cannot command a hold: no valid joint measurement received")
             return
+        self.held_position = self.last_valid_position.copy()
+        self.held_at = now_s(self)
+        self._send_hold(self.held_position)
+        self.get_logger().warning("hold commanded at the last measured joint positions")
+
+    def _send_hold(self, position: np.ndarray) -> None:
         cmd = JointState()
         cmd.header.stamp = self.get_clock().now().to_msg()
         cmd.name = list(JOINT_NAMES)
-        cmd.position = [float(v) for v in self.last_valid_position]
+        cmd.position = [float(v) for v in position]
         self.cmd_pub.publish(cmd)
         self.holds_sent += 1
-        self.get_logger().warning("hold commanded at the last measured joint positions")
 
     def _emit(self, events: Sequence[Event]) -> None:
         stamp = self.get_clock().now().to_msg()

@@ -61,6 +61,10 @@ sequencer:
   check_period_s: 0.05
   # /avo/task/start is refused unless a valid state arrived within this many seconds.
   start_requires_state_within_s: 1.0
+  # A joint command from another node (the planner's last action, sent before its node heard the
+  # ABORTED event) that arrives within this many seconds after an abort is answered with the hold
+  # again. Later commands are left alone: an operator may jog the stopped hand.
+  rehold_window_s: 1.0
 
 planner:
   # Method of the registry in avo_core.eval.experiment (its extra cost terms and initialisers)

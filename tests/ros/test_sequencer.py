@@ -27,7 +27,9 @@ class Rig:
     def __init__(self, graph, task_sequence=SHORT) -> None:
         self.cfg = load_config(
             overrides={
-                "ros": {"sequencer": {"invalid_grace_s": 0.3, "check_period_s": 0.02}},
+                "ros": {
+                    "sequencer": {"invalid_grace_s": 0.3, "check_period_s": 0.02, "rehold_window_s": 1.0}
+                },
                 "task": {"sequence": task_sequence},
             }
         )
@@ -43,6 +45,7 @@ class Rig:
         io.create_subscription(TaskEvent, t["events"], self.events.append, latched_qos(20))
         io.create_subscription(ContactMode, t["contact_mode"], self.modes.append, latched_qos(1))
         io.create_subscription(JointState, t["joint_cmd"], self.cmds.append, reliable_qos(10))
+        self.cmd_pub = io.create_publisher(JointState, t["joint_cmd"], reliable_qos(10))
         self.start_cli = io.create_client(Trigger, s["task_start"])
         self.abort_cli = io.create_client(Trigger, s["task_abort"])
         self.valid = True
@@ -157,6 +160,36 @@ def test_operator_abort_and_abort_when_idle(graph) -> None:
     assert resp.success
     assert graph.spin_until(lambda: rig.cmds and TaskEvent.ABORTED in rig.kinds())
     assert rig.events[-1].detail == "aborted by the operator"
+
+
+def test_a_command_that_lands_after_the_abort_gets_the_hold_again(graph) -> None:
+    rig = Rig(graph)
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    assert graph.spin_until(lambda: rig.seqnode.count_subscribers(rig.cfg["ros"]["topics"]["joint_cmd"]) >= 2)
+    assert rig.call(rig.start_cli).success
+    held = rig.position.copy()
+    assert rig.call(rig.abort_cli).success
+    assert graph.spin_until(lambda: len(rig.cmds) == 1)
+    assert np.allclose(rig.cmds[0].position, held)
+    rig.position = held + 0.1  # the hand moves on (e.g. under the late command)
+
+    def late(offset: float) -> None:
+        cmd = JointState()
+        cmd.name = list(JOINT_NAMES)
+        cmd.position = [float(v) for v in held + offset]
+        rig.cmd_pub.publish(cmd)
+
+    # a planner action sent just before its node heard ABORTED: answered with the same hold
+    late(0.2)
+    assert graph.spin_until(lambda: len(rig.cmds) == 3), len(rig.cmds)
+    assert np.allclose(rig.cmds[1].position, held + 0.2) and np.allclose(rig.cmds[2].position, held)
+    assert rig.seqnode.holds_sent == 2
+    # after the window, commands (an operator jogging the stopped hand) are left alone
+    graph.spin_for(1.1)
+    late(0.3)
+    assert graph.spin_until(lambda: len(rig.cmds) == 4)
+    graph.spin_for(0.3)
+    assert len(rig.cmds) == 4 and rig.seqnode.holds_sent == 2
 
 
 def test_unknown_contact_mode_in_task_file_refuses_start_but_stays_up(graph) -> None:

@@ -189,16 +189,18 @@ def test_sim_graph(launched, graph, tmp_path: Path) -> None:
 
     # The hold is the sequencer's command stamped at the abort. It comes from another writer than
     # the planner's commands and than the event, so it may arrive after the ABORTED event and
-    # after a command the planner sent just before the abort: pick it out by its stamp.
+    # after a command the planner sent just before the abort; a planner command that lands after
+    # the hold gets the hold again. So the last command, once they have settled, is the hold.
     t_abort = stamp(events[-1])
     assert graph.spin_until(lambda: any(stamp(c) >= t_abort for c in cmds)), [stamp(c) for c in cmds[-5:]]
-    hold = next(c for c in cmds if stamp(c) >= t_abort)
+    graph.spin_for(0.5)
+    hold = cmds[-1]
+    assert stamp(hold) >= t_abort
     # the hold is the joints measured when the sequencer aborted (the hand may still have been
     # moving under the last planned action, so compare with the state of that moment)
     before = [st for st in states if stamp(st) <= t_abort]
     assert before, "no state before the abort"
     assert np.allclose(hold.position, before[-1].position, atol=0.05)
-    graph.spin_for(0.5)
     assert not any("refused" in ln and "sim_bridge" in ln for ln in lines), lines[-10:]
     assert states[-1].valid
 
