@@ -6,7 +6,10 @@
   problem and for B = 32 problems batched.
 - ``csvto``: whole iterations (solver + screwdriver problem evaluation) on the turn problem
   of ``avo_core.task`` (float32 problem, float64 linear algebra), N = 8, T = 12: one problem
-  (``csvto_iter_ms``) and 32 problems batched (``csvto_problem_iter_ms_batched``).
+  (``csvto_iter_ms``) and 32 problems batched (``csvto_problem_iter_ms_batched``), each with
+  the share of the solver's time spent forming and factorising dC dC^T
+  (``csvto_factor_iter_ms``, ``csvto_factor_problem_iter_ms_batched``): the block Cholesky
+  runs one LAPACK call per particle and knot, so it bounds what batching can reach.
 
 Each figure is the median over repeats of (wall time of a solve / iterations).
 """
@@ -93,10 +96,12 @@ def csvto(args: argparse.Namespace) -> dict[str, float]:
             out["csvto_iter_ms"] = round(t["total"], 2)
             out["csvto_solver_only_iter_ms"] = round(t["solver"], 2)
             out["csvto_evaluate_iter_ms"] = round(t["evaluate"], 2)
+            out["csvto_factor_iter_ms"] = round(t["factor"], 2)
         else:
             out["csvto_problem_iter_ms_batched"] = round(t["total"] / B, 3)
             out["csvto_solver_only_problem_iter_ms_batched"] = round(t["solver"] / B, 3)
             out["csvto_evaluate_problem_iter_ms_batched"] = round(t["evaluate"] / B, 3)
+            out["csvto_factor_problem_iter_ms_batched"] = round(t["factor"] / B, 3)
     return out
 
 

@@ -54,8 +54,10 @@ class SolveResult:
                  the final state. Names: cost_mean, cost_min, violation_max (worst single
                  row over particles), violation_mean (mean over particles and rows).
     fallbacks:   number of particle-iterations whose Cholesky needed more regularisation
-    timing:      seconds: total, evaluate (problem + extra costs), solver (the rest), and extra:
-                 the part of evaluate spent in the extra cost terms (with adding them in)
+    timing:      seconds: total, evaluate (problem + extra costs), solver (the rest), extra:
+                 the part of evaluate spent in the extra cost terms (with adding them in), and
+                 factor: the part of solver spent forming and factorising dC dC^T (on a GPU,
+                 only what the host waited for: kernels run asynchronously)
     """
 
     particles: Tensor
@@ -195,6 +197,7 @@ class CSVTO:
         t_start = time.perf_counter()
         self._eval_s = 0.0
         self._extra_s = 0.0
+        self._factor_s = 0.0
         declared = getattr(problem, "prev_columns", None)
         self._prev_columns = (
             None
@@ -277,6 +280,7 @@ class CSVTO:
                 "evaluate": self._eval_s,
                 "solver": total - self._eval_s,
                 "extra": self._extra_s,
+                "factor": self._factor_s,
             },
         )
 
@@ -368,7 +372,9 @@ class CSVTO:
         return KnotJacobian(cur=flat[..., :nv], prev=flat[..., nv:], z=zt, ne=ne, prev_cols=cols, joint=flat)
 
     def _factor(self, jac: KnotJacobian) -> tuple[BlockCholesky, int]:
+        t0 = time.perf_counter()
         chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries)
+        self._factor_s += time.perf_counter() - t0
         return chol, int((chol.reg > self.reg).sum())
 
     def _direction(

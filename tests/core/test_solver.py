@@ -9,6 +9,7 @@ import time
 import pytest
 import torch
 
+import avo_core.solver.csvto as csvto_mod
 from avo_core.config import load_config
 from avo_core.solver.csvto import (
     CSVTO,
@@ -203,6 +204,25 @@ def test_time_in_extra_costs_is_accounted_apart() -> None:
     assert len(calls) == 7  # the start (slacks), one per iteration, and the final values
     assert 7 * 2e-3 <= res.timing["extra"] <= res.timing["evaluate"] <= res.timing["total"]
     assert solver().solve(p, 5, num_particles=4).timing["extra"] == 0.0
+
+
+def test_time_in_the_factorisation_is_accounted_apart(monkeypatch) -> None:
+    """timing["factor"] holds the seconds spent forming and factorising dC dC^T: at least the
+    time those calls took, inside the solver's own time."""
+    real = csvto_mod.factor_gram
+    calls = []
+
+    def slow(*args, **kwargs):
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 2e-3:
+            pass
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(csvto_mod, "factor_gram", slow)
+    res = solver().solve(CircleProblem(torch.tensor([[1.0, 0.0]], dtype=F64)), 5, num_particles=4)
+    assert len(calls) >= 5
+    assert len(calls) * 2e-3 <= res.timing["factor"] <= res.timing["solver"] <= res.timing["total"]
 
 
 def test_slacks_start_at_sqrt_two_abs_h() -> None:
