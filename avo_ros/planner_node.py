@@ -25,7 +25,10 @@ Failures abort the task with an ABORTED event naming the reason (the sequencer t
 commands a hold): no fresh valid state, the ROS clock not advancing, no acknowledgement
 within ``ros.planner.stall_timeout_s``, a contact mode that does not match the task file,
 or a sub-task joined in its middle (a restarted planner has no warm start). A task that
-ends while a solve runs (operator abort, drop) discards the solve: nothing is sent.
+ends while a solve runs (operator abort, drop) discards the solve once this node has heard
+the ABORTED event: nothing is sent. The sequencer sends its hold before this node hears it,
+so a solve that ends in between still sends its action; the sequencer answers such a late
+command with the hold again (``ros.sequencer.rehold_window_s``).
 
 Solving runs on a worker thread; the executor thread only stores incoming messages, so
 subscriptions, services and the value-service client stay responsive during a solve.
@@ -300,7 +303,9 @@ class PlannerNode(Node):
             stamp = self.get_clock().now()
             plan = planner.plan(_tensor_state(state))
             target = self._action(planner, plan, state, pregrasp)
-            with self._cond:  # sent under the lock, so an ABORTED that arrives now waits for it
+            # Sent under the lock: an ABORTED this node receives now is handled after the send,
+            # never between the check and the send. (The sequencer's hold may still precede it.)
+            with self._cond:
                 if not self._running or self._task_serial != serial or self._stop.is_set():
                     raise TaskEnded  # ended during the solve: the sequencer holds the hand; send nothing
                 self._send(target)

@@ -13,14 +13,18 @@
   that stays invalid (or stops) for more than ``invalid_grace_s`` aborts. On any abort the
   hand is commanded to hold: one JointState on ``/allegroHand_0/joint_cmd`` with the last
   valid measured positions of all 16 joints (the driver then keeps that target). A command of
-  another node that arrives within ``rehold_window_s`` after the abort (the planner's action
-  of a solve that ended as the task did) is answered with the same hold again.
+  another node that arrives within ``rehold_window_s`` (wall-clock seconds) after the abort
+  (the planner's action of a solve that ended as the task did) is answered with the same hold
+  again. Delivery order across publishers is per reader: a late command that reached this
+  node before the hold but the driver after it is not caught (one action, then the planner
+  stops).
 
 Run: ``python -m avo_ros.sequencer --params FILE``.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -84,7 +88,8 @@ class SequencerNode(Node):
         self.last_valid_position: np.ndarray | None = None
         self.holds_sent = 0
         self.held_position: np.ndarray | None = None  # the last hold's targets
-        self.held_at: float | None = None  # its time (ROS clock)
+        self.held_at: float | None = None  # its time (time.monotonic(): the window is about
+        # message delays, and a sim clock can stop or restart from 0)
 
     # ------------------------------------------------------------------ inputs
     def _on_state(self, msg: TaskState) -> None:
@@ -108,7 +113,7 @@ class SequencerNode(Node):
         # again (this node's own holds come back here too; they match the held targets).
         if self.held_position is None or self.held_at is None or (self.seq is not None and self.seq.running):
             return
-        if now_s(self) - self.held_at > self.rehold_window:
+        if not 0.0 <= time.monotonic() - self.held_at <= self.rehold_window:
             return
         pos = np.asarray(msg.position, dtype=float)
         if pos.shape == self.held_position.shape and np.array_equal(pos, self.held_position):
@@ -168,6 +173,7 @@ class SequencerNode(Node):
                 "check the hand driver and the mocap"
             )
         else:
+            self.held_position = self.held_at = None  # a new task: no hold to defend
             self._emit(self.seq.start())
             self._publish_mode()
             response.success = True
@@ -197,10 +203,11 @@ class SequencerNode(Node):
 
     def _hold(self) -> None:
         if self.last_valid_position is None or not np.all(np.isfinite(self.last_valid_position)):
+            self.held_position = self.held_at = None
             self.get_logger().error("cannot command a hold: no valid joint measurement received")
             return
         self.held_position = self.last_valid_position.copy()
-        self.held_at = now_s(self)
+        self.held_at = time.monotonic()
         self._send_hold(self.held_position)
         self.get_logger().warning("hold commanded at the last measured joint positions")
 

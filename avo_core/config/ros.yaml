@@ -62,8 +62,8 @@ sequencer:
   # /avo/task/start is refused unless a valid state arrived within this many seconds.
   start_requires_state_within_s: 1.0
   # A joint command from another node (the planner's last action, sent before its node heard the
-  # ABORTED event) that arrives within this many seconds after an abort is answered with the hold
-  # again. Later commands are left alone: an operator may jog the stopped hand.
+  # ABORTED event) that arrives within this many wall-clock seconds after an abort is answered
+  # with the hold again. Later commands are left alone: an operator may jog the stopped hand.
   rehold_window_s: 1.0
 
 planner:

@@ -64,7 +64,7 @@ constraints:
   #         (grid_turn48_b3000_step02); 0.15: AVO beta 3000 0, 28.0 deg (grid_turn48_b3000_step015).
   # Without it, in a traced AVO trial, the plans' first knot turned the handle by up to 0.8 rad,
   # forward and back from step to step, until the fingers lifted off. With 0.2, T.O. ended no trial of the
-  # 96 with a fingertip more than 1 mm off the handle, AVO 4 (it turns farther). The price was
+  # 96 with a fingertip more than 1 mm off the handle, AVO (alpha 100) 4 (it turns farther). The price was
   # at the low budget: AVO with turn alpha 100 reached 46.5 / 49.6 deg there
   # (results/grid_low48_step02/avo, grid_low48b_step02/avo), above T.O.'s at the high budget;
   # alpha 300 (value.yaml) gives 35.9 / 37.7 deg.

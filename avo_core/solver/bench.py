@@ -9,7 +9,8 @@
   (``csvto_iter_ms``) and 32 problems batched (``csvto_problem_iter_ms_batched``), each with
   the share of the solver's time spent forming and factorising dC dC^T
   (``csvto_factor_iter_ms``, ``csvto_factor_problem_iter_ms_batched``): the block Cholesky
-  runs one LAPACK call per particle and knot, so it bounds what batching can reach.
+  is batched over particles, but on the CPU torch runs one LAPACK factorisation per particle
+  and knot, so it bounds what batching can reach.
 
 Each figure is the median over repeats of (wall time of a solve / iterations).
 """
@@ -33,7 +34,8 @@ N, T, ITERS, REPEATS = 8, 12, 10, 3
 def _time_solves(
     solver: CSVTO, problem: Any, iterations: int = ITERS, repeats: int = REPEATS
 ) -> dict[str, float]:
-    """Median per-iteration wall times (ms): total, evaluate, solver."""
+    """Median per-iteration wall times (ms) of each key of SolveResult.timing (total, evaluate,
+    solver, extra, factor)."""
     gens = lambda: make_generators(range(problem.batch_size), solver.device)  # noqa: E731
     solver.solve(problem, 2, generators=gens())  # warm-up
     runs = []

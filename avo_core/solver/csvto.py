@@ -56,8 +56,9 @@ class SolveResult:
     fallbacks:   number of particle-iterations whose Cholesky needed more regularisation
     timing:      seconds: total, evaluate (problem + extra costs), solver (the rest), extra:
                  the part of evaluate spent in the extra cost terms (with adding them in), and
-                 factor: the part of solver spent forming and factorising dC dC^T (on a GPU,
-                 only what the host waited for: kernels run asynchronously)
+                 factor: the part of solver spent forming and factorising dC dC^T (on a GPU
+                 indicative only: the success check synchronises, so it also absorbs kernels
+                 queued before)
     """
 
     particles: Tensor

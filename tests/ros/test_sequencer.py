@@ -24,11 +24,15 @@ SHORT = [
 
 
 class Rig:
-    def __init__(self, graph, task_sequence=SHORT) -> None:
+    def __init__(self, graph, task_sequence=SHORT, rehold_window_s: float = 1.0) -> None:
         self.cfg = load_config(
             overrides={
                 "ros": {
-                    "sequencer": {"invalid_grace_s": 0.3, "check_period_s": 0.02, "rehold_window_s": 1.0}
+                    "sequencer": {
+                        "invalid_grace_s": 0.3,
+                        "check_period_s": 0.02,
+                        "rehold_window_s": rehold_window_s,
+                    }
                 },
                 "task": {"sequence": task_sequence},
             }
@@ -80,6 +84,13 @@ class Rig:
         n = len(self.events)
         self.planner_pub.publish(m)
         self.graph.spin_until(lambda: len(self.events) > n, timeout=1.0)
+
+    def late_command(self, position: np.ndarray) -> None:
+        """A joint command from another node (as the planner's)."""
+        cmd = JointState()
+        cmd.name = list(JOINT_NAMES)
+        cmd.position = [float(v) for v in position]
+        self.cmd_pub.publish(cmd)
 
     def kinds(self) -> list[int]:
         return [e.event for e in self.events]
@@ -165,7 +176,8 @@ def test_operator_abort_and_abort_when_idle(graph) -> None:
 def test_a_command_that_lands_after_the_abort_gets_the_hold_again(graph) -> None:
     rig = Rig(graph)
     graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
-    assert graph.spin_until(lambda: rig.seqnode.count_subscribers(rig.cfg["ros"]["topics"]["joint_cmd"]) >= 2)
+    # the test's command writer matched to both readers (the test's own and the sequencer's)
+    assert graph.spin_until(lambda: rig.cmd_pub.get_subscription_count() >= 2)
     assert rig.call(rig.start_cli).success
     held = rig.position.copy()
     assert rig.call(rig.abort_cli).success
@@ -173,23 +185,41 @@ def test_a_command_that_lands_after_the_abort_gets_the_hold_again(graph) -> None
     assert np.allclose(rig.cmds[0].position, held)
     rig.position = held + 0.1  # the hand moves on (e.g. under the late command)
 
-    def late(offset: float) -> None:
-        cmd = JointState()
-        cmd.name = list(JOINT_NAMES)
-        cmd.position = [float(v) for v in held + offset]
-        rig.cmd_pub.publish(cmd)
-
     # a planner action sent just before its node heard ABORTED: answered with the same hold
-    late(0.2)
+    rig.late_command(held + 0.2)
     assert graph.spin_until(lambda: len(rig.cmds) == 3), len(rig.cmds)
     assert np.allclose(rig.cmds[1].position, held + 0.2) and np.allclose(rig.cmds[2].position, held)
     assert rig.seqnode.holds_sent == 2
     # after the window, commands (an operator jogging the stopped hand) are left alone
     graph.spin_for(1.1)
-    late(0.3)
+    rig.late_command(held + 0.3)
     assert graph.spin_until(lambda: len(rig.cmds) == 4)
     graph.spin_for(0.3)
     assert len(rig.cmds) == 4 and rig.seqnode.holds_sent == 2
+
+
+def test_a_new_task_drops_the_old_hold(graph) -> None:
+    # a long window, so every command below lands inside it
+    rig = Rig(graph, rehold_window_s=30.0)
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    assert graph.spin_until(lambda: rig.cmd_pub.get_subscription_count() >= 2)
+    assert rig.call(rig.start_cli).success
+    assert rig.call(rig.abort_cli).success
+    assert graph.spin_until(lambda: len(rig.cmds) == 1) and rig.seqnode.holds_sent == 1
+    held = np.asarray(rig.cmds[0].position)
+    # restarted: the new task's commands are not answered with the old hold, while it runs ...
+    assert rig.call(rig.start_cli).success
+    rig.late_command(held + 0.2)
+    assert graph.spin_until(lambda: len(rig.cmds) == 2)
+    # ... nor once it has finished
+    rig.planner(TaskEvent.FINISHED, 0, 1)
+    for index, step in ((1, 1), (1, 2), (2, 1), (2, 2)):
+        rig.planner(TaskEvent.STEP_DONE, index, step)
+    assert graph.spin_until(lambda: rig.kinds()[-1] == TaskEvent.FINISHED), rig.kinds()
+    rig.late_command(held + 0.3)
+    assert graph.spin_until(lambda: len(rig.cmds) == 3)
+    graph.spin_for(0.3)
+    assert len(rig.cmds) == 3 and rig.seqnode.holds_sent == 1
 
 
 def test_unknown_contact_mode_in_task_file_refuses_start_but_stays_up(graph) -> None:
