@@ -1,4 +1,4 @@
-"""``avo bench`` figures of the ROS graph: ``ros_overhead_ratio``.
+"""``avo bench`` figures of the ROS graph: ``ros_overhead_ratio`` and ``ros_value_service_ratio``.
 
 The same trial (start seed, planner seeds, budget, action duration) twice:
 
@@ -15,6 +15,12 @@ graph's overhead (messaging, waiting for a fresh state after each action, the se
 acknowledgement), not planning. Such plans tip the screwdriver over; the sequencer's drop
 abort is switched off so both runs execute all 25 actions. The planner uses one torch
 thread on both sides (``ros.planner.torch_threads``).
+
+``ros_value_service_ratio``: the same AVO trial through the graph at the low budget twice,
+J_V from the value server (``ros.planner.value_source: service``, the default) and loaded in
+the planner process (``local``); the ratio of the mean planning seconds per action. Both runs
+share the 2 cores with the real-time sim, so the figure includes the server process's
+scheduling, which an isolated round trip does not show.
 """
 
 from __future__ import annotations
@@ -123,4 +129,33 @@ def bench_ros_overhead(args: argparse.Namespace) -> dict[str, float]:
     }
 
 
-BENCHMARKS = {"ros_overhead": bench_ros_overhead}
+def bench_ros_value_service(args: argparse.Namespace) -> dict[str, float]:
+    from avo_ros.demo import demo_params, run_graph_trial
+
+    solve: dict[str, float] = {}
+    for source in ("service", "local"):
+        overrides = {
+            "ros": {
+                "planner": {"budget": "low", "seed": SEED, "method": "avo", "value_source": source},
+                # every action executed in both runs, as in ros_overhead
+                "sequencer": {"drop_tilt_rad": 3.2},
+            },
+            "sim": {"node": {"seed": SEED}},
+        }
+        with tempfile.TemporaryDirectory(prefix="avo_bench_value_") as tmp:
+            params, cfg = demo_params(None, Path(tmp), overrides)
+            trial, code = run_graph_trial(cfg, params)
+        if not trial.finished or code != 0:
+            raise RuntimeError(
+                f"the graph trial with value_source {source} did not finish cleanly "
+                f"({trial.detail}, launcher exit {code})"
+            )
+        solve[source] = float(np.mean(trial.solve_s))
+    return {
+        "ros_value_service_ratio": round(solve["service"] / solve["local"], 3),
+        "ros_value_service_solve_s_per_action": round(solve["service"], 3),
+        "ros_value_local_solve_s_per_action": round(solve["local"], 3),
+    }
+
+
+BENCHMARKS = {"ros_overhead": bench_ros_overhead, "ros_value_service": bench_ros_value_service}
