@@ -97,21 +97,31 @@ def _in_process(cfg: dict[str, Any], duration: float) -> tuple[float, float, int
     return per_action, float(outcome.plan_s_per_action), paced.actions
 
 
-def bench_ros_overhead(args: argparse.Namespace) -> dict[str, float]:
+def _graph_trial(planner: dict[str, Any], what: str, solver: dict[str, Any] | None = None) -> tuple[Any, Any]:
+    """(trial, config) of one ``avo demo`` run from seed SEED at the low budget, with the
+    sequencer's drop abort off (every action executed); raises unless it finished cleanly."""
     from avo_ros.demo import demo_params, run_graph_trial
 
-    overrides = {
-        "solver": TINY_SOLVER,
-        "ros": {"planner": {"budget": "low", "seed": SEED}, "sequencer": {"drop_tilt_rad": 3.2}},
+    overrides: dict[str, Any] = {
+        "ros": {"planner": {"budget": "low", "seed": SEED, **planner}, "sequencer": {"drop_tilt_rad": 3.2}},
         "sim": {"node": {"seed": SEED}},
     }
+    if solver is not None:
+        overrides["solver"] = solver
     with tempfile.TemporaryDirectory(prefix="avo_bench_ros_") as tmp:
         params, cfg = demo_params(None, Path(tmp), overrides)
-        duration = cfg["ros"]["planner"]["action_duration_s"]
-        duration = float(cfg["sim"]["action_duration"] if duration is None else duration)
         trial, code = run_graph_trial(cfg, params)
     if not trial.finished or code != 0:
-        raise RuntimeError(f"the graph trial did not finish cleanly ({trial.detail}, launcher exit {code})")
+        raise RuntimeError(
+            f"the graph trial {what} did not finish cleanly ({trial.detail}, launcher exit {code})"
+        )
+    return trial, cfg
+
+
+def bench_ros_overhead(args: argparse.Namespace) -> dict[str, float]:
+    trial, cfg = _graph_trial({}, "(tiny budget)", solver=TINY_SOLVER)
+    duration = cfg["ros"]["planner"]["action_duration_s"]
+    duration = float(cfg["sim"]["action_duration"] if duration is None else duration)
     inproc_s, inproc_solve_s, inproc_actions = _in_process(cfg, duration)
     if inproc_actions != trial.actions:
         raise RuntimeError(f"in-process trial ran {inproc_actions} actions, the graph {trial.actions}")
@@ -130,26 +140,9 @@ def bench_ros_overhead(args: argparse.Namespace) -> dict[str, float]:
 
 
 def bench_ros_value_service(args: argparse.Namespace) -> dict[str, float]:
-    from avo_ros.demo import demo_params, run_graph_trial
-
     solve: dict[str, float] = {}
     for source in ("service", "local"):
-        overrides = {
-            "ros": {
-                "planner": {"budget": "low", "seed": SEED, "method": "avo", "value_source": source},
-                # every action executed in both runs, as in ros_overhead
-                "sequencer": {"drop_tilt_rad": 3.2},
-            },
-            "sim": {"node": {"seed": SEED}},
-        }
-        with tempfile.TemporaryDirectory(prefix="avo_bench_value_") as tmp:
-            params, cfg = demo_params(None, Path(tmp), overrides)
-            trial, code = run_graph_trial(cfg, params)
-        if not trial.finished or code != 0:
-            raise RuntimeError(
-                f"the graph trial with value_source {source} did not finish cleanly "
-                f"({trial.detail}, launcher exit {code})"
-            )
+        trial, _ = _graph_trial({"method": "avo", "value_source": source}, f"with value_source {source}")
         solve[source] = float(np.mean(trial.solve_s))
     return {
         "ros_value_service_ratio": round(solve["service"] / solve["local"], 3),

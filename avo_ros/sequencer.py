@@ -49,6 +49,7 @@ class SequencerNode(Node):
         self.grace = float(scfg["invalid_grace_s"])
         self.drop_tilt = float(scfg["drop_tilt_rad"])
         self.start_window = float(scfg["start_requires_state_within_s"])
+        self.rehold_window = float(scfg["rehold_window_s"])
         self.sequence_error: str | None = None
         self.seq: TaskSequencer | None = None
         try:
@@ -73,7 +74,6 @@ class SequencerNode(Node):
         self.create_subscription(
             JointState, topics["joint_cmd"], self._on_joint_cmd, reliable_qos(qos["command_depth"])
         )
-        self.rehold_window = float(scfg["rehold_window_s"])
         self.create_subscription(
             TaskEvent,
             topics["planner_events"],
