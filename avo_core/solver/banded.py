@@ -16,8 +16,10 @@ block tridiagonal:
     A[t, t-1] = prev[t] cur[t-1]^T
 
 The slack columns are never materialised. ``A`` is factorised by block Cholesky over
-the knots (T sequential steps, each batched over all M particles); the projector
-``P = I - dC^T A^{-1} dC`` is only ever applied to vectors.
+the knots (T sequential steps, each batched over all M particles, and with many
+particles split over threads: see ``_run_split``); the projector
+``P = I - dC^T A^{-1} dC`` is only ever applied to vectors. The solver passes a
+``Workspace`` so that the big per-iteration buffers are reused instead of reallocated.
 
 Layout: knot-major, ``(T, M, ...)`` with M = all particles of all problems, so that the
 blocks of one knot, and the pairs (knot t, knot t-1), are contiguous slices and every
@@ -28,6 +30,9 @@ dimension K: ``(T, M, m, K)``.
 from __future__ import annotations
 
 import logging
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -38,6 +43,93 @@ log = logging.getLogger(__name__)
 
 class FactorizationError(RuntimeError):
     """The Gram matrix could not be factorised even with the largest regularisation."""
+
+
+class Workspace:
+    """Buffers kept from one solver iteration to the next, by name.
+
+    The big per-iteration tensors (the knot-major Jacobian, the Gram blocks and their
+    factor: some 80-90 MB each at 32 problems x 8 particles) are above glibc's largest mmap
+    threshold (32 MB), so each fresh one is new memory from the kernel, zeroed and faulted
+    in page by page on first write: that cost as much as a third of the copy or product
+    that filled it. Reusing the same buffer every iteration keeps its pages mapped.
+
+    A buffer handed out under a name is valid until the next ``get`` of that name.
+    """
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, Tensor] = {}
+
+    def get(
+        self,
+        name: str,
+        shape: tuple[int, ...],
+        like: Tensor,
+        dtype: torch.dtype | None = None,
+        col_major: bool = False,
+    ) -> Tensor:
+        """An uninitialised buffer (shape, dtype or like's, on like's device); col_major: its
+        matrices (last two dims) column-major, as _col_major."""
+        dtype = like.dtype if dtype is None else dtype
+        stored = (*shape[:-2], shape[-1], shape[-2]) if col_major else tuple(shape)
+        key = f"{name}/{'F' if col_major else 'C'}"
+        buf = self._bufs.get(key)
+        if buf is None or tuple(buf.shape) != stored or buf.dtype != dtype or buf.device != like.device:
+            buf = torch.empty(stored, dtype=dtype, device=like.device)
+            self._bufs[key] = buf
+        return buf.transpose(-1, -2) if col_major else buf
+
+
+def _buffer(
+    ws: Workspace | None, name: str, shape: tuple[int, ...], like: Tensor, col_major: bool = False
+) -> Tensor:
+    if ws is not None:
+        return ws.get(name, shape, like, col_major=col_major)
+    if col_major:
+        return like.new_empty(*shape[:-2], shape[-1], shape[-2]).transpose(-1, -2)
+    return like.new_empty(shape)
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    with _POOLS_LOCK:
+        if workers not in _POOLS:
+            _POOLS[workers] = ThreadPoolExecutor(
+                max_workers=workers, thread_name_prefix="avo-linalg", initializer=_single_threaded
+            )
+        return _POOLS[workers]
+
+
+def _single_threaded() -> None:
+    # The workers already share the cores: their own kernels must not each fan out over all of them.
+    torch.set_num_threads(1)
+
+
+def _chunks(M: int, workers: int) -> list[slice]:
+    """Split the particle dimension M into at most ``workers`` near-equal contiguous slices."""
+    n = max(1, min(int(workers), M))
+    bounds = [round(i * M / n) for i in range(n + 1)]
+    return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def _run_split(fn: Callable[[slice], None], M: int, workers: int) -> None:
+    """fn(s) for the slices of M, concurrently on ``workers`` threads (inline when 1).
+
+    The knot recursions of the block Cholesky are sequential, and torch runs their batched
+    LAPACK calls (potrf, trsm) one matrix after another on one core: slices of the
+    particles on separate threads (torch releases the GIL inside its kernels) use the other
+    cores. Particles are independent, so the result does not depend on the split.
+    """
+    parts = _chunks(M, workers)
+    if len(parts) == 1:
+        fn(parts[0])
+        return
+    futures = [_pool(len(parts)).submit(fn, s) for s in parts]
+    for f in futures:
+        f.result()
 
 
 @dataclass
@@ -130,7 +222,7 @@ class KnotJacobian:
         gz = self.z.unsqueeze(-1) * w[:, :, self.ne :, :]
         return gx, gz
 
-    def gram(self, reg: float | Tensor) -> tuple[Tensor, Tensor]:
+    def gram(self, reg: float | Tensor, ws: Workspace | None = None) -> tuple[Tensor, Tensor]:
         """Blocks of A = dC dC^T + reg I, reg a float or (M,) per particle.
 
         Returns diag (T, M, m, m) and sub (T-1, M, m, m) with sub[t-1] = A[t, t-1]; when
@@ -138,10 +230,12 @@ class KnotJacobian:
         A[t, t-1] = prev[t] sub[t-1]^T.
         """
         cur, prev = self.cur, self.prev
+        T, M, m = cur.shape[0], cur.shape[1], self.rows
+        diag = _buffer(ws, "gram", (T, M, m, m), cur)
         if self.joint is not None:  # [cur | prev] [cur | prev]^T, prev[0] = 0
-            diag = self.joint @ self.joint.transpose(-1, -2)
+            torch.matmul(self.joint, self.joint.transpose(-1, -2), out=diag)
         else:
-            diag = cur @ cur.transpose(-1, -2)
+            torch.matmul(cur, cur.transpose(-1, -2), out=diag)
             if self.horizon > 1:
                 diag[1:] += prev[1:] @ prev[1:].transpose(-1, -2)
         if self.horizon > 1:
@@ -166,40 +260,51 @@ class BlockCholesky:
     WT:  (T-1, M, m, m); or, low rank, WT[t-1] = V[t-1] U[t]^T with V (T-1, M, m, p) stored in WT
          and U = the Jacobian's prev blocks (T, M, m, p)
     reg: (M,) regularisation actually used for each particle (after any fallback)
+    workers: threads that :meth:`solve` splits the particles over (see ``factor_gram``)
     """
 
     G: Tensor
     WT: Tensor
     reg: Tensor
     U: Tensor | None = None
+    workers: int = 1
 
     def select(self, index: Tensor) -> BlockCholesky:
         U = None if self.U is None else self.U[:, index]
-        return BlockCholesky(self.G[:, index], self.WT[:, index], self.reg[index], U)
+        return BlockCholesky(self.G[:, index], self.WT[:, index], self.reg[index], U, self.workers)
 
     def solve(self, r: Tensor) -> Tensor:
         """A^{-1} r for r (T, M, m, K) -> (T, M, m, K)."""
-        G, WT, U = self.G, self.WT, self.U
-        T = G.shape[0]
         y = _col_major(r)
-        for t in range(T):
-            if t == 0:
-                rhs = r[t]
-            elif U is None:
-                rhs = torch.baddbmm(r[t], WT[t - 1].transpose(-1, -2), y[t - 1], alpha=-1.0)
-            else:  # L[t, t-1] = U[t] V[t-1]^T
-                rhs = torch.baddbmm(r[t], U[t], WT[t - 1].transpose(-1, -2) @ y[t - 1], alpha=-1.0)
-            torch.linalg.solve_triangular(G[t], rhs, upper=False, out=y[t])
-        u = y  # overwritten in place from the last knot backwards
-        for t in range(T - 1, -1, -1):
-            if t == T - 1:
-                rhs = y[t]
-            elif U is None:
-                rhs = torch.baddbmm(y[t], WT[t], u[t + 1], alpha=-1.0)
-            else:
-                rhs = torch.baddbmm(y[t], WT[t], U[t + 1].transpose(-1, -2) @ u[t + 1], alpha=-1.0)
-            torch.linalg.solve_triangular(G[t].transpose(-1, -2), rhs, upper=True, out=u[t])
-        return u
+        U = self.U
+
+        def part(s: slice) -> None:
+            _solve_into(self.G[:, s], self.WT[:, s], None if U is None else U[:, s], r[:, s], y[:, s])
+
+        _run_split(part, r.shape[1], self.workers)
+        return y
+
+
+def _solve_into(G: Tensor, WT: Tensor, U: Tensor | None, r: Tensor, y: Tensor) -> None:
+    """The forward and backward block sweeps of BlockCholesky.solve, written into y."""
+    T = G.shape[0]
+    for t in range(T):
+        if t == 0:
+            rhs = r[t]
+        elif U is None:
+            rhs = torch.baddbmm(r[t], WT[t - 1].transpose(-1, -2), y[t - 1], alpha=-1.0)
+        else:  # L[t, t-1] = U[t] V[t-1]^T
+            rhs = torch.baddbmm(r[t], U[t], WT[t - 1].transpose(-1, -2) @ y[t - 1], alpha=-1.0)
+        torch.linalg.solve_triangular(G[t], rhs, upper=False, out=y[t])
+    u = y  # overwritten in place from the last knot backwards
+    for t in range(T - 1, -1, -1):
+        if t == T - 1:
+            rhs = y[t]
+        elif U is None:
+            rhs = torch.baddbmm(y[t], WT[t], u[t + 1], alpha=-1.0)
+        else:
+            rhs = torch.baddbmm(y[t], WT[t], U[t + 1].transpose(-1, -2) @ u[t + 1], alpha=-1.0)
+        torch.linalg.solve_triangular(G[t].transpose(-1, -2), rhs, upper=True, out=u[t])
 
 
 def _col_major(like: Tensor) -> Tensor:
@@ -211,17 +316,29 @@ def _col_major(like: Tensor) -> Tensor:
     return like.new_empty(*like.shape[:-2], like.shape[-1], like.shape[-2]).transpose(-1, -2)
 
 
-def _factor_once(diag: Tensor, sub: Tensor, U: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def _factor_once(
+    diag: Tensor, sub: Tensor, U: Tensor | None = None, workers: int = 1, ws: Workspace | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """One block-Cholesky pass. Returns (G, WT, ok (M,) bool).
 
     Low rank (U given, sub = the right factors R): A[t, t-1] = U[t] R[t-1]^T, so
     L[t, t-1] = U[t] V^T with V = G[t-1]^{-1} R[t-1], stored in WT.
     """
-    T = diag.shape[0]
-    G = _col_major(diag)
-    WT = _col_major(sub)
-    info = torch.empty(diag.shape[1], dtype=torch.int32, device=diag.device)
+    G = _buffer(ws, "factor", tuple(diag.shape), diag, col_major=True)
+    WT = _buffer(ws, "factor_sub", tuple(sub.shape), sub, col_major=True)
     ok = torch.ones(diag.shape[1], dtype=torch.bool, device=diag.device)
+
+    def part(s: slice) -> None:
+        _factor_into(diag[:, s], sub[:, s], None if U is None else U[:, s], G[:, s], WT[:, s], ok[s])
+
+    _run_split(part, diag.shape[1], workers)
+    return G, WT, ok
+
+
+def _factor_into(diag: Tensor, sub: Tensor, U: Tensor | None, G: Tensor, WT: Tensor, ok: Tensor) -> None:
+    """The knot recursion of _factor_once on one slice of the particles, written into G, WT and ok."""
+    T = diag.shape[0]
+    info = torch.empty(diag.shape[1], dtype=torch.int32, device=diag.device)
     for t in range(T):
         S = diag[t]
         if t > 0:
@@ -237,13 +354,22 @@ def _factor_once(diag: Tensor, sub: Tensor, U: Tensor | None = None) -> tuple[Te
                 S = torch.baddbmm(S, U[t] @ core, U[t].transpose(-1, -2), alpha=-1.0)
         torch.linalg.cholesky_ex(S, out=(G[t], info))
         ok &= info == 0
-    return G, WT, ok
 
 
 def factor_gram(
-    jac: KnotJacobian, reg: float, fallback_factor: float = 100.0, max_tries: int = 6
+    jac: KnotJacobian,
+    reg: float,
+    fallback_factor: float = 100.0,
+    max_tries: int = 6,
+    workers: int = 1,
+    ws: Workspace | None = None,
 ) -> BlockCholesky:
     """Factorise A = dC dC^T + reg I for every particle.
+
+    workers: threads the particles are split over for the knot recursion (and, through the
+    returned factor, for its solves); 1 runs everything in the calling thread.
+    ws: where the Gram blocks and the factor are kept between calls (the factor is then
+    valid until the next call with the same workspace).
 
     Where a factorisation fails numerically (A is positive definite in exact arithmetic,
     so only rounding can break it), that particle is refactorised with the
@@ -252,9 +378,9 @@ def factor_gram(
     """
     M = jac.cur.shape[1]
     regs = torch.full((M,), float(reg), dtype=jac.cur.dtype, device=jac.cur.device)
-    diag, sub = jac.gram(regs)
+    diag, sub = jac.gram(regs, ws)
     U = jac.prev if jac.low_rank else None
-    G, WT, ok = _factor_once(diag, sub, U)
+    G, WT, ok = _factor_once(diag, sub, U, workers, ws)
     tries = 0
     while not bool(ok.all()):
         bad = (~ok).nonzero().squeeze(-1)
@@ -268,7 +394,7 @@ def factor_gram(
         regs[bad] *= fallback_factor
         sel = jac.select(bad)
         d2, s2 = sel.gram(regs[bad])
-        G2, W2, ok2 = _factor_once(d2, s2, sel.prev if sel.low_rank else None)
+        G2, W2, ok2 = _factor_once(d2, s2, sel.prev if sel.low_rank else None, workers)
         G[:, bad] = G2
         WT[:, bad] = W2
         ok[bad] = ok2
@@ -280,7 +406,7 @@ def factor_gram(
             tries,
             max_tries,
         )
-    return BlockCholesky(G=G, WT=WT, reg=regs, U=U)
+    return BlockCholesky(G=G, WT=WT, reg=regs, U=U, workers=workers)
 
 
 def project(jac: KnotJacobian, chol: BlockCholesky, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:

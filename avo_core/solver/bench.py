@@ -10,7 +10,8 @@
   the share of the solver's time spent forming and factorising dC dC^T
   (``csvto_factor_iter_ms``, ``csvto_factor_problem_iter_ms_batched``): the block Cholesky
   is batched over particles, but on the CPU torch runs one LAPACK factorisation per particle
-  and knot, so it bounds what batching can reach.
+  and knot, so it bounds what batching can reach (with 32 problems the particles are split
+  over ``solver.linalg_threads`` threads, one LAPACK call stream per core).
 
 Each figure is the median over repeats of (wall time of a solve / iterations).
 """

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from avo_core.solver.banded import BlockCholesky, KnotJacobian, factor_gram, project
+from avo_core.solver.banded import BlockCholesky, KnotJacobian, Workspace, factor_gram, project
 from avo_core.solver.problem import Evaluation, ExtraCost, Initializer, TrajectoryProblem
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -125,6 +125,7 @@ _REQUIRED = (
     "linalg_dtype",
     "seed",
     "freeze_at_bounds",
+    "linalg_threads",
 )
 
 
@@ -168,6 +169,14 @@ class CSVTO:
         self.resample_noise = float(cfg["resample"]["noise_std"])
         self.seed = int(cfg["seed"])
         self.freeze_at_bounds = bool(cfg["freeze_at_bounds"])
+        threads = cfg["linalg_threads"]
+        self.threads = int(threads["count"])
+        self.split_min = int(threads["min_particles"])
+        if self.threads < 1 or self.split_min < 1:
+            raise ValueError(
+                f"solver.linalg_threads.count and .min_particles must be >= 1, got {self.threads} and "
+                f"{self.split_min}"
+            )
         if cfg["linalg_dtype"] not in _DTYPES:
             raise ValueError(
                 f"solver.linalg_dtype must be one of {sorted(_DTYPES)}, got {cfg['linalg_dtype']!r}"
@@ -199,6 +208,7 @@ class CSVTO:
         self._eval_s = 0.0
         self._extra_s = 0.0
         self._factor_s = 0.0
+        self._ws = Workspace()  # this solve's reused iteration buffers, dropped when it returns
         declared = getattr(problem, "prev_columns", None)
         self._prev_columns = (
             None
@@ -265,6 +275,7 @@ class CSVTO:
         best_index = penalties.argmin(dim=1)
         xo = x.to(problem.dtype)
         best = xo[torch.arange(B, device=x.device), best_index]
+        self._ws = Workspace()
         total = time.perf_counter() - t_start
         return SolveResult(
             particles=xo,
@@ -347,7 +358,7 @@ class CSVTO:
         p = nv if cols is None else int(cols.numel())
         # cur and prev side by side in one buffer [cur | prev] (T, B, N, m, nv + p), so that the
         # diagonal Gram blocks are one product (KnotJacobian.joint).
-        both = torch.empty(T, B, N, m, nv + p, dtype=self.ldtype, device=self.device)
+        both = self._ws.get("jacobian", (T, B, N, m, nv + p), ev.eq, dtype=self.ldtype)
         cur, prev = both[..., :nv], both[..., nv:]
         cur[..., :ne, :].copy_(ev.eq_jac_cur.permute(2, 0, 1, 3, 4))
         cur[..., ne:, :].copy_(ev.ineq_jac_cur.permute(2, 0, 1, 3, 4))
@@ -374,7 +385,8 @@ class CSVTO:
 
     def _factor(self, jac: KnotJacobian) -> tuple[BlockCholesky, int]:
         t0 = time.perf_counter()
-        chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries)
+        workers = self.threads if jac.cur.shape[1] >= self.split_min else 1
+        chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, self._ws)
         self._factor_s += time.perf_counter() - t0
         return chol, int((chol.reg > self.reg).sum())
 

@@ -139,6 +139,27 @@ def test_batched_solve_equals_individual_solves_with_the_same_seeds() -> None:
     assert torch.equal(again.particles, batched.particles)
 
 
+def test_the_linalg_thread_split_gives_the_same_solve_bit_for_bit() -> None:
+    prob = SyntheticProblem(batch_size=3, horizon=4, knot_dim=8, num_eq=3, num_ineq=5, seed=2, dtype=F64)
+    seeds = [5, 6, 7]
+    one = solver(linalg_threads={"count": 1, "min_particles": 1}).solve(
+        prob, 8, generators=make_generators(seeds)
+    )
+    two = solver(linalg_threads={"count": 2, "min_particles": 1})
+    split = two.solve(prob, 8, generators=make_generators(seeds))
+    assert torch.equal(one.particles, split.particles) and torch.equal(one.slacks, split.slacks)
+    warm = two.solve(prob, 3, x0=split.particles, generators=make_generators(seeds), resample=True)
+    warm1 = solver(linalg_threads={"count": 1, "min_particles": 1}).solve(
+        prob, 3, x0=one.particles, generators=make_generators(seeds), resample=True
+    )
+    assert torch.equal(warm.particles, warm1.particles)
+
+
+def test_bad_linalg_thread_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="linalg_threads"):
+        solver(linalg_threads={"count": 0, "min_particles": 64})
+
+
 def test_solve_reduces_violation_on_a_synthetic_problem_and_warm_start_keeps_it_low() -> None:
     prob = SyntheticProblem(batch_size=2, horizon=6, knot_dim=12, num_eq=5, num_ineq=8, seed=2, dtype=F64)
     sol = solver()

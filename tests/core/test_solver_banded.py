@@ -7,7 +7,7 @@ import logging
 import pytest
 import torch
 
-from avo_core.solver.banded import KnotJacobian, dense_jacobian, factor_gram, project
+from avo_core.solver.banded import KnotJacobian, Workspace, _chunks, dense_jacobian, factor_gram, project
 
 F64 = torch.float64
 
@@ -147,3 +147,42 @@ def test_failed_factorisation_falls_back_to_more_regularisation(caplog: pytest.L
     resid = A @ to_particle_major(u) - to_particle_major(r)
     assert torch.isfinite(u).all()
     assert resid[0].abs().max() < 1e-8
+
+
+@pytest.mark.parametrize("make", [random_jacobian, low_rank_jacobian])
+def test_splitting_the_particles_over_threads_changes_no_bit(make) -> None:
+    jac = make(M=7, seed=9)  # 7 particles over 3 threads: slices of 2, 3 and 2
+    one = factor_gram(jac, 1e-6)
+    split = factor_gram(jac, 1e-6, workers=3)
+    assert split.workers == 3 and one.workers == 1
+    assert torch.equal(one.G, split.G) and torch.equal(one.WT, split.WT)
+    r = torch.randn(jac.horizon, 7, jac.rows, 3, generator=torch.Generator().manual_seed(8), dtype=F64)
+    assert torch.equal(one.solve(r), split.solve(r))
+
+
+def test_particle_slices_cover_the_batch_once() -> None:
+    assert _chunks(7, 3) == [slice(0, 2), slice(2, 5), slice(5, 7)]
+    assert _chunks(2, 4) == [slice(0, 1), slice(1, 2)]  # never an empty slice
+    assert _chunks(5, 1) == [slice(0, 5)]
+
+
+def test_workspace_reuses_a_buffer_until_its_shape_changes() -> None:
+    ws = Workspace()
+    like = torch.zeros(1, dtype=F64)
+    a = ws.get("g", (2, 3, 4, 5), like)
+    assert ws.get("g", (2, 3, 4, 5), like).data_ptr() == a.data_ptr()
+    b = ws.get("g", (2, 3, 4, 6), like)  # a new shape replaces the old buffer
+    assert tuple(b.shape) == (2, 3, 4, 6) and ws.get("g", (2, 3, 4, 6), like).data_ptr() == b.data_ptr()
+    c = ws.get("g", (2, 3, 4, 6), like, col_major=True)  # a different layout is a different buffer
+    assert c.data_ptr() != b.data_ptr() and c.stride()[-2:] == (1, 4)
+    assert ws.get("g", (2, 3, 4, 6), like, dtype=torch.float32).dtype == torch.float32
+
+
+def test_a_factor_in_a_workspace_equals_a_fresh_one() -> None:
+    ws = Workspace()
+    first = random_jacobian(seed=11)
+    factor_gram(first, 1e-6, ws=ws)  # leaves its blocks in the workspace buffers
+    jac = random_jacobian(seed=12)
+    fresh = factor_gram(jac, 1e-6)
+    reused = factor_gram(jac, 1e-6, ws=ws)
+    assert torch.equal(fresh.G, reused.G) and torch.equal(fresh.WT, reused.WT)
