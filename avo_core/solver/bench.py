@@ -11,7 +11,9 @@
   (``csvto_factor_iter_ms``, ``csvto_factor_problem_iter_ms_batched``): the block Cholesky
   is batched over particles, but on the CPU torch runs one LAPACK factorisation per particle
   and knot, so it bounds what batching can reach (with 32 problems the particles are split
-  over ``solver.linalg_threads`` threads, one LAPACK call stream per core).
+  over ``solver.linalg_threads`` threads, one LAPACK call stream per core;
+  ``csvto_linalg_split_speedup_batched`` is the solver time without that split over the time
+  with it, from alternating solves).
 
 Each figure is the median over repeats of (wall time of a solve / iterations).
 """
@@ -105,7 +107,23 @@ def csvto(args: argparse.Namespace) -> dict[str, float]:
             out["csvto_solver_only_problem_iter_ms_batched"] = round(t["solver"] / B, 3)
             out["csvto_evaluate_problem_iter_ms_batched"] = round(t["evaluate"] / B, 3)
             out["csvto_factor_problem_iter_ms_batched"] = round(t["factor"] / B, 3)
+            out["csvto_linalg_split_speedup_batched"] = _split_speedup(cfg["solver"], solver, problem)
     return out
+
+
+def _split_speedup(cfg: Any, solver: CSVTO, problem: Any) -> float:
+    """Solver time (all but the problem's evaluate) with the linear algebra on one thread over
+    the time with it split over ``linalg_threads``: the same solves, alternating, so that the
+    ratio holds however busy the machine is."""
+    threads = dict(cfg["linalg_threads"], count=1)
+    one = CSVTO(dict(cfg, linalg_threads=threads), device=solver.device)
+    one.solve(problem, 2, generators=make_generators(range(problem.batch_size), one.device))  # warm-up
+    times: dict[str, list[float]] = {"one": [], "split": []}
+    for _ in range(REPEATS):
+        for name, s in (("one", one), ("split", solver)):
+            res = s.solve(problem, ITERS, generators=make_generators(range(problem.batch_size), s.device))
+            times[name].append(res.timing["solver"])
+    return round(statistics.median(times["one"]) / statistics.median(times["split"]), 3)
 
 
 def value_overhead(args: argparse.Namespace) -> dict[str, float]:
