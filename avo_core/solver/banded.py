@@ -30,9 +30,10 @@ dimension K: ``(T, M, m, K)``.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import torch
@@ -94,18 +95,41 @@ _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
 
 
+def _forget_pools() -> None:
+    # A forked child has the parent's executors but none of their threads: it must make its own.
+    global _POOLS_LOCK
+    _POOLS.clear()
+    _POOLS_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pools)
+
+
 def _pool(workers: int) -> ThreadPoolExecutor:
+    """The process's pool of ``workers`` linear-algebra threads, started on first use.
+
+    Each worker runs its kernels on one thread (the workers already share the cores; kernels
+    that each fan out over all of them run slower). torch keeps the thread count it was last
+    given process-wide and every new thread starts with it, so all workers are started and
+    set before the caller's count is put back.
+    """
     with _POOLS_LOCK:
-        if workers not in _POOLS:
-            _POOLS[workers] = ThreadPoolExecutor(
-                max_workers=workers, thread_name_prefix="avo-linalg", initializer=_single_threaded
-            )
-        return _POOLS[workers]
+        pool = _POOLS.get(workers)
+        if pool is None:
+            before = torch.get_num_threads()
+            pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="avo-linalg")
+            started = threading.Barrier(workers)
+            for f in [pool.submit(_start_worker, started) for _ in range(workers)]:
+                f.result()
+            torch.set_num_threads(before)
+            _POOLS[workers] = pool
+        return pool
 
 
-def _single_threaded() -> None:
-    # The workers already share the cores: their own kernels must not each fan out over all of them.
+def _start_worker(started: threading.Barrier) -> None:
     torch.set_num_threads(1)
+    torch.ones(1 << 16).sum()  # a parallel kernel: fixes this thread's count before it is put back
+    started.wait()  # one task per thread: every worker thread is started before any returns
 
 
 def _chunks(M: int, workers: int) -> list[slice]:
@@ -121,13 +145,22 @@ def _run_split(fn: Callable[[slice], None], M: int, workers: int) -> None:
     The knot recursions of the block Cholesky are sequential, and torch runs their batched
     LAPACK calls (potrf, trsm) one matrix after another on one core: slices of the
     particles on separate threads (torch releases the GIL inside its kernels) use the other
-    cores. Particles are independent, so the result does not depend on the split.
+    cores. Particles are independent, so the result does not depend on the split. The
+    caller's grad and inference modes (thread-local in torch) hold in the workers too; an
+    error in one slice is raised once every slice has stopped.
     """
     parts = _chunks(M, workers)
     if len(parts) == 1:
         fn(parts[0])
         return
-    futures = [_pool(len(parts)).submit(fn, s) for s in parts]
+    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
+
+    def run(sl: slice) -> None:
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            fn(sl)
+
+    futures = [_pool(workers).submit(run, sl) for sl in parts]
+    wait(futures)
     for f in futures:
         f.result()
 

@@ -208,7 +208,7 @@ class CSVTO:
         self._eval_s = 0.0
         self._extra_s = 0.0
         self._factor_s = 0.0
-        self._ws = Workspace()  # this solve's reused iteration buffers, dropped when it returns
+        ws = Workspace()  # this solve's reused iteration buffers (a local: solves may run concurrently)
         declared = getattr(problem, "prev_columns", None)
         self._prev_columns = (
             None
@@ -242,7 +242,7 @@ class CSVTO:
         ev = self._evaluate(problem, x, jacobians=resample, extra_costs=extra_costs)
         z = torch.sqrt(2.0 * ev.ineq.abs()).clamp_(max=self.slack_clamp).to(self.dtype)
         if resample:
-            xr, zr = self._resample(ev, x.to(self.ldtype), z.to(self.ldtype), generators, ne)
+            xr, zr = self._resample(ev, x.to(self.ldtype), z.to(self.ldtype), generators, ne, ws)
             x, z = xr.to(self.dtype), zr.to(self.dtype)
             x = torch.clamp(x, lo, hi)
             z = z.clamp(-self.slack_clamp, self.slack_clamp)
@@ -257,7 +257,7 @@ class CSVTO:
             ev = self._evaluate(problem, x, jacobians=True, extra_costs=extra_costs)
             _record(hist, ev)
             gamma = (k / (iterations - 1)) if anneal else 1.0
-            dl, nfb = self._direction(ev, x.to(self.ldtype), z.to(self.ldtype), gamma, ne, held)
+            dl, nfb = self._direction(ev, x.to(self.ldtype), z.to(self.ldtype), gamma, ne, ws, held)
             d = dl.to(self.dtype)
             fallbacks += nfb
             x_new = x - self.step_size * d[..., :nv]
@@ -275,7 +275,6 @@ class CSVTO:
         best_index = penalties.argmin(dim=1)
         xo = x.to(problem.dtype)
         best = xo[torch.arange(B, device=x.device), best_index]
-        self._ws = Workspace()
         total = time.perf_counter() - t_start
         return SolveResult(
             particles=xo,
@@ -334,7 +333,9 @@ class CSVTO:
         self._eval_s += time.perf_counter() - t0
         return out
 
-    def _jacobian(self, ev: Evaluation, z: Tensor, ne: int, held: Tensor | None = None) -> KnotJacobian:
+    def _jacobian(
+        self, ev: Evaluation, z: Tensor, ne: int, ws: Workspace, held: Tensor | None = None
+    ) -> KnotJacobian:
         """Knot-major float64 Jacobian blocks (T, B*N, m, nv) of the evaluation, slacks z (B, N, T, ni).
 
         held (B, N, T, nv): variables held at a bound; their Jacobian columns are dropped so
@@ -358,7 +359,7 @@ class CSVTO:
         p = nv if cols is None else int(cols.numel())
         # cur and prev side by side in one buffer [cur | prev] (T, B, N, m, nv + p), so that the
         # diagonal Gram blocks are one product (KnotJacobian.joint).
-        both = self._ws.get("jacobian", (T, B, N, m, nv + p), ev.eq, dtype=self.ldtype)
+        both = ws.get("jacobian", (T, B, N, m, nv + p), ev.eq, dtype=self.ldtype)
         cur, prev = both[..., :nv], both[..., nv:]
         cur[..., :ne, :].copy_(ev.eq_jac_cur.permute(2, 0, 1, 3, 4))
         cur[..., ne:, :].copy_(ev.ineq_jac_cur.permute(2, 0, 1, 3, 4))
@@ -383,15 +384,25 @@ class CSVTO:
         flat = both.view(T, B * N, m, nv + p)
         return KnotJacobian(cur=flat[..., :nv], prev=flat[..., nv:], z=zt, ne=ne, prev_cols=cols, joint=flat)
 
-    def _factor(self, jac: KnotJacobian) -> tuple[BlockCholesky, int]:
+    def _factor(self, jac: KnotJacobian, ws: Workspace) -> tuple[BlockCholesky, int]:
         t0 = time.perf_counter()
-        workers = self.threads if jac.cur.shape[1] >= self.split_min else 1
-        chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, self._ws)
+        # The split is for the CPU's LAPACK loops; on a GPU one batched launch is better.
+        split = self.device.type == "cpu" and jac.cur.shape[1] >= self.split_min
+        chol = factor_gram(
+            jac, self.reg, self.fallback_factor, self.fallback_tries, self.threads if split else 1, ws
+        )
         self._factor_s += time.perf_counter() - t0
         return chol, int((chol.reg > self.reg).sum())
 
     def _direction(
-        self, ev: Evaluation, x: Tensor, z: Tensor, gamma: float, ne: int, held: Tensor | None = None
+        self,
+        ev: Evaluation,
+        x: Tensor,
+        z: Tensor,
+        gamma: float,
+        ne: int,
+        ws: Workspace,
+        held: Tensor | None = None,
     ) -> tuple[Tensor, int]:
         """The CSVTO step d (B, N, T, nv + ni) and the number of factorisation fallbacks.
 
@@ -402,8 +413,8 @@ class CSVTO:
         B, N, T, nv = x.shape
         ni = z.shape[-1]
         M = B * N
-        jac = self._jacobian(ev, z, ne, held)
-        chol, nfb = self._factor(jac)
+        jac = self._jacobian(ev, z, ne, ws, held)
+        chol, nfb = self._factor(jac, ws)
         C = torch.cat([ev.eq, ev.ineq + 0.5 * z.square()], dim=-1)  # (B, N, T, m)
 
         # Kernel on the flattened trajectories.
@@ -454,7 +465,13 @@ class CSVTO:
         return d * scale, nfb
 
     def _resample(
-        self, ev: Evaluation, x: Tensor, z: Tensor, generators: Sequence[torch.Generator], ne: int
+        self,
+        ev: Evaluation,
+        x: Tensor,
+        z: Tensor,
+        generators: Sequence[torch.Generator],
+        ne: int,
+        ws: Workspace,
     ) -> tuple[Tensor, Tensor]:
         """Resample particles by penalty, then add tangent-projected Gaussian noise."""
         B, N, T, nv = x.shape
@@ -475,8 +492,8 @@ class CSVTO:
         idx = torch.stack(idx_list)
         noise = torch.stack(noise_list)
         flat = (idx + N * torch.arange(B, device=idx.device)[:, None]).reshape(-1)  # (B*N,)
-        jac = self._jacobian(ev, z, ne).select(flat)
-        chol, _ = self._factor(jac)
+        jac = self._jacobian(ev, z, ne, ws).select(flat)
+        chol, _ = self._factor(jac, ws)
         nt = noise.permute(2, 0, 1, 3).reshape(T, B * N, nv + ni, 1)
         nx, nz = project(jac, chol, nt[:, :, :nv], nt[:, :, nv:])
         proj = torch.cat([nx, nz], dim=-2).view(T, B, N, nv + ni).permute(1, 2, 0, 3)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import threading
 import time
 
 import pytest
@@ -153,6 +154,26 @@ def test_the_linalg_thread_split_gives_the_same_solve_bit_for_bit() -> None:
         prob, 3, x0=one.particles, generators=make_generators(seeds), resample=True
     )
     assert torch.equal(warm.particles, warm1.particles)
+
+
+def test_one_solver_instance_can_solve_from_two_threads_at_once() -> None:
+    sol = solver(linalg_threads={"count": 2, "min_particles": 1})
+    probs = [
+        SyntheticProblem(batch_size=2, horizon=4, knot_dim=8, num_eq=3, num_ineq=5, seed=s, dtype=F64)
+        for s in (3, 4)
+    ]
+    alone = [sol.solve(p, 8, generators=make_generators([1, 2])).particles for p in probs]
+    together: dict[int, torch.Tensor] = {}
+
+    def run(i: int) -> None:
+        together[i] = sol.solve(probs[i], 8, generators=make_generators([1, 2])).particles
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert all(torch.equal(together[i], alone[i]) for i in range(2))
 
 
 def test_bad_linalg_thread_settings_are_refused() -> None:

@@ -3,11 +3,22 @@
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import threading
+import time
 
 import pytest
 import torch
 
-from avo_core.solver.banded import KnotJacobian, Workspace, _chunks, dense_jacobian, factor_gram, project
+from avo_core.solver.banded import (
+    KnotJacobian,
+    Workspace,
+    _chunks,
+    _run_split,
+    dense_jacobian,
+    factor_gram,
+    project,
+)
 
 F64 = torch.float64
 
@@ -186,3 +197,62 @@ def test_a_factor_in_a_workspace_equals_a_fresh_one() -> None:
     fresh = factor_gram(jac, 1e-6)
     reused = factor_gram(jac, 1e-6, ws=ws)
     assert torch.equal(fresh.G, reused.G) and torch.equal(fresh.WT, reused.WT)
+
+
+def test_threads_started_after_the_pool_keep_the_callers_thread_count() -> None:
+    torch.set_num_threads(2)  # the fixture puts 1 back afterwards
+    seen: dict[str, int] = {}
+
+    def record(sl: slice) -> None:
+        seen[f"worker{sl.start}"] = torch.get_num_threads()
+
+    _run_split(record, 5, 5)  # a pool of a size no other test uses: created here
+    later = threading.Thread(target=lambda: seen.__setitem__("later", torch.get_num_threads()))
+    later.start()
+    later.join()
+    assert seen.pop("later") == 2 and torch.get_num_threads() == 2
+    assert set(seen.values()) == {1}, seen  # the workers themselves run single-threaded kernels
+
+
+def _split_in_child(queue) -> None:
+    jac = random_jacobian(M=4, seed=3)
+    queue.put(float(factor_gram(jac, 1e-6, workers=2).G.sum()))
+
+
+def test_a_forked_child_makes_its_own_worker_threads() -> None:
+    jac = random_jacobian(M=4, seed=3)
+    expected = float(factor_gram(jac, 1e-6, workers=2).G.sum())  # the parent's pool exists now
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_split_in_child, args=(queue,))
+    child.start()
+    child.join(timeout=60)
+    if child.is_alive():
+        child.kill()
+        pytest.fail("the forked child hung on the parent's worker pool")
+    assert child.exitcode == 0 and queue.get(timeout=5) == expected
+
+
+def test_inference_mode_and_no_grad_hold_in_the_workers() -> None:
+    jac = random_jacobian(M=6, seed=4)
+    r = torch.randn(jac.horizon, 6, jac.rows, 2, generator=torch.Generator().manual_seed(1), dtype=F64)
+    ref = factor_gram(jac, 1e-6).solve(r)
+    with torch.inference_mode():
+        assert torch.equal(factor_gram(jac, 1e-6, workers=2).solve(r), ref)
+    grad_jac = KnotJacobian(jac.cur.clone().requires_grad_(True), jac.prev, jac.z, jac.ne)
+    with torch.no_grad():
+        assert torch.equal(factor_gram(grad_jac, 1e-6, workers=2).solve(r), ref)
+
+
+def test_an_error_in_one_slice_is_raised_once_every_slice_has_stopped() -> None:
+    finished: list[int] = []
+
+    def work(sl: slice) -> None:
+        if sl.start == 0:
+            raise RuntimeError("slice 0 failed")
+        time.sleep(0.3)
+        finished.append(sl.start)
+
+    with pytest.raises(RuntimeError, match="slice 0 failed"):
+        _run_split(work, 2, 2)
+    assert finished == [1]  # the other slice was not still writing when the error arrived
