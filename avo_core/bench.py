@@ -19,6 +19,19 @@ from typing import Any
 Benchmark = Callable[[argparse.Namespace], dict[str, Any]]
 
 
+def best_ms(fn: Callable[[], object], repeats: int, inner: int = 5) -> float:
+    """Milliseconds per call of fn: the best of ``repeats`` timings of ``inner`` calls each,
+    after one warm-up call (on a shared machine the minimum is the least disturbed run)."""
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / inner)
+    return best * 1e3
+
+
 def collect_benchmarks() -> dict[str, Benchmark]:
     found: dict[str, Benchmark] = {}
     for ep in sorted(entry_points(group="avo.benchmarks"), key=lambda e: e.name):

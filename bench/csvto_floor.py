@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-from collections.abc import Callable
 
 import torch
 
+from avo_core.bench import best_ms
 from avo_core.config import load_config
 from avo_core.solver.banded import _run_split
 from avo_core.solver.bench import N, T, _turn_problem
@@ -34,17 +33,6 @@ from avo_core.task.spec import task_from_config
 
 # The design's targets (ARCHITECTURE.md, performance targets), ms per problem-iteration.
 TARGET_MS = {1: 15.0, 32: 2.0}
-
-
-def best_ms(fn: Callable[[], object], repeats: int, inner: int = 3) -> float:
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / inner)
-    return best * 1e3
 
 
 def main() -> None:
@@ -81,12 +69,14 @@ def main() -> None:
 
         _run_split(part, M, workers)
 
+    def gram_product() -> None:
+        torch.matmul(joint, joint.transpose(-1, -2), out=prod)
+
     per = float(args.batch)
     parts = {
-        "evaluate_ms": best_ms(lambda: problem.evaluate(x, jacobians=True), args.repeats) / per,
-        "gram_ms": best_ms(lambda: torch.matmul(joint, joint.transpose(-1, -2), out=prod), args.repeats)
-        / per,
-        "cholesky_ms": best_ms(cholesky, args.repeats) / per,
+        "evaluate_ms": best_ms(lambda: problem.evaluate(x, jacobians=True), args.repeats, inner=3) / per,
+        "gram_ms": best_ms(gram_product, args.repeats, inner=3) / per,
+        "cholesky_ms": best_ms(cholesky, args.repeats, inner=3) / per,
     }
     floor = sum(parts.values())
     target = TARGET_MS.get(args.batch)

@@ -13,26 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
-from collections.abc import Callable
 
 import pytorch_kinematics as pk
 import torch
 
+from avo_core.bench import best_ms
 from avo_core.config import load_config
 from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots import allegro
-
-
-def best_ms(fn: Callable[[], object], repeats: int, inner: int = 5) -> float:
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / inner)
-    return best * 1e3
 
 
 def main() -> None:
