@@ -37,13 +37,14 @@ slack_clamp: 1.0e3
 # A = dC dC^T + regularisation * I, factorised in linalg_dtype.
 regularisation: 1.0e-6
 linalg_dtype: float64
-# Ours: the block-Cholesky knot recursions (factorisation and solves) run on `count` threads,
-# each on a slice of the particles, when a solve has at least `min_particles` of them (all
-# problems of a batch together): torch runs their batched LAPACK calls one matrix at a time
-# on one core. The result does not depend on the split. Below min_particles the threads'
-# hand-offs cost more than they save.
+# Ours: the block-Cholesky knot recursions (factorisation and solves) run on `count` threads
+# (0: as many as torch uses, torch.get_num_threads(), so OMP_NUM_THREADS=1 keeps a solve on
+# one core), each on a slice of the particles, when a solve has at least `min_particles` of
+# them (all problems of a batch together; CPU only): torch runs their batched LAPACK calls
+# one matrix at a time on one core. The result does not depend on the split. Below
+# min_particles the threads' hand-offs cost more than they save.
 linalg_threads:
-  count: 2
+  count: 0
   min_particles: 64
 fallback:
   # When a Cholesky factorisation fails (rounding only: A is positive definite), that

@@ -172,10 +172,10 @@ class CSVTO:
         threads = cfg["linalg_threads"]
         self.threads = int(threads["count"])
         self.split_min = int(threads["min_particles"])
-        if self.threads < 1 or self.split_min < 1:
+        if self.threads < 0 or self.split_min < 1:
             raise ValueError(
-                f"solver.linalg_threads.count and .min_particles must be >= 1, got {self.threads} and "
-                f"{self.split_min}"
+                f"solver.linalg_threads.count must be >= 0 (0: torch's thread count) and .min_particles "
+                f">= 1, got {self.threads} and {self.split_min}"
             )
         if cfg["linalg_dtype"] not in _DTYPES:
             raise ValueError(
@@ -388,9 +388,8 @@ class CSVTO:
         t0 = time.perf_counter()
         # The split is for the CPU's LAPACK loops; on a GPU one batched launch is better.
         split = self.device.type == "cpu" and jac.cur.shape[1] >= self.split_min
-        chol = factor_gram(
-            jac, self.reg, self.fallback_factor, self.fallback_tries, self.threads if split else 1, ws
-        )
+        workers = (self.threads or torch.get_num_threads()) if split else 1
+        chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, ws)
         self._factor_s += time.perf_counter() - t0
         return chol, int((chol.reg > self.reg).sum())
 

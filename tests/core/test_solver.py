@@ -176,9 +176,32 @@ def test_one_solver_instance_can_solve_from_two_threads_at_once() -> None:
     assert all(torch.equal(together[i], alone[i]) for i in range(2))
 
 
+def test_linalg_threads_zero_follows_torchs_thread_count(monkeypatch) -> None:
+    seen: list[int] = []
+    real = csvto_mod.factor_gram
+
+    def spy(jac, reg, fallback_factor, max_tries, workers=1, ws=None):
+        seen.append(workers)
+        return real(jac, reg, fallback_factor, max_tries, workers, ws)
+
+    monkeypatch.setattr(csvto_mod, "factor_gram", spy)
+    prob = SyntheticProblem(batch_size=2, horizon=3, knot_dim=6, num_eq=2, num_ineq=3, seed=1, dtype=F64)
+    follow = solver(linalg_threads={"count": 0, "min_particles": 16})  # 2 problems x 8 particles
+    for n in (1, 2):
+        torch.set_num_threads(n)  # the fixture puts 1 back afterwards
+        seen.clear()
+        follow.solve(prob, 2)
+        assert set(seen) == {n}
+    seen.clear()
+    solver(linalg_threads={"count": 0, "min_particles": 17}).solve(prob, 2)  # too few particles to split
+    assert set(seen) == {1}
+
+
 def test_bad_linalg_thread_settings_are_refused() -> None:
     with pytest.raises(ValueError, match="linalg_threads"):
-        solver(linalg_threads={"count": 0, "min_particles": 64})
+        solver(linalg_threads={"count": -1, "min_particles": 64})
+    with pytest.raises(ValueError, match="linalg_threads"):
+        solver(linalg_threads={"count": 0, "min_particles": 0})
 
 
 def test_solve_reduces_violation_on_a_synthetic_problem_and_warm_start_keeps_it_low() -> None:
