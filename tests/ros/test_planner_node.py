@@ -147,8 +147,10 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
 
     ended = (TaskEvent.FINISHED, TaskEvent.ABORTED)
     assert graph.spin_until(lambda: any(e.event in ended for e in events), timeout=150), tail()
-    # every plan / diagnostics message of the 25 actions arrives (the observer may lag behind)
-    graph.spin_until(lambda: len(plans) >= 25 and len(diags) >= 25, timeout=10)
+    # every plan / diagnostics message and joint command of the 25 actions arrives (the observer
+    # may lag behind: a reliable sample lost on a loaded machine is repaired only after the
+    # writer's next heartbeat, which can be after the task has finished)
+    graph.spin_until(lambda: len(plans) >= 25 and len(diags) >= 25 and len(cmds) >= 25, timeout=10)
     graph.spin_for(0.3)
     kinds = [e.event for e in events]
     assert kinds[-1] == TaskEvent.FINISHED, [(e.event, e.subtask, e.step, e.detail) for e in events[-5:]]
@@ -180,7 +182,7 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     assert not np.any(plans[0].contact_forces)
     assert np.any(plans[-12].contact_forces)
     planner_cmds = cmds[-25:]
-    assert len(cmds) >= 25
+    assert len(cmds) >= 25, [c.header.stamp.sec + 1e-9 * c.header.stamp.nanosec for c in cmds]
     lo, hi = (t.numpy() for t in allegro.joint_limits(dtype=torch.float64))
     for c in planner_cmds:
         assert list(c.name) == list(JOINT_NAMES)
