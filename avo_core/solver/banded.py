@@ -52,8 +52,8 @@ class Workspace:
     The big per-iteration tensors (the knot-major Jacobian, the Gram blocks and their
     factor: some 80-90 MB each at 32 problems x 8 particles) are above glibc's largest mmap
     threshold (32 MB), so each fresh one is new memory from the kernel, zeroed and faulted
-    in page by page on first write: that cost as much as a third of the copy or product
-    that filled it. Reusing the same buffer every iteration keeps its pages mapped.
+    in page by page on first write: filling a fresh 81 MB buffer took 21 ms here, filling a
+    reused one 5 ms. Reusing the same buffer every iteration keeps its pages mapped.
 
     A buffer handed out under a name is valid until the next ``get`` of that name.
     """
@@ -102,7 +102,8 @@ def _forget_pools() -> None:
     _POOLS_LOCK = threading.Lock()
 
 
-os.register_at_fork(after_in_child=_forget_pools)
+if hasattr(os, "register_at_fork"):  # POSIX
+    os.register_at_fork(after_in_child=_forget_pools)
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
