@@ -69,8 +69,12 @@ class Workspace:
         dtype: torch.dtype | None = None,
         col_major: bool = False,
     ) -> Tensor:
-        """An uninitialised buffer (shape, dtype or like's, on like's device); col_major: its
-        matrices (last two dims) column-major, as _col_major."""
+        """An uninitialised buffer (shape, dtype or like's, on like's device).
+
+        col_major: its matrices (last two dims) are column-major. LAPACK works on column-major
+        matrices: ``cholesky_ex`` and ``solve_triangular`` write into such an ``out=`` in
+        place, where a row-major one costs them a temporary and a copy.
+        """
         dtype = like.dtype if dtype is None else dtype
         stored = (*shape[:-2], shape[-1], shape[-2]) if col_major else tuple(shape)
         key = f"{name}/{'F' if col_major else 'C'}"
@@ -84,11 +88,8 @@ class Workspace:
 def _buffer(
     ws: Workspace | None, name: str, shape: tuple[int, ...], like: Tensor, col_major: bool = False
 ) -> Tensor:
-    if ws is not None:
-        return ws.get(name, shape, like, col_major=col_major)
-    if col_major:
-        return like.new_empty(*shape[:-2], shape[-1], shape[-2]).transpose(-1, -2)
-    return like.new_empty(shape)
+    """A buffer from ws, or (no workspace) a fresh one of the same layout."""
+    return (ws if ws is not None else Workspace()).get(name, shape, like, col_major=col_major)
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
@@ -309,7 +310,7 @@ class BlockCholesky:
 
     def solve(self, r: Tensor) -> Tensor:
         """A^{-1} r for r (T, M, m, K) -> (T, M, m, K)."""
-        y = _col_major(r)
+        y = _buffer(None, "solve", tuple(r.shape), r, col_major=True)
         U = self.U
 
         def part(s: slice) -> None:
@@ -339,15 +340,6 @@ def _solve_into(G: Tensor, WT: Tensor, U: Tensor | None, r: Tensor, y: Tensor) -
         else:
             rhs = torch.baddbmm(y[t], WT[t], U[t + 1].transpose(-1, -2) @ u[t + 1], alpha=-1.0)
         torch.linalg.solve_triangular(G[t].transpose(-1, -2), rhs, upper=True, out=u[t])
-
-
-def _col_major(like: Tensor) -> Tensor:
-    """An uninitialised tensor shaped like ``like`` whose matrices (last two dims) are column-major.
-
-    LAPACK works on column-major matrices: ``cholesky_ex`` and ``solve_triangular`` write into
-    such an ``out=`` in place, where a row-major one costs them a temporary and a copy.
-    """
-    return like.new_empty(*like.shape[:-2], like.shape[-1], like.shape[-2]).transpose(-1, -2)
 
 
 def _factor_once(
