@@ -331,6 +331,10 @@ def run_evaluation(
             plan.valid_bytes = _append_lines(plan.trials_path, plan.valid_bytes, lines)
             plan.done.extend(lines)
     finally:
+        if plan.trials_path.exists():
+            # The file is the record: an interrupt that lands after a batch's lines are written
+            # (during the fsync, say) but before they are counted must not hide them.
+            plan.done, plan.valid_bytes = read_trials(plan.trials_path)
         summary = summarize(plan, time.perf_counter() - t_start)
         _write_json_atomic(plan.out / SUMMARY_FILE, summary)
     return summary

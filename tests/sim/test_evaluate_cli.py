@@ -89,6 +89,27 @@ def test_unwritable_output_and_bad_params_are_refused(tmp_path, capsys):
     assert "--params" in err and "num_particels" in err
 
 
+def test_an_interrupt_after_the_write_still_counts_the_batch(tmp_path, params, capsys, monkeypatch):
+    """Ctrl-C that lands once a batch's lines are on disk but before they are counted (in the
+    fsync, say) reports and summarises what the file holds, not what was counted in memory."""
+    from avo_core.eval import experiment
+
+    append = experiment._append_lines
+
+    def append_then_interrupt(*args, **kwargs):
+        append(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiment, "_append_lines", append_then_interrupt)
+    out = tmp_path / "ev"
+    argv = ["evaluate", "--method", "to", "--budget", "low", "--seed", "7", "--trials", "2"]
+    assert main([*argv, "--batch", "1", "--out", str(out), "--params", params]) == 130
+    assert "1 of 2 trials are saved" in capsys.readouterr().err
+    assert [t["seed"] for t in _lines(out / "trials.jsonl")] == [7]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is False and summary["trials"] == 1
+
+
 def test_evaluate_interrupt_resume_render_and_demo(tmp_path, params, capsys):
     out = tmp_path / "ev"
     argv = ["evaluate", "--method", "to", "--budget", "low", "--seed", "3", "--out", str(out)]
