@@ -31,6 +31,8 @@ from avo_msgs.srv import EvaluateValue
 from rclpy.client import Client
 from torch import Tensor
 
+from avo_ros.common import float64_field, uint32_field
+
 STATE_DIM = 15
 
 
@@ -123,9 +125,9 @@ class RemoteValueCost:
             raise ValueServiceError(f"service {name} is not available (is the value server running?)")
         req = EvaluateValue.Request()
         req.mode = self.mode
-        req.states = states.astype(float).reshape(-1)
-        req.knot_indices = knots.astype(np.uint32)
-        req.zeta = zeta.astype(float).reshape(-1)
+        req.states = float64_field(states)
+        req.knot_indices = uint32_field(knots)
+        req.zeta = float64_field(zeta)
         req.want_gradients = True
         done = threading.Event()
         future = self.client.call_async(req)

@@ -25,7 +25,7 @@ from rclpy.node import Node
 
 from avo_core.value import ValueEnsemble, load_mode_ensembles
 from avo_rclpy import run_node
-from avo_ros.common import node_options
+from avo_ros.common import float64_field, node_options
 
 
 class ValueServerNode(Node):
@@ -103,13 +103,13 @@ class ValueServerNode(Node):
             )
         response.success = True
         response.message = ""
-        response.mean = st.mean.double().numpy()
-        response.variance = st.variance.double().numpy()
+        response.mean = float64_field(st.mean.double().numpy())
+        response.variance = float64_field(st.variance.double().numpy())
         response.ensemble_size = ens.num_members
         if request.want_gradients:
             assert st.mean_grad is not None and st.variance_grad is not None
-            response.mean_grad = st.mean_grad.double().reshape(-1).numpy()
-            response.variance_grad = st.variance_grad.double().reshape(-1).numpy()
+            response.mean_grad = float64_field(st.mean_grad.double().numpy())
+            response.variance_grad = float64_field(st.variance_grad.double().numpy())
         self.served += 1
         return response
 

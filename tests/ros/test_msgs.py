@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 import rclpy
 from avo_msgs.msg import ContactMode
@@ -93,3 +94,18 @@ def test_contact_mode_topic_and_evaluate_value_service(context) -> None:
         executor.shutdown()
         talker.destroy_node()
         listener.destroy_node()
+
+
+def test_array_fields_keep_every_value_and_refuse_what_does_not_fit() -> None:
+    from avo_ros.common import float64_field, uint32_field
+
+    values = np.array([[0.5, -1e-300], [np.inf, 1e300]])
+    req = EvaluateValue.Request()
+    req.states = float64_field(values)
+    assert req.states.typecode == "d" and list(req.states) == [0.5, -1e-300, np.inf, 1e300]
+    req.knot_indices = uint32_field(np.array([0, 7, 2**32 - 1]))
+    assert req.knot_indices.typecode == "I" and list(req.knot_indices) == [0, 7, 2**32 - 1]
+    for bad in ([-1], [2**32]):
+        with pytest.raises(ValueError, match="uint32"):
+            uint32_field(np.array(bad))
+    assert len(float64_field(np.zeros((0, 15)))) == 0
