@@ -59,6 +59,7 @@ from avo_msgs.srv import EvaluateValue
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.context import Context
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectoryPoint
@@ -141,8 +142,13 @@ class PlannerNode(Node):
         self.method, remote_subtasks = resolve_method(cfg, self.task)
         ros = cfg["ros"]
         topics, qos = ros["topics"], ros["qos"]
+        # Commands are not latched: one sent before a reader is matched never reaches it, so every
+        # change of the matched readers is logged (on the hardware: is the hand's driver listening?).
         self.cmd_pub = self.create_publisher(
-            JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
+            JointState,
+            topics["joint_cmd"],
+            reliable_qos(qos["command_depth"]),
+            event_callbacks=PublisherEventCallbacks(matched=self._on_cmd_matched),
         )
         self.plan_pub = self.create_publisher(Plan, topics["plan"], latched_qos(qos["plan_depth"]))
         self.diag_pub = self.create_publisher(
@@ -195,6 +201,9 @@ class PlannerNode(Node):
         )
 
     # ------------------------------------------------------------- executor side
+    def _on_cmd_matched(self, status: Any) -> None:
+        self.get_logger().info(f"{self.cmd_pub.topic_name}: {status.current_count} matched subscriber(s)")
+
     def _on_state(self, msg: TaskState) -> None:
         if msg.valid:
             with self._cond:

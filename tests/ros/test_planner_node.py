@@ -132,10 +132,22 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
         ),
         timeout=120,
     ), tail()
-    # Joint commands are not latched: the reader must be matched to both writers (the planner's
-    # and the sequencer's) before the task starts, or the pregrasp's command can be missed.
-    matched = lambda: cmd_sub.get_publisher_count() >= 2  # noqa: E731
-    assert graph.spin_until(matched, timeout=30), cmd_sub.get_publisher_count()
+
+    # Joint commands are not latched: before the task starts, this reader must be matched to both
+    # writers (the planner's and the sequencer's), and the planner's writer to every reader (this
+    # one, the sim bridge's and the sequencer's). Matching is per side: a reader that sees the
+    # writer may not yet be seen by it, and then the pregrasp's command is lost. The planner logs
+    # its side.
+    def matched() -> bool:
+        counts = [
+            int(ln.rsplit(": ", 1)[1].split()[0])
+            for ln in lines
+            if "[avo_ros.planner_node]" in ln and "matched subscriber(s)" in ln
+        ]
+        readers = len(io.get_subscriptions_info_by_topic(TOPICS["joint_cmd"]))
+        return cmd_sub.get_publisher_count() >= 2 and readers >= 3 and bool(counts) and counts[-1] >= readers
+
+    assert graph.spin_until(matched, timeout=30), (cmd_sub.get_publisher_count(), tail())
     types = dict(io.get_topic_names_and_types())
     assert types[TOPICS["plan"]] == ["avo_msgs/msg/Plan"]
     assert types[TOPICS["diagnostics"]] == ["diagnostic_msgs/msg/DiagnosticArray"]
