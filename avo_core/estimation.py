@@ -225,6 +225,28 @@ class EstimatorConfig:
         return out
 
 
+class Pacer:
+    """Decides which of a faster stream's instants to act on, for ``rate`` actions per second.
+
+    ``due(now)`` is true at most once per period on average: the schedule advances by whole
+    periods, so a 333 Hz input paced to 100 Hz acts at 100 Hz on the average (every third or
+    fourth sample), not at the 83 Hz that "at least a period since the last one" would give.
+    A gap longer than a period (the input paused) restarts the schedule at the next instant.
+    """
+
+    def __init__(self, rate: float) -> None:
+        if not rate > 0:
+            raise ValueError(f"rate must be > 0 Hz, got {rate}")
+        self.period = 1.0 / float(rate)
+        self._next = -math.inf
+
+    def due(self, now: float) -> bool:
+        if now < self._next - 1e-9:
+            return False
+        self._next = self._next + self.period if now - self._next < self.period else now + self.period
+        return True
+
+
 class StateFuser:
     """Keeps the newest joint and mocap samples (with their receive times) and fuses them.
 

@@ -7,7 +7,6 @@ import array
 from typing import Any
 
 import numpy as np
-
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 

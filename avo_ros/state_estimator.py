@@ -2,10 +2,12 @@
 
 Subscribes (sensor-data QoS) to the hand's ``sensor_msgs/JointState`` and the mocap
 ``geometry_msgs/TransformStamped`` of the screwdriver, fuses them with
-:class:`avo_core.estimation.StateFuser` and publishes a TaskState on every joint_states
-message (reliable, depth 1). If joint_states stop, a watchdog timer keeps publishing, then
-invalid, so consumers see the fault. Ages are measured on this node's clock from the
-receive time of each sample. Every change of the invalid reason is logged once.
+:class:`avo_core.estimation.StateFuser` and publishes a TaskState on the joint_states
+messages, at most ``ros.estimator.publish_rate_hz`` a second (reliable, depth 1); every
+sample is fused, so a publication carries the newest of each. If joint_states stop, a
+watchdog timer keeps publishing, then invalid, so consumers see the fault. Ages are
+measured on this node's clock from the receive time of each sample. Every change of the
+invalid reason is logged once.
 
 Run: ``python -m avo_ros.state_estimator --params FILE``.
 """
@@ -22,7 +24,7 @@ from rclpy.context import Context
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from avo_core.estimation import JOINT_NAMES, EstimatorConfig, FusedState, StateFuser
+from avo_core.estimation import JOINT_NAMES, EstimatorConfig, FusedState, Pacer, StateFuser
 from avo_rclpy import reliable_qos, run_node, sensor_qos
 from avo_ros.common import node_options, now_s
 
@@ -52,6 +54,10 @@ class StateEstimatorNode(Node):
         ros = cfg["ros"]
         self.fuser = StateFuser(EstimatorConfig.from_config(ros["estimator"]))
         self._watchdog = float(ros["estimator"]["watchdog_period_s"])
+        rate = ros["estimator"]["publish_rate_hz"]
+        if not float(rate) > 0:
+            raise ValueError(f"ros.estimator.publish_rate_hz must be > 0, got {rate}")
+        self._pacer = Pacer(float(rate))
         topics, qos = ros["topics"], ros["qos"]
         self.pub = self.create_publisher(TaskState, topics["state"], reliable_qos(qos["state_depth"]))
         self.create_subscription(
@@ -66,8 +72,10 @@ class StateEstimatorNode(Node):
         self.published = 0
 
     def _on_joints(self, msg: JointState) -> None:
-        self.fuser.update_joints(msg.name, msg.position, msg.velocity, now_s(self))
-        self.publish()
+        now = now_s(self)
+        self.fuser.update_joints(msg.name, msg.position, msg.velocity, now)
+        if self._pacer.due(now):
+            self.publish()
 
     def _on_mocap(self, msg: TransformStamped) -> None:
         r = msg.transform.rotation

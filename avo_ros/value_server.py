@@ -7,7 +7,9 @@ mean and variance per state and, when asked, their gradients with respect to the
 all in one batched evaluation. A request is refused (``success = false`` with a message
 naming the problem and what to do) when its mode has no checkpoint configured, the mode
 is unknown, the array sizes do not fit (states a multiple of 15, one knot index per
-state, zeta K x Z), or a value is not finite. The node never crashes on a request.
+state, zeta K x Z), or a value is not finite. The node never crashes on a request. It runs
+on wall time whatever ``ros.use_sim_time`` says (it has no timers, and does not subscribe to
+``/clock``).
 
 Run: ``python -m avo_ros.value_server --params FILE``.
 """
@@ -25,7 +27,7 @@ from rclpy.node import Node
 
 from avo_core.value import ValueEnsemble, load_mode_ensembles
 from avo_rclpy import run_node
-from avo_ros.common import float64_field, node_options
+from avo_ros.common import float64_field
 
 
 class ValueServerNode(Node):
@@ -35,7 +37,9 @@ class ValueServerNode(Node):
         context: Context | None = None,
         ensembles: dict[str, ValueEnsemble] | None = None,
     ) -> None:
-        super().__init__("avo_value_server", context=context, **node_options(cfg))
+        # Always on wall time, even under /clock: it has no timers or stamps to keep, and on sim
+        # time it would wake for every /clock message on the 2 cores the planner needs.
+        super().__init__("avo_value_server", context=context)
         vcfg = cfg["value"]
         self.state_dim = int(vcfg["state_dim"])
         self.modes = {m: int(spec["zeta_dim"]) for m, spec in vcfg["modes"].items()}

@@ -5,9 +5,10 @@ position / velocity / effort = commanded torque, ``sim.node.joint_states_rate`` 
 time, best effort), ``/vicon/screwdriver/screwdriver`` (geometry_msgs/TransformStamped,
 ``world`` -> ``vicon/screwdriver/screwdriver``, the screwdriver frame with its origin at the
 pivot, with the configured rate, noise, latency and drop-outs, best effort) and ``/clock``
-(every physics step). Takes ``/allegroHand_0/joint_cmd`` (position targets by name;
-invalid commands are refused with a logged reason and the last valid target is held) and
-serves ``/sim/reset`` (avo_msgs/srv/ResetSim). Sim time keeps running across resets.
+(``sim.node.clock_rate`` Hz of sim time). Takes ``/allegroHand_0/joint_cmd`` (position
+targets by name; invalid commands are refused with a logged reason and the last valid
+target is held) and serves ``/sim/reset`` (avo_msgs/srv/ResetSim). Sim time keeps running
+across resets.
 
 The physics runs on its own thread at ``sim.node.real_time_factor`` x real time (0: as fast
 as it goes); callbacks run on the executor and share the world under a lock.
@@ -58,6 +59,9 @@ class SimBridgeNode(Node):
         self.rejected = 0
         self.last_rejection = ""
         self._js = RateSampler(float(node_cfg["joint_states_rate"]))
+        if not float(node_cfg["clock_rate"]) > 0:
+            raise ValueError(f"sim.node.clock_rate must be > 0 Hz, got {node_cfg['clock_rate']}")
+        self._clock = RateSampler(float(node_cfg["clock_rate"]))
         v = node_cfg["vicon"]
         self.vicon = ViconEmulator(
             float(v["rate"]),
@@ -90,7 +94,8 @@ class SimBridgeNode(Node):
             self._thread.start()
         self.get_logger().info(
             f"up: seed {node_cfg['seed']}, real-time factor {self.rtf:g}, joint_states "
-            f"{node_cfg['joint_states_rate']:g} Hz, vicon {v['rate']:g} Hz on {topics['mocap']}"
+            f"{node_cfg['joint_states_rate']:g} Hz, vicon {v['rate']:g} Hz on {topics['mocap']}, "
+            f"/clock {node_cfg['clock_rate']:g} Hz"
         )
 
     # ----------------------------------------------------------------------- physics
@@ -117,7 +122,8 @@ class SimBridgeNode(Node):
             for frame in self.vicon.ready(t):
                 self._publish_mocap(frame.stamp, frame.position, frame.quat)
             self._prev = now
-        self.clock_pub.publish(Clock(clock=to_time(t)))
+        if self._clock.due(t):
+            self.clock_pub.publish(Clock(clock=to_time(t)))
 
     def _loop(self) -> None:
         wall0, sim0 = time.monotonic(), self.sim_time

@@ -45,9 +45,14 @@ estimator:
   mocap_to_world_quat: [0.0, 0.0, 0.0, 1.0]
   # Rotation from the tracked marker body to the screwdriver's pivot frame, [x, y, z, w].
   marker_to_object_quat: [0.0, 0.0, 0.0, 1.0]
-  # The state is published on every joint_states message; when none arrives for this long it is
-  # published from a timer anyway (then invalid, joint_states stale), so consumers see the fault.
+  # When no joint_states message arrives for this long the state is published from a timer
+  # anyway (then invalid, joint_states stale), so consumers see the fault.
   watchdog_period_s: 0.05
+  # /avo/state is published on joint_states messages, at most this many a second (the hand's
+  # driver sends 333). Each message costs every subscriber a Python callback that competes with
+  # the planner for the 2 cores (and, in the planner, for the GIL); the planner needs one state
+  # per action and the sequencer checks every check_period_s.
+  publish_rate_hz: 100.0
 
 sequencer:
   # An invalid /avo/state (or none at all) for longer than this during a task aborts it (and the

@@ -101,6 +101,10 @@ node:
   # Topics are ros.topics.joint_states / joint_cmd / mocap / clock; the reset service is here.
   reset_service: /sim/reset
   joint_states_rate: 333.0
+  # /clock messages per second of sim time (at most one per physics step). Every node on sim
+  # time handles each one in Python: at one per physics step (240 Hz) that was the largest load
+  # of the idle nodes. The nodes' timers and waits then move in steps of 1 / clock_rate s.
+  clock_rate: 100.0
   vicon:
     # ethz-asl vicon_bridge convention; the pose is the screwdriver frame (origin at the pivot).
     parent_frame: world

@@ -10,6 +10,7 @@ from avo_core.config import load_config
 from avo_core.estimation import (
     JOINT_NAMES,
     EstimatorConfig,
+    Pacer,
     StateFuser,
     euler_xyz_to_quat,
     map_joint_state,
@@ -166,3 +167,16 @@ def test_numpy_rotations_agree_with_the_planners_torch_rotations(
     assert np.allclose(q, rotations.euler_to_quat(torch.tensor(e)).numpy(), atol=1e-12)
     assert np.allclose(quat_to_euler_xyz(q), rotations.quat_to_euler(torch.tensor(q)).numpy(), atol=1e-9)
     assert np.allclose(quat_to_matrix(q), rotations.quat_to_matrix(torch.tensor(q)).numpy(), atol=1e-12)
+
+
+def test_pacer_keeps_the_average_rate_and_restarts_after_a_pause() -> None:
+    pacer = Pacer(100.0)
+    times = np.arange(1, 334) / 333.0  # one second of a 333 Hz stream
+    acted = [t for t in times if pacer.due(float(t))]
+    assert len(acted) == 100  # the average rate, not every 4th sample (83 Hz)
+    assert np.diff(acted).min() >= 0.009 - 1e-9 and np.diff(acted).max() <= 0.0121
+    # After a pause the next sample acts at once, and the schedule counts from it.
+    assert pacer.due(5.0) and not pacer.due(5.005) and pacer.due(5.0101)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="rate must be > 0"):
+            Pacer(bad)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -129,3 +130,22 @@ def test_joint_states_stopping_is_published_by_the_watchdog(setup) -> None:
     graph, pubs, got = setup
     latest_after(graph, got, pubs, lambda m: m.valid, quat=euler_xyz_to_quat([0, 0, 0.3]))
     assert graph.spin_until(lambda: "joint_states stale" in got[-1].invalid_reason, timeout=2.0)
+
+
+def test_state_is_paced_to_the_publish_rate_and_a_bad_rate_is_refused(graph) -> None:
+    cfg = load_config(overrides={"ros": {"estimator": {"publish_rate_hz": 20.0}}})
+    est = graph.add(StateEstimatorNode(cfg, context=graph.context))
+    js = JointState(name=list(JOINT_NAMES), position=[0.0] * 16)
+    start = est.published
+    for _ in range(5):  # a burst well inside one 50 ms period: one state
+        est._on_joints(js)
+    assert est.published == start + 1
+    deadline = time.monotonic() + 0.06
+    while time.monotonic() < deadline:
+        time.sleep(0.005)
+    est._on_joints(js)  # a period later: the next one
+    assert est.published == start + 2
+    with pytest.raises(ValueError, match=r"ros\.estimator\.publish_rate_hz must be > 0"):
+        StateEstimatorNode(
+            load_config(overrides={"ros": {"estimator": {"publish_rate_hz": 0.0}}}), context=graph.context
+        )

@@ -29,8 +29,11 @@ def server(graph, tmp_path: Path):
     path = save_checkpoint(ens, tmp_path / "turn.pt")
     # regrasp without a checkpoint (the shipped one is replaced): its queries must be refused
     modes = {"turn": {"checkpoint": str(path)}, "regrasp": {"checkpoint": None}}
-    cfg = load_config(overrides={"value": {"modes": modes}})
+    cfg = load_config(overrides={"value": {"modes": modes}, "ros": {"use_sim_time": True}})
     node = graph.add(ValueServerNode(cfg, context=graph.context))
+    # Wall time even in a sim-time graph: no /clock subscription waking it.
+    assert node.get_parameter("use_sim_time").value is False
+    assert "/clock" not in dict(node.get_topic_names_and_types())
     client = graph.node("planner_stub").create_client(EvaluateValue, cfg["ros"]["services"]["evaluate_value"])
     assert graph.spin_until(client.service_is_ready)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import signal
@@ -84,6 +85,13 @@ def test_topics_rates_and_commands(graph):
     assert np.linalg.norm([r.x, r.y, r.z, r.w]) == pytest.approx(1.0)
     assert mocap.transform.translation.z == pytest.approx(cfg["scene"]["screwdriver"]["pivot_pos"][2])
     assert np.median(np.diff([stamp(m) for m in got["mocap"][-10:]])) == pytest.approx(0.01, rel=1e-3)
+    # /clock at sim.node.clock_rate (100 Hz), not once per 1/240 s physics step: the first step
+    # at or after each 1/100 s instant.
+    assert spin_until(lambda: len(got["clock"]) >= 12)
+    ticks = [m.clock.sec + 1e-9 * m.clock.nanosec for m in got["clock"][-10:]]
+    dt = cfg["sim"]["dt"]
+    assert np.median(np.diff(ticks)) == pytest.approx(0.01, abs=dt)
+    assert all(t - math.floor(t * 100 + 1e-6) / 100 < dt for t in ticks)
 
     held = bridge.env.q_target.copy()
     bad = JointState(name=list(JOINT_NAMES[:12]), position=[0.1] * 12)
