@@ -194,7 +194,12 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     assert not np.any(plans[0].contact_forces)
     assert np.any(plans[-12].contact_forces)
     planner_cmds = cmds[-25:]
-    assert len(cmds) >= 25, [c.header.stamp.sec + 1e-9 * c.header.stamp.nanosec for c in cmds]
+    if len(cmds) < 25:  # name the actions whose command is missing: each is sent after its plan
+        sec = lambda h: h.stamp.sec + 1e-9 * h.stamp.nanosec  # noqa: E731
+        starts = [sec(p.header) for p in plans] + [float("inf")]
+        sent = [sec(c.header) for c in cmds]
+        missing = [k for k in range(25) if not any(starts[k] <= t < starts[k + 1] for t in sent)]
+        raise AssertionError(f"{len(cmds)} of 25 joint commands arrived; none for actions {missing}")
     lo, hi = (t.numpy() for t in allegro.joint_limits(dtype=torch.float64))
     for c in planner_cmds:
         assert list(c.name) == list(JOINT_NAMES)
