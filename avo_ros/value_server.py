@@ -40,6 +40,13 @@ class ValueServerNode(Node):
         # Always on wall time, even under /clock: it has no timers or stamps to keep, and on sim
         # time it would wake for every /clock message on the 2 cores the planner needs.
         super().__init__("avo_value_server", context=context)
+        threads = int(cfg["ros"]["value_server"]["torch_threads"])
+        if threads < 0:
+            raise ValueError(
+                f"ros.value_server.torch_threads must be >= 0 (0: torch's default), got {threads}"
+            )
+        if threads:
+            torch.set_num_threads(threads)
         vcfg = cfg["value"]
         self.state_dim = int(vcfg["state_dim"])
         self.modes = {m: int(spec["zeta_dim"]) for m, spec in vcfg["modes"].items()}

@@ -100,8 +100,15 @@ planner:
   device: cpu
   torch_threads: 1
 
+value_server:
+  # CPU threads torch may use in the value server (0: torch's default, one per core). One: a
+  # query is a few hundred states, and with two threads each of its parallel ops waited for
+  # a thread the planner and the sim had pushed off the cores (in the sim graph the answers
+  # took 1-4.5 ms median and up to 20-70 ms; with one, 0.9 ms and at most 4 ms).
+  torch_threads: 1
+
 demo:
-  # `avo demo-ros`: longest wait for the graph to come up with a valid state (s), and for the
+  # `avo demo`: longest wait for the graph to come up with a valid state (s), and for the
   # task to end once started (s, wall clock).
   startup_timeout_s: 180.0
   task_timeout_s: 3600.0

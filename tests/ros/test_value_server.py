@@ -118,3 +118,18 @@ def test_corrupt_checkpoint_stops_the_node_at_start_with_the_path(tmp_path: Path
     )
     assert proc.returncode == 2
     assert str(bad) in proc.stderr and "not a readable value checkpoint" in proc.stderr
+
+
+def test_torch_threads_are_set_and_a_negative_count_is_refused(graph) -> None:
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        cfg = load_config(overrides={"ros": {"value_server": {"torch_threads": 1}}})
+        graph.add(ValueServerNode(cfg, context=graph.context))
+        assert torch.get_num_threads() == 1
+        with pytest.raises(ValueError, match=r"ros\.value_server\.torch_threads must be >= 0"):
+            ValueServerNode(
+                load_config(overrides={"ros": {"value_server": {"torch_threads": -1}}}), context=graph.context
+            )
+    finally:
+        torch.set_num_threads(before)
