@@ -2,12 +2,14 @@
 
 Every node process of the graph is ``main(argv) = run_node(factory, argv, description)``. It
 exits 0 on Ctrl-C or SIGTERM and 2, with the reason on stderr, on a bad configuration or a
-node that cannot start; an unexpected exception propagates.
+node that cannot start; an unexpected exception propagates. ``kill -USR1 PID`` prints the
+stack of every thread of a node to its stderr (a node that hangs, or will not stop, says where).
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import signal
 import sys
 import threading
@@ -54,6 +56,8 @@ def run_node(
     except ConfigError as exc:
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = threading.Event()
     previous: dict[int, Any] = {}  # handlers to restore on exit (poll mode)
     if poll:

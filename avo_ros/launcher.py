@@ -12,7 +12,8 @@ Policy:
   load; otherwise the launcher says which and exits 2.
 - Ctrl-C or SIGTERM to the launcher: every node gets SIGINT; survivors get SIGTERM after
   ``sigint_timeout_s`` and SIGKILL after ``sigterm_timeout_s`` more (defaults: 2.0 + 1.0 s,
-  so the graph is down within 5 s). Exit code 0.
+  so the graph is down within 5 s); a node still running then first prints its threads'
+  stacks (SIGUSR1, see ``avo_rclpy.run_node``). Exit code 0.
 - A node that exits by itself (crash or not) ends the launch: the launcher names it and its
   exit code, stops the others as above and exits 1.
 
@@ -176,11 +177,15 @@ class Launcher:
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline and any(n.alive() for n in alive):
                 time.sleep(0.02)
-        for n in self.nodes:
-            if n.alive():
-                self.say(f"{n.module} ignored SIGINT and SIGTERM; killing it")
-                n.proc.kill()
-                n.proc.wait()
+        stuck = [n for n in self.nodes if n.alive()]
+        if stuck and hasattr(signal, "SIGUSR1"):
+            for n in stuck:  # run_node prints every thread's stack on SIGUSR1: where it hangs
+                self.say(f"{n.module} ignored SIGINT and SIGTERM; its threads' stacks, then SIGKILL")
+                n.proc.send_signal(signal.SIGUSR1)
+            time.sleep(0.3)
+        for n in stuck:
+            n.proc.kill()
+            n.proc.wait()
         deadline = time.monotonic() + 0.5
         for n in self.nodes:  # the last lines of their output
             n.join_output(max(0.0, deadline - time.monotonic()))

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -17,6 +18,19 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from avo_core.config import load_config  # noqa: E402
 from avo_rclpy import qos  # noqa: E402
 from hardware_bridge.launch_plan import bridge_modules, node_commands  # noqa: E402
+
+
+def _stopped_output(proc: subprocess.Popen, cmd: list[str], timeout: float = 10.0) -> str:
+    """The output of a process told to stop; if it has not exited within ``timeout``, its threads'
+    stacks (``run_node`` dumps them on SIGUSR1) and everything it printed, in the failure."""
+    try:
+        return proc.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(2.0)
+        proc.kill()
+        out = proc.communicate()[0]
+        raise AssertionError(f"{cmd[2]} did not stop within {timeout:g} s; its output:\n{out}") from None
 
 
 def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp_path):
@@ -51,7 +65,7 @@ def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp
     finally:
         for p, sig in zip(procs, (signal.SIGINT, signal.SIGTERM), strict=True):  # Ctrl-C; launcher stop
             p.send_signal(sig)
-        outs = [p.communicate(timeout=10)[0] for p in procs]
+        outs = [_stopped_output(p, cmd) for p, cmd in zip(procs, commands, strict=True)]
     assert [p.returncode for p in procs] == [0, 0], outs
     assert "servos off: driver stopped" in outs[0] and "ready" in outs[0] and "ready" in outs[1]
 
@@ -73,3 +87,32 @@ def test_launch_plan_per_lab_variant():
         assert bridge_modules(dry) == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
     with pytest.raises(ValueError, match="hardware.bridge is 'ethercat'"):
         node_commands(load_config(overrides={"hardware": {"bridge": "ethercat"}}), None, False)
+
+
+def test_sigusr1_prints_every_thread_of_a_node_and_leaves_it_running(tmp_path):
+    params = tmp_path / "params.yaml"
+    params.write_text("hardware:\n  emulate: true\n")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hardware_bridge.vicon_adapter", "--params", str(params)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        seen: list[str] = []
+        deadline = time.monotonic() + 60
+        while not any("ready" in ln for ln in seen):
+            assert time.monotonic() < deadline and proc.poll() is None, "".join(seen)
+            seen.append(proc.stdout.readline())
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        assert proc.poll() is None  # still running
+        proc.send_signal(signal.SIGINT)
+        out = "".join(seen) + proc.communicate(timeout=20)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out
+    assert "Current thread" in out and "in run_node" in out, out

@@ -113,3 +113,39 @@ def test_missing_node_module_fails_before_starting_anything(tmp_path: Path) -> N
     assert rc == 2
     assert any("not installed: hardware_bridge.no_such_driver" in ln for ln in la.lines), la.lines
     assert not any("started" in ln for ln in la.lines)
+
+
+STUCK_NODE = """
+import signal
+import time
+
+from rclpy.node import Node
+
+from avo_rclpy import run_node
+
+
+class Stuck(Node):
+    def destroy_node(self):  # a driver that never lets go of its device
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        while True:
+            time.sleep(0.05)
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_node(lambda cfg, args, ctx: Stuck("stuck", context=ctx), None, "stuck_node"))
+"""
+
+
+def test_a_node_that_will_not_stop_shows_where_it_hangs_and_is_killed(tmp_path: Path, monkeypatch) -> None:
+    (tmp_path / "stuck_node.py").write_text(STUCK_NODE)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    la = Launch(tmp_path, nodes=["stuck_node"], cli=False)
+    (pid,) = la.pids(["stuck_node"]).values()
+    la.wait_for("[stuck_node] [INFO]", suffix="]: ready")
+    la.proc.send_signal(signal.SIGINT)
+    assert la.proc.wait(timeout=15) == 0
+    la._t.join(2)
+    out = "\n".join(la.lines)
+    assert "stuck_node ignored SIGINT and SIGTERM; its threads' stacks, then SIGKILL" in out, out
+    assert "in destroy_node" in out and "stuck_node.py" in out, out
+    assert "stuck_node (-9)" in out and not alive(pid), out
