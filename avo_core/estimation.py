@@ -231,7 +231,8 @@ class Pacer:
     ``due(now)`` is true at most once per period on average: the schedule advances by whole
     periods, so a 333 Hz input paced to 100 Hz acts at 100 Hz on the average (every third or
     fourth sample), not at the 83 Hz that "at least a period since the last one" would give.
-    A gap longer than a period (the input paused) restarts the schedule at the next instant.
+    A gap longer than a period (the input paused), or a clock that went back by more than a
+    period (a wall clock set back), restarts the schedule at that instant.
     """
 
     def __init__(self, rate: float) -> None:
@@ -241,9 +242,10 @@ class Pacer:
         self._next = -math.inf
 
     def due(self, now: float) -> bool:
-        if now < self._next - 1e-9:
+        if self._next - self.period <= now < self._next - 1e-9:  # inside the current period
             return False
-        self._next = self._next + self.period if now - self._next < self.period else now + self.period
+        on_time = 0.0 <= now - self._next + 1e-9 and now - self._next < self.period
+        self._next = self._next + self.period if on_time else now + self.period
         return True
 
 

@@ -37,8 +37,4 @@ def uint32_field(values: Any) -> array.array:
     v = np.asarray(values).reshape(-1)
     if v.size and (v.min() < 0 or v.max() > np.iinfo(np.uint32).max):
         raise ValueError(f"uint32 field: values must lie in [0, 2^32), got {v.min()}..{v.max()}")
-    out = array.array("I")
-    if out.itemsize != 4:  # pragma: no cover - 'I' is 4 bytes on every platform ROS runs on
-        raise RuntimeError("array('I') is not 32-bit here")
-    out.frombytes(v.astype(np.uint32).tobytes())
-    return out
+    return array.array("I", v.astype(np.uint32).tolist())  # (a few hundred indices: the list is cheap)

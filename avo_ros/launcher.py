@@ -178,11 +178,16 @@ class Launcher:
             while time.monotonic() < deadline and any(n.alive() for n in alive):
                 time.sleep(0.02)
         stuck = [n for n in self.nodes if n.alive()]
-        if stuck and hasattr(signal, "SIGUSR1"):
-            for n in stuck:  # run_node prints every thread's stack on SIGUSR1: where it hangs
-                self.say(f"{n.module} ignored SIGINT and SIGTERM; its threads' stacks, then SIGKILL")
-                n.proc.send_signal(signal.SIGUSR1)
-            time.sleep(0.3)
+        dump = getattr(signal, "SIGUSR1", None)  # run_node prints every thread's stack on it
+        for n in stuck:
+            self.say(
+                f"{n.module} ignored SIGINT and SIGTERM; "
+                + ("its threads' stacks, then SIGKILL" if dump is not None else "killing it")
+            )
+            if dump is not None:
+                n.proc.send_signal(dump)
+        if stuck and dump is not None:
+            time.sleep(0.3)  # for the stacks to reach the output
         for n in stuck:
             n.proc.kill()
             n.proc.wait()

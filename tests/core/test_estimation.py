@@ -177,6 +177,8 @@ def test_pacer_keeps_the_average_rate_and_restarts_after_a_pause() -> None:
     assert np.diff(acted).min() >= 0.009 - 1e-9 and np.diff(acted).max() <= 0.0121
     # After a pause the next sample acts at once, and the schedule counts from it.
     assert pacer.due(5.0) and not pacer.due(5.005) and pacer.due(5.0101)
+    # A clock set back (wall time on the hardware) does not silence it until it catches up.
+    assert pacer.due(2.0) and not pacer.due(2.004) and pacer.due(2.01)
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="rate must be > 0"):
             Pacer(bad)
