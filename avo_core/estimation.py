@@ -228,11 +228,13 @@ class EstimatorConfig:
 class Pacer:
     """Decides which of a faster stream's instants to act on, for ``rate`` actions per second.
 
-    ``due(now)`` is true at most once per period on average: the schedule advances by whole
-    periods, so a 333 Hz input paced to 100 Hz acts at 100 Hz on the average (every third or
-    fourth sample), not at the 83 Hz that "at least a period since the last one" would give.
-    A gap longer than a period (the input paused), or a clock that went back by more than a
-    period (a wall clock set back), restarts the schedule at that instant.
+    ``due(now)`` is true once per period on average, never twice at one instant: the schedule
+    advances by whole periods, so a 333 Hz input paced to 100 Hz acts at 100 Hz on the average
+    (every third or fourth sample), not at the 83 Hz that "at least a period since the last
+    one" would give; two actions may then come closer than a period (a late sample, then one on
+    time). On a coarse clock (sim time under a 100 Hz /clock) many samples share an instant:
+    only the first acts. A gap longer than a period (the input paused), or a clock that went
+    back by more than a period (a wall clock set back), restarts the schedule at that instant.
     """
 
     def __init__(self, rate: float) -> None:
@@ -240,12 +242,16 @@ class Pacer:
             raise ValueError(f"rate must be > 0 Hz, got {rate}")
         self.period = 1.0 / float(rate)
         self._next = -math.inf
+        self._last = -math.inf
 
     def due(self, now: float) -> bool:
+        if abs(now - self._last) <= 1e-9:  # the instant acted on already
+            return False
         if self._next - self.period <= now < self._next - 1e-9:  # inside the current period
             return False
         on_time = 0.0 <= now - self._next + 1e-9 and now - self._next < self.period
         self._next = self._next + self.period if on_time else now + self.period
+        self._last = now
         return True
 
 

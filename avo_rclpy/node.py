@@ -57,7 +57,10 @@ def run_node(
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
     if hasattr(signal, "SIGUSR1"):
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+        try:
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
+        except (AttributeError, OSError, RuntimeError, ValueError):
+            pass  # stderr is no file (captured, embedded): no stack dumps, the node runs as usual
     stop = threading.Event()
     previous: dict[int, Any] = {}  # handlers to restore on exit (poll mode)
     if poll:

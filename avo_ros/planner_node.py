@@ -59,7 +59,7 @@ from avo_msgs.srv import EvaluateValue
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.context import Context
-from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeError
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectoryPoint
@@ -144,12 +144,18 @@ class PlannerNode(Node):
         topics, qos = ros["topics"], ros["qos"]
         # Commands are not latched: one sent before a reader is matched never reaches it, so every
         # change of the matched readers is logged (on the hardware: is the hand's driver listening?).
-        self.cmd_pub = self.create_publisher(
-            JointState,
-            topics["joint_cmd"],
-            reliable_qos(qos["command_depth"]),
-            event_callbacks=PublisherEventCallbacks(matched=self._on_cmd_matched),
-        )
+        try:
+            self.cmd_pub = self.create_publisher(
+                JointState,
+                topics["joint_cmd"],
+                reliable_qos(qos["command_depth"]),
+                event_callbacks=PublisherEventCallbacks(matched=self._on_cmd_matched),
+            )
+        except UnsupportedEventTypeError:
+            self.get_logger().warning("this RMW has no matched events: joint_cmd readers are not logged")
+            self.cmd_pub = self.create_publisher(
+                JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
+            )
         self.plan_pub = self.create_publisher(Plan, topics["plan"], latched_qos(qos["plan_depth"]))
         self.diag_pub = self.create_publisher(
             DiagnosticArray, topics["diagnostics"], latched_qos(qos["plan_depth"])

@@ -3,7 +3,7 @@
 Subscribes (sensor-data QoS) to the hand's ``sensor_msgs/JointState`` and the mocap
 ``geometry_msgs/TransformStamped`` of the screwdriver, fuses them with
 :class:`avo_core.estimation.StateFuser` and publishes a TaskState on the joint_states
-messages, at most ``ros.estimator.publish_rate_hz`` a second (reliable, depth 1); every
+messages, ``ros.estimator.publish_rate_hz`` a second at most on average (reliable, depth 1); every
 sample is fused, so a publication carries the newest of each. If joint_states stop, a
 watchdog timer keeps publishing, then invalid, so consumers see the fault. Ages are
 measured on this node's clock from the receive time of each sample. Every change of the
@@ -68,11 +68,13 @@ class StateEstimatorNode(Node):
         )
         self.create_timer(self._watchdog, self._on_timer)
         self._last_publish = -math.inf
+        self._last_joints = -math.inf
         self._last_reason: str | None = None
         self.published = 0
 
     def _on_joints(self, msg: JointState) -> None:
         now = now_s(self)
+        self._last_joints = now
         self.fuser.update_joints(msg.name, msg.position, msg.velocity, now)
         if self._pacer.due(now):
             self.publish()
@@ -82,7 +84,9 @@ class StateEstimatorNode(Node):
         self.fuser.update_mocap((r.x, r.y, r.z, r.w), now_s(self))
 
     def _on_timer(self) -> None:
-        if now_s(self) - self._last_publish >= self._watchdog:
+        # Only while joint_states are missing: a paced stream slower than the watchdog is left alone.
+        now = now_s(self)
+        if now - self._last_joints >= self._watchdog and now - self._last_publish >= self._watchdog:
             self.publish()
 
     def publish(self) -> TaskState:

@@ -48,10 +48,10 @@ estimator:
   # When no joint_states message arrives for this long the state is published from a timer
   # anyway (then invalid, joint_states stale), so consumers see the fault.
   watchdog_period_s: 0.05
-  # /avo/state is published on joint_states messages, at most this many a second (the hand's
-  # driver sends 333). Each message costs every subscriber a Python callback that competes with
-  # the planner for the 2 cores (and, in the planner, for the GIL); the planner needs one state
-  # per action and the sequencer checks every check_period_s.
+  # /avo/state is published on joint_states messages, this many a second at most on average
+  # (the hand's driver sends 333). Each message costs every subscriber a Python callback that
+  # competes with the planner for the 2 cores (and, in the planner, for the GIL); the planner
+  # needs one state per action and the sequencer checks every check_period_s.
   publish_rate_hz: 100.0
 
 sequencer:
@@ -114,8 +114,9 @@ demo:
   task_timeout_s: 3600.0
 
 launcher:
-  # Stop sequence per node: SIGINT, wait sigint_timeout_s; SIGTERM, wait sigterm_timeout_s; SIGKILL.
-  # Keep the sum under ~3.5 s so the whole graph is down within 5 s of Ctrl-C.
+  # Stop sequence per node: SIGINT, wait sigint_timeout_s; SIGTERM, wait sigterm_timeout_s;
+  # SIGUSR1 (the node prints its threads' stacks), 0.3 s; SIGKILL. Keep the sum under ~3.2 s so
+  # the whole graph is down within 5 s of Ctrl-C.
   sigint_timeout_s: 2.0
   sigterm_timeout_s: 1.0
   # Supervisor poll period.

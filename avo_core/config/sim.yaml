@@ -101,9 +101,11 @@ node:
   # Topics are ros.topics.joint_states / joint_cmd / mocap / clock; the reset service is here.
   reset_service: /sim/reset
   joint_states_rate: 333.0
-  # /clock messages per second of sim time (at most one per physics step). Every node on sim
-  # time handles each one in Python: at one per physics step (240 Hz) that was the largest load
-  # of the idle nodes. The nodes' timers and waits then move in steps of 1 / clock_rate s.
+  # /clock messages per second of sim time: the first physics step at or after each 1/clock_rate
+  # instant (at 240 Hz physics and 100 Hz, 8.3 or 12.5 ms apart). Every node on sim time handles
+  # each one in Python: at one per physics step that was the largest load of the idle graph. The
+  # nodes' timers and waits move in those steps, so the graph holds an action for
+  # sim.action_duration +- 12.5 ms (+- 4.2 ms at one message per step).
   clock_rate: 100.0
   vicon:
     # ethz-asl vicon_bridge convention; the pose is the screwdriver frame (origin at the pivot).

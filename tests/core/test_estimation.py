@@ -179,6 +179,15 @@ def test_pacer_keeps_the_average_rate_and_restarts_after_a_pause() -> None:
     assert pacer.due(5.0) and not pacer.due(5.005) and pacer.due(5.0101)
     # A clock set back (wall time on the hardware) does not silence it until it catches up.
     assert pacer.due(2.0) and not pacer.due(2.004) and pacer.due(2.01)
+    # Sim time under a 100 Hz /clock (first 1/240 s step at or after each 1/100 s instant):
+    # 333 Hz samples read the same instant three or four times; only the first acts.
+    pacer = Pacer(100.0)
+    steps = np.arange(1, 241) / 240.0
+    ticks = [steps[np.searchsorted(steps, k / 100 - 1e-9)] for k in range(1, 100)]
+    clock = lambda t: max([0.0] + [c for c in ticks if c <= t])  # noqa: E731
+    acted = [clock(t) for t in times if pacer.due(clock(t))]
+    instants = {clock(t) for t in times}
+    assert len(acted) == len(set(acted)) and 90 <= len(acted) <= len(instants) < len(times)
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="rate must be > 0"):
             Pacer(bad)

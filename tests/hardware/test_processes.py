@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -20,17 +21,22 @@ from avo_rclpy import qos  # noqa: E402
 from hardware_bridge.launch_plan import bridge_modules, node_commands  # noqa: E402
 
 
-def _stopped_output(proc: subprocess.Popen, cmd: list[str], timeout: float = 10.0) -> str:
-    """The output of a process told to stop; if it has not exited within ``timeout``, its threads'
-    stacks (``run_node`` dumps them on SIGUSR1) and everything it printed, in the failure."""
-    try:
-        return proc.communicate(timeout=timeout)[0]
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGUSR1)
-        time.sleep(2.0)
-        proc.kill()
-        out = proc.communicate()[0]
-        raise AssertionError(f"{cmd[2]} did not stop within {timeout:g} s; its output:\n{out}") from None
+def _stop_outputs(procs: list[subprocess.Popen], commands: list[list[str]], timeout: float = 10.0):
+    """(outputs, failures) of processes told to stop. One still running after ``timeout`` is asked
+    for its threads' stacks (``run_node`` prints them on SIGUSR1), killed, and named in a failure
+    with everything it printed. Raises nothing, so an earlier failure in the test stays the one
+    reported, and every process is reaped."""
+    outs, failures = [], []
+    for proc, cmd in zip(procs, commands, strict=True):
+        try:
+            outs.append(proc.communicate(timeout=timeout)[0])
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(2.0)
+            proc.kill()
+            outs.append(proc.communicate()[0])
+            failures.append(f"{cmd[2]} did not stop within {timeout:g} s; its output:\n{outs[-1]}")
+    return outs, failures
 
 
 def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp_path):
@@ -65,7 +71,8 @@ def test_emulated_hand_and_vicon_processes_serve_and_stop_cleanly(ros_graph, tmp
     finally:
         for p, sig in zip(procs, (signal.SIGINT, signal.SIGTERM), strict=True):  # Ctrl-C; launcher stop
             p.send_signal(sig)
-        outs = [_stopped_output(p, cmd) for p, cmd in zip(procs, commands, strict=True)]
+        outs, failures = _stop_outputs(procs, commands)
+    assert not failures, "\n".join(failures)
     assert [p.returncode for p in procs] == [0, 0], outs
     assert "servos off: driver stopped" in outs[0] and "ready" in outs[0] and "ready" in outs[1]
 
@@ -98,18 +105,27 @@ def test_sigusr1_prints_every_thread_of_a_node_and_leaves_it_running(tmp_path):
         stderr=subprocess.STDOUT,
         text=True,
     )
-    try:
+    seen: list[str] = []
+
+    def read() -> None:  # in a thread: a node silent before "ready" cannot hang the test
         assert proc.stdout is not None
-        seen: list[str] = []
+        for line in proc.stdout:
+            seen.append(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
         deadline = time.monotonic() + 60
-        while not any("ready" in ln for ln in seen):
+        while not any("ready" in ln for ln in list(seen)):
             assert time.monotonic() < deadline and proc.poll() is None, "".join(seen)
-            seen.append(proc.stdout.readline())
+            time.sleep(0.05)
         proc.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
         assert proc.poll() is None  # still running
         proc.send_signal(signal.SIGINT)
-        out = "".join(seen) + proc.communicate(timeout=20)[0]
+        proc.wait(timeout=20)
+        reader.join(5)
+        out = "".join(seen)
     finally:
         if proc.poll() is None:
             proc.kill()

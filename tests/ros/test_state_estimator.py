@@ -133,18 +133,25 @@ def test_joint_states_stopping_is_published_by_the_watchdog(setup) -> None:
 
 
 def test_state_is_paced_to_the_publish_rate_and_a_bad_rate_is_refused(graph) -> None:
-    cfg = load_config(overrides={"ros": {"estimator": {"publish_rate_hz": 20.0}}})
+    cfg = load_config(overrides={"ros": {"estimator": {"publish_rate_hz": 1.0, "watchdog_period_s": 0.05}}})
     est = graph.add(StateEstimatorNode(cfg, context=graph.context))
     js = JointState(name=list(JOINT_NAMES), position=[0.0] * 16)
-    start = est.published
-    for _ in range(5):  # a burst well inside one 50 ms period: one state
+    start, t0 = est.published, time.monotonic()
+    for _ in range(5):  # a burst inside one 1 s period: one state
         est._on_joints(js)
     assert est.published == start + 1
-    deadline = time.monotonic() + 0.06
-    while time.monotonic() < deadline:
-        time.sleep(0.005)
-    est._on_joints(js)  # a period later: the next one
+    # The watchdog (50 ms) does not fill in between paced states while joints keep arriving...
+    time.sleep(0.06)
+    est._on_joints(js)
+    est._on_timer()
+    assert est.published == start + 1
+    # ...only once they stop for its period.
+    time.sleep(0.06)
+    est._on_timer()
     assert est.published == start + 2
+    time.sleep(max(0.0, t0 + 1.01 - time.monotonic()))
+    est._on_joints(js)  # a period after the first: the next paced one
+    assert est.published == start + 3
     with pytest.raises(ValueError, match=r"ros\.estimator\.publish_rate_hz must be > 0"):
         StateEstimatorNode(
             load_config(overrides={"ros": {"estimator": {"publish_rate_hz": 0.0}}}), context=graph.context

@@ -33,7 +33,7 @@ def server(graph, tmp_path: Path):
     node = graph.add(ValueServerNode(cfg, context=graph.context))
     # Wall time even in a sim-time graph: no /clock subscription waking it.
     assert node.get_parameter("use_sim_time").value is False
-    assert "/clock" not in dict(node.get_topic_names_and_types())
+    assert "/clock" not in dict(node.get_subscriber_names_and_types_by_node("avo_value_server", "/"))
     client = graph.node("planner_stub").create_client(EvaluateValue, cfg["ros"]["services"]["evaluate_value"])
     assert graph.spin_until(client.service_is_ready)
 
