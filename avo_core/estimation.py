@@ -237,9 +237,9 @@ class Pacer:
     back by more than a period (a wall clock set back), restarts the schedule at that instant.
     """
 
-    def __init__(self, rate: float) -> None:
+    def __init__(self, rate: float, what: str = "rate") -> None:
         if not rate > 0:
-            raise ValueError(f"rate must be > 0 Hz, got {rate}")
+            raise ValueError(f"{what} must be > 0 Hz, got {rate}")
         self.period = 1.0 / float(rate)
         self._next = -math.inf
         self._last = -math.inf

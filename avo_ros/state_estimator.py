@@ -54,10 +54,7 @@ class StateEstimatorNode(Node):
         ros = cfg["ros"]
         self.fuser = StateFuser(EstimatorConfig.from_config(ros["estimator"]))
         self._watchdog = float(ros["estimator"]["watchdog_period_s"])
-        rate = ros["estimator"]["publish_rate_hz"]
-        if not float(rate) > 0:
-            raise ValueError(f"ros.estimator.publish_rate_hz must be > 0, got {rate}")
-        self._pacer = Pacer(float(rate))
+        self._pacer = Pacer(float(ros["estimator"]["publish_rate_hz"]), what="ros.estimator.publish_rate_hz")
         topics, qos = ros["topics"], ros["qos"]
         self.pub = self.create_publisher(TaskState, topics["state"], reliable_qos(qos["state_depth"]))
         self.create_subscription(

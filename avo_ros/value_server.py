@@ -114,13 +114,13 @@ class ValueServerNode(Node):
             )
         response.success = True
         response.message = ""
-        response.mean = float64_field(st.mean.double().numpy())
-        response.variance = float64_field(st.variance.double().numpy())
+        response.mean = float64_field(st.mean)
+        response.variance = float64_field(st.variance)
         response.ensemble_size = ens.num_members
         if request.want_gradients:
             assert st.mean_grad is not None and st.variance_grad is not None
-            response.mean_grad = float64_field(st.mean_grad.double().numpy())
-            response.variance_grad = float64_field(st.variance_grad.double().numpy())
+            response.mean_grad = float64_field(st.mean_grad)
+            response.variance_grad = float64_field(st.variance_grad)
         self.served += 1
         return response
 

@@ -58,10 +58,8 @@ class SimBridgeNode(Node):
         self.steps = 0
         self.rejected = 0
         self.last_rejection = ""
-        self._js = RateSampler(float(node_cfg["joint_states_rate"]))
-        if not float(node_cfg["clock_rate"]) > 0:
-            raise ValueError(f"sim.node.clock_rate must be > 0 Hz, got {node_cfg['clock_rate']}")
-        self._clock = RateSampler(float(node_cfg["clock_rate"]))
+        self._js = RateSampler(float(node_cfg["joint_states_rate"]), what="sim.node.joint_states_rate")
+        self._clock = RateSampler(float(node_cfg["clock_rate"]), what="sim.node.clock_rate")
         v = node_cfg["vicon"]
         self.vicon = ViconEmulator(
             float(v["rate"]),

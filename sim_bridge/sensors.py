@@ -18,9 +18,9 @@ import numpy as np
 class RateSampler:
     """Instants ``k / rate`` (k = 1, 2, ...) of a fixed-rate stream, handed out as time advances."""
 
-    def __init__(self, rate: float, start: float = 0.0) -> None:
+    def __init__(self, rate: float, start: float = 0.0, what: str = "sample rate") -> None:
         if not rate > 0:
-            raise ValueError(f"sample rate must be > 0 Hz, got {rate}")
+            raise ValueError(f"{what} must be > 0 Hz, got {rate}")
         self.rate = float(rate)
         self._k = math.floor(start * self.rate + 1e-9) + 1
 

@@ -16,6 +16,8 @@ def test_rate_sampler_gives_333_hz_from_240_hz_steps():
     assert len(instants) == 333
     assert np.allclose(np.diff(instants), 1 / 333.0)
     assert instants[-1] <= 1.0 + 1e-9
+    with pytest.raises(ValueError, match=r"sim\.node\.clock_rate must be > 0 Hz, got 0"):
+        RateSampler(0.0, what="sim.node.clock_rate")
 
 
 def test_interpolate():
