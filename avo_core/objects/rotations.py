@@ -79,9 +79,14 @@ def euler_to_matrix_and_jacobian(e: Tensor) -> tuple[Tensor, Tensor]:
     Uses d R / d e_k = [w_k]x R with w_k the world axis of joint k (``euler_world_axes``).
     """
     r, w = euler_to_matrix_and_axes(e)
+    return r, matrix_jacobian(r, w)
+
+
+def matrix_jacobian(r: Tensor, w: Tensor) -> Tensor:
+    """dR (..., 3, 3, 3), dR[..., i, j, k] = d R_ij / d e_k, from R and W of ``euler_to_matrix_and_axes``."""
     # cross(w_k, column j of R) -> (..., k, j, i), then reorder to (..., i, j, k).
     d = torch.linalg.cross(w.transpose(-1, -2)[..., :, None, :], r.transpose(-1, -2)[..., None, :, :], dim=-1)
-    return r, d.permute(*range(d.ndim - 3), -1, -2, -3)
+    return d.permute(*range(d.ndim - 3), -1, -2, -3)
 
 
 def matrix_to_euler(r: Tensor) -> Tensor:

@@ -260,16 +260,24 @@ class Screwdriver:
         _check_points(euler, self.dtype, self.device, "euler")
         return ((p_world - self.pivot)[..., None, :] @ euler_to_matrix(euler))[..., 0, :]
 
-    def sphere_contact_world(self, p_world: Tensor, euler: Tensor, radius: float) -> SphereContact:
+    def sphere_contact_world(
+        self,
+        p_world: Tensor,
+        euler: Tensor,
+        radius: float,
+        frame: tuple[Tensor, Tensor] | None = None,
+    ) -> SphereContact:
         """World-frame contact of spheres p_world (..., 3) with the object at pose euler (..., 3).
 
         Returns world-frame point/normal and derivatives w.r.t. the sphere centre (``*_dp``)
         and the Euler angles (``*_de``, last index phi, theta, psi). Broadcasts p against euler,
-        e.g. p (B, N, T, 3 fingers, 3) with euler (B, N, T, 1, 3).
+        e.g. p (B, N, T, 3 fingers, 3) with euler (B, N, T, 1, 3). frame: ``euler_to_matrix_and_axes``
+        of euler, where the caller has it already (shaped as euler's (..., 3, 3)).
         """
         _check_points(p_world, self.dtype, self.device, "p_world")
         _check_points(euler, self.dtype, self.device, "euler")
-        r, w = euler_to_matrix_and_axes(euler)  # (..., 3, 3) each; w columns: world joint axes
+        # (..., 3, 3) each; w columns: world joint axes
+        r, w = euler_to_matrix_and_axes(euler) if frame is None else frame
         rel = p_world - self.pivot
         raw = self._contact((rel[..., None, :] @ r)[..., 0, :])
         z_w = w[..., 2]  # object axis in the world

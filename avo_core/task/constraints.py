@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from avo_core.objects.rotations import euler_to_matrix_and_jacobian
+from avo_core.objects.rotations import euler_to_matrix_and_axes, matrix_jacobian
 from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots.allegro import PLANNED_JOINTS, HandModel
 from avo_core.task.geometry import angular_displacement, cross, skew, tangent_frame
@@ -123,6 +123,52 @@ def _vm(v: Tensor, m: Tensor) -> Tensor:
     return (v[..., None, :] @ m)[..., 0, :]
 
 
+def _put_diag(dst: Tensor, row0: int, col0: int, blocks: Tensor) -> None:
+    """Block-diagonal write in one copy: dst[:, row0 + h j : + h, col0 + w j : + w] = blocks[:, j].
+
+    dst (M, rows, cols), blocks (M, n, h, w).
+    """
+    _, n, h, w = blocks.shape
+    view = dst[:, row0 : row0 + n * h, col0 : col0 + n * w].unflatten(1, (n, h)).unflatten(3, (n, w))
+    view.diagonal(dim1=1, dim2=3).copy_(blocks.permute(0, 2, 3, 1))
+
+
+class _Fingers:
+    """A set of fingers (numbers into the planned fingers, increasing): selection of their
+    entries and the writes of their per-finger blocks to the columns of their joints
+    (4 per finger, ``finger_q``), in one copy where those columns are one run."""
+
+    def __init__(self, fingers: tuple[int, ...], total: int, device: torch.device) -> None:
+        self.fingers = list(fingers)
+        self.index = torch.tensor(self.fingers, dtype=torch.long, device=device)
+        self.all = self.fingers == list(range(total))
+        first = self.fingers[0] if self.fingers else 0
+        self.run = self.fingers == list(range(first, first + len(self.fingers)))
+        self.first = first
+
+    def pick(self, t: Tensor) -> Tensor:
+        """The set's entries of a per-finger tensor (M, fingers, ...) -> (M, n, ...)."""
+        return t if self.all else t.index_select(1, self.index)
+
+    def put_diag(self, dst: Tensor, row0: int, blocks: Tensor, col0: int = 0) -> None:
+        """dst[:, row0 + h j : + h, col0 + finger_q(f_j)] = blocks[:, j]; blocks (M, n, h, 4)."""
+        if self.run:
+            _put_diag(dst, row0, col0 + 4 * self.first, blocks)
+            return
+        h = blocks.shape[2]
+        for j, fi in enumerate(self.fingers):
+            dst[:, row0 + h * j : row0 + h * (j + 1), col0 + 4 * fi : col0 + 4 * fi + 4] = blocks[:, j]
+
+    def put_rows(self, dst: Tensor, rows: slice, blocks: Tensor, col0: int = 0) -> None:
+        """dst[:, rows, col0 + finger_q(f_j)] = blocks[:, j] for every j; blocks (M, n, h, 4)."""
+        if self.run:
+            c = col0 + 4 * self.first
+            dst[:, rows, c : c + 4 * len(self.fingers)].unflatten(-1, (-1, 4)).copy_(blocks.transpose(1, 2))
+            return
+        for j, fi in enumerate(self.fingers):
+            dst[:, rows, col0 + 4 * fi : col0 + 4 * fi + 4] = blocks[:, j]
+
+
 @dataclass
 class KnotConstraints:
     """Constraint values (M, ne), (M, ni) and Jacobian blocks (M, rows, nv) w.r.t. v_{t-1}, v_t."""
@@ -182,9 +228,20 @@ class ModeConstraints:
         self.cap_center = screwdriver.cap_center
         self.pivot = screwdriver.pivot
 
+        # Constant blocks, made once: on the CPU the count of small tensor operations is what an
+        # evaluation costs, so nothing that does not depend on the knots is rebuilt per call.
+        self._eye3 = torch.eye(3, dtype=self.dtype, device=self.device)
+        self._eye4 = torch.eye(4, dtype=self.dtype, device=self.device)
+        self._kp_eye4 = self.kp * self._eye4
+        self._neg_eye4 = -self._eye4
+        self._contact_fingers = _Fingers(self.layout.contact, len(fingers), self.device)
+        self._regrasp_fingers = _Fingers(self.layout.regrasp, len(fingers), self.device)
+
         lo, hi = hand.lower[_planned_index(hand)], hand.upper[_planned_index(hand)]
         self.q_mid = 0.5 * (lo + hi)
         self.q_half = 0.5 * (hi - lo)
+        self._q_mid_contact = self._contact_fingers.pick(self.q_mid.view(1, 3, 4))[0]  # (nc, 4)
+        self._q_half_sq_contact = self._contact_fingers.pick(self.q_half.view(1, 3, 4))[0] ** 2
 
         eq_names: list[str] = []
         eq_names += ["contact"] * nc + ["rolling"] * (2 * nc)
@@ -232,8 +289,9 @@ class ModeConstraints:
         lastf = last.to(dt)
 
         fr = finger_frames(self.hand, self.hand.full_joints(q))  # tip (M, 3, 3), axis/col (M, 3, 4, 3)
-        sc = self.obj.sphere_contact_world(fr.tip, o[:, None, :], r)
-        rot, drot = euler_to_matrix_and_jacobian(o)  # (M, 3, 3), (M, 3, 3, 3 angle)
+        rot, axes = euler_to_matrix_and_axes(o)  # (M, 3, 3) each
+        drot = matrix_jacobian(rot, axes)  # (M, 3, 3, 3 angle)
+        sc = self.obj.sphere_contact_world(fr.tip, o[:, None, :], r, frame=(rot[:, None], axes[:, None]))
         n_all = sc.normal  # (M, 3, 3)
         sd_all = sc.dist  # (M, 3)
         assert sc.ddist_de is not None and sc.dnormal_de is not None
@@ -250,29 +308,30 @@ class ModeConstraints:
         row = 0
         irow = 0
         O = lay.o
+        contact = self._contact_fingers
 
         if nc:
             ci = list(lay.contact)
-            n = n_all[:, ci]  # (M, nc, 3)
-            p = fr.tip[:, ci]
-            axis = fr.axis[:, ci]  # (M, nc, 4, 3)
-            col = fr.col[:, ci]
+            pick = contact.pick
+            n = pick(n_all)  # (M, nc, 3)
+            p = pick(fr.tip)
+            axis = pick(fr.axis)  # (M, nc, 4, 3)
+            col = pick(fr.col)
             fr_c = FingerFrames(tip=p, axis=axis, col=col)  # the contact fingers only
-            dn_dq = dn_dq_all[:, ci]  # (M, nc, 3, 4)
-            dn_do = sc.dnormal_de[:, ci]  # (M, nc, 3, 3)
+            dn_dq = pick(dn_dq_all)  # (M, nc, 3, 4)
+            dn_do = pick(sc.dnormal_de)  # (M, nc, 3, 3)
             pc = p - r * n  # contact point on the finger
             rel = pc - self.pivot
             dpc_dq = col.transpose(-1, -2) - r * dn_dq  # (M, nc, 3, 4)
             dpc_do = -r * dn_do
-            f = torch.stack([cur[:, lay.force(j)] for j in range(nc)], 1)  # (M, nc, 3)
+            f = cur[:, lay.forces].unflatten(-1, (nc, 3))  # (M, nc, 3)
             fe = cur[:, lay.env_force]
 
             # 1. contact
-            eq[:, row : row + nc] = sd_all[:, ci]
+            eq[:, row : row + nc] = pick(sd_all)
             if jacobians:
-                ejc[:, row : row + nc, O] = sc.ddist_de[:, ci]
-                for j, fi in enumerate(ci):
-                    ejc[:, row + j, finger_q(fi)] = dsd_dq_all[:, fi]
+                ejc[:, row : row + nc, O] = pick(sc.ddist_de)
+                contact.put_diag(ejc, row, pick(dsd_dq_all)[:, :, None])
             row += nc
 
             # 2. rolling: tangential part of J_c (q_t - q_{t-1}) - omega x (p_c - p_pivot)
@@ -286,36 +345,55 @@ class ModeConstraints:
                 # The cap spins freely: it follows the handle's tilt but not its turn about the axis.
                 j = ci.index(self.cap)
                 s_ax = _dot(omega, axis_obj)
-                proj = torch.eye(3, dtype=dt, device=dev) - axis_obj[:, :, None] * axis_obj[:, None, :]
+                proj = self._eye3 - axis_obj[:, :, None] * axis_obj[:, None, :]
                 om[:, j] = omega - s_ax[:, None] * axis_obj
                 corr = s_ax[:, None, None] * daxis + axis_obj[:, :, None] * _vm(omega, daxis)[:, None, :]
                 dom_c[:, j] = proj @ dom_cur - corr
                 dom_p[:, j] = proj @ dom_prev
-            qf = torch.stack([q[:, finger_q(fi)] for fi in ci], 1)  # (M, nc, 4)
-            qpf = torch.stack([q_prev[:, finger_q(fi)] for fi in ci], 1)
+            qf = pick(q.unflatten(-1, (3, 4)))  # (M, nc, 4)
+            qpf = pick(q_prev.unflatten(-1, (3, 4)))
             delta = qf - qpf
             w = _vm(delta, axis)  # (M, nc, 3) = J_w delta
-            u = _vm(delta, col) + r * cross(n, w) - cross(om, rel)
+            # The cross products of this section and of 3a-3c, in a few batched calls (each is
+            # elementwise, so batching leaves every bit as it was; their count is what costs).
+            if jacobians:
+                hd, gd = fr_c.hessian_times(delta)  # (M, nc, 4, 3)
+                dn_k = dn_dq.transpose(-1, -2)  # (M, nc, 4 joint, 3)
+                dn_l = dn_do.transpose(-1, -2)  # (M, nc, 3 angle, 3)
+                # n x [w, a_k + gd_k, a_k, f]
+                nx = cross(n[:, :, None], torch.cat([w[:, :, None], axis + gd, axis, f[:, :, None]], -2))
+                # om x [rel, d pc / d q_k, d pc / d o_l]
+                omx = cross(
+                    om[:, :, None],
+                    torch.cat([rel[:, :, None], dpc_dq.transpose(-1, -2), dpc_do.transpose(-1, -2)], -2),
+                )
+                # [dn_k, dn_l] x w, [dn_k, dn_l, rel] x f
+                dnx = cross(
+                    torch.cat([dn_k, dn_l, dn_k, dn_l, rel[:, :, None]], -2),
+                    torch.cat([w[:, :, None].expand(m, nc, 7, 3), f[:, :, None].expand(m, nc, 8, 3)], -2),
+                )
+                # [d om / d o_l (cur), d om / d o_l (prev)] x rel
+                domx = cross(
+                    torch.cat([dom_c.transpose(-1, -2), dom_p.transpose(-1, -2)], -2), rel[:, :, None]
+                )
+                n_x_w, nxf, om_x_rel = nx[:, :, 0], nx[:, :, 9], omx[:, :, 0]
+                rel_x_f = dnx[:, :, 14].contiguous()
+            else:
+                nx = cross(n[:, :, None], torch.stack([w, f], -2))
+                n_x_w, nxf = nx[:, :, 0], nx[:, :, 1]
+                om_x_rel = cross(om, rel)
+                rel_x_f = cross(rel, f)
+            u = _vm(delta, col) + r * n_x_w - om_x_rel
             t1, t2, dt1, dt2 = tangent_frame(n)
             eq[:, row : row + 2 * nc] = torch.stack([_dot(t1, u), _dot(t2, u)], -1).reshape(m, 2 * nc)
             if jacobians:
                 # du/dq_k = c_k + sum_j H[k,j] d_j + r (dn_k x w + n x (a_k + sum_j G[k,j] d_j)) - om x dpc_k
-                hd, gd = fr_c.hessian_times(delta)  # (M, nc, 4, 3)
-                dn_k = dn_dq.transpose(-1, -2)  # (M, nc, 4, 3)
                 du_dq = (
-                    col
-                    + hd
-                    + r * (cross(dn_k, w[:, :, None]) + cross(n[:, :, None], axis + gd))
-                    - cross(om[:, :, None], dpc_dq.transpose(-1, -2))
+                    col + hd + r * (dnx[:, :, 0:4] + nx[:, :, 1:5]) - omx[:, :, 1:5]
                 )  # (M, nc, 4, 3) rows = joint
-                du_dqp = -(col + r * cross(n[:, :, None], axis))
-                dn_l = dn_do.transpose(-1, -2)  # (M, nc, 3 angle, 3)
-                du_do = (
-                    r * cross(dn_l, w[:, :, None])
-                    - cross(dom_c.transpose(-1, -2), rel[:, :, None])
-                    - cross(om[:, :, None], dpc_do.transpose(-1, -2))
-                )  # (M, nc, 3 angle, 3)
-                du_dop = -cross(dom_p.transpose(-1, -2), rel[:, :, None])
+                du_dqp = -(col + r * nx[:, :, 5:9])
+                du_do = r * dnx[:, :, 4:7] - domx[:, :, 0:3] - omx[:, :, 5:8]  # (M, nc, 3 angle, 3)
+                du_dop = -domx[:, :, 3:6]
                 tm = torch.stack([t1, t2], -2)  # (M, nc, 2, 3)
                 gn = torch.stack([_vm(u, dt1), _vm(u, dt2)], -2)  # (M, nc, 2, 3): d(t_b . u)/dn via t_b
                 r_q = tm @ du_dq.transpose(-1, -2) + gn @ dn_dq  # (M, nc, 2, 4)
@@ -324,63 +402,60 @@ class ModeConstraints:
                 r_op = tm @ du_dop.transpose(-1, -2)
                 ejc[:, row : row + 2 * nc, O] = r_o.reshape(m, 2 * nc, 3)
                 ejp[:, row : row + 2 * nc, O] = r_op.reshape(m, 2 * nc, 3)
-                for j, fi in enumerate(ci):
-                    ejc[:, row + 2 * j : row + 2 * j + 2, finger_q(fi)] = r_q[:, j]
-                    ejp[:, row + 2 * j : row + 2 * j + 2, finger_q(fi)] = r_qp[:, j]
+                contact.put_diag(ejc, row, r_q)
+                contact.put_diag(ejp, row, r_qp)
             row += 2 * nc
 
             # 3a. object force and torque balance (about the pivot, gravity at the centre of mass)
             com_w = _mv(rot, self.com)
             eq[:, row : row + 3] = f.sum(1) + fe + self.gravity_force
-            torque = cross(rel, f).sum(1) + cross(com_w, self.gravity_force)
+            torque = rel_x_f.sum(1) + cross(com_w, self.gravity_force)
             eq[:, row + 3 : row + 6] = torque
             if jacobians:
-                eye = torch.eye(3, dtype=dt, device=dev)
+                eye = self._eye3
                 ejc[:, row : row + 3, lay.env_force] = eye
-                skew_f = skew(f)  # (M, nc, 3, 3)
+                skew_f, skew_rel = skew(torch.stack([f, rel])).unbind(0)  # (M, nc, 3, 3) each
                 dt_do = -(skew_f @ dpc_do).sum(1)  # (M, 3, 3)
                 dcom = (drot * self.com[:, None]).sum(-2)  # (M, 3, 3 angle): dR_l com
                 dt_do = dt_do - cross(self.gravity_force, dcom.transpose(-1, -2)).transpose(-1, -2)
                 ejc[:, row + 3 : row + 6, O] = dt_do
-                for j, fi in enumerate(ci):
-                    ejc[:, row : row + 3, lay.force(j)] = eye
-                    ejc[:, row + 3 : row + 6, lay.force(j)] = skew(rel[:, j])
-                    ejc[:, row + 3 : row + 6, finger_q(fi)] = -skew_f[:, j] @ dpc_dq[:, j]
+                fcols = lay.forces
+                ejc[:, row : row + 3, fcols].unflatten(-1, (nc, 3)).copy_(eye[:, None])
+                ejc[:, row + 3 : row + 6, fcols].unflatten(-1, (nc, 3)).copy_(skew_rel.transpose(1, 2))
+                contact.put_rows(ejc, slice(row + 3, row + 6), -skew_f @ dpc_dq)
             row += 6
 
             # 3b. the free-spinning cap takes no torque about the screwdriver axis
             if self.cap is not None and self.cap_spin:
                 j = ci.index(self.cap)
-                fx = cross(rel[:, j], f[:, j])
+                fx = rel_x_f[:, j]
                 eq[:, row] = _dot(axis_obj, fx)
                 if jacobians:
-                    fa = cross(f[:, j], axis_obj)  # d/d rel
-                    ejc[:, row, lay.force(j)] = cross(axis_obj, rel[:, j])
+                    # [f_j x axis (d/d rel), axis x rel_j]
+                    fa, ax_rel = cross(torch.stack([f[:, j], axis_obj]), torch.stack([axis_obj, rel[:, j]]))
+                    ejc[:, row, lay.force(j)] = ax_rel
                     ejc[:, row, finger_q(self.cap)] = _vm(fa, dpc_dq[:, j])
                     ejc[:, row, O] = _vm(fa, dpc_do[:, j]) + _vm(fx, daxis)
                 row += 1
 
             # 3c. joint impedance balance: -J_c^T f + K_p (q_{t-1} + dq - q_t) = 0
-            dqf = torch.stack([dq[:, finger_q(fi)] for fi in ci], 1)
-            nxf = cross(n, f)  # (M, nc, 3)
+            dqf = pick(dq.unflatten(-1, (3, 4)))
             jtf = _mv(col, f) - r * _mv(axis, nxf)  # (M, nc, 4)
             eq[:, row : row + 4 * nc] = (-jtf + self.kp * (qpf + dqf - qf)).reshape(m, 4 * nc)
             if jacobians:
-                eye4 = torch.eye(4, dtype=dt, device=dev)
                 # d jtf_k / d q_m = H[m,k].f - r (G[m,k].(n x f) + a_k.(dn_m x f))
-                dnm_x_f = cross(dn_dq.transpose(-1, -2), f[:, :, None])  # (M, nc, 4 m, 3)
+                dnm_x_f = dnx[:, :, 7:11]  # (M, nc, 4 m, 3)
                 hf, gg = fr_c.hessian_dot(f, nxf)
                 djtf_dq = hf - r * gg - r * (dnm_x_f @ axis.transpose(-1, -2))  # (M, nc, 4 m, 4 k)
-                dnl_x_f = cross(dn_do.transpose(-1, -2), f[:, :, None])  # (M, nc, 3 l, 3)
+                dnl_x_f = dnx[:, :, 11:14]  # (M, nc, 3 l, 3)
                 djtf_do = -r * (axis @ dnl_x_f.transpose(-1, -2))  # (M, nc, 4 k, 3 l)
-                djtf_df = col - r * cross(axis, n[:, :, None])  # (M, nc, 4 k, 3)
-                for j, fi in enumerate(ci):
-                    rs = slice(row + 4 * j, row + 4 * j + 4)
-                    ejc[:, rs, finger_q(fi)] = -djtf_dq[:, j].transpose(-1, -2) - self.kp * eye4
-                    ejc[:, rs, O] = -djtf_do[:, j]
-                    ejc[:, rs, lay.force(j)] = -djtf_df[:, j]
-                    ejc[:, rs, finger_dq(fi)] = self.kp * eye4
-                    ejp[:, rs, finger_q(fi)] = self.kp * eye4
+                djtf_df = col + r * nx[:, :, 5:9]  # (M, nc, 4 k, 3): c_k - r a_k x n
+                kp_eye = self._kp_eye4.expand(m, nc, 4, 4)
+                contact.put_diag(ejc, row, -djtf_dq.transpose(-1, -2) - self._kp_eye4)
+                ejc[:, row : row + 4 * nc, O] = (-djtf_do).reshape(m, 4 * nc, 3)
+                _put_diag(ejc, row, lay.forces.start, -djtf_df)
+                contact.put_diag(ejc, row, kp_eye, col0=lay.dq.start)
+                contact.put_diag(ejp, row, kp_eye)
             row += 4 * nc
 
             # 4. friction pyramid on f in the contact frame (t1, t2, n); minimum normal force.
@@ -397,19 +472,17 @@ class ModeConstraints:
                 # d/df: d1 t1 + d2 t2 + mu n ; d/dn: d1 dt1^T f + d2 dt2^T f + mu f
                 g1 = _vm(f, dt1)  # (M, nc, 3) = dt1^T f
                 g2 = _vm(f, dt2)
-                for j, fi in enumerate(ci):
-                    rs = slice(irow + k * j, irow + k * j + k)
-                    df = (
-                        d1 * t1[:, j, None] + d2 * t2[:, j, None] + self.mu_facet * n[:, j, None]
-                    )  # (M, k, 3)
-                    dn = d1 * g1[:, j, None] + d2 * g2[:, j, None] + self.mu_facet * f[:, j, None]
-                    ijc[:, rs, lay.force(j)] = df
-                    ijc[:, rs, finger_q(fi)] = dn @ dn_dq[:, j]
-                    ijc[:, rs, O] = dn @ dn_do[:, j]
-                    mr = irow + k * nc + j
-                    ijc[:, mr, lay.force(j)] = n[:, j]
-                    ijc[:, mr, finger_q(fi)] = _vm(f[:, j], dn_dq[:, j])
-                    ijc[:, mr, O] = _vm(f[:, j], dn_do[:, j])
+                df = (
+                    d1 * t1[:, :, None] + d2 * t2[:, :, None] + self.mu_facet * n[:, :, None]
+                )  # (M, nc, k, 3)
+                dn = d1 * g1[:, :, None] + d2 * g2[:, :, None] + self.mu_facet * f[:, :, None]
+                _put_diag(ijc, irow, lay.forces.start, df)
+                contact.put_diag(ijc, irow, dn @ dn_dq)
+                ijc[:, irow : irow + k * nc, O] = (dn @ dn_do).reshape(m, k * nc, 3)
+                mr = irow + k * nc  # the min_force rows, one per finger
+                _put_diag(ijc, mr, lay.forces.start, n[:, :, None])
+                contact.put_diag(ijc, mr, _vm(f, dn_dq)[:, :, None])
+                ijc[:, mr : mr + nc, O] = _vm(f, dn_do)
             irow += (k + 1) * nc
 
             # 3d. pivot force cone: |f_e tangential| <= (mu/2) f_e,z (pyramid, world z up)
@@ -442,25 +515,24 @@ class ModeConstraints:
 
         # 6-8. regrasping fingers: free motion, avoid contact before T, re-contact at T
         if nr:
-            ri = list(lay.regrasp)
-            for j, fi in enumerate(ri):
-                rs = slice(row + 4 * j, row + 4 * j + 4)
-                eq[:, rs] = q[:, finger_q(fi)] - q_prev[:, finger_q(fi)] - dq[:, finger_q(fi)]
-            sd_r = sd_all[:, ri]  # (M, nr)
+            rf = self._regrasp_fingers
+            qr, qpr, dqr = (rf.pick(v.unflatten(-1, (3, 4))) for v in (q, q_prev, dq))  # (M, nr, 4)
+            eq[:, row : row + 4 * nr] = (qr - qpr - dqr).reshape(m, 4 * nr)
+            sd_r = rf.pick(sd_all)  # (M, nr)
             rc = row + 4 * nr
             eq[:, rc : rc + nr] = sd_r * lastf[:, None]
             ineq[:, irow : irow + nr] = (self.params.avoid_contact_distance - sd_r) * (1.0 - lastf[:, None])
             if jacobians:
-                eye4 = torch.eye(4, dtype=dt, device=dev)
-                for j, fi in enumerate(ri):
-                    rs = slice(row + 4 * j, row + 4 * j + 4)
-                    ejc[:, rs, finger_q(fi)] = eye4
-                    ejc[:, rs, finger_dq(fi)] = -eye4
-                    ejp[:, rs, finger_q(fi)] = -eye4
-                    ejc[:, rc + j, finger_q(fi)] = dsd_dq_all[:, fi] * lastf[:, None]
-                    ejc[:, rc + j, O] = sc.ddist_de[:, fi] * lastf[:, None]
-                    ijc[:, irow + j, finger_q(fi)] = -dsd_dq_all[:, fi] * (1.0 - lastf[:, None])
-                    ijc[:, irow + j, O] = -sc.ddist_de[:, fi] * (1.0 - lastf[:, None])
+                eye, neg = self._eye4.expand(m, nr, 4, 4), self._neg_eye4.expand(m, nr, 4, 4)
+                rf.put_diag(ejc, row, eye)
+                rf.put_diag(ejc, row, neg, col0=lay.dq.start)
+                rf.put_diag(ejp, row, neg)
+                on, off = lastf[:, None, None], 1.0 - lastf[:, None, None]
+                dsd_dq_r, dsd_do_r = rf.pick(dsd_dq_all), rf.pick(sc.ddist_de)  # (M, nr, 4), (M, nr, 3)
+                rf.put_diag(ejc, rc, (dsd_dq_r * on)[:, :, None])
+                ejc[:, rc : rc + nr, O] = dsd_do_r * on
+                rf.put_diag(ijc, irow, (-dsd_dq_r * off)[:, :, None])
+                ijc[:, irow : irow + nr, O] = -dsd_do_r * off
             row += 5 * nr
             irow += nr
 
@@ -475,15 +547,12 @@ class ModeConstraints:
 
         # joint limits on the commanded target q_{t-1} + dq_{t-1} of contact fingers
         if nc:
-            for j, fi in enumerate(lay.contact):
-                sl = finger_q(fi)
-                e = q_prev[:, sl] + dq[:, sl] - self.q_mid[sl]
-                rs = slice(irow + 4 * j, irow + 4 * j + 4)
-                ineq[:, rs] = e * e - self.q_half[sl] ** 2
-                if jacobians:
-                    d = torch.diag_embed(2.0 * e)
-                    ijc[:, rs, finger_dq(fi)] = d
-                    ijp[:, rs, sl] = d
+            e = qpf + dqf - self._q_mid_contact  # (M, nc, 4)
+            ineq[:, irow : irow + 4 * nc] = (e * e - self._q_half_sq_contact).reshape(m, 4 * nc)
+            if jacobians:
+                d = torch.diag_embed(2.0 * e)
+                contact.put_diag(ijc, irow, d, col0=lay.dq.start)
+                contact.put_diag(ijp, irow, d)
             irow += 4 * nc
 
         # the object turns by at most max_object_step (rad, Euler-vector norm) per knot

@@ -17,6 +17,8 @@ leading dimensions ``(...)``.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -60,30 +62,32 @@ def euler_quaternion(o: Tensor) -> tuple[Tensor, Tensor]:
     """Q(o) = qx(o0) qy(o1) qz(o2) and dQ/do.
 
     o (..., 3) -> Q (..., 4) (w, x, y, z), dQ (..., 3, 4) with dQ[..., k, :] = dQ / d o_k.
+    The seven products are two batched ``quat_mul`` calls (elementwise, so the same bits as
+    one call each): on the CPU the count of small tensor operations is what costs.
     """
     h = 0.5 * o
     c = torch.cos(h)
     s = torch.sin(h)
     zero = torch.zeros_like(c[..., 0])
 
-    def axis_quat(k: int, ck: Tensor, sk: Tensor) -> Tensor:
-        parts = [ck, zero, zero, zero]
-        parts[1 + k] = sk
-        return torch.stack(parts, -1)
+    def axis_quats(cos: Tensor, sin: Tensor) -> Tensor:
+        """The axis quaternions (cos_k, sin_k on axis k) of the three angles, (3, ..., 4)."""
+        cs, ss = cos.unbind(-1), sin.unbind(-1)
+        return torch.stack(
+            [
+                torch.stack([cs[0], ss[0], zero, zero], -1),
+                torch.stack([cs[1], zero, ss[1], zero], -1),
+                torch.stack([cs[2], zero, zero, ss[2]], -1),
+            ]
+        )
 
-    qs = [axis_quat(k, c[..., k], s[..., k]) for k in range(3)]
-    dqs = [0.5 * axis_quat(k, -s[..., k], c[..., k]) for k in range(3)]
-    q01 = quat_mul(qs[0], qs[1])
-    q = quat_mul(q01, qs[2])
-    dq = torch.stack(
-        [
-            quat_mul(quat_mul(dqs[0], qs[1]), qs[2]),
-            quat_mul(quat_mul(qs[0], dqs[1]), qs[2]),
-            quat_mul(q01, dqs[2]),
-        ],
-        -2,
-    )
-    return q, dq
+    qs = axis_quats(c, s)
+    dqs = 0.5 * axis_quats(-s, c)
+    # [q0 q1, dq0 q1, q0 dq1], then [(q0 q1) q2, (dq0 q1) q2, (q0 dq1) q2, (q0 q1) dq2].
+    first = quat_mul(torch.stack([qs[0], dqs[0], qs[0]]), torch.stack([qs[1], qs[1], dqs[1]]))
+    q01 = first[0]
+    second = quat_mul(torch.cat([first, q01[None]]), torch.stack([qs[2], qs[2], qs[2], dqs[2]]))
+    return second[0], torch.stack([second[1], second[2], second[3]], -2)
 
 
 def angular_displacement(o_prev: Tensor, o_cur: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -93,12 +97,18 @@ def angular_displacement(o_prev: Tensor, o_cur: Tensor) -> tuple[Tensor, Tensor,
     Returns omega (..., 3), d omega / d o_prev (..., 3, 3), d omega / d o_cur (..., 3, 3)
     (row = component of omega, column = angle).
     """
-    qp, dqp = euler_quaternion(o_prev)
-    qc, dqc = euler_quaternion(o_cur)
-    qp_conj = quat_conj(qp)
-    omega = 2.0 * quat_mul(qc, qp_conj)[..., 1:]
-    d_cur = 2.0 * quat_mul(dqc, qp_conj[..., None, :])[..., 1:]  # (..., 3 angle, 3)
-    d_prev = 2.0 * quat_mul(qc[..., None, :], quat_conj(dqp))[..., 1:]
+    o_prev, o_cur = torch.broadcast_tensors(o_prev, o_cur)
+    q, dq = euler_quaternion(torch.stack([o_prev, o_cur]))
+    conj = quat_conj(torch.cat([q[0, ..., None, :], dq[0]], -2))  # [Q_prev^*, dQ_prev^*] (..., 4, 4)
+    qp_conj = conj[..., :1, :]
+    qc = q[1, ..., None, :]
+    # One product for [Q_cur Q_prev^*, dQ_cur Q_prev^*, Q_cur dQ_prev^*]: (..., 7, 4).
+    left = torch.cat([qc, dq[1], qc.expand(*qc.shape[:-2], 3, 4)], -2)
+    right = torch.cat([qp_conj, qp_conj.expand(*qc.shape[:-2], 3, 4), conj[..., 1:, :]], -2)
+    prod = 2.0 * quat_mul(left, right)[..., 1:]  # (..., 7, 3)
+    omega = prod[..., 0, :]
+    d_cur = prod[..., 1:4, :]  # (..., 3 angle, 3)
+    d_prev = prod[..., 4:7, :]
     return omega, d_prev.transpose(-1, -2), d_cur.transpose(-1, -2)
 
 
@@ -119,27 +129,29 @@ def _basis_about_z(m: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor, Tenso
     b = -x * y * a
     zero = torch.zeros_like(x)
     one = torch.ones_like(x)
-    t1 = torch.stack([one - x * x * a, b, -x], -1)
-    t2 = torch.stack([b, one - y * y * a, -y], -1)
     a2 = a * a
-    # dt[..., i, j] = d t_i / d m_j.
-    dt1 = torch.stack(
-        [
-            torch.stack([-2 * x * a, zero, x * x * a2], -1),
-            torch.stack([-y * a, -x * a, x * y * a2], -1),
-            torch.stack([-one, zero, zero], -1),
-        ],
-        -2,
+    ya, xa, xya2 = -y * a, -x * a, x * y * a2  # shared by dt1's second row and dt2's first
+    # One stack: t1, t2, then dt[..., i, j] = d t_i / d m_j of t1 and t2, row-major.
+    # fmt: off
+    entries = [
+        one - x * x * a, b, -x,
+        b, one - y * y * a, -y,
+        -2 * x * a, zero, x * x * a2,  ya, xa, xya2,  -one, zero, zero,
+        ya, xa, xya2,  zero, -2 * y * a, y * y * a2,  zero, -one, zero,
+    ]
+    # fmt: on
+    out = torch.stack(entries, -1)
+    return (
+        out[..., 0:3],
+        out[..., 3:6],
+        out[..., 6:15].unflatten(-1, (3, 3)),
+        out[..., 15:24].unflatten(-1, (3, 3)),
     )
-    dt2 = torch.stack(
-        [
-            torch.stack([-y * a, -x * a, x * y * a2], -1),
-            torch.stack([zero, -2 * y * a, y * y * a2], -1),
-            torch.stack([zero, -one, zero], -1),
-        ],
-        -2,
-    )
-    return t1, t2, dt1, dt2
+
+
+@functools.lru_cache(maxsize=8)
+def _pole_rotation(dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.tensor(_POLE_ROT, dtype=dtype, device=device)
 
 
 def tangent_frame(n: Tensor, eps: float = 1e-9) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -149,12 +161,10 @@ def tangent_frame(n: Tensor, eps: float = 1e-9) -> tuple[Tensor, Tensor, Tensor,
     dt1, dt2 (..., 3, 3) with dt[..., i, j] = d t_i / d n_j. Smooth except at n = TANGENT_POLE.
     With P the fixed rotation taking the pole to -z: t_i(n) = P^T b_i(P n), dt_i = P^T db_i P.
     """
-    rot = torch.tensor(_POLE_ROT, dtype=n.dtype, device=n.device)
+    rot = _pole_rotation(n.dtype, n.device)
     lead = n.shape[:-1]
     m = (n.reshape(-1, 3) @ rot.T).reshape(*lead, 3)
     b1, b2, db1, db2 = _basis_about_z(m, eps)
-    t1 = (b1.reshape(-1, 3) @ rot).reshape(*lead, 3)
-    t2 = (b2.reshape(-1, 3) @ rot).reshape(*lead, 3)
-    dt1 = rot.T @ db1.reshape(-1, 3, 3) @ rot
-    dt2 = rot.T @ db2.reshape(-1, 3, 3) @ rot
-    return t1, t2, dt1.reshape(*lead, 3, 3), dt2.reshape(*lead, 3, 3)
+    t = (torch.stack([b1, b2]).reshape(-1, 3) @ rot).reshape(2, *lead, 3)
+    dt = (rot.T @ torch.stack([db1, db2]).reshape(-1, 3, 3) @ rot).reshape(2, *lead, 3, 3)
+    return t[0], t[1], dt[0], dt[1]

@@ -68,7 +68,9 @@ class FingerFrames:
         incl_a = da.cumsum(-2)
         head_a = incl_a - da  # sum_{j < k}
         tail_a = incl_a[..., -1:, :] - incl_a  # sum_{j > k}
-        return cross(a, tail_c) + cross(head_a, c), cross(a, tail_a)
+        # The three cross products in one call (elementwise: the same bits as three).
+        x = cross(torch.stack([a, head_a, a]), torch.stack([tail_c, c, tail_a]))
+        return x[0] + x[1], x[2]
 
     def hessian_dot(self, f: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
         """H[m, k] . f and G[m, k] . g, (..., F, 4 m, 4 k) each, for vectors f, g (..., F, 3).
@@ -77,9 +79,10 @@ class FingerFrames:
         fill H[m, k] = H[k, m] below the diagonal; G is strictly upper triangular.
         """
         a, c = self.axis, self.col
-        x = cross(f[..., None, :], a) @ c.transpose(-1, -2)  # [m, k] = (a_m x c_k) . f
+        fa, ga = cross(torch.stack([f, g])[..., None, :], a)  # f x a_m, g x a_m
+        x = fa @ c.transpose(-1, -2)  # [m, k] = (a_m x c_k) . f
         hf = torch.triu(x) + torch.tril(x.transpose(-1, -2), -1)
-        y = cross(g[..., None, :], a) @ a.transpose(-1, -2)  # [m, k] = (a_m x a_k) . g
+        y = ga @ a.transpose(-1, -2)  # [m, k] = (a_m x a_k) . g
         return hf, torch.triu(y, 1)
 
 
