@@ -31,39 +31,39 @@ def trajectory_cost(
     g = goal[:, None, None, :]
     err = o - g
     cost = w.goal_final * (err[..., -1, :] ** 2).sum(-1)
-    grad[..., -1, layout.o] += 2.0 * w.goal_final * err[..., -1, :]
+    grad[..., -1, layout.o].add_(2.0 * w.goal_final * err[..., -1, :])
     cost = cost + w.goal_running * (err[..., :-1, :] ** 2).sum((-1, -2))
-    grad[..., :-1, layout.o] += 2.0 * w.goal_running * err[..., :-1, :]
+    grad[..., :-1, layout.o].add_(2.0 * w.goal_running * err[..., :-1, :])
 
     tilt = o[..., :2]
     cost = cost + w.upright * (tilt**2).sum((-1, -2))
-    grad[..., 12:14] += 2.0 * w.upright * tilt
+    grad[..., 12:14].add_(2.0 * w.upright * tilt)
 
     f = x[..., layout.forces]
     cost = cost + w.force * (f**2).sum((-1, -2))
-    grad[..., layout.forces] += 2.0 * w.force * f
+    grad[..., layout.forces].add_(2.0 * w.force * f)
     fe = x[..., layout.env_force]
     cost = cost + w.env_force * (fe**2).sum((-1, -2))
-    grad[..., layout.env_force] += 2.0 * w.env_force * fe
+    grad[..., layout.env_force].add_(2.0 * w.env_force * fe)
 
     o_prev = torch.cat([start_state[:, None, None, 12:15].expand(*o.shape[:2], 1, 3), o[..., :-1, :]], -2)
     d = o - o_prev
     cost = cost + w.object_delta * (d**2).sum((-1, -2))
-    grad[..., layout.o] += 2.0 * w.object_delta * d
-    grad[..., :-1, layout.o] -= 2.0 * w.object_delta * d[..., 1:, :]
+    grad[..., layout.o].add_(2.0 * w.object_delta * d)
+    grad[..., :-1, layout.o].sub_(2.0 * w.object_delta * d[..., 1:, :])
     if w.tilt_delta:
         dt = d[..., :2]
         cost = cost + w.tilt_delta * (dt**2).sum((-1, -2))
-        grad[..., 12:14] += 2.0 * w.tilt_delta * dt
-        grad[..., :-1, 12:14] -= 2.0 * w.tilt_delta * dt[..., 1:, :]
+        grad[..., 12:14].add_(2.0 * w.tilt_delta * dt)
+        grad[..., :-1, 12:14].sub_(2.0 * w.tilt_delta * dt[..., 1:, :])
 
     dq = x[..., layout.dq]
     cost = cost + w.dq * (dq**2).sum((-1, -2))
-    grad[..., layout.dq] += 2.0 * w.dq * dq
+    grad[..., layout.dq].add_(2.0 * w.dq * dq)
 
     s = x[..., layout.state]
     e = s[..., :-1, :] - s[..., -1:, :]
     cost = cost + w.state_to_final * (e**2).sum((-1, -2))
-    grad[..., :-1, layout.state] += 2.0 * w.state_to_final * e
-    grad[..., -1, layout.state] -= 2.0 * w.state_to_final * e.sum(-2)
+    grad[..., :-1, layout.state].add_(2.0 * w.state_to_final * e)
+    grad[..., -1, layout.state].sub_(2.0 * w.state_to_final * e.sum(-2))
     return w.scale * cost, w.scale * grad
