@@ -361,25 +361,33 @@ class CSVTO:
         # diagonal Gram blocks are one product (KnotJacobian.joint).
         both = ws.get("jacobian", (T, B, N, m, nv + p), ev.eq, dtype=self.ldtype)
         cur, prev = both[..., :nv], both[..., nv:]
-        cur[..., :ne, :].copy_(ev.eq_jac_cur.permute(2, 0, 1, 3, 4))
-        cur[..., ne:, :].copy_(ev.ineq_jac_cur.permute(2, 0, 1, 3, 4))
         span = _span(cols)
-        for rows, blk in ((slice(0, ne), ev.eq_jac_prev), (slice(ne, m), ev.ineq_jac_prev)):
+
+        def pick(t: Tensor) -> Tensor:
+            """t restricted to the columns of x_{t-1} the rows depend on."""
             if cols is None:
-                src = blk
-            elif span is not None:
-                src = blk[..., span]
-            else:
-                src = blk.index_select(-1, cols)
-            prev[..., rows, :].copy_(src.permute(2, 0, 1, 3, 4))
-        prev[0] = 0.0
+                return t
+            return t[..., span] if span is not None else t.index_select(-1, cols)
+
+        # Held columns are zeroed in the same pass as the copy (a multiply by 0 or 1 into the
+        # buffer): at 32 problems each pass over it is some 60 MB.
+        free_cur = free_prev = None
         if held is not None:
-            free = (~held).permute(2, 0, 1, 3).unsqueeze(-2).to(self.ldtype)  # (T, B, N, 1, nv)
-            cur *= free
-            if cols is None:
-                prev[1:] *= free[:-1]
+            free_cur = (~held).permute(2, 0, 1, 3).unsqueeze(-2).to(self.ldtype)  # (T, B, N, 1, nv)
+            free_prev = pick(free_cur[:-1])
+        for rows, blk_cur, blk_prev in (
+            (slice(0, ne), ev.eq_jac_cur, ev.eq_jac_prev),
+            (slice(ne, m), ev.ineq_jac_cur, ev.ineq_jac_prev),
+        ):
+            src_cur = blk_cur.permute(2, 0, 1, 3, 4)
+            src_prev = pick(blk_prev).permute(2, 0, 1, 3, 4)[1:]
+            if free_cur is None:
+                cur[..., rows, :].copy_(src_cur)
+                prev[1:, ..., rows, :].copy_(src_prev)
             else:
-                prev[1:] *= free[:-1][..., span] if span is not None else free[:-1].index_select(-1, cols)
+                torch.mul(src_cur, free_cur, out=cur[..., rows, :])
+                torch.mul(src_prev, free_prev, out=prev[1:, ..., rows, :])
+        prev[0] = 0.0
         zt = z.permute(2, 0, 1, 3).reshape(T, B * N, ni)
         flat = both.view(T, B * N, m, nv + p)
         return KnotJacobian(cur=flat[..., :nv], prev=flat[..., nv:], z=zt, ne=ne, prev_cols=cols, joint=flat)
