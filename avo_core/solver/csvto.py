@@ -371,22 +371,22 @@ class CSVTO:
 
         # Held columns are zeroed in the same pass as the copy (a multiply by 0 or 1 into the
         # buffer): at 32 problems each pass over it is some 60 MB.
-        free_cur = free_prev = None
+        free: tuple[Tensor, Tensor] | None = None  # (T, B, N, 1, nv) and its previous knots' columns
         if held is not None:
-            free_cur = (~held).permute(2, 0, 1, 3).unsqueeze(-2).to(self.ldtype)  # (T, B, N, 1, nv)
-            free_prev = pick(free_cur[:-1])
+            free_cur = (~held).permute(2, 0, 1, 3).unsqueeze(-2).to(self.ldtype)
+            free = (free_cur, pick(free_cur[:-1]))
         for rows, blk_cur, blk_prev in (
             (slice(0, ne), ev.eq_jac_cur, ev.eq_jac_prev),
             (slice(ne, m), ev.ineq_jac_cur, ev.ineq_jac_prev),
         ):
             src_cur = blk_cur.permute(2, 0, 1, 3, 4)
             src_prev = pick(blk_prev).permute(2, 0, 1, 3, 4)[1:]
-            if free_cur is None:
+            if free is None:
                 cur[..., rows, :].copy_(src_cur)
                 prev[1:, ..., rows, :].copy_(src_prev)
             else:
-                torch.mul(src_cur, free_cur, out=cur[..., rows, :])
-                torch.mul(src_prev, free_prev, out=prev[1:, ..., rows, :])
+                torch.mul(src_cur, free[0], out=cur[..., rows, :])
+                torch.mul(src_prev, free[1], out=prev[1:, ..., rows, :])
         prev[0] = 0.0
         zt = z.permute(2, 0, 1, 3).reshape(T, B * N, ni)
         flat = both.view(T, B * N, m, nv + p)

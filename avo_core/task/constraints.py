@@ -105,10 +105,6 @@ def finger_q(f: int) -> slice:
     return slice(4 * f, 4 * f + 4)
 
 
-def finger_dq(f: int) -> slice:
-    return slice(15 + 4 * f, 19 + 4 * f)
-
-
 def _dot(a: Tensor, b: Tensor) -> Tensor:
     return (a * b).sum(-1)
 

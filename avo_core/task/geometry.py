@@ -39,19 +39,31 @@ def cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
-def quat_mul(a: Tensor, b: Tensor) -> Tensor:
-    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        -1,
+# quat_mul's terms: a_k times b permuted and signed, for k = x, y, z (the w term is a_w b).
+_QUAT_PERM = (1, 0, 3, 2, 2, 3, 0, 1, 3, 2, 1, 0)
+_QUAT_SIGN = (-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, 1.0)
+
+
+@functools.lru_cache(maxsize=8)
+def _quat_terms(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    return (
+        torch.tensor(_QUAT_PERM, dtype=torch.long, device=device),
+        torch.tensor(_QUAT_SIGN, dtype=dtype, device=device),
     )
+
+
+def quat_mul(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product of (..., 4) quaternions (w, x, y, z).
+
+    Each component is the four-term sum of the textbook formula, left to right
+    (w = aw bw - ax bx - ay by - az bz, ...), written as a_w b + a_x B_x + a_y B_y + a_z B_z
+    with B_k = b permuted and signed: the same roundings (x - y is x + (-y)), in a few
+    tensor operations instead of thirty.
+    """
+    perm, sign = _quat_terms(b.dtype, b.device)
+    bb = (b.index_select(-1, perm) * sign).unflatten(-1, (3, 4))  # (..., 3, 4)
+    aw, ax, ay, az = a[..., None].unbind(-2)  # (..., 1) each
+    return aw * b + ax * bb[..., 0, :] + ay * bb[..., 1, :] + az * bb[..., 2, :]
 
 
 def quat_conj(q: Tensor) -> Tensor:
