@@ -42,9 +42,12 @@ def run_node(
     through untouched. An exception of ``startup_errors`` raised while the node is built (a bad
     setting, a missing device, an unreadable checkpoint) exits 2 with its message.
 
-    ``poll``: for a node with no ROS timers or subscriptions to wake the executor (the sim
-    bridge publishes from its own thread): our own signal handlers set a flag that a polling
-    ``spin_once`` loop checks, since a blocking ``spin()`` would never return.
+    Every node spins in waits of at most ``ros.node.spin_timeout_s`` and checks its context
+    between them: rclpy's signal handler can wake the executor just before it shuts the
+    context down, and a node that nothing else wakes would then sleep through its stop.
+
+    ``poll``: our own signal handlers instead of rclpy's, which set a flag the loop checks (the
+    sim bridge: it publishes from its own thread and has no ROS timers or subscriptions).
     """
     parser = argparse.ArgumentParser(prog=description, description=description)
     parser.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
@@ -55,6 +58,10 @@ def run_node(
         cfg = load_config(args.params)
     except ConfigError as exc:
         print(f"{description}: {exc}", file=sys.stderr)
+        return 2
+    wake = float(cfg["ros"]["node"]["spin_timeout_s"])
+    if not wake > 0:
+        print(f"{description}: ros.node.spin_timeout_s must be > 0 (seconds), got {wake}", file=sys.stderr)
         return 2
     if hasattr(signal, "SIGUSR1"):
         try:
@@ -90,11 +97,9 @@ def run_node(
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:
-            if poll:
-                while not stop.is_set() and context.ok():
-                    executor.spin_once(timeout_sec=0.05)
-            else:
-                executor.spin()
+            # Never a blocking executor.spin(): see ros.node.spin_timeout_s.
+            while not stop.is_set() and context.ok():
+                executor.spin_once(timeout_sec=wake)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except Exception:

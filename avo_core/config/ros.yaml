@@ -107,6 +107,14 @@ value_server:
   # took 1-4.5 ms median and up to 20-70 ms; with one, 0.9 ms and at most 4 ms).
   torch_threads: 1
 
+node:
+  # Every node process spins in waits of at most this long (s, wall clock) and checks between
+  # them whether it was told to stop. rclpy's Ctrl-C handler wakes the executor and shuts its
+  # context down, in that order: a node that wakes in between sleeps on, and one with no timer
+  # and no traffic (the CAN driver with no commands, the value server with no queries) would
+  # never notice the stop (seen: allegro_can still waiting 10 s after SIGINT).
+  spin_timeout_s: 0.05
+
 demo:
   # `avo demo`: longest wait for the graph to come up with a valid state (s), and for the
   # task to end once started (s, wall clock).

@@ -1,0 +1,68 @@
+"""``run_node`` stops a node whose context is shut down even when nothing wakes its executor."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+QUIET_NODE = """
+import threading
+import time
+
+from rclpy.node import Node
+
+from avo_rclpy import run_node
+
+
+class Quiet(Node):
+    # No timer, no subscription, no service: nothing ever wakes its executor (the CAN driver with
+    # no commands coming, the value server with no queries).
+    def __init__(self, context):
+        super().__init__("quiet", context=context)
+        threading.Thread(target=self._stop_quietly, args=(context,), daemon=True).start()
+
+    def _stop_quietly(self, context):
+        time.sleep(0.5)
+        print("shutting the context down", flush=True)
+        with context.handle:
+            # What rclpy's Ctrl-C handler does once it has woken the executor: the context only.
+            context.handle.shutdown()
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_node(lambda cfg, args, ctx: Quiet(ctx), None, "quiet_node"))
+"""
+
+
+def test_a_node_nothing_wakes_still_stops_when_its_context_is_shut_down(tmp_path: Path) -> None:
+    script = tmp_path / "quiet_node.py"
+    script.write_text(QUIET_NODE)
+    proc = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    try:
+        out, _ = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"the node still spun 10 s after its context was shut down; its output:\n{out}")
+    assert "shutting the context down" in out, out
+    assert proc.returncode == 0, out
+
+
+def test_a_spin_timeout_that_is_not_positive_is_refused(tmp_path: Path) -> None:
+    params = tmp_path / "params.yaml"
+    params.write_text("ros:\n  node:\n    spin_timeout_s: 0\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "avo_ros.value_server", "--params", str(params)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "ros.node.spin_timeout_s must be > 0 (seconds), got 0.0" in proc.stderr, proc.stderr
