@@ -45,15 +45,17 @@ def record() -> dict[str, torch.Tensor]:
     for sub in ("pregrasp", "regrasp", "turn"):
         for dtype in (torch.float32, torch.float64):
             for batch, horizon in SHAPES:
-                problem = make_problem(task, sub, _start(cfg, batch, dtype), cfg, horizon=horizon, dtype=dtype)
+                start = _start(cfg, batch, dtype)
+                problem = make_problem(task, sub, start, cfg, horizon=horizon, dtype=dtype)
                 x = problem.initial_particles(4, make_generators(range(batch)))
                 noise = torch.randn(x.shape, generator=torch.Generator().manual_seed(3), dtype=dtype)
                 x = x + 0.01 * noise
                 for jacobians in (True, False):
                     ev = problem.evaluate(x, jacobians=jacobians)
+                    key = f"evaluate/{sub}/{dtype}/B{batch}/T{horizon}/jac={jacobians}"
                     for field, value in vars(ev).items():
                         if value is not None:
-                            out[f"evaluate/{sub}/{dtype}/B{batch}/T{horizon}/jac={jacobians}/{field}"] = value.clone()
+                            out[f"{key}/{field}"] = value.clone()
                 if dtype == torch.float32 and horizon > 1:
                     solver = CSVTO(cfg["solver"])
                     cold = solver.solve(problem, 6, generators=make_generators(range(batch)))
@@ -70,6 +72,10 @@ def record() -> dict[str, torch.Tensor]:
         CSVTO(split).solve(problem, 4, generators=make_generators(range(10))).particles
     )
     return out
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
 
 
 def main() -> None:
@@ -92,11 +98,13 @@ def main() -> None:
         sys.exit(f"bitwise: no recording at {args.file}; make one with: bench/bitwise.py record {args.file}")
     missing = sorted(set(then) - set(now))
     new = sorted(set(now) - set(then))
-    differ = [k for k in then if k in now and not (then[k].shape == now[k].shape and torch.equal(then[k], now[k]))]
+    differ = [k for k in then if k in now and not _same(then[k], now[k])]
     for k in differ:
         a, b = then[k].double(), now[k].double()
-        gap = (a - b).abs().max().item() if a.shape == b.shape else f"shape {tuple(a.shape)} -> {tuple(b.shape)}"
-        print(f"differs: {k} (largest difference {gap})")
+        if a.shape == b.shape:
+            print(f"differs: {k} (largest difference {(a - b).abs().max().item():.3g})")
+        else:
+            print(f"differs: {k} (shape {tuple(a.shape)} -> {tuple(b.shape)})")
     for k in missing:
         print(f"missing now: {k}")
     print(f"{len(then)} recorded tensors: {len(differ)} differ, {len(missing)} missing now, {len(new)} new")
