@@ -177,6 +177,7 @@ class AllegroDriver:
         self._t_cmd = -math.inf
         self._watchdog_tripped = False
         self._holding_blind = False
+        self._read_failed = False  # the interface's last read raised (reported once per outage)
         self._t_info = 0.0
 
     # ------------------------------------------------------------------ helpers
@@ -368,9 +369,18 @@ class AllegroDriver:
                 msg = self.bus.recv(timeout=0.002)
             except can.CanError as exc:  # interface gone (USB adapter unplugged, link down)
                 with self._lock:
+                    reported = self.mode == FAULT or self._holding_blind  # _on_fault will say nothing
                     self._on_fault(f"CAN read failed ({exc})", force_off=False)
+                    if reported and not self._read_failed:
+                        # Another check was first (the bus fell silent while this thread still
+                        # waited in recv): name the cause, once.
+                        self._event(
+                            logging.ERROR, "fault", f"CAN read failed ({exc}): the CAN interface is gone"
+                        )
+                    self._read_failed = True
                 time.sleep(self.period)
                 continue
+            self._read_failed = False
             now = time.monotonic()
             publish: DriverState | None = None
             with self._lock:

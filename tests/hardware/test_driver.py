@@ -208,14 +208,36 @@ def test_no_hand_at_start_up_is_a_fault(rig_factory):
     assert "start-up" in rig.driver.fault and not rig.emulator.servo_on  # never switched on
 
 
+def _faults(rig) -> list[tuple[float, str, str]]:
+    return [e for e in rig.driver.events if e[1] == "fault"]
+
+
 def test_lost_interface_is_a_fault_within_20_ms(rig_factory):
     rig = rig_factory({"fault": {"silent_ms": SILENT_MS}})
     t0 = time.monotonic()
     rig.bus.shutdown()  # the driver's CAN interface disappears (adapter unplugged)
     wait_for(lambda: rig.driver.mode == "fault", timeout=1.0, what="fault")
-    (t_fault, _, msg), *_ = [e for e in rig.driver.events if e[1] == "fault"]
-    assert 0.0 < t_fault - t0 < 0.020 and "CAN read failed" in msg and "servos off" in msg
+    wait_for(lambda: any("CAN read failed" in m for _, _, m in _faults(rig)), timeout=1.0, what="cause")
+    (t_fault, _, msg), *_ = _faults(rig)
+    assert 0.0 < t_fault - t0 < 0.020 and "servos off" in msg
+    # The read failure is the fault, or, where the driver's thread was still waiting in recv when
+    # the interface went (seen on a loaded machine, 14 ms late), the silent bus is, and the read
+    # failure follows.
+    assert "CAN read failed" in msg or "silent bus" in msg, msg
     assert not rig.driver.lib_cmd("pdControl").accepted
+
+
+def test_an_interface_lost_after_a_fault_is_still_named_once(rig_factory):
+    rig = rig_factory({"fault": {"silent_ms": SILENT_MS}})
+    rig.emulator.set_silent(True)
+    wait_for(lambda: rig.driver.mode == "fault", timeout=1.0, what="silent-bus fault")
+    rig.bus.shutdown()
+    wait_for(lambda: len(_faults(rig)) == 2, timeout=1.0, what="the read failure named")
+    time.sleep(0.05)  # some 25 failed reads more
+    first, second = (m for _, _, m in _faults(rig))
+    assert "silent bus" in first and "servos off" in first
+    assert "CAN read failed" in second and "interface is gone" in second
+    assert rig.driver.mode == "fault"
 
 
 def test_config_cannot_raise_the_pwm_clamps_above_the_hands():
