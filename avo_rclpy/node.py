@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -42,9 +43,10 @@ def run_node(
     through untouched. An exception of ``startup_errors`` raised while the node is built (a bad
     setting, a missing device, an unreadable checkpoint) exits 2 with its message.
 
-    Every node spins in waits of at most ``ros.node.spin_timeout_s`` and checks its context
-    between them: rclpy's signal handler can wake the executor just before it shuts the
-    context down, and a node that nothing else wakes would then sleep through its stop.
+    Every node's executor is woken at least every ``ros.node.spin_timeout_s`` (a steady-clock
+    timer) and then checks its context: rclpy's signal handler can wake the executor just
+    before it shuts the context down, and a node that nothing else wakes would then sleep
+    through its stop.
 
     ``poll``: our own signal handlers instead of rclpy's, which set a flag the loop checks (the
     sim bridge: it publishes from its own thread and has no ROS timers or subscriptions).
@@ -97,9 +99,14 @@ def run_node(
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:
-            # Never a blocking executor.spin(): see ros.node.spin_timeout_s.
-            while not stop.is_set() and context.ok():
-                executor.spin_once(timeout_sec=wake)
+            if poll:
+                while not stop.is_set() and context.ok():
+                    executor.spin_once(timeout_sec=wake)
+            else:
+                # A steady-clock timer wakes the executor at least every ros.node.spin_timeout_s,
+                # so that spin() looks at its context again even when nothing else arrives.
+                node.create_timer(wake, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
+                executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except Exception:

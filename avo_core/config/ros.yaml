@@ -108,12 +108,12 @@ value_server:
   torch_threads: 1
 
 node:
-  # Every node process spins in waits of at most this long (s, wall clock) and checks between
-  # them whether it was told to stop. rclpy's Ctrl-C handler wakes the executor and shuts its
-  # context down, in that order: a node that wakes in between sleeps on, and one with no timer
-  # and no traffic (the CAN driver with no commands, the value server with no queries) would
-  # never notice the stop (seen: allegro_can still waiting 10 s after SIGINT).
-  spin_timeout_s: 0.05
+  # Every node process's executor is woken at least this often (s, steady clock) and then checks
+  # whether it was told to stop. rclpy's Ctrl-C handler wakes the executor and shuts its context
+  # down, in that order: a node that wakes in between sleeps on, and one with no timer and no
+  # traffic (the CAN driver with no commands, the value server with no queries) would never
+  # notice the stop (seen: allegro_can still waiting 10 s after SIGINT).
+  spin_timeout_s: 0.25
 
 demo:
   # `avo demo`: longest wait for the graph to come up with a valid state (s), and for the
