@@ -16,26 +16,20 @@ reductions may round differently with another count.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 import torch
 
 from avo_core.config import load_config
 from avo_core.solver.csvto import CSVTO, make_generators
-from avo_core.task.problem import make_problem, planner_state
+from avo_core.task.problem import make_problem, perturbed_start_states
 from avo_core.task.spec import task_from_config
 
 SHAPES = ((1, 12), (3, 5), (2, 1))  # (B, T)
 
 
 def _start(cfg: dict, batch: int, dtype: torch.dtype) -> torch.Tensor:
-    gen = torch.Generator().manual_seed(1)
-    nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
-    q = nominal + 0.05 * torch.randn(batch, 16, generator=gen, dtype=torch.float64)
-    tilt = 0.02 * torch.randn(batch, 2, generator=gen, dtype=torch.float64)
-    yaw = 2 * math.pi * torch.rand(batch, 1, generator=gen, dtype=torch.float64)
-    return planner_state(q, torch.cat([tilt, yaw], -1)).to(dtype)
+    return perturbed_start_states(cfg, batch, seed=1).to(dtype)
 
 
 def record() -> dict[str, torch.Tensor]:

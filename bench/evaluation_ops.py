@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import math
 import traceback
 from typing import Any
 
@@ -23,7 +22,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from avo_core.config import load_config
-from avo_core.task.problem import make_problem, planner_state
+from avo_core.task.problem import make_problem, perturbed_start_states
 from avo_core.task.spec import task_from_config
 
 # Operations that make a view of their input: metadata only, a fraction of a real one's cost.
@@ -71,17 +70,7 @@ class _Counter(TorchDispatchMode):
 def count(subtask: str, batch: int, particles: int, horizon: int, top: int) -> dict[str, Any]:
     cfg = load_config()
     task = task_from_config(cfg)
-    gen = torch.Generator().manual_seed(0)
-    nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
-    q = nominal + 0.05 * torch.randn(batch, 16, generator=gen, dtype=torch.float64)
-    euler = torch.cat(
-        [
-            0.02 * torch.randn(batch, 2, generator=gen, dtype=torch.float64),
-            2 * math.pi * torch.rand(batch, 1, generator=gen, dtype=torch.float64),
-        ],
-        -1,
-    )
-    start = planner_state(q, euler).to(torch.float32)
+    start = perturbed_start_states(cfg, batch, seed=0).to(torch.float32)
     problem = make_problem(task, subtask, start, cfg, horizon=horizon, dtype=torch.float32)
     x = problem.initial_particles(particles, [torch.Generator().manual_seed(b) for b in range(batch)])
     problem.evaluate(x)  # first call: caches (kinematic tables, constants) are filled

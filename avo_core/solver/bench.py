@@ -21,7 +21,6 @@ Each figure is the median over repeats of (wall time of a solve / iterations).
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 from typing import Any
 
@@ -75,14 +74,9 @@ def solver_synthetic(args: argparse.Namespace) -> dict[str, float]:
 
 def _turn_problem(cfg: Any, task: Any, batch: int, device: str, dtype: torch.dtype) -> Any:
     """The turn problem (T knots) from B random grasps near the nominal one, seeded."""
-    from avo_core.task.problem import make_problem, planner_state
+    from avo_core.task.problem import make_problem, perturbed_start_states
 
-    gen = torch.Generator().manual_seed(0)
-    nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
-    q = nominal + 0.05 * torch.randn(batch, 16, generator=gen, dtype=torch.float64)
-    tilt = 0.02 * torch.randn(batch, 2, generator=gen, dtype=torch.float64)
-    yaw = 2 * math.pi * torch.rand(batch, 1, generator=gen, dtype=torch.float64)
-    start = planner_state(q, torch.cat([tilt, yaw], -1)).to(device=device, dtype=dtype)
+    start = perturbed_start_states(cfg, batch, seed=0).to(device=device, dtype=dtype)
     return make_problem(task, "turn", start, cfg, horizon=T, device=device, dtype=dtype)
 
 

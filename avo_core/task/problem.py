@@ -12,6 +12,7 @@ angles and the 15-D planner state (12 planned joints, then roll, pitch, yaw).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -73,6 +74,20 @@ def planner_state(q: Tensor, euler: Tensor) -> Tensor:
             f"euler must be a tensor of shape (..., 3), got {getattr(euler, 'shape', type(euler))}"
         )
     return torch.cat([planned_joints(q), euler], dim=-1)
+
+
+def perturbed_start_states(cfg: Mapping[str, Any], batch: int, seed: int) -> Tensor:
+    """Planner states (batch, 15), float64, near the nominal grasp, for benchmarks and checks.
+
+    Joints: the config's nominal grasp + 0.05 rad Gaussian noise; roll and pitch 0.02 rad
+    Gaussian; yaw uniform in [0, 2 pi). All drawn from one generator seeded with ``seed``.
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    nominal = torch.tensor(cfg["scene"]["hand"]["nominal_grasp"], dtype=torch.float64)
+    q = nominal + 0.05 * torch.randn(batch, 16, generator=gen, dtype=torch.float64)
+    tilt = 0.02 * torch.randn(batch, 2, generator=gen, dtype=torch.float64)
+    yaw = 2 * math.pi * torch.rand(batch, 1, generator=gen, dtype=torch.float64)
+    return planner_state(q, torch.cat([tilt, yaw], -1))
 
 
 def split_state(s: Tensor, ring_hold: Sequence[float] | Tensor) -> tuple[Tensor, Tensor]:
