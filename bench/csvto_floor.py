@@ -60,7 +60,7 @@ def main() -> None:
     prod = torch.empty_like(gram)  # the products go into kept buffers, as in the solver's Workspace
     out = torch.empty_like(gram).transpose(-1, -2)  # column-major, as the solver's factor
     info = torch.empty(M, dtype=torch.int32)
-    workers = solver.threads if M >= solver.split_min else 1
+    workers = solver.linalg_workers(M)
 
     def cholesky() -> None:
         def part(s: slice) -> None:

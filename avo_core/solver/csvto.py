@@ -392,11 +392,20 @@ class CSVTO:
         flat = both.view(T, B * N, m, nv + p)
         return KnotJacobian(cur=flat[..., :nv], prev=flat[..., nv:], z=zt, ne=ne, prev_cols=cols, joint=flat)
 
+    def linalg_workers(self, particles: int) -> int:
+        """Threads the block Cholesky and its solves split ``particles`` (B * N) over.
+
+        The split is for the CPU's LAPACK loops: from ``linalg_threads.min_particles`` on,
+        ``linalg_threads.count`` threads (0: torch's thread count); on a GPU one batched launch
+        is better, so 1 there.
+        """
+        if self.device.type != "cpu" or particles < self.split_min:
+            return 1
+        return self.threads or torch.get_num_threads()
+
     def _factor(self, jac: KnotJacobian, ws: Workspace) -> tuple[BlockCholesky, int]:
         t0 = time.perf_counter()
-        # The split is for the CPU's LAPACK loops; on a GPU one batched launch is better.
-        split = self.device.type == "cpu" and jac.cur.shape[1] >= self.split_min
-        workers = (self.threads or torch.get_num_threads()) if split else 1
+        workers = self.linalg_workers(jac.cur.shape[1])
         chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, ws)
         self._factor_s += time.perf_counter() - t0
         return chol, int((chol.reg > self.reg).sum())
