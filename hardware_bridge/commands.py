@@ -123,7 +123,8 @@ def _hand_emulator(args: argparse.Namespace) -> int:
                 q = emu.positions()
                 print(
                     f"t={now:6.1f} s servo {'on ' if emu.servo_on else 'off'} period {emu.period_ms[0]} ms "
-                    f"sets sent {emu.position_sets_sent} torque frames {emu.torque_frames} "
+                    f"sets sent {emu.position_sets_sent} (stalls {emu.position_stalls}) "
+                    f"torque frames {emu.torque_frames} "
                     f"q[0:4] {' '.join(f'{x:+.3f}' for x in q[:4])}",
                     flush=True,
                 )
@@ -132,7 +133,9 @@ def _hand_emulator(args: argparse.Namespace) -> int:
         emu.stop()
         bus.shutdown()
     print(
-        f"stopped after {emu.position_sets_sent} position sets, {emu.torque_frames} torque frames", flush=True
+        f"stopped after {emu.position_sets_sent} position sets ({emu.position_stalls} stalls), "
+        f"{emu.torque_frames} torque frames",
+        flush=True,
     )
     return 0
 

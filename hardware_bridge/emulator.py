@@ -79,6 +79,9 @@ class HandEmulator:
         self.torque_frames = 0
         self.max_abs_pwm = np.zeros(N_JOINTS)
         self.position_sets_sent = 0
+        # times the position stream fell more than 5 periods behind (this process was not
+        # scheduled) and re-anchored instead of catching up: its rate was below the period's then
+        self.position_stalls = 0
         self.servo_events: deque[tuple[float, bool]] = deque(maxlen=100)
 
         self._running = False
@@ -244,6 +247,8 @@ class HandEmulator:
                     # a fixed-rate timer: catch up small lags, re-anchor after a long stall
                     lagging = now - next_report[k] > 5 * period
                     next_report[k] = now + period if lagging else next_report[k] + period
+                    if lagging and k == 0:
+                        self.position_stalls += 1
                     if self._silent:
                         continue
                     if k == 0:

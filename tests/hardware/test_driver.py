@@ -16,12 +16,28 @@ SILENT_MS = load_config()["hardware"]["fault"]["silent_ms"]  # the shipped thres
 
 
 def test_loop_runs_at_333_hz_paced_by_the_hand(rig):
-    drv = rig.driver
-    n0 = drv.cycles
-    wait_for(lambda: drv.cycles - n0 >= 340, timeout=3.0, what="340 control cycles")
-    t = np.array(drv.cycle_times)[-340:]
-    rate = (len(t) - 1) / (t[-1] - t[0])
-    assert rate == pytest.approx(333.3, rel=0.05), f"loop rate {rate:.1f} Hz"
+    drv, em = rig.driver, rig.emulator
+    # The emulated hand paces the loop. When this process is not scheduled for more than 5 of
+    # its periods, the emulator re-anchors its stream (a stall) and sent fewer sets in that
+    # window: the driver can only be timed over a window in which the hand kept its rate.
+    seen = []
+    for _ in range(5):
+        n0, sets0, stalls0 = drv.cycles, em.position_sets_sent, em.position_stalls
+        wait_for(lambda n0=n0: drv.cycles - n0 >= 340, timeout=3.0, what="340 control cycles")
+        cycles, sets = drv.cycles - n0, em.position_sets_sent - sets0
+        t = np.array(drv.cycle_times)[-340:]
+        rate = (len(t) - 1) / (t[-1] - t[0])
+        seen.append(f"{rate:.1f} Hz ({em.position_stalls - stalls0} emulator stalls)")
+        # one cycle per position set the hand sent, whether or not the hand kept its rate (up to
+        # the few sets still queued on the bus at either end of the window)
+        assert abs(cycles - sets) <= 5, f"{cycles} cycles for {sets} position sets"
+        if em.position_stalls == stalls0:
+            break
+    else:
+        pytest.fail(
+            f"the emulated hand stalled in every window (loop rates {seen}): the machine is overloaded"
+        )
+    assert rate == pytest.approx(333.3, rel=0.05), f"loop rates {seen}"
     # each cycle sent one torque frame per finger
     assert rig.emulator.torque_frames >= 4 * 300
     assert drv.hand_info is not None and drv.hand_info.right_hand and drv.serial == "AH4R0001"
