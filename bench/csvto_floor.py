@@ -24,15 +24,16 @@ import json
 
 import torch
 
-from avo_core.bench import best_ms
+from avo_core.bench import TARGETS, best_ms
 from avo_core.config import load_config
 from avo_core.solver.banded import _run_split
 from avo_core.solver.bench import N, T, _turn_problem
 from avo_core.solver.csvto import CSVTO, make_generators
 from avo_core.task.spec import task_from_config
 
-# The design's targets (ARCHITECTURE.md, performance targets), ms per problem-iteration.
-TARGET_MS = {1: 15.0, 32: 2.0}
+# The design's targets (avo_core.bench.TARGETS), ms per problem-iteration, by batch size.
+_LIMITS = {t.figure: t.limit for t in TARGETS}
+TARGET_MS = {1: _LIMITS["csvto_iter_ms"], 32: _LIMITS["csvto_problem_iter_ms_batched"]}
 
 
 def main() -> None:

@@ -363,27 +363,34 @@ def render_markdown(
     return "\n".join(parts) + "\n"
 
 
-def replace_marked_section(path: str | Path, content: str) -> None:
-    """Replace the text between the README_BEGIN and README_END markers of ``path`` with ``content``."""
+def replace_marked_section(
+    path: str | Path,
+    content: str,
+    begin_marker: str = README_BEGIN,
+    end_marker: str = README_END,
+    what: str = "results",
+) -> None:
+    """Replace the text between the ``begin_marker`` and ``end_marker`` lines of ``path`` with
+    ``content`` (by default the results markers); ``what`` names the section in errors."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ReportError(f"--readme {path}: cannot read it ({exc.strerror})") from None
-    begin, end = text.find(README_BEGIN), text.find(README_END)
-    if begin < 0 or end < 0 or end < begin or text.count(README_BEGIN) != 1 or text.count(README_END) != 1:
+    begin, end = text.find(begin_marker), text.find(end_marker)
+    if begin < 0 or end < 0 or end < begin or text.count(begin_marker) != 1 or text.count(end_marker) != 1:
         raise ReportError(
-            f"--readme {path}: needs exactly one '{README_BEGIN}' followed by one '{README_END}' line "
-            "around the generated results; add them where the results belong"
+            f"--readme {path}: needs exactly one '{begin_marker}' followed by one '{end_marker}' line "
+            f"around the generated {what}; add them where the {what} belong"
         )
-    start = begin + len(README_BEGIN)
+    start = begin + len(begin_marker)
     new = text[:start] + "\n" + content.rstrip("\n") + "\n" + text[end:]
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(new, encoding="utf-8")
     os.replace(tmp, path)
 
 
-def _shown(path: str | Path) -> str:
+def shown_path(path: str | Path) -> str:
     """``path`` relative to the working directory when inside it (no machine paths in a README)."""
     try:
         return Path(path).resolve().relative_to(Path.cwd().resolve()).as_posix()
@@ -403,10 +410,10 @@ def _run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
         plot = box_plot(evaluations, args.plot) if args.plot else None
-        command = " ".join(["avo report", *(_shown(d) for d in args.dirs)])
+        command = " ".join(["avo report", *(shown_path(d) for d in args.dirs)])
         for flag, value in (("--out", args.out), ("--plot", args.plot), ("--readme", args.readme)):
             if value:
-                command += f" {flag} {_shown(value)}"
+                command += f" {flag} {shown_path(value)}"
         print(render_markdown(evaluations, Path.cwd(), plot, command), end="")
         if args.out:
             out = Path(args.out)
