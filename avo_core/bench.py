@@ -190,6 +190,14 @@ def run(args: argparse.Namespace) -> int:
         print(render_markdown(saved, _command(args)), end="")
         return _write_readme(saved, args) if args.readme else 0
 
+    if args.threads < 1:
+        print(f"avo bench: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
+    problem = _unwritable_outputs(args)  # refused now, not after minutes of measuring
+    if problem:
+        print(f"avo bench: {problem}", file=sys.stderr)
+        return 2
+
     import torch  # here, not at import: `avo --help` must not pay for torch
 
     benches = collect_benchmarks()
@@ -228,11 +236,32 @@ def run(args: argparse.Namespace) -> int:
         report["figures"].update(benches[name](args))
         report["seconds"][name] = round(time.perf_counter() - t0, 2)
     text = json.dumps(report, indent=2, sort_keys=True)
+    print(text, flush=True)  # first: whatever happens to the files, the figures are on the screen
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
-    print(text)
+        try:
+            Path(args.json).write_text(text + "\n", encoding="utf-8")
+        except OSError as exc:
+            print(f"avo bench: --json {args.json}: cannot write it ({exc.strerror})", file=sys.stderr)
+            return 2
     return _write_readme(report, args) if args.readme else 0
+
+
+def _unwritable_outputs(args: argparse.Namespace) -> str | None:
+    """Why ``--json`` or ``--readme`` could not be written after the run, or None."""
+    from avo_core.eval.report import ReportError, check_marked_section
+
+    if args.json:
+        out = Path(args.json)
+        if out.is_dir():
+            return f"--json {out}: is a directory; give a file name"
+        if not out.parent.is_dir():
+            return f"--json {out}: its folder {out.parent} does not exist"
+    if args.readme:
+        try:
+            check_marked_section(args.readme, README_BEGIN, README_END, "figures")
+        except ReportError as exc:
+            return str(exc)
+    return None
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -21,11 +21,19 @@ from typing import Any, TextIO
 
 import yaml
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
-from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from avo_ros.tools import ToolError, import_message, matching_qos, tool_node, topic_types, wait_for_topics
+from avo_ros.tools import (
+    ToolError,
+    UsageError,
+    import_message,
+    matching_qos,
+    tool_node,
+    topic_types,
+    wait_for_topics,
+)
 
 _REPO_SCHEMAS = Path(__file__).resolve().parents[1] / "msgs_schemas"
 _NESTED = re.compile(r"^(?:sequence<)?([A-Za-z0-9_]+)/(?:msg/)?([A-Za-z0-9_]+)")
@@ -95,9 +103,11 @@ def record(
     out = out or sys.stdout
     path = Path(out_dir)
     if path.exists():
-        raise ToolError(f"{path} exists; rosbag2 writes a new directory, choose another -o")
+        raise UsageError(f"-o {path} exists; rosbag2 writes a new directory, choose another -o")
+    if not path.parent.is_dir():
+        raise UsageError(f"-o {path}: its folder {path.parent} does not exist (or is a file); make it first")
     if not topics and not all_topics:
-        raise ToolError("name the topics to record, or pass --all")
+        raise UsageError("name the topics to record, or pass --all")
     store = get_typestore(Stores.ROS2_JAZZY)
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
@@ -158,24 +168,39 @@ def record(
 def bag_summary(path: str | Path) -> dict[str, Any]:
     """Duration, time span and per-topic type and count of a rosbag2 directory."""
     p = Path(path)
+    if not p.exists():
+        raise UsageError(f"{p} does not exist; give a bag directory (avo bag record -o DIR)")
     if not (p / "metadata.yaml").is_file():
-        raise ToolError(f"{p}: not a rosbag2 directory (no metadata.yaml)")
-    meta = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))["rosbag2_bagfile_information"]
-    with Reader(p) as reader:
+        raise UsageError(f"{p}: not a rosbag2 directory (no metadata.yaml)")
+    try:
+        meta = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))[
+            "rosbag2_bagfile_information"
+        ]
+        storage, files = meta["storage_identifier"], list(meta["relative_file_paths"])
+        reader = Reader(p)
+        reader.open()
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError, ReaderError) as exc:
+        what = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise UsageError(
+            f"{p}: not a readable rosbag2 directory: metadata.yaml or its files are damaged ({what})"
+        ) from None
+    try:
         topics = {
             c.topic: {"type": c.msgtype, "count": c.msgcount, "serialization": c.ext.serialization_format}
             for c in reader.connections
         }
         return {
             "path": str(p),
-            "storage": meta["storage_identifier"],
-            "files": list(meta["relative_file_paths"]),
+            "storage": storage,
+            "files": files,
             "messages": reader.message_count,
             "start_ns": reader.start_time if reader.message_count else 0,
             "end_ns": reader.end_time if reader.message_count else 0,
             "duration_s": reader.duration * 1e-9 if reader.message_count else 0.0,
             "topics": topics,
         }
+    finally:
+        reader.close()
 
 
 def info(path: str, out: TextIO | None = None) -> int:

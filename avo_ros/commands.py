@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from avo_core.cli import int_range, positive_float
+
 
 def _launch(args: argparse.Namespace) -> int:
     from avo_ros.launcher import launch
@@ -17,10 +19,17 @@ def _launch(args: argparse.Namespace) -> int:
 
 def _guard(fn):  # noqa: ANN001, ANN202 - a small decorator for the tool commands
     def run(args: argparse.Namespace) -> int:
-        from avo_ros.tools import ToolError
+        from avo_core.config import ConfigError
+        from avo_ros.tools import ToolError, UsageError
 
         try:
             return fn(args)
+        except ConfigError as exc:
+            print(f"avo {args.command}: --params: {exc}", file=sys.stderr)
+            return 2
+        except UsageError as exc:
+            print(f"avo {args.command}: {exc}", file=sys.stderr)
+            return 2
         except ToolError as exc:
             print(f"avo {args.command}: {exc}", file=sys.stderr)
             return 1
@@ -66,7 +75,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     def common(q: argparse.ArgumentParser) -> None:
         q.add_argument("--params", default=None, help="YAML parameter file (ros.tools settings)")
-        q.add_argument("--timeout", type=float, default=None, help="discovery wait, s (ros.tools)")
+        q.add_argument("--timeout", type=positive_float, default=None, help="discovery wait, s (ros.tools)")
 
     t = sub.add_parser("topic", help="list, echo and measure topics of the running graph")
     tsub = t.add_subparsers(dest="topic_command", metavar="SUBCOMMAND", required=True)
@@ -77,13 +86,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("topic")
     g = q.add_mutually_exclusive_group()
     g.add_argument("--once", action="store_true", help="print one message and exit")
-    g.add_argument("-n", "--count", type=int, default=None, help="print N messages and exit")
-    q.add_argument("--wait", type=float, default=None, help="give up after this many seconds (exit 1)")
+    g.add_argument("-n", "--count", type=int_range(1), default=None, help="print N messages and exit")
+    q.add_argument(
+        "--wait", type=positive_float, default=None, help="give up after this many seconds (exit 1)"
+    )
     common(q)
     q = tsub.add_parser("hz", help="receive rate of a topic")
     q.add_argument("topic")
-    q.add_argument("--window", type=float, default=None, help="report period, s (ros.tools.hz_window_s)")
-    q.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    q.add_argument(
+        "--window", type=positive_float, default=None, help="report period, s (ros.tools.hz_window_s)"
+    )
+    q.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     common(q)
     t.set_defaults(func=_topic)
 
@@ -93,7 +106,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("-o", "--output", required=True, help="bag directory to create")
     q.add_argument("topics", nargs="*", help="topics to record (or --all)")
     q.add_argument("--all", action="store_true", help="record every topic, including ones that appear later")
-    q.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    q.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     common(q)
     q = bsub.add_parser("info", help="duration, topics, types and message counts of a bag")
     q.add_argument("path")

@@ -31,7 +31,12 @@ from avo_core.config import load_config
 
 
 class ToolError(RuntimeError):
-    """A topic tool cannot do what was asked (topic absent, type not installed, ...)."""
+    """A topic tool cannot do what was asked (topic absent, type not installed, ...): exit 1."""
+
+
+class UsageError(ToolError):
+    """The command line, or a file or folder it names, is wrong (bad value, no such bag, an
+    output that exists): exit 2, as for argparse's own errors."""
 
 
 @contextmanager

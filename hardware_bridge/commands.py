@@ -14,12 +14,16 @@ import signal
 import sys
 import time
 
+from avo_core.cli import int_range, non_negative_float, positive_float
+
 
 def _bus_args(p: argparse.ArgumentParser, default: str = "hardware.can.interface / channel") -> None:
     p.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
     p.add_argument("--interface", default=None, help=f"python-can interface (default {default})")
     p.add_argument("--channel", default=None, help="python-can channel (see --interface)")
-    p.add_argument("--port", type=int, default=None, help="UDP port for the udp_multicast interface")
+    p.add_argument(
+        "--port", type=int_range(1, 65535), default=None, help="UDP port for the udp_multicast interface"
+    )
 
 
 def _open(args: argparse.Namespace, cfg: dict):
@@ -144,7 +148,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``can-check`` and ``hand-emulator`` to the ``avo`` parser."""
     p = sub.add_parser("can-check", help="read-only check of the Allegro hand on a CAN bus")
     _bus_args(p)
-    p.add_argument("--duration", type=float, default=2.0, help="seconds of measuring (default 2)")
+    p.add_argument("--duration", type=positive_float, default=2.0, help="seconds of measuring (default 2)")
     p.add_argument("--emulate", action="store_true", help="check the in-process emulator instead of a bus")
     p.set_defaults(func=_can_check)
 
@@ -155,9 +159,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         "channel: 239.74.163.2 in its --params file (or socketcan on a vcan device).",
     )
     _bus_args(p, "udp_multicast on group 239.74.163.2")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--status-every", type=float, default=1.0, help="seconds between status lines")
-    p.add_argument("--silent-after", type=float, default=None, help="go silent after this many seconds")
-    p.add_argument("--stick-joint", type=int, default=None, help="joint index 0-15 that never moves")
-    p.add_argument("--drop-every", type=int, default=0, help="drop one position frame every N report sets")
+    p.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
+    p.add_argument("--status-every", type=positive_float, default=1.0, help="seconds between status lines")
+    p.add_argument(
+        "--silent-after", type=non_negative_float, default=None, help="go silent after this many seconds"
+    )
+    p.add_argument(
+        "--stick-joint", type=int_range(0, 15), default=None, help="joint index 0-15 that never moves"
+    )
+    p.add_argument(
+        "--drop-every",
+        type=int_range(0),
+        default=0,
+        help="drop one position frame every N report sets (0: none)",
+    )
     p.set_defaults(func=_hand_emulator)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -102,8 +103,10 @@ def _floats(text: str, flag: str) -> list[float]:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
-    if not values or any(v < 0 for v in values):
-        raise ValueError(f"{flag}: expected one or more numbers >= 0, got {text!r}")
+    if not values or not all(math.isfinite(v) and v >= 0 for v in values):
+        raise ValueError(f"{flag}: expected one or more finite numbers >= 0, got {text!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"{flag}: a value is given twice in {text!r}; each cell is evaluated once")
     return values
 
 
@@ -167,7 +170,7 @@ def grid_search(
 def _grid_search(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from avo_core.eval.experiment import ExperimentError, actions_per_trial, trial_seeds
+    from avo_core.eval.experiment import ExperimentError, actions_per_trial, check_settings, trial_seeds
     from avo_core.task import task_from_config
 
     try:
@@ -175,11 +178,18 @@ def _grid_search(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         return _fail("grid-search", f"--params: {exc}")
     try:
+        if args.mode not in cfg["value"]["modes"]:
+            raise ValueError(
+                f"--mode: unknown mode '{args.mode}'; configured: {', '.join(cfg['value']['modes'])}"
+            )
         alphas = _floats(args.alphas, "--alphas")
         betas = _floats(args.betas, "--betas")
         seeds = trial_seeds(args.seed, args.trials)
+        check_settings(cfg, args.method, args.budget, seeds, args.batch)  # before the progress bar
         per_trial = actions_per_trial(task_from_config(cfg))
-    except (ValueError, ExperimentError) as exc:
+    except ExperimentError as exc:
+        return _fail("grid-search", f"--{exc.field}: {exc}" if exc.field else str(exc))
+    except ValueError as exc:
         return _fail("grid-search", str(exc))
     total = len(alphas) * len(betas) * len(seeds) * per_trial
     try:

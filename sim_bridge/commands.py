@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from avo_core.cli import int_range
 from avo_core.config import ConfigError, load_config
 from sim_bridge import collect_cli, experiment_cli
 
@@ -47,8 +48,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="joint targets (T, 16) as .npy or .json, one per action; default: hold the reset grasp",
     )
     p.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
-    p.add_argument("--width", type=int, default=None, help="image width (default sim.render.width)")
-    p.add_argument("--height", type=int, default=None, help="image height (default sim.render.height)")
+    p.add_argument(
+        "--width",
+        type=int_range(16, 4096),
+        default=None,
+        help="image width, pixels (default sim.render.width)",
+    )
+    p.add_argument(
+        "--height",
+        type=int_range(16, 4096),
+        default=None,
+        help="image height, pixels (default sim.render.height)",
+    )
     p.set_defaults(func=_render)
 
     experiment_cli.register(sub)

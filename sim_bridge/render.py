@@ -24,23 +24,60 @@ def load_actions(path: str | Path) -> np.ndarray:
     """Joint targets (T, 16) from a ``.npy`` array or a ``.json`` list of 16-lists
     (or ``{"actions": [...]}``)."""
     path = Path(path)
-    if path.suffix == ".npy":
-        arr = np.load(path, allow_pickle=False)
-    elif path.suffix == ".json":
-        data = json.loads(path.read_text(encoding="utf-8"))
-        if isinstance(data, dict):
-            if "actions" not in data:
-                raise ValueError(f"{path}: a JSON object needs an 'actions' key with a (T, 16) list")
-            data = data["actions"]
+    if path.suffix not in (".npy", ".json"):
+        raise ValueError(f"--actions {path}: actions must be a .npy or .json file, got '{path.suffix}'")
+    if not path.is_file():
+        raise ValueError(f"--actions {path}: no such file")
+    numeric = (
+        f"--actions {path}: not a numeric (T, 16) array of joint targets (a float array saved by "
+        "numpy.save, or a JSON list of 16-number lists)"
+    )
+    try:
+        if path.suffix == ".npy":
+            data: Any = np.load(path, allow_pickle=False)
+        else:
+            data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--actions {path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"--actions {path}: not a UTF-8 JSON text file") from None
+    except ValueError as exc:  # not an .npy file, or an array of Python objects
+        raise ValueError(f"{numeric}: {exc}") from None
+    if isinstance(data, dict):
+        if "actions" not in data:
+            raise ValueError(f"--actions {path}: a JSON object needs an 'actions' key with a (T, 16) list")
+        data = data["actions"]
+    try:
         arr = np.asarray(data, dtype=float)
-    else:
-        raise ValueError(f"{path}: actions must be a .npy or .json file, got '{path.suffix}'")
-    arr = np.asarray(arr, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{numeric}: {exc}") from None
     if arr.ndim != 2 or arr.shape[1] != 16 or len(arr) == 0:
         raise ValueError(
             f"{path}: actions have shape {arr.shape}, expected (T, 16) joint targets with T >= 1"
         )
     return arr
+
+
+def check_video_path(out: str | Path) -> Path:
+    """``out`` if a video can be written there (.gif, or .mp4 with imageio-ffmpeg), else a
+    ValueError saying why: checked before anything is simulated. Makes its folder."""
+    out = Path(out)
+    if out.suffix not in (".gif", ".mp4"):
+        raise ValueError(f"--out {out}: the video must end in .gif or .mp4")
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a directory; give a file name ending in {out.suffix}")
+    if out.suffix == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ValueError(
+                f"--out {out}: writing .mp4 needs the imageio-ffmpeg package; or write a .gif"
+            ) from None
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ValueError(f"--out {out}: a part of its folder {out.parent} is a file, not a folder") from None
+    return out
 
 
 def render_rollout(
@@ -54,11 +91,11 @@ def render_rollout(
     """Render one rollout to ``out`` (.gif or .mp4); returns the path and the observations
     (reset first, then one per action). ``actions=None`` holds the reset grasp for
     ``sim.render.hold_actions`` actions."""
-    out = Path(out)
-    if out.suffix not in (".gif", ".mp4"):
-        raise ValueError(f"{out}: the video must end in .gif or .mp4")
+    out = check_video_path(out)
     rc = cfg["sim"]["render"]
     fps = float(rc["fps"])
+    if not fps > 0:
+        raise ValueError(f"sim.render.fps must be > 0, got {rc['fps']}")
     frames: list[np.ndarray] = []
     with ScrewdriverEnv(cfg) as env:
         if actions is not None:

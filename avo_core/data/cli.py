@@ -17,6 +17,7 @@ _FLAGS = {
     "data": "--data",
     "params": "--params",
     "members": "--members",
+    "out": "--out",
 }
 
 
@@ -25,6 +26,13 @@ def _train(args: argparse.Namespace) -> int:
     from avo_core.data.dataset import DatasetError
     from avo_core.value.train import TrainingError, companion_paths, train_from_dataset
 
+    for flag, value, least in (
+        ("--seed", args.seed, 0),
+        ("--members", args.members, 1),
+    ):
+        if value is not None and value < least:
+            print(f"avo train: {flag} must be >= {least}, got {value}", file=sys.stderr)
+            return 2
     try:
         cfg = load_config(args.params)
     except ConfigError as exc:

@@ -61,6 +61,7 @@ from avo_core.data.dataset import (
 )
 from avo_core.eval.runner import BatchedEnvironment, BatchOutcome, Method, run_batch
 from avo_core.task import TaskSpec, task_from_config
+from avo_core.task.spec import TaskSpecError
 
 EnvFactory = Callable[[Mapping[str, Any], int], AbstractContextManager[BatchedEnvironment]]
 # (actions just executed, summed over the shard's worlds) -> None
@@ -324,7 +325,14 @@ def prepare_collection(
     """Check the settings and read what ``out_dir`` holds, before any trial runs."""
     from avo_core.eval.experiment import check_output_dir, config_hash
 
-    batch = int(cfg["value"]["collect"]["batch"]) if batch is None else int(batch)
+    if batch is None:
+        try:
+            batch = int(cfg["value"]["collect"]["batch"])
+        except (TypeError, ValueError):
+            raise CollectError(
+                f"value.collect.batch must be an integer, got {cfg['value']['collect']['batch']!r}", "params"
+            ) from None
+    batch = int(batch)
     shards = shard_seeds(trials, seed, batch)
     budget = str(cfg["value"]["collect"]["budget"])
     if budget not in cfg["solver"]["budgets"]:
@@ -334,10 +342,13 @@ def prepare_collection(
             "params",
         )
     try:
+        task = task_from_config(cfg)  # a bad task section is refused before --out is made
+    except TaskSpecError as exc:
+        raise CollectError(str(exc), "params") from None
+    try:
         out = check_output_dir(out_dir)
     except ValueError as exc:
         raise CollectError(str(exc), "out") from None
-    task = task_from_config(cfg)
     digest = config_hash(collection_config(cfg))
     settings = {"seed": int(seed), "batch": batch, "budget": budget, "config_hash": digest}
     old: dict[str, Any] | None = None

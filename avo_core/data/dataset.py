@@ -208,6 +208,8 @@ def write_manifest(out_dir: str | Path, manifest: Mapping[str, Any]) -> Path:
 
 def read_manifest(data_dir: str | Path) -> dict[str, Any]:
     path = Path(data_dir) / MANIFEST
+    if path.exists() and not path.is_file():
+        raise DatasetError(f"{path}: the dataset manifest should be a JSON file, and this is not a file")
     if not path.is_file():
         raise DatasetError(
             f"{path}: no dataset manifest here; make a dataset with `avo collect --out {data_dir}`"
@@ -216,6 +218,10 @@ def read_manifest(data_dir: str | Path) -> dict[str, Any]:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise DatasetError(f"{path}: unreadable manifest ({exc})") from None
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: unreadable manifest (not UTF-8 JSON text)") from None
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{path}: unreadable manifest (a JSON object was expected)")
     if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
         raise DatasetError(
             f"{path}: format {manifest.get('format')!r} version {manifest.get('version')!r}; this code reads "

@@ -122,9 +122,32 @@ def git_state() -> tuple[str | None, bool | None]:
     return commit or None, dirty.returncode == 1
 
 
+def check_settings(
+    cfg: Mapping[str, Any], method: str, budget: str, seeds: Sequence[int], batch: int | None
+) -> int:
+    """Refuse an unknown method or budget, no or repeated seeds, or a batch < 1 (ExperimentError
+    naming the setting); returns the batch size (None: all seeds in one batch)."""
+    if not seeds:
+        raise ExperimentError("no seeds to evaluate", "trials")
+    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ExperimentError(f"seeds must be distinct and >= 0, got {list(seeds)[:10]}", "seed")
+    if method not in METHODS:
+        raise ExperimentError(f"unknown method '{method}'; available: {', '.join(method_names())}", "method")
+    if budget not in cfg["solver"]["budgets"]:
+        raise ExperimentError(
+            f"unknown budget '{budget}'; available: {', '.join(budget_names(cfg))}", "budget"
+        )
+    size = len(seeds) if batch is None else int(batch)
+    if size < 1:
+        raise ExperimentError(f"the batch size must be >= 1, got {size}", "batch")
+    return size
+
+
 def check_output_dir(out_dir: str | Path) -> Path:
     """Create ``out_dir`` if needed and prove it writable, before any work starts."""
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ExperimentError(f"{out} is a file; the output is a directory: choose another --out", "out")
     try:
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
@@ -228,22 +251,10 @@ def prepare_evaluation(
     from avo_core.task import task_from_config
 
     seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ExperimentError("no seeds to evaluate", "trials")
-    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ExperimentError(f"seeds must be distinct and >= 0, got {seeds[:10]}", "seed")
-    if method not in METHODS:
-        raise ExperimentError(f"unknown method '{method}'; available: {', '.join(method_names())}", "method")
-    if budget not in cfg["solver"]["budgets"]:
-        raise ExperimentError(
-            f"unknown budget '{budget}'; available: {', '.join(budget_names(cfg))}", "budget"
-        )
-    batch = len(seeds) if batch is None else int(batch)
-    if batch < 1:
-        raise ExperimentError(f"the batch size must be >= 1, got {batch}", "batch")
-    out = check_output_dir(out_dir)
-    task = task or task_from_config(cfg)
+    batch = check_settings(cfg, method, budget, seeds, batch)
+    task = task or task_from_config(cfg)  # a bad task section is refused before --out is made
     built = build_method(method, cfg, task)
+    out = check_output_dir(out_dir)
     digest = config_hash(cfg)
     trials_path = out / TRIALS_FILE
     done, valid_bytes = read_trials(trials_path) if trials_path.exists() else ([], 0)

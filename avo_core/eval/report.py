@@ -62,13 +62,37 @@ def read_trials(path: str | Path) -> tuple[list[dict[str, Any]], int]:
             trial = json.loads(raw)
         except json.JSONDecodeError as exc:
             raise ReportError(f"{path}:{number}: not valid JSON ({exc})") from None
+        except UnicodeDecodeError:
+            raise ReportError(f"{path}:{number}: not UTF-8 text") from None
         if not isinstance(trial, dict):
             raise ReportError(f"{path}:{number}: expected a JSON object per line")
         missing = [k for k in _TRIAL_KEYS if k not in trial]
         if missing:
             raise ReportError(f"{path}:{number}: trial lacks {', '.join(missing)}")
+        bad = _bad_trial_field(trial)
+        if bad:
+            raise ReportError(f"{path}:{number}: {bad}")
         trials.append(trial)
     return trials, end
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _bad_trial_field(trial: Mapping[str, Any]) -> str | None:
+    """What is wrong with a trial's protocol fields (their JSON types), or None."""
+    if not (isinstance(trial["seed"], int) and not isinstance(trial["seed"], bool) and trial["seed"] >= 0):
+        return f"'seed' must be an integer >= 0, got {trial['seed']!r}"
+    for key in ("angle_deg", "yaw_turned_deg"):
+        if not _is_number(trial[key]):
+            return f"'{key}' must be a number, got {trial[key]!r}"
+    if not isinstance(trial["dropped"], bool):
+        return f"'dropped' must be true or false, got {trial['dropped']!r}"
+    plan = trial["plan_s"]
+    if not (isinstance(plan, list) and all(_is_number(v) for v in plan)):
+        return f"'plan_s' must be a list of seconds per action, got {plan!r}"
+    return None
 
 
 def trial_statistics(trials: Sequence[Mapping[str, Any]]) -> dict[str, float | int]:
@@ -118,6 +142,8 @@ def load_evaluation(directory: str | Path) -> Evaluation:
     """Read an evaluation directory; with a ``summary.json`` only the trials of its seeds count."""
     directory = Path(directory)
     trials_path = directory / TRIALS_FILE
+    if not directory.exists():
+        raise ReportError(f"{directory} does not exist; give 'avo evaluate --out' directories")
     if not trials_path.is_file():
         raise ReportError(f"{directory}: no {TRIALS_FILE}; is this an 'avo evaluate --out' directory?")
     trials, _ = read_trials(trials_path)
@@ -128,8 +154,15 @@ def load_evaluation(directory: str | Path) -> Evaluation:
             summary = json.loads(summary_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise ReportError(f"{summary_path}: not valid JSON ({exc})") from None
+        except UnicodeDecodeError:
+            raise ReportError(f"{summary_path}: not UTF-8 text") from None
         if not isinstance(summary, dict):
             raise ReportError(f"{summary_path}: expected a JSON object")
+        seeds = summary.get("seeds", [])
+        if not (
+            isinstance(seeds, list) and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+        ):
+            raise ReportError(f"{summary_path}: 'seeds' must be a list of integers, got {seeds!r}"[:300])
     if "seeds" in summary:
         by_seed = {int(t["seed"]): t for t in trials}
         lacking = [s for s in summary["seeds"] if int(s) not in by_seed and summary.get("complete", True)]
@@ -363,6 +396,31 @@ def render_markdown(
     return "\n".join(parts) + "\n"
 
 
+def _marked_text(path: Path, begin_marker: str, end_marker: str, what: str) -> tuple[str, int, int]:
+    """path's text and the span between its markers; ReportError if it has not exactly one pair."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ReportError(f"--readme {path}: cannot read it ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ReportError(f"--readme {path}: not a UTF-8 text file") from None
+    begin, end = text.find(begin_marker), text.find(end_marker)
+    if begin < 0 or end < 0 or end < begin or text.count(begin_marker) != 1 or text.count(end_marker) != 1:
+        raise ReportError(
+            f"--readme {path}: needs exactly one '{begin_marker}' followed by one '{end_marker}' line "
+            f"around the generated {what}; add them where the {what} belong"
+        )
+    return text, begin + len(begin_marker), end
+
+
+def check_marked_section(
+    path: str | Path, begin_marker: str = README_BEGIN, end_marker: str = README_END, what: str = "results"
+) -> None:
+    """Raise the error :func:`replace_marked_section` would, without writing: for a command to
+    refuse a README before it does (or writes) anything else."""
+    _marked_text(Path(path), begin_marker, end_marker, what)
+
+
 def replace_marked_section(
     path: str | Path,
     content: str,
@@ -373,17 +431,7 @@ def replace_marked_section(
     """Replace the text between the ``begin_marker`` and ``end_marker`` lines of ``path`` with
     ``content`` (by default the results markers); ``what`` names the section in errors."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ReportError(f"--readme {path}: cannot read it ({exc.strerror})") from None
-    begin, end = text.find(begin_marker), text.find(end_marker)
-    if begin < 0 or end < 0 or end < begin or text.count(begin_marker) != 1 or text.count(end_marker) != 1:
-        raise ReportError(
-            f"--readme {path}: needs exactly one '{begin_marker}' followed by one '{end_marker}' line "
-            f"around the generated {what}; add them where the {what} belong"
-        )
-    start = begin + len(begin_marker)
+    text, start, end = _marked_text(path, begin_marker, end_marker, what)
     new = text[:start] + "\n" + content.rstrip("\n") + "\n" + text[end:]
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(new, encoding="utf-8")
@@ -400,6 +448,8 @@ def shown_path(path: str | Path) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     try:
+        if args.readme:
+            check_marked_section(args.readme)  # before any file is written
         evaluations = [load_evaluation(d) for d in args.dirs]
         ordered(evaluations)  # refuse duplicates before writing anything
         for e in evaluations:

@@ -291,4 +291,6 @@ def task_from_config(cfg: Mapping[str, Any]) -> TaskSpec:
     """The task of a loaded configuration (``cfg["task"]``, from ``avo_core/config/task.yaml``)."""
     if "task" not in cfg:
         raise TaskSpecError(f"configuration has no 'task' section; sections: {', '.join(map(str, cfg))}")
-    return task_from_dict(cfg["task"], "config section 'task' (avo_core/config/task.yaml)")
+    return task_from_dict(
+        cfg["task"], "config section 'task' (avo_core/config/task.yaml, with any --params overrides)"
+    )

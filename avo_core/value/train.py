@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -274,6 +275,36 @@ def companion_paths(out: str | Path) -> tuple[Path, Path]:
     return out.with_suffix(".curve.png"), out.with_suffix(".json")
 
 
+def check_output(out: str | Path) -> tuple[Path, Path]:
+    """Refuse a checkpoint path that training could not write, before any data is read; make its
+    folder. Returns ``companion_paths(out)``."""
+    out = Path(out)
+    if out.suffix != ".pt":
+        raise TrainingError(
+            f"{out}: a checkpoint is a .pt file (its learning curves and record go beside it as "
+            f"{out.stem}.curve.png and {out.stem}.json); name it e.g. {out.with_suffix('.pt')}",
+            "out",
+        )
+    png, record = companion_paths(out)
+    for path in (out, png, record):
+        if path.is_dir():
+            raise TrainingError(f"{path} is a directory; choose another checkpoint name", "out")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise TrainingError(
+            f"{out}: a part of its folder {out.parent} is a file, not a folder", "out"
+        ) from None
+    except OSError as exc:
+        raise TrainingError(f"{out}: cannot make its folder {out.parent} ({exc.strerror})", "out") from None
+    return png, record
+
+
+def _partial(path: Path) -> Path:
+    """Where ``path`` is written before it replaces the old one (same folder, same suffix)."""
+    return path.with_name(f".{path.stem}.partial{path.suffix}")
+
+
 def train_from_dataset(
     cfg: Mapping[str, Any],
     data_dir: str | Path,
@@ -285,7 +316,12 @@ def train_from_dataset(
     progress: bool = False,
     command: str | None = None,
 ) -> TrainResult:
-    """Train ``mode``'s ensemble on the dataset in ``data_dir``; write the checkpoint, PNG and JSON."""
+    """Train ``mode``'s ensemble on the dataset in ``data_dir``; write the checkpoint, PNG and JSON.
+
+    The three files replace any earlier ones together, once all three are written: a failed or
+    interrupted run leaves the old set as it was."""
+    out = Path(out)
+    png, record = check_output(out)
     manifest = read_manifest(data_dir)
     if mode not in manifest.get("subtasks", []):
         raise TrainingError(
@@ -296,7 +332,6 @@ def train_from_dataset(
     result = train_ensemble(
         cfg, mode, traj, epochs=epochs, seed=seed, num_members=num_members, progress=progress
     )
-    png, record = companion_paths(out)
     metadata = {
         "dataset": str(data_dir),
         "dataset_config_hash": manifest.get("config_hash"),
@@ -313,7 +348,16 @@ def train_from_dataset(
         "rho_max": float(cfg["value"]["rho_max"]),
         "command": command or "",
     }
-    save_checkpoint(result.ensemble, out, metadata)
-    plot_learning_curve(result, png)
-    Path(record).write_text(json.dumps({**metadata, **result.summary()}, indent=1) + "\n", encoding="utf-8")
+    parts = {out: _partial(out), png: _partial(png), record: _partial(record)}
+    try:
+        save_checkpoint(result.ensemble, parts[out], metadata)
+        plot_learning_curve(result, parts[png])
+        parts[record].write_text(
+            json.dumps({**metadata, **result.summary()}, indent=1) + "\n", encoding="utf-8"
+        )
+        for final, partial in parts.items():
+            os.replace(partial, final)
+    finally:
+        for partial in parts.values():
+            partial.unlink(missing_ok=True)
     return result

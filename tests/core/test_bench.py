@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+import avo_core.bench
 from avo_core.bench import README_BEGIN, README_END, TARGETS, BenchReportError, load_report, render_markdown
 from avo_core.cli import main
 
@@ -96,4 +97,23 @@ def test_bad_reports_and_flags_are_refused(tmp_path, capsys):
     readme.write_text("# avo\n", encoding="utf-8")
     assert main(["bench", "--from", str(saved), "--readme", str(readme)]) == 2
     assert README_BEGIN in capsys.readouterr().err
+    assert readme.read_text(encoding="utf-8") == "# avo\n"
+
+
+def test_outputs_and_threads_are_refused_before_anything_is_measured(tmp_path, capsys, monkeypatch):
+    # each of these would otherwise fail only after the benchmarks had run (minutes)
+    def measure():
+        raise AssertionError("benchmarks were collected before the bad flag was refused")
+
+    monkeypatch.setattr(avo_core.bench, "collect_benchmarks", measure)
+    readme = tmp_path / "README.md"
+    readme.write_text("# avo\n", encoding="utf-8")
+    for argv, said in (
+        (["--threads", "0"], "--threads must be >= 1, got 0"),
+        (["--json", str(tmp_path)], "is a directory"),
+        (["--json", str(tmp_path / "no" / "r.json")], "does not exist"),
+        (["--readme", str(readme)], README_BEGIN),
+    ):
+        assert main(["bench", "--only", "csvto", *argv]) == 2
+        assert said in capsys.readouterr().err
     assert readme.read_text(encoding="utf-8") == "# avo\n"

@@ -196,13 +196,21 @@ def test_report_command_writes_markdown_plot_and_readme(evals, tmp_path, capsys,
 def test_readme_without_markers_is_refused_untouched(evals, tmp_path, capsys):
     readme = tmp_path / "README.md"
     readme.write_text("# avo\n\n## Results\n", encoding="utf-8")
-    assert main(["report", str(evals["to_low"][0]), "--readme", str(readme)]) == 2
+    md, plot = tmp_path / "results.md", tmp_path / "angles.png"
+    md.write_text("an earlier table\n", encoding="utf-8")
+    argv = ["report", str(evals["to_low"][0]), "--readme", str(readme), "--out", str(md), "--plot", str(plot)]
+    assert main(argv) == 2
     assert README_BEGIN in capsys.readouterr().err
     assert readme.read_text(encoding="utf-8") == "# avo\n\n## Results\n"
+    # refused before anything else was written
+    assert md.read_text(encoding="utf-8") == "an earlier table\n" and not plot.exists()
 
 
 def test_bad_inputs_are_refused(evals, tmp_path, capsys):
     assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere does not exist" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["report", str(tmp_path / "empty")]) == 2
     assert "no trials.jsonl" in capsys.readouterr().err
     d = evals["to_low"][0]
     assert main(["report", str(d), str(d)]) == 2
@@ -212,6 +220,37 @@ def test_bad_inputs_are_refused(evals, tmp_path, capsys):
     with open(d / "trials.jsonl", "a", encoding="utf-8") as fh:
         fh.write("{not json}\n")
     with pytest.raises(ReportError, match=r"trials.jsonl:51: not valid JSON"):
+        load_evaluation(d)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "said"),
+    [
+        ("angle_deg", "abc", "'angle_deg' must be a number, got 'abc'"),
+        ("seed", "x", "'seed' must be an integer >= 0"),
+        ("dropped", 0, "'dropped' must be true or false"),
+        ("plan_s", [0.1, "slow"], "'plan_s' must be a list of seconds per action"),
+    ],
+)
+def test_trials_with_fields_of_the_wrong_type_are_named(evals, field, value, said):
+    d = evals["to_low"][0]
+    lines = (d / "trials.jsonl").read_text(encoding="utf-8").splitlines()
+    first = json.loads(lines[0])
+    first[field] = value
+    (d / "trials.jsonl").write_text("\n".join([json.dumps(first), *lines[1:]]) + "\n", encoding="utf-8")
+    with pytest.raises(ReportError, match=r"trials.jsonl:1: ") as info:
+        load_evaluation(d)
+    assert said in str(info.value)
+
+
+def test_a_summary_with_bad_seeds_or_bytes_is_named(evals):
+    d = evals["to_low"][0]
+    summary = json.loads((d / "summary.json").read_text(encoding="utf-8"))
+    (d / "summary.json").write_text(json.dumps({**summary, "seeds": ["x"]}), encoding="utf-8")
+    with pytest.raises(ReportError, match="'seeds' must be a list of integers"):
+        load_evaluation(d)
+    (d / "summary.json").write_bytes(b"\xff\xfe{}")
+    with pytest.raises(ReportError, match="summary.json: not UTF-8 text"):
         load_evaluation(d)
 
 

@@ -167,3 +167,49 @@ def test_avo_train_writes_a_checkpoint_curve_and_record(tmp_path, capsys):
     assert "no dataset manifest" in capsys.readouterr().err
     assert main([*argv[:-4], "--epochs", "0"]) == 2
     assert "--epochs: the number of epochs must be >= 1" in capsys.readouterr().err
+
+
+def test_avo_train_refuses_an_output_it_could_not_write_before_reading_data(tmp_path, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    _write_dataset(data, learnable(30, seed=4))
+    out = tmp_path / "turn.pt"
+    out.write_bytes(b"an earlier checkpoint")
+    out.with_suffix(".json").write_text("{}", encoding="utf-8")
+    base = ["train", "--data", str(data), "--mode", "turn", "--epochs", "1", "--no-progress"]
+    # turn.json would be both the checkpoint and its training record
+    assert main([*base, "--out", str(tmp_path / "turn.json")]) == 2
+    assert "--out: " in (err := capsys.readouterr().err) and "a checkpoint is a .pt file" in err
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder", encoding="utf-8")
+    assert main([*base, "--out", str(afile / "turn.pt")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    (tmp_path / "turn.curve.png").mkdir()
+    assert main([*base, "--out", str(out)]) == 2
+    assert "turn.curve.png is a directory" in capsys.readouterr().err
+    assert main([*base, "--out", str(out), "--members", "0"]) == 2
+    assert "--members must be >= 1, got 0" in capsys.readouterr().err
+    # nothing was written or replaced
+    assert out.read_bytes() == b"an earlier checkpoint"
+    assert out.with_suffix(".json").read_text(encoding="utf-8") == "{}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "afile",
+        "data",
+        "turn.curve.png",
+        "turn.json",
+        "turn.pt",
+    ]
+    # a good run replaces the whole set, and leaves no partial files behind
+    (tmp_path / "turn.curve.png").rmdir()
+    assert main([*base, "--out", str(out)]) == 0
+    assert (
+        load_checkpoint(out, expected_state_dim=15, expected_zeta_dim=1, expected_mode="turn").num_members > 0
+    )
+    assert json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))["epochs"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "afile",
+        "data",
+        "turn.curve.png",
+        "turn.json",
+        "turn.pt",
+    ]

@@ -143,5 +143,38 @@ def test_bag_record_then_read_back_self_described(publisher, tmp_path: Path, cap
 
 
 def test_bag_record_refuses_existing_directory(tmp_path: Path, capsys) -> None:
-    assert avo(["bag", "record", "-o", str(tmp_path), "--all", "--duration", "0.1"]) == 1
+    assert avo(["bag", "record", "-o", str(tmp_path), "--all", "--duration", "0.1"]) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_usage_errors_of_the_tools_exit_2_naming_what_is_wrong(tmp_path: Path, capsys) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder", encoding="utf-8")
+    bad_params = tmp_path / "p.yaml"
+    bad_params.write_text("ros:\n  tools:\n    nope: 1\n", encoding="utf-8")
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "metadata.yaml").write_text("just: text\n", encoding="utf-8")
+    for argv, said in (
+        (["bag", "record", "-o", str(afile / "bag"), "--all"], "does not exist (or is a file)"),
+        (["bag", "record", "-o", str(tmp_path / "new")], "name the topics to record, or pass --all"),
+        (["bag", "info", str(tmp_path / "nowhere")], "does not exist"),
+        (["bag", "info", str(tmp_path)], "not a rosbag2 directory (no metadata.yaml)"),
+        (["bag", "info", str(damaged)], "damaged (KeyError"),
+        (["topic", "list", "--params", str(bad_params)], "--params: "),
+    ):
+        assert avo(argv) == 2, argv
+        assert said in capsys.readouterr().err, argv
+    for argv, said in (  # refused by argparse, which exits 2 itself
+        (
+            ["bag", "record", "-o", str(tmp_path / "new"), "--all", "--duration", "-1"],
+            "--duration: must be > 0",
+        ),
+        (["topic", "echo", "/avo/state", "-n", "0"], "-n/--count: must be >= 1, got 0"),
+        (["topic", "hz", "/avo/state", "--window", "0"], "--window: must be > 0"),
+        (["topic", "list", "--timeout", "-1"], "--timeout: must be > 0"),
+    ):
+        with pytest.raises(SystemExit) as info:
+            avo(argv)
+        assert info.value.code == 2 and said in capsys.readouterr().err, argv
+    assert not (tmp_path / "new").exists()

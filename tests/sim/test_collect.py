@@ -209,6 +209,50 @@ def test_bad_collect_settings_are_refused_before_any_work(tmp_path, capsys, argv
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--trials", "0"], "--trials: the number of trials must be >= 1, got 0"),
+        (["--seed", "-1"], "--seed: the seed must be >= 0, got -1"),
+        (["--alphas", "100,100"], "--alphas: a value is given twice in '100,100'"),
+        (["--betas", "nan"], "--betas: expected one or more finite numbers >= 0"),
+        (["--mode", "spin"], "--mode: unknown mode 'spin'"),
+        (["--budget", "medium"], "--budget: unknown budget 'medium'"),
+        (["--method", "nope"], "--method: unknown method 'nope'"),
+        (["--batch", "0"], "--batch: the batch size must be >= 1, got 0"),
+    ],
+)
+def test_bad_grid_search_settings_are_refused_before_any_work(tmp_path, capsys, argv, expected):
+    out = tmp_path / "grid"
+    base = ["grid-search", "--mode", "turn", "--alphas", "100", "--betas", "0", "--trials", "1"]
+    assert main([*base, "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert expected in err
+    assert "grid turn" not in err and "grid spin" not in err  # no progress bar was started
+    assert not out.exists()
+
+
+def test_bad_task_or_batch_params_and_a_damaged_manifest_are_named(tmp_path, capsys):
+    out = tmp_path / "ds"
+    for text, said in (
+        ("task:\n  fingers: [index, pinky, thumb]\n", "pinky"),
+        ("value:\n  collect:\n    batch: abc\n", "value.collect.batch must be an integer, got 'abc'"),
+    ):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text, encoding="utf-8")
+        assert main(["collect", "--trials", "2", "--out", str(out), "--params", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "--params" in err and "Traceback" not in err
+        assert not out.exists()  # refused before the directory was made
+    (out / "manifest.json").mkdir(parents=True)
+    assert main(["collect", "--trials", "2", "--out", str(out)]) == 2
+    assert "the dataset manifest should be a JSON file, and this is not a file" in capsys.readouterr().err
+    (out / "manifest.json").rmdir()
+    (out / "manifest.json").write_bytes(b"\xff\xfe\x00")
+    assert main(["collect", "--trials", "2", "--out", str(out)]) == 2
+    assert "unreadable manifest (not UTF-8 JSON text)" in capsys.readouterr().err
+
+
 def test_bad_params_and_unwritable_output_are_refused(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("value:\n  collect:\n    bacth: 3\n")

@@ -76,6 +76,20 @@ def test_bad_settings_are_refused_before_any_work(tmp_path, params, capsys, argv
     assert not out.exists()  # refused before the directory was even created
 
 
+def test_a_bad_task_section_or_a_file_as_out_is_refused_before_out_is_made(tmp_path, capsys):
+    bad_task = tmp_path / "task.yaml"
+    bad_task.write_text("task:\n  fingers: [index, pinky, thumb]\n", encoding="utf-8")
+    out = tmp_path / "ev"
+    base = ["evaluate", "--method", "to", "--budget", "low", "--trials", "1"]
+    assert main([*base, "--out", str(out), "--params", str(bad_task)]) == 2
+    assert "pinky" in capsys.readouterr().err
+    assert not out.exists()
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert main([*base, "--out", str(afile)]) == 2
+    assert f"--out: {afile} is a file; the output is a directory" in capsys.readouterr().err
+
+
 def test_unwritable_output_and_bad_params_are_refused(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")

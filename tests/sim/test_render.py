@@ -60,6 +60,34 @@ def test_load_actions_refuses_bad_files(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps({"targets": []}))
     with pytest.raises(ValueError, match="'actions' key"):
         load_actions(tmp_path / "b.json")
+    (tmp_path / "c.json").write_text("[[0.1, 0.2")
+    with pytest.raises(ValueError, match=r"--actions .*c.json: not valid JSON"):
+        load_actions(tmp_path / "c.json")
+    (tmp_path / "d.json").write_text(json.dumps([["a"] * 16]))
+    with pytest.raises(ValueError, match=r"--actions .*d.json: not a numeric \(T, 16\) array"):
+        load_actions(tmp_path / "d.json")
+    np.save(tmp_path / "e.npy", np.array([{"q": 1}], dtype=object))
+    with pytest.raises(ValueError, match=r"--actions .*e.npy: not a numeric \(T, 16\) array"):
+        load_actions(tmp_path / "e.npy")
+    with pytest.raises(ValueError, match=r"--actions .*f.npy: no such file"):
+        load_actions(tmp_path / "f.npy")
+
+
+def test_render_refuses_an_unwritable_out_before_simulating(tmp_path, capsys):
+    (tmp_path / "dir.gif").mkdir()
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    for out, said in (
+        (tmp_path / "dir.gif", "is a directory"),
+        (afile / "v.gif", "is a file, not a folder"),
+        (tmp_path / "v.avi", "must end in .gif or .mp4"),
+    ):
+        assert main(["render", "--out", str(out)]) == 2
+        assert said in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:  # argparse's own exit
+        main(["render", "--out", str(tmp_path / "v.gif"), "--width", "-5"])
+    assert info.value.code == 2
+    assert "--width: must be from 16 to 4096, got -5" in capsys.readouterr().err
 
 
 def test_render_refuses_out_of_limit_actions(tmp_path):
