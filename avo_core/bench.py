@@ -73,6 +73,8 @@ def load_report(path: str | Path) -> dict[str, Any]:
         raise BenchReportError(f"--from {path}: cannot read it ({exc.strerror})") from None
     except json.JSONDecodeError as exc:
         raise BenchReportError(f"--from {path}: not JSON ({exc.msg}, line {exc.lineno})") from None
+    except UnicodeDecodeError:
+        raise BenchReportError(f"--from {path}: not UTF-8 JSON text") from None
     if not isinstance(report, dict) or not isinstance(report.get("figures"), dict):
         raise BenchReportError(f"--from {path}: no 'figures' object; is it a report of 'avo bench --json'?")
     if not isinstance(report.get("machine"), dict):

@@ -57,7 +57,34 @@ def _merge(base: Config, override: Mapping[str, Any], source: str, where: str = 
                 raise ConfigError(f"{source}: '{dotted}' must be a mapping, got {value!r}")
             _merge(base[key], value, source, dotted)
         else:
+            wrong = _wrong_kind(base[key], value)
+            if wrong:
+                raise ConfigError(
+                    f"{source}: '{dotted}' must be {wrong}, like its default {base[key]!r}; got {value!r}"
+                )
             base[key] = copy.deepcopy(value)
+
+
+def _kind(value: Any) -> str | None:
+    """The kind of a setting that an override must keep, or None (any value goes)."""
+    if isinstance(value, bool):
+        return "true or false"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "a list"
+    return None
+
+
+def _wrong_kind(default: Any, value: Any) -> str | None:
+    """What ``value`` should have been when it is not of its default's kind (null is always allowed:
+    it switches a setting off where the code allows that), else None."""
+    want = _kind(default)
+    if want is None or value is None or _kind(value) == want:
+        return None
+    return want
 
 
 def load_config(params: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:

@@ -83,6 +83,9 @@ def test_bad_reports_and_flags_are_refused(tmp_path, capsys):
     bad.write_text("{figures", encoding="utf-8")
     with pytest.raises(BenchReportError, match="not JSON"):
         load_report(bad)
+    bad.write_bytes(b"\xff\xfe{}")
+    with pytest.raises(BenchReportError, match="not UTF-8 JSON text"):
+        load_report(bad)
     bad.write_text(json.dumps({"trials": []}), encoding="utf-8")
     with pytest.raises(BenchReportError, match="no 'figures' object"):
         load_report(bad)

@@ -32,3 +32,21 @@ def test_a_params_path_that_is_no_yaml_text_file_is_named(tmp_path: Path) -> Non
         with pytest.raises(ConfigError, match=said) as info:
             load_config(path)
         assert str(path) in str(info.value)
+
+
+def test_an_override_must_keep_its_defaults_kind(tmp_path: Path) -> None:
+    bad = tmp_path / "params.yaml"
+    for text, said in (
+        ("value:\n  train:\n    epochs: abc\n", "'value.train.epochs' must be a number"),
+        ("hardware:\n  can:\n    bitrate: fast\n", "'hardware.can.bitrate' must be a number"),
+        ("solver:\n  freeze_at_bounds: 1\n", "'solver.freeze_at_bounds' must be true or false"),
+        ("task:\n  fingers: index\n", "'task.fingers' must be a list"),
+    ):
+        bad.write_text(text, encoding="utf-8")
+        with pytest.raises(ConfigError, match=said) as info:
+            load_config(bad)
+        assert str(bad) in str(info.value)
+    # numbers stay numbers whichever way they are written, and null is allowed
+    bad.write_text("value:\n  train:\n    epochs: 3.0\n    lr: 1\nsim:\n  render:\n    fps: null\n")
+    cfg = load_config(bad)
+    assert cfg["value"]["train"]["epochs"] == 3.0 and cfg["value"]["train"]["lr"] == 1

@@ -236,7 +236,7 @@ def test_bad_task_or_batch_params_and_a_damaged_manifest_are_named(tmp_path, cap
     out = tmp_path / "ds"
     for text, said in (
         ("task:\n  fingers: [index, pinky, thumb]\n", "pinky"),
-        ("value:\n  collect:\n    batch: abc\n", "value.collect.batch must be an integer, got 'abc'"),
+        ("value:\n  collect:\n    batch: abc\n", "'value.collect.batch' must be a number"),
     ):
         bad = tmp_path / "bad.yaml"
         bad.write_text(text, encoding="utf-8")
