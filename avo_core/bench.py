@@ -13,6 +13,7 @@ import platform
 import subprocess
 import sys
 import time
+import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -96,6 +97,12 @@ def render_markdown(report: Mapping[str, Any], command: str) -> str:
         else:
             measured, met = f"not measured (`{t.figure}`)", "-"
         lines.append(f"| {t.label} | {measured} | <= {t.show(t.limit)} | {met} | {t.paper or '-'} |")
+    failed = report.get("errors") or {}
+    if failed:
+        lines += [
+            "",
+            "Failed in this run, so not measured: " + "; ".join(f"`{k}` ({v})" for k, v in failed.items()),
+        ]
     m = report["machine"]
     where = ", ".join(f"{k} {m[k]}" for k in ("cpu", "threads", "python", "torch") if k in m)
     commit = report.get("commit")
@@ -232,11 +239,21 @@ def run(args: argparse.Namespace) -> int:
     commit = _commit()
     if commit:
         report["commit"] = commit
+    errors: dict[str, str] = {}
     for name in selected:
         t0 = time.perf_counter()
         print(f"avo bench: {name} ...", file=sys.stderr, flush=True)
-        report["figures"].update(benches[name](args))
+        try:
+            report["figures"].update(benches[name](args))
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # one failed benchmark must not lose the others' minutes of figures
+            traceback.print_exc()
+            errors[name] = f"{type(exc).__name__}: {exc}"
+            print(f"avo bench: {name} failed ({errors[name]}); going on with the others", file=sys.stderr)
         report["seconds"][name] = round(time.perf_counter() - t0, 2)
+    if errors:
+        report["errors"] = errors
     text = json.dumps(report, indent=2, sort_keys=True)
     print(text, flush=True)  # first: whatever happens to the files, the figures are on the screen
     if args.json:
@@ -245,7 +262,11 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             print(f"avo bench: --json {args.json}: cannot write it ({exc.strerror})", file=sys.stderr)
             return 2
-    return _write_readme(report, args) if args.readme else 0
+    code = _write_readme(report, args) if args.readme else 0
+    if errors:
+        print(f"avo bench: {len(errors)} benchmark(s) failed: {', '.join(errors)}", file=sys.stderr)
+        return code or 1
+    return code
 
 
 def _unwritable_outputs(args: argparse.Namespace) -> str | None:

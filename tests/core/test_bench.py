@@ -120,3 +120,29 @@ def test_outputs_and_threads_are_refused_before_anything_is_measured(tmp_path, c
         assert main(["bench", "--only", "csvto", *argv]) == 2
         assert said in capsys.readouterr().err
     assert readme.read_text(encoding="utf-8") == "# avo\n"
+
+
+def test_a_failed_benchmark_loses_none_of_the_others(tmp_path, capsys, monkeypatch):
+    def good(args):
+        return {"csvto_iter_ms": 12.0}
+
+    def bad(args):
+        raise RuntimeError("the graph trial did not finish cleanly")
+
+    monkeypatch.setattr(
+        avo_core.bench, "collect_benchmarks", lambda: {"a_good": good, "b_bad": bad, "c_good": good}
+    )
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# avo\n{README_BEGIN}\n{README_END}\n", encoding="utf-8")
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--json", str(out), "--readme", str(readme)]) == 1
+    err = capsys.readouterr().err
+    assert "b_bad failed (RuntimeError: the graph trial did not finish cleanly)" in err
+    assert "1 benchmark(s) failed: b_bad" in err
+    report = json.loads(out.read_text(encoding="utf-8"))
+    assert report["figures"] == {"csvto_iter_ms": 12.0}
+    assert set(report["seconds"]) == {"a_good", "b_bad", "c_good"}
+    assert report["errors"] == {"b_bad": "RuntimeError: the graph trial did not finish cleanly"}
+    text = readme.read_text(encoding="utf-8")
+    assert _row(text, "csvto_iter_ms")[3] == "yes"
+    assert "Failed in this run, so not measured: `b_bad` (RuntimeError" in text
