@@ -144,12 +144,12 @@ class SequencerNode(Node):
         now = now_s(self)
         age = now - self.last_valid_time if self.last_valid_time is not None else float("inf")
         if age > self.grace:
-            why = (
-                self.last_state.invalid_reason
-                if self.last_state is not None and not self.last_state.valid
-                else ""
-            )
-            why = why or "no state received"
+            if self.last_state is None:
+                why = "no state received"
+            elif not self.last_state.valid:
+                why = self.last_state.invalid_reason or "the state estimator gave no reason"
+            else:  # the last state was valid: the stream stopped (estimator, sim or a starved core)
+                why = "no new state on /avo/state since the last valid one"
             self._abort(f"state invalid for {age:.2f} s > {self.grace:.2f} s: {why}")
 
     # ------------------------------------------------------------------ services

@@ -55,12 +55,15 @@ class Rig:
         self.valid = True
         self.euler = [0.0, 0.0, 0.2]
         self.position = np.linspace(0.0, 0.75, 16)
+        self.publishing = True
         io.create_timer(0.02, self.publish_state)
         assert graph.spin_until(
             lambda: self.start_cli.service_is_ready() and self.seqnode.count_publishers(t["state"]) > 0
         )
 
     def publish_state(self) -> None:
+        if not self.publishing:
+            return
         m = TaskState()
         m.joint_names = list(JOINT_NAMES)
         m.position = self.position
@@ -150,6 +153,19 @@ def test_invalid_state_beyond_grace_aborts_and_holds(graph) -> None:
     assert TaskEvent.DROPPED not in rig.kinds()
     resp = rig.call(rig.start_cli)  # cannot restart while the state is invalid
     assert not resp.success and "no valid state" in resp.message and "mocap stale" in resp.message
+
+
+def test_a_state_stream_that_stops_aborts_saying_so(graph) -> None:
+    rig = Rig(graph)
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    assert rig.call(rig.start_cli).success
+    rig.publishing = False  # the last state was valid, then none came (a starved estimator or sim)
+    assert graph.spin_until(lambda: TaskEvent.ABORTED in rig.kinds() and rig.cmds, timeout=3.0)
+    detail = rig.events[-1].detail
+    assert (
+        detail.startswith("state invalid for ")
+        and "no new state on /avo/state since the last valid one" in detail
+    )
 
 
 def test_tilt_beyond_limit_is_a_drop(graph) -> None:
