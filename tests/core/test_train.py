@@ -190,15 +190,10 @@ def test_avo_train_refuses_an_output_it_could_not_write_before_reading_data(tmp_
     assert main([*base, "--out", str(out), "--members", "0"]) == 2
     assert "--members must be >= 1, got 0" in capsys.readouterr().err
     # nothing was written or replaced
+    files = ["afile", "data", "turn.curve.png", "turn.json", "turn.pt"]
     assert out.read_bytes() == b"an earlier checkpoint"
     assert out.with_suffix(".json").read_text(encoding="utf-8") == "{}"
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "afile",
-        "data",
-        "turn.curve.png",
-        "turn.json",
-        "turn.pt",
-    ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == files
     # a good run replaces the whole set, and leaves no partial files behind
     (tmp_path / "turn.curve.png").rmdir()
     assert main([*base, "--out", str(out)]) == 0
@@ -206,10 +201,4 @@ def test_avo_train_refuses_an_output_it_could_not_write_before_reading_data(tmp_
         load_checkpoint(out, expected_state_dim=15, expected_zeta_dim=1, expected_mode="turn").num_members > 0
     )
     assert json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))["epochs"] == 1
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "afile",
-        "data",
-        "turn.curve.png",
-        "turn.json",
-        "turn.pt",
-    ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == files
