@@ -80,6 +80,8 @@ def load_report(path: str | Path) -> dict[str, Any]:
         raise BenchReportError(f"--from {path}: no 'figures' object; is it a report of 'avo bench --json'?")
     if not isinstance(report.get("machine"), dict):
         raise BenchReportError(f"--from {path}: no 'machine' object; is it a report of 'avo bench --json'?")
+    if not isinstance(report.get("errors", {}), dict):
+        raise BenchReportError(f"--from {path}: 'errors' must map benchmark names to messages")
     return report
 
 
@@ -92,7 +94,7 @@ def render_markdown(report: Mapping[str, Any], command: str) -> str:
     ]
     for t in TARGETS:
         value = figures.get(t.figure)
-        if isinstance(value, (int, float)):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
             measured, met = f"{t.show(float(value))} (`{t.figure}`)", "yes" if value <= t.limit else "no"
         else:
             measured, met = f"not measured (`{t.figure}`)", "-"
@@ -164,6 +166,8 @@ def _command(args: argparse.Namespace) -> str:
     from avo_core.eval.report import shown_path
 
     command = "avo bench"
+    if getattr(args, "only", None):
+        command += " --only " + " ".join(args.only)
     for flag, value in (("--from", args.source), ("--json", args.json), ("--readme", args.readme)):
         if value:
             command += f" {flag} {shown_path(value)}"
@@ -178,6 +182,9 @@ def _write_readme(report: Mapping[str, Any], args: argparse.Namespace) -> int:
         replace_marked_section(args.readme, content, README_BEGIN, README_END, "figures")
     except ReportError as exc:
         print(f"avo bench: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"avo bench: --readme {args.readme}: cannot write it ({exc.strerror})", file=sys.stderr)
         return 2
     return 0
 
@@ -256,13 +263,15 @@ def run(args: argparse.Namespace) -> int:
         report["errors"] = errors
     text = json.dumps(report, indent=2, sort_keys=True)
     print(text, flush=True)  # first: whatever happens to the files, the figures are on the screen
+    code = 0
     if args.json:
         try:
             Path(args.json).write_text(text + "\n", encoding="utf-8")
         except OSError as exc:
             print(f"avo bench: --json {args.json}: cannot write it ({exc.strerror})", file=sys.stderr)
-            return 2
-    code = _write_readme(report, args) if args.readme else 0
+            code = 2
+    if args.readme:
+        code = _write_readme(report, args) or code
     if errors:
         print(f"avo bench: {len(errors)} benchmark(s) failed: {', '.join(errors)}", file=sys.stderr)
         return code or 1

@@ -70,7 +70,10 @@ class SequencerNode(Node):
         self.cmd_pub = self.create_publisher(
             JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
         )
-        self.create_subscription(TaskState, topics["state"], self._on_state, reliable_qos(qos["state_depth"]))
+        self.state_topic = topics["state"]
+        self.create_subscription(
+            TaskState, self.state_topic, self._on_state, reliable_qos(qos["state_depth"])
+        )
         self.create_subscription(
             JointState, topics["joint_cmd"], self._on_joint_cmd, reliable_qos(qos["command_depth"])
         )
@@ -149,7 +152,7 @@ class SequencerNode(Node):
             elif not self.last_state.valid:
                 why = self.last_state.invalid_reason or "the state estimator gave no reason"
             else:  # the last state was valid: the stream stopped (estimator, sim or a starved core)
-                why = "no new state on /avo/state since the last valid one"
+                why = f"no new state on {self.state_topic} since the last valid one"
             self._abort(f"state invalid for {age:.2f} s > {self.grace:.2f} s: {why}")
 
     # ------------------------------------------------------------------ services

@@ -41,8 +41,8 @@ def load_actions(path: str | Path) -> np.ndarray:
         raise ValueError(f"--actions {path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
     except UnicodeDecodeError:
         raise ValueError(f"--actions {path}: not a UTF-8 JSON text file") from None
-    except ValueError as exc:  # not an .npy file, or an array of Python objects
-        raise ValueError(f"{numeric}: {exc}") from None
+    except (ValueError, EOFError) as exc:  # not an .npy file (or empty), or an array of Python objects
+        raise ValueError(f"{numeric}: {exc or type(exc).__name__}") from None
     if isinstance(data, dict):
         if "actions" not in data:
             raise ValueError(f"--actions {path}: a JSON object needs an 'actions' key with a (T, 16) list")

@@ -10,6 +10,7 @@ error naming the file and the key instead of a silently ignored setting.
 from __future__ import annotations
 
 import copy
+import numbers
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -65,26 +66,40 @@ def _merge(base: Config, override: Mapping[str, Any], source: str, where: str = 
             base[key] = copy.deepcopy(value)
 
 
-def _kind(value: Any) -> str | None:
-    """The kind of a setting that an override must keep, or None (any value goes)."""
+def _is_number(value: Any) -> bool:
+    """A number, or a string that ``float()`` reads: YAML 1.1 reads ``1.0e3`` or ``1e-3`` (no
+    sign in the exponent, or no dot) as a string, and the code converts settings with float()."""
     if isinstance(value, bool):
-        return "true or false"
-    if isinstance(value, (int, float)):
-        return "a number"
+        return False
+    if isinstance(value, numbers.Real):
+        return True
     if isinstance(value, str):
-        return "a string"
-    if isinstance(value, list):
-        return "a list"
-    return None
+        try:
+            float(value)
+        except ValueError:
+            return False
+        return True
+    return False
 
 
 def _wrong_kind(default: Any, value: Any) -> str | None:
-    """What ``value`` should have been when it is not of its default's kind (null is always allowed:
-    it switches a setting off where the code allows that), else None."""
-    want = _kind(default)
-    if want is None or value is None or _kind(value) == want:
+    """What ``value`` should have been when it is not of its default's kind, else None.
+
+    Kinds: true/false; a number (numeric strings count, see _is_number); a string (a number is
+    taken too: a CAN channel can be an integer); a list (or tuple). Null is always allowed: it
+    switches a setting off where the code allows that (task.constraints.max_object_step, a mode's
+    checkpoint), and defaults that are null or mappings take anything."""
+    if value is None or default is None:
         return None
-    return want
+    if isinstance(default, bool):
+        return None if isinstance(value, bool) else "true or false"
+    if _is_number(default):
+        return None if _is_number(value) else "a number"
+    if isinstance(default, str):
+        return None if isinstance(value, str) or _is_number(value) else "a string"
+    if isinstance(default, (list, tuple)):
+        return None if isinstance(value, (list, tuple)) else "a list"
+    return None
 
 
 def load_config(params: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:

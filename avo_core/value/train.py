@@ -301,8 +301,9 @@ def check_output(out: str | Path) -> tuple[Path, Path]:
 
 
 def _partial(path: Path) -> Path:
-    """Where ``path`` is written before it replaces the old one (same folder, same suffix)."""
-    return path.with_name(f".{path.stem}.partial{path.suffix}")
+    """Where ``path`` is written before it replaces the old one (same folder, same suffix; this
+    process's id in the name, so that two runs with the same --out do not share it)."""
+    return path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
 
 
 def train_from_dataset(
@@ -318,8 +319,9 @@ def train_from_dataset(
 ) -> TrainResult:
     """Train ``mode``'s ensemble on the dataset in ``data_dir``; write the checkpoint, PNG and JSON.
 
-    The three files replace any earlier ones together, once all three are written: a failed or
-    interrupted run leaves the old set as it was."""
+    The three files are written aside and replace any earlier ones only once all three are
+    complete (three renames in a row): a run that fails or is interrupted while training or
+    writing leaves the old set as it was."""
     out = Path(out)
     png, record = check_output(out)
     manifest = read_manifest(data_dir)

@@ -86,6 +86,9 @@ def test_bad_reports_and_flags_are_refused(tmp_path, capsys):
     bad.write_bytes(b"\xff\xfe{}")
     with pytest.raises(BenchReportError, match="not UTF-8 JSON text"):
         load_report(bad)
+    bad.write_text(json.dumps({**_report(), "errors": ["x"]}), encoding="utf-8")
+    with pytest.raises(BenchReportError, match="'errors' must map benchmark names"):
+        load_report(bad)
     bad.write_text(json.dumps({"trials": []}), encoding="utf-8")
     with pytest.raises(BenchReportError, match="no 'figures' object"):
         load_report(bad)
@@ -146,3 +149,10 @@ def test_a_failed_benchmark_loses_none_of_the_others(tmp_path, capsys, monkeypat
     text = readme.read_text(encoding="utf-8")
     assert _row(text, "csvto_iter_ms")[3] == "yes"
     assert "Failed in this run, so not measured: `b_bad` (RuntimeError" in text
+    # the command credited is the one that made the table, --only included
+    assert main(["bench", "--only", "a_good", "--readme", str(readme)]) == 0
+    assert "`avo bench --only a_good --readme " in readme.read_text(encoding="utf-8")
+    # a true/false figure is not a measurement
+    assert _row(render_markdown(_report(csvto_iter_ms=True), "c"), "csvto_iter_ms")[1].startswith(
+        "not measured"
+    )

@@ -46,7 +46,14 @@ def test_an_override_must_keep_its_defaults_kind(tmp_path: Path) -> None:
         with pytest.raises(ConfigError, match=said) as info:
             load_config(bad)
         assert str(bad) in str(info.value)
-    # numbers stay numbers whichever way they are written, and null is allowed
-    bad.write_text("value:\n  train:\n    epochs: 3.0\n    lr: 1\nsim:\n  render:\n    fps: null\n")
+    # numbers stay numbers whichever way they are written (YAML reads 1e-3 as a string, which the
+    # code converts), a string setting takes a number (an integer CAN channel), null switches off
+    bad.write_text(
+        "value:\n  train:\n    epochs: 3.0\n    lr: 1e-3\nsolver:\n  penalty_weight: 100000.0\n"
+        "hardware:\n  can:\n    channel: 0\ntask:\n  constraints:\n    max_object_step: null\n"
+    )
     cfg = load_config(bad)
-    assert cfg["value"]["train"]["epochs"] == 3.0 and cfg["value"]["train"]["lr"] == 1
+    assert cfg["value"]["train"]["epochs"] == 3.0 and float(cfg["value"]["train"]["lr"]) == 1e-3
+    assert cfg["solver"]["penalty_weight"] == 1e5  # its default is written 1.0e6: a string to YAML
+    assert cfg["hardware"]["can"]["channel"] == 0 and cfg["task"]["constraints"]["max_object_step"] is None
+    assert load_config(overrides={"task": {"fingers": ("index", "middle", "thumb")}})["task"]["fingers"]

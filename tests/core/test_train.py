@@ -202,3 +202,36 @@ def test_avo_train_refuses_an_output_it_could_not_write_before_reading_data(tmp_
     )
     assert json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))["epochs"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == files
+
+
+def test_a_write_that_fails_partway_leaves_the_old_set(tmp_path, capsys, monkeypatch):
+    import avo_core.value.train as train_mod
+
+    data = tmp_path / "data"
+    data.mkdir()
+    _write_dataset(data, learnable(30, seed=5))
+    out = tmp_path / "turn.pt"
+    old = {out: b"old checkpoint", out.with_suffix(".json"): b"{}", out.with_suffix(".curve.png"): b"old png"}
+    for path, content in old.items():
+        path.write_bytes(content)
+
+    def plot_fails(result, path):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(train_mod, "plot_learning_curve", plot_fails)
+    argv = [
+        "train",
+        "--data",
+        str(data),
+        "--mode",
+        "turn",
+        "--epochs",
+        "1",
+        "--no-progress",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 2  # after the checkpoint was written aside
+    assert "No space left on device" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in old} == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "turn.curve.png", "turn.json", "turn.pt"]

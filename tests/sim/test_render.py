@@ -69,6 +69,9 @@ def test_load_actions_refuses_bad_files(tmp_path):
     np.save(tmp_path / "e.npy", np.array([{"q": 1}], dtype=object))
     with pytest.raises(ValueError, match=r"--actions .*e.npy: not a numeric \(T, 16\) array"):
         load_actions(tmp_path / "e.npy")
+    (tmp_path / "g.npy").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"--actions .*g.npy: not a numeric \(T, 16\) array"):
+        load_actions(tmp_path / "g.npy")
     with pytest.raises(ValueError, match=r"--actions .*f.npy: no such file"):
         load_actions(tmp_path / "f.npy")
 
