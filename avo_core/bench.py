@@ -20,6 +20,8 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
+from avo_core.cli import fail
+
 Benchmark = Callable[[argparse.Namespace], dict[str, Any]]
 
 README_BEGIN = "<!-- performance:begin -->"
@@ -181,38 +183,30 @@ def _write_readme(report: Mapping[str, Any], args: argparse.Namespace) -> int:
     try:
         replace_marked_section(args.readme, content, README_BEGIN, README_END, "figures")
     except ReportError as exc:
-        print(f"avo bench: {exc}", file=sys.stderr)
-        return 2
+        return fail("bench", str(exc))
     except OSError as exc:
-        print(f"avo bench: --readme {args.readme}: cannot write it ({exc.strerror})", file=sys.stderr)
-        return 2
+        return fail("bench", f"--readme {args.readme}: cannot write it ({exc.strerror})")
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
     if args.source:
         if args.only or args.json or args.list:
-            print(
-                "avo bench: --from renders a saved report and measures nothing; "
-                "drop --only, --json and --list",
-                file=sys.stderr,
+            return fail(
+                "bench", "--from renders a saved report and measures nothing; drop --only, --json and --list"
             )
-            return 2
         try:
             saved = load_report(args.source)
         except BenchReportError as exc:
-            print(f"avo bench: {exc}", file=sys.stderr)
-            return 2
+            return fail("bench", str(exc))
         print(render_markdown(saved, _command(args)), end="")
         return _write_readme(saved, args) if args.readme else 0
 
     if args.threads < 1:
-        print(f"avo bench: --threads must be >= 1, got {args.threads}", file=sys.stderr)
-        return 2
+        return fail("bench", f"--threads must be >= 1, got {args.threads}")
     problem = _unwritable_outputs(args)  # refused now, not after minutes of measuring
     if problem:
-        print(f"avo bench: {problem}", file=sys.stderr)
-        return 2
+        return fail("bench", problem)
 
     import torch  # here, not at import: `avo --help` must not pay for torch
 

@@ -15,6 +15,13 @@ from importlib.metadata import entry_points
 from avo_core import __version__
 
 
+def fail(command: str, message: str, code: int = 2) -> int:
+    """Say ``avo COMMAND: message`` on stderr and return ``code`` (2: a usage error), for a
+    command's ``return fail(...)``."""
+    print(f"avo {command}: {message}", file=sys.stderr)
+    return code
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0 (argparse names the flag when it is not)."""
     value = _number(text)

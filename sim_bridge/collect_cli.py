@@ -21,13 +21,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from avo_core.cli import fail
 from avo_core.config import ConfigError, load_config
 from sim_bridge.experiment_cli import sigterm_as_interrupt
-
-
-def _fail(command: str, message: str, code: int = 2) -> int:
-    print(f"avo {command}: {message}", file=sys.stderr)
-    return code
 
 
 def make_env(cfg: Any, num_worlds: int) -> Any:
@@ -46,17 +42,17 @@ def _collect(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.params)
     except ConfigError as exc:
-        return _fail("collect", f"--params: {exc}")
+        return fail("collect", f"--params: {exc}")
     try:
         plan = prepare_collection(cfg, args.out, args.trials, args.seed, args.batch)
     except CollectError as exc:
         flag = _COLLECT_FLAGS.get(exc.field or "", "--params" if exc.field == "params" else "")
-        return _fail("collect", f"{flag}: {exc}" if flag else str(exc))
+        return fail("collect", f"{flag}: {exc}" if flag else str(exc))
     if args.ray is not None:
         try:
             import ray  # noqa: F401
         except ImportError:
-            return _fail("collect", "--ray: the ray package is not installed: pip install 'avo[ray]'")
+            return fail("collect", "--ray: the ray package is not installed: pip install 'avo[ray]'")
     where = (
         "in-process"
         if args.ray is None
@@ -84,7 +80,7 @@ def _collect(args: argparse.Namespace) -> int:
         )
         return 130
     except (CollectError, RuntimeError, ValueError, OSError) as exc:
-        return _fail("collect", f"stopped: {exc} (complete shards are kept in {plan.out})")
+        return fail("collect", f"stopped: {exc} (complete shards are kept in {plan.out})")
     rate = summary.trials_per_hour
     print(
         f"avo collect: {summary.trials_done} of {summary.trials} trials in {plan.out}; this run: "
@@ -94,7 +90,7 @@ def _collect(args: argparse.Namespace) -> int:
     if summary.failed:
         for index, error in sorted(summary.failed.items()):
             print(f"avo collect: shard {index} failed: {error}", file=sys.stderr)
-        return _fail("collect", "some shards failed; run the same command again to retry them", 1)
+        return fail("collect", "some shards failed; run the same command again to retry them", 1)
     return 0
 
 
@@ -176,7 +172,7 @@ def _grid_search(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.params)
     except ConfigError as exc:
-        return _fail("grid-search", f"--params: {exc}")
+        return fail("grid-search", f"--params: {exc}")
     try:
         if args.mode not in cfg["value"]["modes"]:
             raise ValueError(
@@ -188,9 +184,9 @@ def _grid_search(args: argparse.Namespace) -> int:
         check_settings(cfg, args.method, args.budget, seeds, args.batch)  # before the progress bar
         per_trial = actions_per_trial(task_from_config(cfg))
     except ExperimentError as exc:
-        return _fail("grid-search", f"--{exc.field}: {exc}" if exc.field else str(exc))
+        return fail("grid-search", f"--{exc.field}: {exc}" if exc.field else str(exc))
     except ValueError as exc:
-        return _fail("grid-search", str(exc))
+        return fail("grid-search", str(exc))
     total = len(alphas) * len(betas) * len(seeds) * per_trial
     try:
         with (
@@ -219,9 +215,9 @@ def _grid_search(args: argparse.Namespace) -> int:
         )
         return 130
     except ExperimentError as exc:
-        return _fail("grid-search", f"--{exc.field}: {exc}" if exc.field else str(exc))
+        return fail("grid-search", f"--{exc.field}: {exc}" if exc.field else str(exc))
     except (ValueError, RuntimeError, OSError) as exc:
-        return _fail("grid-search", str(exc))
+        return fail("grid-search", str(exc))
     print(
         f"avo grid-search: {args.mode}, method {args.method}, {args.budget} budget, "
         f"{len(seeds)} seed(s) per cell"

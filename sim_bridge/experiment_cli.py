@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from avo_core.cli import fail
 from avo_core.config import ConfigError, load_config
 
 # ExperimentError.field -> the flag that sets it.
@@ -29,11 +30,6 @@ _FLAGS = {
     "batch": "--batch",
     "out": "--out",
 }
-
-
-def _fail(command: str, message: str) -> int:
-    print(f"avo {command}: {message}", file=sys.stderr)
-    return 2
 
 
 @contextmanager
@@ -72,7 +68,7 @@ def _load(command: str, params: str | None) -> dict[str, Any] | int:
     try:
         return load_config(params)
     except ConfigError as exc:
-        return _fail(command, f"--params: {exc}")
+        return fail(command, f"--params: {exc}")
 
 
 def _env_factory(cfg: Any, num_worlds: int) -> Any:
@@ -116,9 +112,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         plan = prepare_evaluation(cfg, args.method, args.budget, seeds, args.out, batch=args.batch)
     except ExperimentError as exc:
         flag = _FLAGS.get(exc.field or "", "")
-        return _fail("evaluate", f"{flag}: {exc}" if flag else str(exc))
+        return fail("evaluate", f"{flag}: {exc}" if flag else str(exc))
     except (ReportError, ValueError, OSError) as exc:
-        return _fail("evaluate", str(exc))
+        return fail("evaluate", str(exc))
     have = len(plan.seeds) - len(plan.missing)
     print(
         f"avo evaluate: {method_label(plan.method)}, {plan.budget} budget, seeds {plan.seeds[0]}.."
@@ -142,7 +138,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         )
         return 130
     except (ValueError, RuntimeError, OSError) as exc:
-        return _fail("evaluate", f"stopped: {exc} (finished trials are kept in {plan.trials_path})")
+        return fail("evaluate", f"stopped: {exc} (finished trials are kept in {plan.trials_path})")
     print(
         f"avo evaluate: {summary['trials']} trials: drop rate {100 * summary['drop_rate']:.1f} %, "
         f"median angle difference {summary['median_angle_deg']:.1f} deg, median yaw turned "
@@ -153,7 +149,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         try:
             return _render_first(plan, cfg)
         except (ValueError, RuntimeError, OSError) as exc:
-            return _fail("evaluate", f"--render-first: {exc}")
+            return fail("evaluate", f"--render-first: {exc}")
     return 0
 
 
@@ -183,9 +179,9 @@ def _demo(args: argparse.Namespace) -> int:
             )
     except ExperimentError as exc:
         flag = _FLAGS.get(exc.field or "", "")
-        return _fail("trial", f"{flag}: {exc}" if flag else str(exc))
+        return fail("trial", f"{flag}: {exc}" if flag else str(exc))
     except ValueError as exc:
-        return _fail("trial", str(exc))
+        return fail("trial", str(exc))
     goal_deg = abs(degrees(task.sequence[-1].goal.yaw_offset))
     print(f"avo trial: {method_label(args.method)}, {args.budget} budget, seed {seed}", flush=True)
     try:
@@ -199,7 +195,7 @@ def _demo(args: argparse.Namespace) -> int:
         print("\navo trial: interrupted", file=sys.stderr)
         return 130
     except (ValueError, RuntimeError, OSError) as exc:
-        return _fail("trial", str(exc))
+        return fail("trial", str(exc))
     (trial,) = outcome.trials(args.method, args.budget)
     plan_s = np.asarray(trial["plan_s"])
     rows = [

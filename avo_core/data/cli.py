@@ -22,6 +22,7 @@ _FLAGS = {
 
 
 def _train(args: argparse.Namespace) -> int:
+    from avo_core.cli import fail
     from avo_core.config import ConfigError, load_config
     from avo_core.data.dataset import DatasetError
     from avo_core.value.train import TrainingError, companion_paths, train_from_dataset
@@ -31,19 +32,15 @@ def _train(args: argparse.Namespace) -> int:
         ("--members", args.members, 1),
     ):
         if value is not None and value < least:
-            print(f"avo train: {flag} must be >= {least}, got {value}", file=sys.stderr)
-            return 2
+            return fail("train", f"{flag} must be >= {least}, got {value}")
     try:
         cfg = load_config(args.params)
     except ConfigError as exc:
-        print(f"avo train: --params: {exc}", file=sys.stderr)
-        return 2
+        return fail("train", f"--params: {exc}")
     if args.mode not in cfg["value"]["modes"]:
-        print(
-            f"avo train: --mode: unknown mode '{args.mode}'; configured: {', '.join(cfg['value']['modes'])}",
-            file=sys.stderr,
+        return fail(
+            "train", f"--mode: unknown mode '{args.mode}'; configured: {', '.join(cfg['value']['modes'])}"
         )
-        return 2
     parts = [
         "avo",
         "train",
@@ -74,11 +71,9 @@ def _train(args: argparse.Namespace) -> int:
         )
     except TrainingError as exc:
         flag = _FLAGS.get(exc.field or "", "")
-        print(f"avo train: {flag + ': ' if flag else ''}{exc}", file=sys.stderr)
-        return 2
+        return fail("train", f"{flag + ': ' if flag else ''}{exc}")
     except (DatasetError, ValueError, OSError) as exc:
-        print(f"avo train: {exc}", file=sys.stderr)
-        return 2
+        return fail("train", str(exc))
     except KeyboardInterrupt:
         print("\navo train: interrupted; nothing written", file=sys.stderr)
         return 130
