@@ -42,7 +42,7 @@ from std_srvs.srv import Trigger
 from avo_core.estimation import JOINT_NAMES, tilt_from_vertical
 from avo_rclpy import latched_qos, reliable_qos, run_node
 from avo_ros.common import node_options, now_s
-from avo_ros.sequencing import Event, SequenceError, TaskSequencer, read_sequence
+from avo_ros.sequencing import Event, EventKind, SequenceError, TaskSequencer, read_sequence
 from avo_ros.state_estimator import HAND_STATUS, hand_servo_problem
 
 
@@ -125,9 +125,17 @@ class SequencerNode(Node):
         if not any(st.name == HAND_STATUS for st in msg.status):
             return
         problem = hand_servo_problem(msg)
-        if problem is not None and self.hand_problem is None and self.seq is not None and self.seq.running:
-            self._abort(problem)
+        if problem == self.hand_problem:
+            return
+        # Visible with or without a task: a HAND event on /avo/events (latched) whenever the
+        # servos go off or come back on.
+        seq = self.seq if self.seq is not None and self.seq.running else None
+        where = (seq.current.name, seq.index, seq.step) if seq is not None else ("", 0, 0)
+        self._emit([Event(EventKind.HAND, *where, problem if problem is not None else "hand servos on")])
+        was_ok = self.hand_problem is None
         self.hand_problem = problem
+        if problem is not None and was_ok and seq is not None:
+            self._abort(problem)
 
     def _on_joint_cmd(self, msg: JointState) -> None:
         # The planner checks for the end of the task before it sends, but its node hears the

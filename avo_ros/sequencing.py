@@ -42,6 +42,7 @@ class EventKind(enum.IntEnum):
     DROPPED = 3
     FINISHED = 4
     ABORTED = 5
+    HAND = 6
 
 
 class SequenceError(ValueError):

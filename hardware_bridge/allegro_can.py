@@ -38,7 +38,7 @@ from avo_rclpy import latched_qos, qos, run_node, to_time
 from hardware_bridge.driver import AllegroDriver, DriverState
 from hardware_bridge.emulator import HandEmulator
 from hardware_bridge.joints import JOINT_NAMES
-from hardware_bridge.rosnode import ros_logger
+from hardware_bridge.rosnode import QueuedLog
 
 
 def open_bus(cfg: dict[str, Any], emulate: bool) -> can.BusABC:
@@ -71,11 +71,12 @@ class AllegroCanNode(Node):
         self.create_subscription(
             String, cfg["hardware"]["driver"]["lib_cmd_topic"], self._on_lib_cmd, qos(10, True)
         )
+        self._driver_log = QueuedLog(self)  # the loop thread never runs rclpy's logging itself
         try:
             bus = open_bus(cfg, emulate)
             try:
                 self.driver = AllegroDriver(
-                    cfg, bus=bus, on_cycle=self._publish, log=ros_logger(self), owns_bus=True
+                    cfg, bus=bus, on_cycle=self._publish, log=self._driver_log, owns_bus=True
                 )
             except Exception:
                 bus.shutdown()
@@ -83,16 +84,17 @@ class AllegroCanNode(Node):
         except Exception:
             if self.emulator is not None:
                 self.emulator.stop()
+            self._driver_log.close()
             raise
         drv = cfg["hardware"]["driver"]
         self.diag_pub = self.create_publisher(DiagnosticArray, drv["diagnostics_topic"], latched_qos(1))
         self._diag_every = 1.0 / float(drv["diagnostics_rate"])
         self._diag_last = -1e9
         self._diag_key: tuple = ()
-        self.driver.start()
-        self.create_timer(float(drv["diagnostics_check_s"]), self._diagnostics)
         where = "the in-process emulator" if emulate else f"{cfg['hardware']['can']['channel']}"
         self.get_logger().info(f"Allegro V4 driver on {where}")
+        self.driver.start()
+        self.create_timer(float(drv["diagnostics_check_s"]), self._diagnostics)
 
     def _raise_priority(self, nice: int) -> None:
         """``hardware.driver.nice`` for this thread and the threads started after it (the driver's
@@ -147,6 +149,7 @@ class AllegroCanNode(Node):
 
     def destroy_node(self) -> None:
         self.driver.stop()
+        self._driver_log.close()
         if self.emulator is not None:
             self.emulator.stop()
         super().destroy_node()

@@ -54,8 +54,10 @@ numbers are in :meth:`AllegroDriver.status` (the node's diagnostics).
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -165,6 +167,11 @@ class AllegroDriver:
         self.servo_state_grace = float(flt["servo_state_grace_s"])
         self.gc_freeze = bool(drv["gc_freeze"])
         self.gc_period = float(drv["gc_collect_period_s"])
+        self.stall_dump = float(drv["stall_dump_ms"]) / 1000.0
+        if not self.stall_dump >= 0:  # noqa: SIM300 (NaN is refused too)
+            raise ValueError(
+                f"hardware.driver.stall_dump_ms must be >= 0 (0 = off), got {drv['stall_dump_ms']}"
+            )
         self.lower, self.upper = joint_limits()
         if np.any(self.home < self.lower) or np.any(self.home > self.upper):
             raise ValueError("hardware.driver.home is outside the joint limits; fix the config")
@@ -503,7 +510,19 @@ class AllegroDriver:
 
     def _loop(self) -> None:
         t_iter = time.monotonic()
+        try:
+            self._loop_body(t_iter)
+        finally:
+            if self.stall_dump:
+                faulthandler.cancel_dump_traceback_later()
+
+    def _loop_body(self, t_iter: float) -> None:
+        # driver.stall_dump_ms: faulthandler's watchdog is a C thread, so it prints every thread's
+        # stack even while one of them holds the GIL (how the logging stall of rosnode.py was found).
+        stall_dump = self.stall_dump
         while self._running:
+            if stall_dump:
+                faulthandler.dump_traceback_later(stall_dump, file=sys.stderr)
             try:
                 msg = self.bus.recv(timeout=0.002)
             except can.CanError as exc:  # interface gone (USB adapter unplugged, link down)

@@ -88,6 +88,10 @@ driver:
   # thread of its own every gc_collect_period_s instead. See fault.silent_ms for the measurement.
   gc_freeze: true
   gc_collect_period_s: 1.0
+  # Debugging a stall: when the loop thread has not come round for this many ms, print every
+  # thread's stack (Python's faulthandler; works while another thread holds the GIL). 0 = off.
+  # A lab seeing `[late] position set` or silent-bus faults sets e.g. 50 and reads the stacks.
+  stall_dump_ms: 0
   # Scheduling priority (Linux nice, -20..19) of the driver's threads (and, with --emulate, of
   # the emulated hand's, in the same process); 0 leaves it. Lowering it needs CAP_SYS_NICE (root,
   # or a limits.conf `nice` entry); without, a warning and normal priority. Measured with

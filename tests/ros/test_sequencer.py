@@ -280,10 +280,21 @@ def test_a_faulted_hand_refuses_start_and_a_fault_mid_task_aborts_at_once(graph)
     assert graph.spin_until(lambda: rig.seqnode.hand_problem is not None)
     resp = rig.call(rig.start_cli)
     assert not resp.success and "hand servos fault" in resp.message and "silent bus" in resp.message
-    assert "avo hand pdControl" in resp.message and rig.kinds() == []
+    assert "avo hand pdControl" in resp.message
+    # no task, yet /avo/events says so: one HAND event naming the fault and the re-arm
+    assert graph.spin_until(lambda: rig.kinds() == [TaskEvent.HAND])
+    assert "silent bus" in rig.events[0].detail and "avo hand pdControl" in rig.events[0].detail
     hand.publish(_hand_status("on"))
     assert graph.spin_until(lambda: rig.seqnode.hand_problem is None)
+    assert graph.spin_until(lambda: rig.kinds() == [TaskEvent.HAND, TaskEvent.HAND])
+    assert rig.events[1].detail == "hand servos on" and rig.events[1].subtask == ""
     assert rig.call(rig.start_cli).success
     hand.publish(_hand_status("off"))  # lib_cmd off (or a fault) while the task runs
     assert graph.spin_until(lambda: TaskEvent.ABORTED in rig.kinds(), timeout=0.2)
+    assert rig.kinds()[-3:] == [TaskEvent.STARTED, TaskEvent.HAND, TaskEvent.ABORTED]
+    assert rig.events[-2].subtask == rig.seqnode.seq.subtasks[0].name  # where the task was
     assert "hand servos off" in rig.events[-1].detail
+    n = len(rig.events)
+    hand.publish(_hand_status("off"))  # the same status again: no new event
+    graph.spin_until(lambda: len(rig.events) > n, timeout=0.3)
+    assert len(rig.events) == n
