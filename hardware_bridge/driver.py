@@ -168,7 +168,7 @@ class AllegroDriver:
         self.gc_freeze = bool(drv["gc_freeze"])
         self.gc_period = float(drv["gc_collect_period_s"])
         self.stall_dump = float(drv["stall_dump_ms"]) / 1000.0
-        if not self.stall_dump >= 0:  # noqa: SIM300 (NaN is refused too)
+        if not self.stall_dump >= 0:  # (NaN is refused too)
             raise ValueError(
                 f"hardware.driver.stall_dump_ms must be >= 0 (0 = off), got {drv['stall_dump_ms']}"
             )
