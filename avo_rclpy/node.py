@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
+import logging
+import os
 import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import rclpy
 from rclpy.clock import Clock, ClockType
@@ -76,9 +78,10 @@ def run_node(
         previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
         handlers = SignalHandlerOptions.NO
     else:
-        # rclpy's handlers shut the context down, then call the previous handler: make that a
-        # no-op, so a Ctrl-C cannot raise KeyboardInterrupt in the middle of the clean-up.
-        signal.signal(signal.SIGINT, lambda *_: None)
+        # rclpy's handlers shut the context down, then call the previous handler: make that one
+        # only note the stop, so a Ctrl-C cannot raise KeyboardInterrupt in the middle of the
+        # clean-up (and one that lands before rclpy.init is not lost).
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
         # rclpy installs its SIGINT/SIGTERM handlers only for the default context unless asked:
         # without them SIGTERM kills the process with no clean-up (no servo-off on the hand).
         handlers = SignalHandlerOptions.ALL
@@ -95,9 +98,17 @@ def run_node(
                 print(f"{description}: cannot start: {exc}", file=sys.stderr)
                 return 2
             raise
-        node.get_logger().info("ready")
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
+        try:
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+        except Exception:
+            if not context.ok() or stop.is_set():  # Ctrl-C / SIGTERM while the node was built
+                return 0
+            raise
+        if stop.is_set() or not context.ok():
+            executor.shutdown(timeout_sec=0.5)
+            return 0
+        node.get_logger().info("ready")  # (after the executor: a Ctrl-C on seeing it finds one)
         try:
             if poll:
                 while not stop.is_set() and context.ok():
@@ -123,3 +134,24 @@ def run_node(
         for s, h in previous.items():
             signal.signal(s, h)
     return 0
+
+
+def exit_process(code: int) -> NoReturn:
+    """End a node process with ``code`` now, after :func:`run_node` has cleaned up (node
+    destroyed, context shut down, the hand's servos off): ``if __name__ == "__main__":
+    exit_process(main())``.
+
+    Skips the interpreter's own finalisation, which is slow once torch is imported: measured on
+    the 2-core machine, ``import torch`` alone adds 1.05 s between a script's last line and its
+    exit, and the planner and the value server took 1.3-1.5 s to exit after run_node returned
+    (the other nodes 0.25 s). On a loaded machine that ran past the launcher's SIGINT window
+    (``ros.launcher.sigint_timeout_s``) and a value server was SIGKILLed. Python logging and the
+    standard streams are flushed first; nothing of ours relies on atexit.
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)

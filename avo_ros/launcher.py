@@ -51,7 +51,8 @@ class NodeProcess:
         self.module = module
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", module, "--params", str(params)],
+            # avo_ros.start: a Ctrl-C while the node still imports stops it cleanly too
+            [sys.executable, "-m", "avo_ros.start", module, "--params", str(params)],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,

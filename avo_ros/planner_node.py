@@ -72,7 +72,7 @@ from avo_core.grasp import press_offsets
 from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
 from avo_core.runtime import default_budget, torch_threads
 from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state, task_from_config
-from avo_rclpy import latched_qos, reliable_qos, run_node
+from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
 from avo_ros.common import node_options, now_s
 from avo_ros.remote_value import RemoteValueCost
 
@@ -612,4 +612,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

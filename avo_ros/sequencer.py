@@ -40,7 +40,7 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avo_core.estimation import JOINT_NAMES, tilt_from_vertical
-from avo_rclpy import latched_qos, reliable_qos, run_node
+from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
 from avo_ros.common import node_options, now_s
 from avo_ros.sequencing import Event, EventKind, SequenceError, TaskSequencer, read_sequence
 from avo_ros.state_estimator import HAND_STATUS, hand_servo_problem
@@ -286,4 +286,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -32,7 +32,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from avo_core.estimation import JOINT_NAMES, EstimatorConfig, FusedState, Pacer, StateFuser
-from avo_rclpy import latched_qos, reliable_qos, run_node, sensor_qos
+from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node, sensor_qos
 from avo_ros.common import node_options, now_s
 
 HAND_STATUS = "allegro_can"  # the CAN driver's DiagnosticStatus name
@@ -149,4 +149,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -27,7 +27,7 @@ from rclpy.node import Node
 
 from avo_core.runtime import torch_threads
 from avo_core.value import ValueEnsemble, load_mode_ensembles
-from avo_rclpy import run_node
+from avo_rclpy import exit_process, run_node
 from avo_ros.common import float64_field
 
 
@@ -129,4 +129,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -6,9 +6,9 @@
 Each run: the shipped configuration (no parameter file unless ``--params``), the whole hardware
 graph against the emulators; the run passes when every node of the graph is up (its first INFO
 line), the fused state is valid, the driver's loop runs at 333 Hz +- 5 % (from the cycle count in
-its diagnostics over ``--measure`` seconds),
-the driver logged no fault and its servos are on, and Ctrl-C (SIGINT to the launcher) brings
-every node down with exit code 0 within 5 s. Prints a line per run and a JSON summary. The
+its diagnostics over ``--measure`` seconds), the driver logged no fault and its servos are on,
+and Ctrl-C (SIGINT to the launcher) brings every node down within 5 s, each with exit code 0 (a
+node the launcher had to kill fails the run). Prints a line per run and a JSON summary. The
 launches run in a ROS domain of their own (``ROS_DOMAIN_ID``, unless set) with localhost discovery.
 """
 
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -115,6 +116,8 @@ def one_run(params: str | None, measure: float, up_timeout: float) -> dict:
         ]
         stopped = [ln for ln in lines if ln.startswith("[launcher] stopped: ")]
         run["stopped_line"] = stopped[0] if stopped else ""
+        # every node's own exit code (a node killed after ignoring SIGINT and SIGTERM shows -9)
+        run["node_codes"] = {m: int(c) for m, c in re.findall(r"([\w.]+) \((-?\d+)\)", run["stopped_line"])}
         rate = run["rate_hz"]
         run["ok"] = bool(
             run["valid_after_s"] is not None
@@ -124,6 +127,8 @@ def one_run(params: str | None, measure: float, up_timeout: float) -> dict:
             and not run["faults"]
             and run["rc"] == 0
             and run["stop_s"] < 5.0
+            and len(run["node_codes"]) == len(nodes)
+            and not any(run["node_codes"].values())
         )
         if not run["ok"]:
             run["tail"] = lines[-30:]
@@ -169,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"run {k + 1}: {'ok' if r['ok'] else 'FAILED'} valid after {r['valid_after_s']} s, "
             f"rate {r['rate_hz']} Hz, servos {r.get('servos')}, faults {len(r['faults'])}, "
-            f"rc {r['rc']}, stop {r['stop_s']:.2f} s, load {load:.2f}",
+            f"rc {r['rc']}, stop {r['stop_s']:.2f} s, load {load:.2f}"
+            + "".join(f", {m} exit {c}" for m, c in r.get("node_codes", {}).items() if c),
             flush=True,
         )
     out = {

@@ -40,7 +40,7 @@ from rclpy.context import Context
 from rclpy.node import Node
 
 from avo_core.estimation import quat_multiply
-from avo_rclpy import qos, run_node, to_time
+from avo_rclpy import exit_process, qos, run_node, to_time
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -262,4 +262,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

@@ -18,7 +18,6 @@ Run: ``python -m sim_bridge.node --params FILE``.
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -32,7 +31,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from avo_rclpy import qos, run_node, to_time
+from avo_rclpy import exit_process, qos, run_node, to_time
 from sim_bridge.env import JOINT_NAMES, InfeasibleStartError, ScrewdriverEnv
 from sim_bridge.joint_command import validate_joint_command
 from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
@@ -219,4 +218,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

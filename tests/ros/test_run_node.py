@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -66,3 +68,44 @@ def test_a_spin_timeout_that_is_not_positive_is_refused(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2, proc.stderr
     assert "ros.node.spin_timeout_s must be > 0 (seconds), got 0.0" in proc.stderr, proc.stderr
+
+
+def _start(argv: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "avo_ros.start", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,  # as the launcher starts its nodes
+    )
+
+
+def test_a_ctrl_c_while_a_node_still_imports_stops_it_cleanly() -> None:
+    # The value server imports torch for seconds: the SIGINT lands during its imports (the
+    # launcher's start-up, a user's early Ctrl-C). Without avo_ros.start: a KeyboardInterrupt
+    # traceback and exit code -2.
+    proc = _start(["avo_ros.value_server"])
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert "SIGINT while starting up: stopped" in out and "Traceback" not in out, out
+
+
+def test_a_started_node_stops_on_sigint_with_exit_code_0() -> None:
+    proc = _start(["avo_ros.value_server"])
+    assert proc.stdout is not None
+    lines = []
+    for line in proc.stdout:  # up: its handlers are run_node's now
+        lines.append(line)
+        if "ready" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, "".join(lines) + out
+    assert "Traceback" not in out, out
+
+
+def test_start_without_a_module_says_how_to_use_it() -> None:
+    proc = subprocess.run([sys.executable, "-m", "avo_ros.start"], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2 and "usage: python -m avo_ros.start MODULE" in proc.stderr
