@@ -9,6 +9,7 @@ packages, and ``avo --help`` lists exactly the commands that are installed.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from importlib.metadata import entry_points
@@ -134,6 +135,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def join_network(args: argparse.Namespace) -> str | None:
+    """Give this process (and the processes it starts) the project's DDS network where the
+    environment names none (``ros.network``, of ``--params`` when the command has one): every
+    command then talks to the graph an ``avo launch`` in another shell started. None, or why not."""
+    from avo_core.config import ConfigError, load_config
+    from avo_core.network import NetworkError, apply_network_defaults
+
+    try:
+        cfg = load_config(getattr(args, "params", None))
+    except ConfigError:
+        cfg = load_config()  # the command itself reports what is wrong with the file
+    try:
+        apply_network_defaults(cfg, os.environ)
+    except NetworkError as exc:
+        return f"{exc} (see README, Security)"
+    return None
+
+
 def _sigterm(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
@@ -157,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
             print("\navo: name a COMMAND (avo COMMAND --help for its options)", file=sys.stderr)
             return 2
         command = f"avo {args.command}"
+        problem = join_network(args)
+        if problem is not None:
+            return fail(args.command, problem)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"\n{command}: interrupted", file=sys.stderr)

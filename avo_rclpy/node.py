@@ -26,6 +26,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from avo_core.config import ConfigError, load_config
+from avo_core.network import NetworkError, apply_network_defaults
 
 NodeFactory = Callable[[dict[str, Any], argparse.Namespace, Context], Node]
 
@@ -61,6 +62,11 @@ def run_node(
     try:
         cfg = load_config(args.params)
     except ConfigError as exc:
+        print(f"{description}: {exc}", file=sys.stderr)
+        return 2
+    try:  # a node started by hand joins the graph's network as the launcher's nodes do
+        apply_network_defaults(cfg, os.environ)
+    except NetworkError as exc:
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
     wake = float(cfg["ros"]["node"]["spin_timeout_s"])

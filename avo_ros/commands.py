@@ -14,7 +14,7 @@ from avo_core.cli import add_budget, add_method, add_params, int_range, positive
 def _launch(args: argparse.Namespace) -> int:
     from avo_ros.launcher import launch
 
-    return launch(args.target, args.params, args.emulate)
+    return launch(args.target, args.params, args.emulate, args.allow_network)
 
 
 def _guard(fn):  # noqa: ANN001, ANN202 - a small decorator for the tool commands
@@ -93,7 +93,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"ros.launcher.targets: {targets}), each line of their output prefixed with the node's name. "
         "The graph then waits for an operator: `avo task start` (in another shell with the same "
         "ROS_DOMAIN_ID) runs a task, `avo task status` shows where it is. Ctrl-C or SIGTERM stops "
-        "every node (within 5 s); a node that exits by itself stops the launch (exit 1).",
+        "every node (within 5 s); a node that exits by itself is restarted or stops the launch (exit 1), "
+        "as ros.launcher.on_exit says. The nodes join ros.network's ROS domain (42) on localhost "
+        "unless ROS_DOMAIN_ID / ROS_AUTOMATIC_DISCOVERY_RANGE are set.",
     )
     p.add_argument("target", choices=["sim", "hardware"], help="which graph: sim or hardware")
     add_params(p, "every node reads the same file")
@@ -101,6 +103,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--emulate",
         action="store_true",
         help="hardware only: a dry run, the CAN driver and the Vicon adapter against emulators",
+    )
+    p.add_argument(
+        "--allow-network",
+        action="store_true",
+        help="hardware: start even when DDS discovery reaches other machines (ROS_AUTOMATIC_DISCOVERY_RANGE "
+        "SUBNET, ROS_STATIC_PEERS); without it the hardware graph refuses (no DDS security: any "
+        "process there could command the hand; README, Security)",
     )
     p.set_defaults(func=_launch)
 
@@ -241,6 +250,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.set_defaults(func=_bag)
 
     register_demo(sub)
+    register_faults(sub)
+
+
+def _faults(args: argparse.Namespace) -> int:
+    from avo_ros.faults import faults_command
+
+    return faults_command(args)
+
+
+def register_faults(sub: argparse._SubParsersAction) -> None:
+    """``avo faults``: the fault matrix through the launched sim graph."""
+    rows = ", ".join(r["name"] for r in shipped("ros", "faults", "rows"))
+    f = sub.add_parser(
+        "faults",
+        help="inject each fault of the matrix into the launched sim graph mid-task; print the table",
+        description="For each row of ros.faults.rows: start a task on `avo launch sim`, inject the fault "
+        "(kill a node, silence mocap / joint_states / /clock on the sim bridge, starve the CPU, signal "
+        "the launcher) after ros.faults.inject_after_steps actions, and record how it was detected, after "
+        "how long, what the hand did and how the task ended. Exit 0 when every row ended as its "
+        f"`expect` says, 1 otherwise. Rows: {rows}.",
+    )
+    add_params(f, "the launched nodes read it too")
+    f.add_argument("--rows", default=None, metavar="NAME,...", help="only these rows, in this order")
+    f.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
+    f.add_argument(
+        "--readme", default=None, metavar="README", help="rewrite the table between its faults markers"
+    )
+    f.add_argument("--verbose", action="store_true", help="stream the nodes' output to stderr")
+    f.set_defaults(func=_faults)
 
 
 def _demo_ros(args: argparse.Namespace) -> int:

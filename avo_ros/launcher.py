@@ -14,8 +14,16 @@ Policy:
   ``sigint_timeout_s`` and SIGKILL after ``sigterm_timeout_s`` more (defaults: 2.0 + 1.0 s,
   so the graph is down within 5 s); a node still running then first prints its threads'
   stacks (SIGUSR1, see ``avo_rclpy.run_node``). Exit code 0.
-- A node that exits by itself (crash or not) ends the launch: the launcher names it and its
-  exit code, stops the others as above and exits 1.
+- A node that exits by itself (crash, kill or not) gets its module's ``on_exit`` policy
+  (``ros.launcher.on_exit``, unlisted modules ``default_on_exit``): ``restart`` starts it again
+  after ``restart_delay_s`` (logged: "node M exited with code C; restarting it ..."), at most
+  ``restart_limit`` times within ``restart_window_s``; ``stop_all`` (and a restart past the limit)
+  ends the launch: the launcher names it and its exit code, stops the others as above and exits 1.
+- Network (:mod:`avo_core.network`): the nodes get ``ros.network``'s domain id and discovery
+  range where the environment sets none (the second line says which). A hardware target refuses
+  discovery beyond this machine (``SUBNET``, ``ROS_STATIC_PEERS``) unless ``allow_network``
+  (``--allow-network``): Fast DDS here has no DDS security, so anyone on that network could
+  command the hand.
 
 Run: ``avo launch sim [--params FILE]`` or ``python -m avo_ros.launcher sim [--params FILE]``.
 """
@@ -38,6 +46,9 @@ from typing import Any, TextIO
 import yaml
 
 from avo_core.config import ConfigError, load_config
+from avo_core.network import NetworkError, apply_network_defaults, network_exposure
+
+EXIT_POLICIES = ("restart", "stop_all")
 
 
 class LaunchError(RuntimeError):
@@ -47,9 +58,11 @@ class LaunchError(RuntimeError):
 class NodeProcess:
     """One launched node: the process and the thread that copies its output, prefixed."""
 
-    def __init__(self, module: str, params: Path, out: TextIO, lock: threading.Lock) -> None:
+    def __init__(
+        self, module: str, params: Path, out: TextIO, lock: threading.Lock, env: dict[str, str] | None = None
+    ) -> None:
         self.module = module
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
             # avo_ros.start: a Ctrl-C while the node still imports stops it cleanly too
             [sys.executable, "-m", "avo_ros.start", module, "--params", str(params)],
@@ -87,7 +100,12 @@ class Launcher:
     """Start, supervise and stop the nodes of one target."""
 
     def __init__(
-        self, target: str, params: str | Path | None = None, out: TextIO | None = None, emulate: bool = False
+        self,
+        target: str,
+        params: str | Path | None = None,
+        out: TextIO | None = None,
+        emulate: bool = False,
+        allow_network: bool = False,
     ) -> None:
         self.out = out or sys.stdout
         self._lock = threading.Lock()
@@ -107,6 +125,32 @@ class Launcher:
         self.sigint_timeout = float(lcfg["sigint_timeout_s"])
         self.sigterm_timeout = float(lcfg["sigterm_timeout_s"])
         self.poll = float(lcfg["poll_period_s"])
+        self.on_exit: dict[str, str] = dict(lcfg["on_exit"])
+        self.default_on_exit = str(lcfg["default_on_exit"])
+        for key, policy in [*self.on_exit.items(), ("", self.default_on_exit)]:
+            if policy not in EXIT_POLICIES:
+                where = f"ros.launcher.on_exit.{key}" if key else "ros.launcher.default_on_exit"
+                raise LaunchError(f"{where} is '{policy}'; use one of {', '.join(EXIT_POLICIES)}")
+        self.restart_limit = int(lcfg["restart_limit"])
+        self.restart_window = float(lcfg["restart_window_s"])
+        self.restart_delay = float(lcfg["restart_delay_s"])
+        self._restarts: dict[str, list[float]] = {}
+        # The nodes' network: ros.network where the environment names none.
+        self.env = dict(os.environ)
+        try:
+            self.network = apply_network_defaults(cfg, self.env)
+        except NetworkError as exc:
+            raise LaunchError(str(exc)) from None
+        exposure = network_exposure(self.env)
+        if exposure and targets[target]["hardware_bridges"] and not allow_network:
+            raise LaunchError(
+                f"refusing to start the hardware graph with discovery beyond this machine ({exposure}): "
+                "Fast DDS here has no DDS security, so any process on that network could command the hand. "
+                "Use ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (ros.network.discovery_range), or pass "
+                "--allow-network if the network is the lab's own (README, Security)"
+            )
+        if exposure:
+            self.network += f"; discovery reaches other machines ({exposure})"
         # The nodes' parameter file: the user's overrides + this target's sim-time switch
         # (+ the hardware bridges' dry-run switch with --emulate).
         user: dict[str, Any] = {}
@@ -147,11 +191,43 @@ class Launcher:
             self.out.write(f"[launcher] {text}\n")
             self.out.flush()
 
+    def _spawn(self, module: str) -> NodeProcess:
+        node = NodeProcess(module, self.params_file, self.out, self._lock, self.env)
+        self.say(f"started {module} (pid {node.pid})")
+        return node
+
     def start(self) -> None:
         for module in self.modules:
-            node = NodeProcess(module, self.params_file, self.out, self._lock)
-            self.nodes.append(node)
-            self.say(f"started {module} (pid {node.pid})")
+            self.nodes.append(self._spawn(module))
+
+    def policy(self, module: str) -> str:
+        return self.on_exit.get(module, self.default_on_exit)
+
+    def handle_exit(self, node: NodeProcess) -> bool:
+        """Apply ``node``'s on_exit policy; True when it was restarted (the launch goes on)."""
+        code = node.proc.returncode
+        if self.policy(node.module) != "restart":
+            self.say(f"node {node.module} exited with code {code}; stopping the others")
+            return False
+        now = time.monotonic()
+        recent = [t for t in self._restarts.get(node.module, []) if now - t <= self.restart_window]
+        if len(recent) >= self.restart_limit:
+            self.say(
+                f"node {node.module} exited with code {code}, restarted {len(recent)} times within "
+                f"{self.restart_window:g} s (ros.launcher.restart_limit); stopping the others"
+            )
+            return False
+        recent.append(now)
+        self._restarts[node.module] = recent
+        self.say(
+            f"node {node.module} exited with code {code}; restarting it (on_exit: restart, "
+            f"{len(recent)} of {self.restart_limit} within {self.restart_window:g} s)"
+        )
+        node.join_output(0.2)
+        if self._stop_requested.wait(self.restart_delay):
+            return True  # a stop came meanwhile: run() stops the rest
+        self.nodes[self.nodes.index(node)] = self._spawn(node.module)
+        return True
 
     def request_stop(self, *_: Any) -> None:
         self._stop_requested.set()
@@ -202,12 +278,13 @@ class Launcher:
         previous = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             self.say(f"target '{self.target}': {', '.join(self.modules)}")
+            self.say(f"network: {self.network}")
             self.start()
-            died = self.wait()
-            if died is not None:
-                code = died.proc.returncode
-                self.say(f"node {died.module} exited with code {code}; stopping the others")
-            else:
+            while True:
+                died = self.wait()
+                if died is None or not self.handle_exit(died):
+                    break
+            if died is None:
                 self.say("stopping all nodes")
             t0 = time.monotonic()
             codes = self.stop()
@@ -230,9 +307,9 @@ def _no_module(module: str) -> bool:
         return True
 
 
-def launch(target: str, params: str | None, emulate: bool = False) -> int:
+def launch(target: str, params: str | None, emulate: bool = False, allow_network: bool = False) -> int:
     try:
-        launcher = Launcher(target, params, emulate=emulate)
+        launcher = Launcher(target, params, emulate=emulate, allow_network=allow_network)
     except LaunchError as exc:
         print(f"avo launch: {exc}", file=sys.stderr)
         return 2
@@ -244,8 +321,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("target", help="launch target in ros.launcher.targets (sim, hardware)")
     parser.add_argument("--params", default=None, help="YAML parameter file overriding the shipped config")
     parser.add_argument("--emulate", action="store_true", help="hardware: run the bridges against emulators")
+    parser.add_argument(
+        "--allow-network", action="store_true", help="hardware: allow discovery beyond this machine"
+    )
     args = parser.parse_args(argv)
-    return launch(args.target, args.params, args.emulate)
+    return launch(args.target, args.params, args.emulate, args.allow_network)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,9 @@
   and ``avo hand pdControl``).
 - Safety, while a task runs: a screwdriver tilt above ``drop_tilt_rad`` is a drop; a state
   that stays invalid (or stops) for more than ``invalid_grace_s`` aborts; the hand's servos going
-  off aborts at once (the ABORTED event's detail says so). On any abort the
+  off aborts at once (the ABORTED event's detail says so); no report from the planner for
+  ``planner_stall_s`` (steady clock, since the start or its last report: a planner that died or
+  hangs) aborts, naming the planner. On any abort the
   hand is commanded to hold: one JointState on ``/allegroHand_0/joint_cmd`` with the last
   valid measured positions of all 16 joints (the driver then keeps that target). A command of
   another node that arrives within ``rehold_window_s`` (wall-clock seconds) after the abort
@@ -55,6 +57,10 @@ class SequencerNode(Node):
         self.drop_tilt = float(scfg["drop_tilt_rad"])
         self.start_window = float(scfg["start_requires_state_within_s"])
         self.rehold_window = float(scfg["rehold_window_s"])
+        self.planner_stall = float(scfg["planner_stall_s"])
+        if not self.planner_stall > 0:
+            raise ValueError(f"ros.sequencer.planner_stall_s must be > 0 (seconds), got {self.planner_stall}")
+        self.planner_heard: float | None = None  # time.monotonic() of the start or the last planner report
         self.sequence_error: str | None = None
         self.seq: TaskSequencer | None = None
         try:
@@ -76,6 +82,7 @@ class SequencerNode(Node):
             JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
         )
         self.state_topic = topics["state"]
+        self.planner_topic = topics["planner_events"]
         self.create_subscription(
             TaskState, self.state_topic, self._on_state, reliable_qos(qos["state_depth"])
         )
@@ -160,6 +167,8 @@ class SequencerNode(Node):
             self.get_logger().warning("planner event ignored: no valid contact sequence")
             return
         was_running = self.seq.running
+        if was_running:
+            self.planner_heard = time.monotonic()
         events, warning = self.seq.on_planner_event(msg.event, msg.subtask_index, msg.step, msg.detail)
         if warning:
             self.get_logger().warning(warning)
@@ -182,6 +191,13 @@ class SequencerNode(Node):
             else:  # the last state was valid: the stream stopped (estimator, sim or a starved core)
                 why = f"no new state on {self.state_topic} since the last valid one"
             self._abort(f"state invalid for {age:.2f} s > {self.grace:.2f} s: {why}")
+            return
+        silent = time.monotonic() - self.planner_heard if self.planner_heard is not None else 0.0
+        if silent > self.planner_stall:
+            self._abort(
+                f"no report from the planner for {silent:.2f} s > planner_stall_s {self.planner_stall:.2f} s "
+                f"(on {self.planner_topic}): the planner died or hangs"
+            )
 
     # ------------------------------------------------------------------ services
     def _on_start(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -207,6 +223,7 @@ class SequencerNode(Node):
             )
         else:
             self.held_position = self.held_at = None  # a new task: no hold to defend
+            self.planner_heard = time.monotonic()
             self._emit(self.seq.start())
             self._publish_mode()
             response.success = True

@@ -18,6 +18,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Plan.msg"
   "srv/EvaluateValue.srv"
   "srv/ResetSim.srv"
+  "srv/InjectFault.srv"
   DEPENDENCIES std_msgs geometry_msgs trajectory_msgs
 )
 

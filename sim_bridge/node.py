@@ -8,7 +8,9 @@ pivot, with the configured rate, noise, latency and drop-outs, best effort) and 
 (``sim.node.clock_rate`` Hz of sim time). Takes ``/allegroHand_0/joint_cmd`` (position
 targets by name; invalid commands are refused with a logged reason and the last valid
 target is held) and serves ``/sim/reset`` (avo_msgs/srv/ResetSim). Sim time keeps running
-across resets.
+across resets. ``/sim/fault`` (avo_msgs/srv/InjectFault) silences one stream (``mocap``,
+``joint_states``, ``clock``, or ``all``) for a span of sim time while the physics goes on: the
+faults of a lab's graph (a mocap drop-out, a stalled driver, a stopped clock), injected mid-task.
 
 The physics runs on its own thread at ``sim.node.real_time_factor`` x real time (0: as fast
 as it goes); callbacks run on the executor and share the world under a lock.
@@ -24,7 +26,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from avo_msgs.srv import ResetSim
+from avo_msgs.srv import InjectFault, ResetSim
 from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
 from rclpy.node import Node
@@ -35,6 +37,9 @@ from avo_rclpy import exit_process, qos, run_node, to_time
 from sim_bridge.env import JOINT_NAMES, InfeasibleStartError, ScrewdriverEnv
 from sim_bridge.joint_command import validate_joint_command
 from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
+
+# The streams /sim/fault can silence.
+FAULT_STREAMS = ("mocap", "joint_states", "clock")
 
 
 class SimBridgeNode(Node):
@@ -84,6 +89,9 @@ class SimBridgeNode(Node):
             JointState, topics["joint_cmd"], self._on_cmd, qos(depths["command_depth"], True)
         )
         self.create_service(ResetSim, str(node_cfg["reset_service"]), self._on_reset)
+        self.max_fault = float(node_cfg["max_fault_s"])
+        self.silent_until = dict.fromkeys(FAULT_STREAMS, -1.0)  # stream -> sim time it resumes
+        self.create_service(InjectFault, str(node_cfg["fault_service"]), self._on_fault)
         self._prev = self._sample()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sim_bridge_physics", daemon=True)
@@ -112,14 +120,17 @@ class SimBridgeNode(Node):
             self.steps += 1
             now = self._sample()
             t = now[0]
+            quiet = {k for k, until in self.silent_until.items() if t < until}
             for ts in self._js.due(t):
-                self._publish_joints(ts, now)
+                if "joint_states" not in quiet:
+                    self._publish_joints(ts, now)
             if self.vicon.sampler.next_time <= t + 1e-9:  # a frame is due: read the true pose
                 self.vicon.capture(t, self._pivot, self.env.object_quat())
             for frame in self.vicon.ready(t):
-                self._publish_mocap(frame.stamp, frame.position, frame.quat)
+                if "mocap" not in quiet:
+                    self._publish_mocap(frame.stamp, frame.position, frame.quat)
             self._prev = now
-        if self._clock.due(t):
+        if self._clock.due(t) and "clock" not in quiet:
             self.clock_pub.publish(Clock(clock=to_time(t)))
 
     def _loop(self) -> None:
@@ -195,6 +206,29 @@ class SimBridgeNode(Node):
         response.message = f"reset with seed {request.seed} ({self.env.reset_attempts} attempt(s))"
         response.joint_positions = obs.q.tolist()
         response.object_euler = obs.object_euler.tolist()
+        return response
+
+    def _on_fault(self, request: InjectFault.Request, response: InjectFault.Response) -> InjectFault.Response:
+        fault, duration = str(request.fault), float(request.duration_s)
+        streams = FAULT_STREAMS if fault == "all" else (fault,)
+        response.success = False
+        if fault != "all" and fault not in FAULT_STREAMS:
+            response.message = f"unknown fault '{fault}'; use one of {', '.join((*FAULT_STREAMS, 'all'))}"
+        elif not 0 < duration <= self.max_fault:
+            response.message = (
+                f"fault duration {duration} s is outside (0, {self.max_fault:g}] s (sim.node.max_fault_s)"
+            )
+        else:
+            with self._lock:
+                t = self.sim_time
+                for k in streams:
+                    self.silent_until[k] = t + duration
+            response.success = True
+            response.message = f"{fault} silent for {duration:g} s of sim time, from {t:.3f} s"
+        if response.success:
+            self.get_logger().warning(f"fault injected: {response.message}")
+        else:
+            self.get_logger().warning(f"fault refused: {response.message}")
         return response
 
     def destroy_node(self) -> None:

@@ -4,6 +4,16 @@
 # Nodes follow /clock (the sim bridge publishes it) when true. The launcher sets it per target.
 use_sim_time: false
 
+# The DDS network of every avo process (avo_core/network.py; README "Security"). The pip wheels'
+# Fast DDS has no DDS security, so any process that discovers the graph can publish to it. Each
+# default applies only where the environment sets no ROS_DOMAIN_ID / ROS_AUTOMATIC_DISCOVERY_RANGE.
+network:
+  # A project domain (not ROS's default 0, where other labs' demos run); 0..232.
+  domain_id: 42
+  # LOCALHOST: discovery stays on this machine. SUBNET (rmw's own default) or ROS_STATIC_PEERS
+  # reach other machines: `avo launch hardware` refuses them unless given --allow-network.
+  discovery_range: LOCALHOST
+
 topics:
   joint_states: /allegroHand_0/joint_states
   joint_cmd: /allegroHand_0/joint_cmd
@@ -70,6 +80,12 @@ sequencer:
   # ABORTED event) that arrives within this many wall-clock seconds after an abort is answered
   # with the hold again. Later commands are left alone: an operator may jog the stopped hand.
   rehold_window_s: 1.0
+  # No report from the planner on /avo/planner/events for this long (steady clock, from the start
+  # or its last report) during a task aborts it with a hold: a planner that died or hangs. Above
+  # the longest solve + action seen: the warm-up solve at the high budget took up to 3.8 s, an
+  # action is sim.action_duration (1 s); a CPU starved by another process (README "Faults")
+  # stretched solves 2-3x. The planner's own waits give up after ros.planner.stall_timeout_s.
+  planner_stall_s: 30.0
 
 planner:
   # Method of the registry in avo_core.eval.experiment (its extra cost terms and initialisers)
@@ -131,6 +147,32 @@ launcher:
   sigterm_timeout_s: 1.0
   # Supervisor poll period.
   poll_period_s: 0.1
+  # What the launcher does when a node exits by itself (a crash, a kill; README "Faults"):
+  # restart: start it again (a node that holds no state the task needs); stop_all: name it, stop
+  # the others, exit 1. A module not listed here: default_on_exit.
+  on_exit:
+    # the value ensembles, read-only: the planner solves without J_V meanwhile (logged, diagnostics)
+    avo_ros.value_server: restart
+    # rebuilds the state from the next samples; the sequencer aborts past invalid_grace_s
+    avo_ros.state_estimator: restart
+    # its task is lost (the sequencer's planner_stall_s aborts it, or the new planner does when it
+    # joins a sub-task in its middle); the next task plans from the start
+    avo_ros.planner_node: restart
+    # owns the task's phase and the hold: a new one would forget a running task
+    avo_ros.sequencer: stop_all
+    # the world: a new bridge is a new world (and resets the task's start state)
+    sim_bridge.node: stop_all
+    # the hand's driver: nothing else commands the hand, and faults latch (never re-armed by itself)
+    hardware_bridge.allegro_can: stop_all
+    hardware_bridge.wonik_adapter: stop_all
+    # a stateless forwarder of the mocap: the state is invalid while it is away
+    hardware_bridge.vicon_adapter: restart
+  default_on_exit: stop_all
+  # A node restarted more than restart_limit times within restart_window_s stops the launch
+  # instead (a node that cannot stay up); restart_delay_s between its exit and the new start.
+  restart_limit: 3
+  restart_window_s: 60.0
+  restart_delay_s: 0.2
   targets:
     sim:
       use_sim_time: true
@@ -169,3 +211,40 @@ tools:
   task_status_settle_s: 0.5
   # `avo task status`: how many of the latched events it prints (the newest).
   task_status_events: 8
+
+faults:
+  # `avo faults` (avo_ros/faults.py, README "Faults"): each row injects one fault into the launched
+  # sim graph mid-task and records how it was detected, after how long, what the hand did and how
+  # the task ended. The planner's method there (avo: the value server is in the loop).
+  method: avo
+  # The fault is injected once the task has executed this many actions (STEP_DONE events; the
+  # pregrasp is one, so 3 is the regrasp's second step).
+  inject_after_steps: 3
+  # Start state of every row's task (/sim/reset with this seed before it starts).
+  seed: 0
+  # Longest wait (s, wall clock) for the graph to come up with a valid state, and for a row's task
+  # to end after its fault.
+  startup_timeout_s: 180.0
+  row_timeout_s: 240.0
+  # A hold counts as the hand's reaction when the sequencer commands it within this long (s) of
+  # the abort.
+  hold_window_s: 1.0
+  # The rows. fault: kill (SIGKILL the node `target`), stream (/sim/fault silences `target` for
+  # duration_s), starve (`target` busy-looping processes for duration_s), signal (`target`
+  # SIGTERM or SIGINT to the launcher). expect: finished (the task goes on to its end), aborted
+  # (ABORTED, the hand held) or stopped (the launcher stops every node). Rows that stop the graph
+  # run last, each on a graph of its own.
+  rows:
+    - {name: value_server_killed, fault: kill, target: avo_ros.value_server, duration_s: 0.0, expect: finished}
+    - {name: planner_killed, fault: kill, target: avo_ros.planner_node, duration_s: 0.0, expect: aborted}
+    - {name: estimator_killed, fault: kill, target: avo_ros.state_estimator, duration_s: 0.0, expect: finished}
+    - {name: mocap_silent_0.5s, fault: stream, target: mocap, duration_s: 0.5, expect: finished}
+    - {name: mocap_silent_3s, fault: stream, target: mocap, duration_s: 3.0, expect: finished}
+    - {name: mocap_silent_5s, fault: stream, target: mocap, duration_s: 5.0, expect: aborted}
+    - {name: joint_states_stalled_1s, fault: stream, target: joint_states, duration_s: 1.0, expect: finished}
+    - {name: clock_stopped_2s, fault: stream, target: clock, duration_s: 2.0, expect: finished}
+    - {name: cpu_starved_10s, fault: starve, target: "1", duration_s: 10.0, expect: finished}
+    - {name: sim_bridge_killed, fault: kill, target: sim_bridge.node, duration_s: 0.0, expect: stopped}
+    - {name: sequencer_killed, fault: kill, target: avo_ros.sequencer, duration_s: 0.0, expect: stopped}
+    - {name: launcher_sigterm, fault: signal, target: SIGTERM, duration_s: 0.0, expect: stopped}
+    - {name: launcher_sigint, fault: signal, target: SIGINT, duration_s: 0.0, expect: stopped}

@@ -104,6 +104,10 @@ node:
   seed: 0
   # Topics are ros.topics.joint_states / joint_cmd / mocap / clock; the reset service is here.
   reset_service: /sim/reset
+  # Fault injection (avo_msgs/srv/InjectFault: silence mocap, joint_states or /clock for a while;
+  # `avo faults`, README "Faults"). Refused above max_fault_s.
+  fault_service: /sim/fault
+  max_fault_s: 60.0
   joint_states_rate: 333.0
   # /clock messages per second of sim time: the first physics step at or after each 1/clock_rate
   # instant (at 240 Hz physics and 100 Hz, 8.3 or 12.5 ms apart). Every node on sim time handles

@@ -149,3 +149,91 @@ def test_a_node_that_will_not_stop_shows_where_it_hangs_and_is_killed(tmp_path: 
     assert "stuck_node ignored SIGINT and SIGTERM; its threads' stacks, then SIGKILL" in out, out
     assert "in destroy_node" in out and "stuck_node.py" in out, out
     assert "stuck_node (-9)" in out and not alive(pid), out
+
+
+def test_a_restart_policy_node_is_started_again_and_the_launch_goes_on(tmp_path: Path) -> None:
+    light = NODES[:2]  # the estimator restarts (ros.launcher.on_exit), the sequencer stops all
+    la = Launch(tmp_path, nodes=light, cli=False)
+    pids = la.pids(light)
+    la.wait_for("[launcher] network: ROS domain ")
+    for m in light:
+        la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
+    os.kill(pids["avo_ros.state_estimator"], signal.SIGKILL)
+    la.wait_for(
+        "[launcher] node avo_ros.state_estimator exited with code -9; restarting it (on_exit: restart, 1 of 3"
+    )
+    end = time.monotonic() + 30
+    while time.monotonic() < end:
+        started = [ln for ln in la.lines if ln.startswith("[launcher] started avo_ros.state_estimator (pid ")]
+        if len(started) == 2:
+            break
+        time.sleep(0.05)
+    new_pid = int(started[-1].rsplit("pid ", 1)[1].rstrip(")"))
+    assert new_pid != pids["avo_ros.state_estimator"] and la.proc.poll() is None
+    assert alive(new_pid) and alive(pids["avo_ros.sequencer"])
+    la.proc.send_signal(signal.SIGINT)
+    assert la.proc.wait(timeout=10) == 0
+    assert not alive(new_pid) and not alive(pids["avo_ros.sequencer"])
+
+
+def test_a_node_restarted_past_the_limit_stops_the_launch(tmp_path: Path) -> None:
+    (tmp_path / "crash_node.py").write_text("raise SystemExit(3)\n")
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        yaml.safe_dump(
+            {
+                "ros": {
+                    "launcher": {
+                        "targets": {"sim": {"nodes": ["crash_node"]}},
+                        "default_on_exit": "restart",
+                        "restart_limit": 2,
+                        "restart_delay_s": 0.0,
+                    }
+                }
+            }
+        )
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run(
+        [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert out.stdout.count("[launcher] started crash_node") == 3, out.stdout
+    assert (
+        "node crash_node exited with code 3, restarted 2 times within 60 s (ros.launcher.restart_limit); "
+        "stopping the others" in out.stdout
+    )
+
+
+def test_a_bad_exit_policy_is_named(tmp_path: Path) -> None:
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"ros": {"launcher": {"on_exit": {"avo_ros.sequencer": "reboot"}}}}))
+    out = subprocess.run(
+        [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and not out.stdout
+    assert "ros.launcher.on_exit.avo_ros.sequencer is 'reboot'; use one of restart, stop_all" in out.stderr
+
+
+@pytest.mark.parametrize(
+    "env", [{"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}, {"ROS_STATIC_PEERS": "10.0.0.2"}]
+)
+def test_the_hardware_graph_refuses_discovery_beyond_this_machine_unless_allowed(env) -> None:
+    from avo_ros.launcher import Launcher, LaunchError
+
+    with pytest.MonkeyPatch.context() as mp:
+        for k, v in env.items():
+            mp.setenv(k, v)
+        with pytest.raises(LaunchError, match="refusing to start the hardware graph with discovery beyond"):
+            Launcher("hardware", emulate=True)
+        launcher = Launcher("hardware", emulate=True, allow_network=True)  # asked for: it would start
+        assert "discovery reaches other machines" in launcher.network
+        sim = Launcher("sim")  # the sim graph has no hand to protect
+        assert "discovery reaches other machines" in sim.network

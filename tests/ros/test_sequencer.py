@@ -25,7 +25,9 @@ SHORT = [
 
 
 class Rig:
-    def __init__(self, graph, task_sequence=SHORT, rehold_window_s: float = 1.0) -> None:
+    def __init__(
+        self, graph, task_sequence=SHORT, rehold_window_s: float = 1.0, planner_stall_s: float = 30.0
+    ) -> None:
         self.cfg = load_config(
             overrides={
                 "ros": {
@@ -33,6 +35,7 @@ class Rig:
                         "invalid_grace_s": 0.3,
                         "check_period_s": 0.02,
                         "rehold_window_s": rehold_window_s,
+                        "planner_stall_s": planner_stall_s,
                     }
                 },
                 "task": {"sequence": task_sequence},
@@ -167,6 +170,26 @@ def test_a_state_stream_that_stops_aborts_saying_so(graph) -> None:
         detail.startswith("state invalid for ")
         and "no new state on /avo/state since the last valid one" in detail
     )
+
+
+def test_a_silent_planner_aborts_with_a_hold_after_planner_stall_s(graph) -> None:
+    rig = Rig(graph, planner_stall_s=0.6)
+    graph.spin_until(lambda: rig.seqnode.last_valid_time is not None)
+    assert rig.call(rig.start_cli).success
+    rig.planner(TaskEvent.FINISHED, 0, 1)  # a report resets the watchdog
+    graph.spin_for(0.4)
+    assert TaskEvent.ABORTED not in rig.kinds()
+    assert graph.spin_until(lambda: TaskEvent.ABORTED in rig.kinds() and rig.cmds, timeout=3.0)
+    detail = rig.events[-1].detail
+    assert "no report from the planner for " in detail and "planner_stall_s 0.60 s" in detail, detail
+    assert "/avo/planner/events" in detail and "the planner died or hangs" in detail
+    assert np.allclose(rig.cmds[-1].position, rig.position)
+
+
+def test_a_planner_stall_setting_that_is_not_positive_is_refused(graph) -> None:
+    cfg = load_config(overrides={"ros": {"sequencer": {"planner_stall_s": 0.0}}})
+    with pytest.raises(ValueError, match="ros.sequencer.planner_stall_s must be > 0"):
+        SequencerNode(cfg, context=graph.context)
 
 
 def test_tilt_beyond_limit_is_a_drop(graph) -> None:
