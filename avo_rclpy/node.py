@@ -116,13 +116,15 @@ def run_node(
             return 0
         node.get_logger().info("ready")  # (after the executor: a Ctrl-C on seeing it finds one)
         try:
+            orphaned = _orphan_check(node, context, stop)
             if poll:
-                while not stop.is_set() and context.ok():
+                while not stop.is_set() and context.ok() and not orphaned():
                     executor.spin_once(timeout_sec=wake)
             else:
                 # A steady-clock timer wakes the executor at least every ros.node.spin_timeout_s,
-                # so that spin() looks at its context again even when nothing else arrives.
-                node.create_timer(wake, lambda: None, clock=Clock(clock_type=ClockType.STEADY_TIME))
+                # so that spin() looks at its context again even when nothing else arrives (and
+                # sees a launcher that is gone).
+                node.create_timer(wake, orphaned, clock=Clock(clock_type=ClockType.STEADY_TIME))
                 executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
@@ -140,6 +142,27 @@ def run_node(
         for s, h in previous.items():
             signal.signal(s, h)
     return 0
+
+
+def _orphan_check(node: Node, context: Context, stop: threading.Event) -> Callable[[], bool]:
+    """A check that stops the node once the launcher that started it is gone.
+
+    The launcher passes its pid in ``AVO_LAUNCHER_PID``; a node whose parent is no longer that
+    process (the launcher was killed: SIGKILL, OOM) would otherwise run on with nobody to stop it.
+    It logs why, then shuts the context down as Ctrl-C does. Without the variable (a node started
+    by hand) it never fires."""
+    text = os.environ.get("AVO_LAUNCHER_PID", "")
+    launcher = int(text) if text.isdigit() else None
+
+    def orphaned() -> bool:
+        if launcher is None or os.getppid() == launcher or stop.is_set():
+            return False
+        stop.set()
+        node.get_logger().error(f"the launcher (pid {launcher}) is gone; stopping")
+        rclpy.try_shutdown(context=context)
+        return True
+
+    return orphaned
 
 
 def exit_process(code: int) -> NoReturn:

@@ -14,7 +14,7 @@ until ``inject_after_steps`` actions were executed, injects its fault and record
 Faults: ``kill`` (SIGKILL one node; the launcher's ``on_exit`` policy then restarts it or stops
 the graph), ``stream`` (the sim bridge's ``/sim/fault`` silences mocap, joint_states or /clock for
 ``duration_s`` of sim time), ``starve`` (busy-looping processes compete for the CPUs for
-``duration_s``), ``signal`` (SIGTERM or SIGINT to the launcher). Rows that keep the graph up share
+``duration_s``), ``signal`` (SIGTERM, SIGINT or SIGKILL to the launcher). Rows that keep the graph up share
 one graph, a ``/sim/reset`` before each task; each row that stops it runs on a graph of its own.
 
 :func:`run_matrix` is the command; :class:`FaultRig` and :func:`run_row` are what the tests use.
@@ -97,9 +97,10 @@ def read_rows(cfg: dict[str, Any], names: Sequence[str] | None = None) -> list[F
             )
         if row.expect not in OUTCOMES:
             raise ValueError(f"{where} ({row.name}): expect '{row.expect}'; use one of {', '.join(OUTCOMES)}")
-        if row.fault == "signal" and row.target not in ("SIGTERM", "SIGINT"):
+        if row.fault == "signal" and row.target not in ("SIGTERM", "SIGINT", "SIGKILL"):
             raise ValueError(
-                f"{where} ({row.name}): a signal row's target is SIGTERM or SIGINT, got '{row.target}'"
+                f"{where} ({row.name}): a signal row's target is SIGTERM, SIGINT or SIGKILL, "
+                f"got '{row.target}'"
             )
         if row.fault in ("stream", "starve") and not row.duration_s > 0:
             raise ValueError(f"{where} ({row.name}): duration_s must be > 0, got {row.duration_s}")
@@ -455,10 +456,13 @@ def _observe_stop(rig: FaultRig, row: FaultRow, result: RowResult, t0: float, ti
     rig.spin_until(
         lambda: rig.proc.poll() is not None, timeout, "the launcher did not exit", graph_may_stop=True
     )
-    t_exit = time.monotonic()
     rig.lines.join(1.0)
     result.launcher_exit = rig.proc.returncode
-    result.stop_s = t_exit - t0
+    # every node gone: at once after the launcher's stop, or by themselves once it was killed
+    end = time.monotonic() + 10.0
+    while any(_alive(p) for p in pids) and time.monotonic() < end:
+        time.sleep(0.02)
+    result.stop_s = time.monotonic() - t0
     result.leftover_pids = [p for p in pids if _alive(p)]
     line = rig.lines.first(lambda ln: ln.startswith("[launcher] node ") and "exited with code" in ln, t0)
     if line is not None:
@@ -471,7 +475,9 @@ def _observe_stop(rig: FaultRig, row: FaultRow, result: RowResult, t0: float, ti
     stopped = rig.lines.first(lambda ln: ln.startswith("[launcher] stopped: "), t0)
     if stopped is not None:
         result.detail += "; " + stopped[1].removeprefix("[launcher] ")
-    result.detections.append(("every node gone, launcher exit", result.stop_s))
+    if row.target == "SIGKILL":  # no launcher to stop them: each node notices its parent is gone
+        result.detail = "SIGKILL: no stop sequence; each node saw its launcher gone (AVO_LAUNCHER_PID)"
+    result.detections.append(("every node gone", result.stop_s))
     result.outcome = "stopped" if not result.leftover_pids else "failed"
     if row.target == "sim_bridge.node":
         result.hand = "the simulated hand ends with its bridge; the others are stopped"

@@ -62,7 +62,10 @@ class NodeProcess:
         self, module: str, params: Path, out: TextIO, lock: threading.Lock, env: dict[str, str] | None = None
     ) -> None:
         self.module = module
-        env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1")
+        # AVO_LAUNCHER_PID: run_node stops the node when its launcher is gone (even SIGKILLed)
+        env = dict(
+            os.environ if env is None else env, PYTHONUNBUFFERED="1", AVO_LAUNCHER_PID=str(os.getpid())
+        )
         self.proc = subprocess.Popen(
             # avo_ros.start: a Ctrl-C while the node still imports stops it cleanly too
             [sys.executable, "-m", "avo_ros.start", module, "--params", str(params)],
@@ -80,10 +83,11 @@ class NodeProcess:
 
     def _copy(self) -> None:
         assert self.proc.stdout is not None
-        for line in self.proc.stdout:
+        for (
+            line
+        ) in self.proc.stdout:  # drained even when our own output is gone: a full pipe would block the node
             with self._lock:
-                self._out.write(f"[{self.module}] {line.rstrip()}\n")
-                self._out.flush()
+                _write(self._out, f"[{self.module}] {line.rstrip()}\n")
 
     @property
     def pid(self) -> int:
@@ -188,8 +192,7 @@ class Launcher:
 
     def say(self, text: str) -> None:
         with self._lock:
-            self.out.write(f"[launcher] {text}\n")
-            self.out.flush()
+            _write(self.out, f"[launcher] {text}\n")
 
     def _spawn(self, module: str) -> NodeProcess:
         node = NodeProcess(module, self.params_file, self.out, self._lock, self.env)
@@ -280,10 +283,14 @@ class Launcher:
             self.say(f"target '{self.target}': {', '.join(self.modules)}")
             self.say(f"network: {self.network}")
             self.start()
-            while True:
-                died = self.wait()
-                if died is None or not self.handle_exit(died):
-                    break
+            try:
+                while True:
+                    died = self.wait()
+                    if died is None or not self.handle_exit(died):
+                        break
+            except BaseException:
+                self.stop()  # never leave the nodes running
+                raise
             if died is None:
                 self.say("stopping all nodes")
             t0 = time.monotonic()
@@ -298,6 +305,16 @@ class Launcher:
             for s, h in previous.items():
                 signal.signal(s, h)
             self._tmp.cleanup()
+
+
+def _write(out: TextIO, text: str) -> None:
+    """Write and flush; an output that is gone (its reader died: a broken pipe) is ignored, so the
+    launcher still stops its nodes."""
+    try:
+        out.write(text)
+        out.flush()
+    except (OSError, ValueError):
+        pass
 
 
 def _no_module(module: str) -> bool:

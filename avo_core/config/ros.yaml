@@ -231,7 +231,7 @@ faults:
   hold_window_s: 1.0
   # The rows. fault: kill (SIGKILL the node `target`), stream (/sim/fault silences `target` for
   # duration_s), starve (`target` busy-looping processes for duration_s), signal (`target`
-  # SIGTERM or SIGINT to the launcher). expect: finished (the task goes on to its end), aborted
+  # SIGTERM, SIGINT or SIGKILL to the launcher). expect: finished (the task goes on to its end), aborted
   # (ABORTED, the hand held) or stopped (the launcher stops every node). Rows that stop the graph
   # run last, each on a graph of its own.
   rows:
@@ -248,3 +248,4 @@ faults:
     - {name: sequencer_killed, fault: kill, target: avo_ros.sequencer, duration_s: 0.0, expect: stopped}
     - {name: launcher_sigterm, fault: signal, target: SIGTERM, duration_s: 0.0, expect: stopped}
     - {name: launcher_sigint, fault: signal, target: SIGINT, duration_s: 0.0, expect: stopped}
+    - {name: launcher_sigkill, fault: signal, target: SIGKILL, duration_s: 0.0, expect: stopped}

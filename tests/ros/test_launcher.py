@@ -237,3 +237,40 @@ def test_the_hardware_graph_refuses_discovery_beyond_this_machine_unless_allowed
         assert "discovery reaches other machines" in launcher.network
         sim = Launcher("sim")  # the sim graph has no hand to protect
         assert "discovery reaches other machines" in sim.network
+
+
+def test_nodes_stop_by_themselves_when_the_launcher_is_killed(tmp_path: Path) -> None:
+    light = NODES[:2]
+    la = Launch(tmp_path, nodes=light, cli=False)
+    pids = la.pids(light)
+    for m in light:
+        la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
+    la.proc.kill()  # SIGKILL: no stop sequence, nobody left to stop the nodes but themselves
+    la.proc.wait(timeout=5)
+    end = time.monotonic() + 10
+    while any(alive(p) for p in pids.values()) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not any(alive(p) for p in pids.values()), "nodes outlived their launcher"
+
+
+def test_a_launcher_whose_output_is_gone_still_stops_its_nodes(tmp_path: Path) -> None:
+    light = NODES[:2]
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"ros": {"launcher": {"targets": {"sim": {"nodes": light}}}}}))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    pids, ready = [], 0
+    for line in proc.stdout:  # this test is the only reader
+        if line.startswith("[launcher] started "):
+            pids.append(int(line.rsplit("pid ", 1)[1].strip().rstrip(")")))
+        ready += line.rstrip().endswith("]: ready")
+        if ready == len(light):
+            break
+    proc.stdout.close()  # its reader is gone (a closed terminal, a killed pipeline)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 0
+    assert len(pids) == 2 and not any(alive(p) for p in pids)

@@ -135,6 +135,26 @@ def test_resume_skips_complete_shards_and_redoes_a_torn_one(collected, tmp_path,
     assert "--out" in capsys.readouterr().err
 
 
+def test_collect_killed_with_sigkill_mid_shard_resumes_to_the_uninterrupted_shards(collected, tmp_path):
+    from tests.sim.test_resume_sigkill import kill_when
+
+    whole, argv = collected
+    cut = tmp_path / "cut"
+    i = argv.index("--out")
+    args = [*argv[:i], "--out", str(cut), *argv[i + 2 :], "--no-progress"]
+    # SIGKILL while the second shard runs: no clean-up, whatever it was writing is left behind
+    kill_when(args, lambda: (cut / "shard_00000.npz").exists(), "first shard")
+    assert not (cut / "shard_00001.npz").exists(), "the kill came after the last shard: not mid-shard"
+    first = (cut / "shard_00000.npz").read_bytes()
+    assert main(args) == 0
+    assert (cut / "shard_00000.npz").read_bytes() == first  # kept, not redone
+    assert not list(cut.glob(".shard_*"))  # no temporary file of the killed writer left
+    mw, mc = read_manifest(whole), read_manifest(cut)
+    assert mc["complete"] and mc["trials_done"] == mw["trials_done"] == 4
+    assert [s["file"] for s in mc["shards"]] == [s["file"] for s in mw["shards"]]
+    _same_shards(whole, cut, ["shard_00000.npz", "shard_00001.npz"])  # every array but the timings
+
+
 def test_ray_local_cluster_makes_the_same_shards(collected, params, tmp_path):
     ray = pytest.importorskip("ray")
     out, _ = collected
