@@ -355,7 +355,7 @@ class PlannerNode(Node):
 
     def _check_mode(self, mode: ContactMode) -> Any:
         index = int(mode.subtask_index)
-        if index >= len(self.task.sequence):
+        if not 0 <= index < len(self.task.sequence):
             raise PlannerAbort(
                 f"contact mode names sub-task {index} but the task has {len(self.task.sequence)} sub-tasks"
             )

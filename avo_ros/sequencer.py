@@ -109,12 +109,23 @@ class SequencerNode(Node):
         self.last_valid_time: float | None = None
         self.last_valid_position: np.ndarray | None = None
         self.holds_sent = 0
+        self.malformed_states = 0
         self.held_position: np.ndarray | None = None  # the last hold's targets
         self.held_at: float | None = None  # its time (time.monotonic(): the window is about
         # message delays, and a sim clock can stop or restart from 0)
 
     # ------------------------------------------------------------------ inputs
     def _on_state(self, msg: TaskState) -> None:
+        if msg.valid and not _holdable(msg.position):
+            # A "valid" state that could not be held (not 16 finite joints) is no valid state here:
+            # the hold after an abort would be a command the driver refuses.
+            if not self.malformed_states:
+                self.get_logger().error(
+                    f"a valid {self.state_topic} with {len(msg.position)} joint positions, not 16 finite "
+                    "numbers: treated as invalid"
+                )
+            self.malformed_states += 1
+            return
         self.last_state = msg
         if not msg.valid:
             return
@@ -296,6 +307,11 @@ class SequencerNode(Node):
         msg.step = m.step
         msg.horizon = m.horizon
         self.mode_pub.publish(msg)
+
+
+def _holdable(position: Sequence[float]) -> bool:
+    q = np.asarray(position, dtype=float)
+    return q.shape == (len(JOINT_NAMES),) and bool(np.all(np.isfinite(q)))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
