@@ -277,6 +277,11 @@ def register_faults(sub: argparse._SubParsersAction) -> None:
     f.add_argument(
         "--readme", default=None, metavar="README", help="rewrite the table between its faults markers"
     )
+    f.add_argument(
+        "--update",
+        action="store_true",
+        help="with --rows and --json FILE: rerun those rows and replace them in FILE, keeping its others",
+    )
     f.add_argument("--verbose", action="store_true", help="stream the nodes' output to stderr")
     f.set_defaults(func=_faults)
 
