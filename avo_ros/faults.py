@@ -509,6 +509,12 @@ def _observe_task(
         result.detections.append(
             ("launcher: node exited, " + line[1].split("; ", 1)[-1].split(" (")[0], line[0] - t0)
         )
+        module = line[1].split()[2]
+        back = rig.lines.first(
+            lambda ln: ln.startswith(f"[{module}] [INFO]") and ln.endswith("]: ready"), line[0]
+        )
+        if back is not None:
+            result.detections.append((f"{module} back (ready)", back[0] - t0))
     warn = [d for t, d in rig.diags if t >= t0 and d.status[0].level == rig.WARN]
     result.value_warnings = len(warn)
     first_warn = next((t for t, d in rig.diags if t >= t0 and d.status[0].level == rig.WARN), None)

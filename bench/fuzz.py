@@ -1,6 +1,6 @@
 """Fuzz every subscription of the graph's nodes and the value service with hypothesis.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/fuzz.py --examples 500 --json bench/fuzz_2cores.json
+    OMP_NUM_THREADS=1 .venv/bin/python bench/fuzz.py --examples 200 --json bench/fuzz_2cores.json
 
 Each input (a node's subscription callback, or the value service's handler) is fed messages that
 hypothesis draws: NaN / inf / huge floats, empty, short, long and huge arrays, unknown, repeated

@@ -49,6 +49,43 @@ def node_pids(rig: FaultRig) -> dict[str, int]:
     return out
 
 
+def report(
+    args: Any,
+    samples: list[dict[str, Any]],
+    outcomes: list[str],
+    ever: set[int],
+    t0: float,
+    code: int | None,
+    left: list[int],
+) -> dict[str, Any]:
+    summary: dict[str, Any] = {}
+    for module in samples[0]["nodes"] if samples else []:
+        series = [s["nodes"][module] for s in samples if module in s["nodes"]]
+        summary[module] = {
+            key: {
+                "first": series[0][key],
+                "last": series[-1][key],
+                "max": max(v[key] for v in series),
+                "growth": series[-1][key] - series[0][key],
+            }
+            for key in ("rss_kb", "fds", "threads")
+        } | {"restarted": len({v["pid"] for v in series}) > 1}
+    return {
+        "tasks": args.tasks,
+        "tasks_done": len(outcomes),
+        "finished": sum(o == "finished" for o in outcomes),
+        "aborted": [o for o in outcomes if o != "finished"],
+        "wall_s": time.monotonic() - t0,
+        "launcher_exit": code,
+        "leftover_pids": left,
+        "load_average_end": os.getloadavg()[0],
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
+        "params": str(args.params),
+        "per_node": summary,
+        "samples": samples,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", type=int, default=100)
@@ -94,31 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         code = rig.close()
     time.sleep(1.0)
     left = sorted(p for p in ever if _alive(p))
-    summary: dict[str, Any] = {}
-    for module in samples[0]["nodes"] if samples else []:
-        series = [s["nodes"][module] for s in samples if module in s["nodes"]]
-        summary[module] = {
-            key: {
-                "first": series[0][key],
-                "last": series[-1][key],
-                "max": max(v[key] for v in series),
-                "growth": series[-1][key] - series[0][key],
-            }
-            for key in ("rss_kb", "fds", "threads")
-        } | {"restarted": len({v["pid"] for v in series}) > 1}
-    result = {
-        "tasks": args.tasks,
-        "finished": sum(o == "finished" for o in outcomes),
-        "aborted": [o for o in outcomes if o != "finished"],
-        "wall_s": time.monotonic() - t0,
-        "launcher_exit": code,
-        "leftover_pids": left,
-        "load_average_end": os.getloadavg()[0],
-        "machine": f"{platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}",
-        "params": str(args.params),
-        "per_node": summary,
-        "samples": samples,
-    }
+    result = report(args, samples, outcomes, ever, t0, code, left)
     text = json.dumps(result, indent=1)
     if args.json:
         Path(args.json).write_text(text + "\n", encoding="utf-8")

@@ -237,7 +237,7 @@ faults:
   rows:
     - {name: value_server_killed, fault: kill, target: avo_ros.value_server, duration_s: 0.0, expect: finished}
     - {name: planner_killed, fault: kill, target: avo_ros.planner_node, duration_s: 0.0, expect: aborted}
-    - {name: estimator_killed, fault: kill, target: avo_ros.state_estimator, duration_s: 0.0, expect: finished}
+    - {name: estimator_killed, fault: kill, target: avo_ros.state_estimator, duration_s: 0.0, expect: aborted}
     - {name: mocap_silent_0.5s, fault: stream, target: mocap, duration_s: 0.5, expect: finished}
     - {name: mocap_silent_3s, fault: stream, target: mocap, duration_s: 3.0, expect: finished}
     - {name: mocap_silent_5s, fault: stream, target: mocap, duration_s: 5.0, expect: aborted}

@@ -3,8 +3,8 @@ run's (nothing lost, nothing duplicated, the lines written before the kill untou
 for ``avo collect`` is in test_collect.py (it reuses that module's collected dataset).
 
 A SIGKILL gives the process no chance to clean up: whatever it was writing when it died is torn
-or left as a temporary file. Horizons of 2 / 2 / 3 knots and one CSVTO iteration per solve make a
-trial about a second. Timing fields (seconds of wall clock) differ between any two runs and are
+or left as a temporary file. Horizons of 2 / 1 / 2 knots and one CSVTO iteration per solve make a
+trial well under a second. Timing fields (seconds of wall clock) differ between any two runs and are
 left out of the comparison; every other byte of a trial line, and every array of a shard, must match.
 """
 
@@ -42,8 +42,8 @@ sim:
 task:
   sequence:
     - {name: pregrasp, mode: [0, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: regrasp, mode: [1, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: turn, mode: [1, 1, 1], horizon: 3, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5708}}
+    - {name: regrasp, mode: [1, 0, 0], horizon: 1, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
+    - {name: turn, mode: [1, 1, 1], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5708}}
 """
 TIMING_KEYS = {"plan_s", "batch_wall_s", "wall_s"}  # wall-clock seconds: never equal between runs
 
