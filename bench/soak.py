@@ -49,6 +49,10 @@ def node_pids(rig: FaultRig) -> dict[str, int]:
     return out
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def report(
     args: Any,
     samples: list[dict[str, Any]],
@@ -105,28 +109,35 @@ def main(argv: list[str] | None = None) -> int:
     outcomes: list[str] = []
     ever: set[int] = set()
     try:
-        for k in range(args.tasks):
-            rig.ready()
-            start = rig.start_task(float(cfg["ros"]["faults"]["row_timeout_s"]))
-            _, end = rig.spin_until(
-                lambda s=start: rig.end_of_task(s), float(cfg["ros"]["faults"]["row_timeout_s"]), "task end"
-            )
-            outcomes.append("finished" if end.event == rig.TaskEvent.FINISHED else f"aborted: {end.detail}")
-            pids = node_pids(rig)
-            ever.update(pids.values())
-            row = {"task": k, "t_s": time.monotonic() - t0, "nodes": {}}
-            for module, pid in pids.items():
-                s = sample(pid)
-                if s is not None:
-                    row["nodes"][module] = {"pid": pid, **s}
-            samples.append(row)
-            print(
-                f"task {k + 1}/{args.tasks}: {outcomes[-1]}; "
-                + ", ".join(
-                    f"{m.split('.')[-1]} {v['rss_kb'] / 1024:.0f} MB" for m, v in row["nodes"].items()
-                ),
-                flush=True,
-            )
+        try:
+            for k in range(args.tasks):
+                rig.ready()
+                start = rig.start_task(float(cfg["ros"]["faults"]["row_timeout_s"]))
+                _, end = rig.spin_until(
+                    lambda s=start: rig.end_of_task(s),
+                    float(cfg["ros"]["faults"]["row_timeout_s"]),
+                    "task end",
+                )
+                outcomes.append(
+                    "finished" if end.event == rig.TaskEvent.FINISHED else f"aborted: {end.detail}"
+                )
+                pids = node_pids(rig)
+                ever.update(pids.values())
+                row = {"task": k, "t_s": time.monotonic() - t0, "nodes": {}}
+                for module, pid in pids.items():
+                    s = sample(pid)
+                    if s is not None:
+                        row["nodes"][module] = {"pid": pid, **s}
+                samples.append(row)
+                print(
+                    f"task {k + 1}/{args.tasks}: {outcomes[-1]}; "
+                    + ", ".join(
+                        f"{m.split('.')[-1]} {v['rss_kb'] / 1024:.0f} MB" for m, v in row["nodes"].items()
+                    ),
+                    flush=True,
+                )
+        except KeyboardInterrupt:
+            print(f"interrupted after {len(outcomes)} tasks", flush=True)
     finally:
         code = rig.close()
     time.sleep(1.0)

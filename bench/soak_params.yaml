@@ -7,4 +7,5 @@ task:
     - {name: turn, mode: [1, 1, 1], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5707963267948966}}
 ros:
   planner: {method: avo, action_duration_s: 0.3}
-  sequencer: {drop_tilt_rad: 3.2}
+  # 60 s: on the loaded 2-core machine a first solve went past the shipped 30 s
+  sequencer: {drop_tilt_rad: 3.2, planner_stall_s: 60.0}
