@@ -13,6 +13,7 @@ import importlib
 import math
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -40,7 +41,7 @@ class UsageError(ToolError):
 
 
 class Interrupted(Exception):
-    """Ctrl-C or SIGTERM stopped the tool: rclpy's signal handler shut its context down.
+    """Ctrl-C or SIGTERM stopped the tool.
 
     A tool that runs until it is stopped (``topic hz``, ``topic echo`` without a count, ``bag
     record``, ``task start --follow``) catches it and ends normally; elsewhere the command exits
@@ -48,14 +49,14 @@ class Interrupted(Exception):
 
 
 class Tool:
-    """A tool's node and executor. ``spin_once`` raises :class:`Interrupted` once a signal has
-    shut the context down (rclpy raises ExternalShutdownException from a wait in progress)."""
+    """A tool's node and executor. ``spin_once`` raises :class:`Interrupted` once Ctrl-C or
+    SIGTERM has arrived (``stopped``); the context stays valid until the tool's own clean-up."""
 
-    def __init__(self, node: Node, executor: SingleThreadedExecutor) -> None:
-        self.node, self.executor = node, executor
+    def __init__(self, node: Node, executor: SingleThreadedExecutor, stopped: threading.Event) -> None:
+        self.node, self.executor, self.stopped = node, executor, stopped
 
     def ok(self) -> bool:
-        return self.node.context.ok()
+        return not self.stopped.is_set() and self.node.context.ok()
 
     def spin_once(self, timeout: float = 0.05) -> None:
         if not self.ok():
@@ -74,33 +75,39 @@ class Tool:
         return done()
 
 
-# Both signals stop a tool the same way; Python's own handlers for them are made no-ops while
-# the tool runs, because rclpy's handlers (installed by rclpy.init below) shut the context down
-# and then call the previous handler: a KeyboardInterrupt raised from there could land in the
-# middle of the clean-up.
+# Both signals stop a tool the same way: a Python handler notes the stop, and the tool's next
+# spin (every wait of a tool is 0.1 s or shorter) raises Interrupted on the main thread. rclpy's
+# own handlers are not installed: they shut the context down from a thread of their own while
+# the main thread may be inside a graph query or creating a subscription, and once in CI a
+# ``bag record`` sent SIGTERM that way never exited (killed after 30 s, no summary written).
+# Now everything after the signal, the node's and context's clean-up included, runs on the
+# main thread in order, as in ``run_node(poll=True)``.
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @contextmanager
 def tool(name: str) -> Iterator[Tool]:
-    """A node in its own context; Ctrl-C / SIGTERM shut the context down and the body then
-    raises :class:`Interrupted` (any error raised after the shutdown counts as it)."""
-    previous = {s: signal.signal(s, lambda *_: None) for s in _STOP_SIGNALS}
+    """A node in its own context; after Ctrl-C / SIGTERM the body raises :class:`Interrupted`
+    (any error raised once the stop has arrived counts as it)."""
+    stopped = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stopped.set()) for s in _STOP_SIGNALS}
     context = Context()
     node: Node | None = None
     executor: SingleThreadedExecutor | None = None
     try:
-        rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.ALL)
+        rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
         node = Node(name, context=context, start_parameter_services=False)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
-        yield Tool(node, executor)
+        if stopped.is_set():  # a signal while the node was made
+            raise Interrupted
+        yield Tool(node, executor, stopped)
     except (ToolError, Interrupted):
         raise
     except Exception:
-        if context.ok():
+        if context.ok() and not stopped.is_set():
             raise
-        raise Interrupted from None  # a node call after the signal's shutdown ("context is invalid")
+        raise Interrupted from None  # a failure caused by the stop
     finally:
         if executor is not None:
             executor.shutdown(timeout_sec=0.5)
