@@ -38,7 +38,7 @@ from avo_rclpy import exit_process, latched_qos, qos, run_node, to_time
 from hardware_bridge.driver import AllegroDriver, DriverState
 from hardware_bridge.emulator import HandEmulator
 from hardware_bridge.joints import JOINT_NAMES
-from hardware_bridge.rosnode import LatestPublisher, QueuedLog
+from hardware_bridge.rosnode import QueuedLog
 
 
 def open_bus(cfg: dict[str, Any], emulate: bool) -> can.BusABC:
@@ -72,7 +72,6 @@ class AllegroCanNode(Node):
             String, cfg["hardware"]["driver"]["lib_cmd_topic"], self._on_lib_cmd, qos(10, True)
         )
         self._driver_log = QueuedLog(self)  # the loop thread never runs rclpy's logging itself
-        self._js_out = LatestPublisher(self.js_pub, "joint-states")  # nor publishes itself
         try:
             bus = open_bus(cfg, emulate)
             try:
@@ -121,8 +120,6 @@ class AllegroCanNode(Node):
             return
         self._diag_key, self._diag_last = key, t
         st = self.driver.status()
-        # published, or dropped for a newer one while a publish was stalled (LatestPublisher)
-        st["joint_states"] = {"published": self._js_out.published, "superseded": self._js_out.superseded}
         if self.emulator is not None:  # a low rate: the driver's or its emulated hand's (stalls)?
             em = self.emulator
             st["emulator"] = {
@@ -140,7 +137,7 @@ class AllegroCanNode(Node):
         msg.position = s.q.tolist()
         msg.velocity = s.v.tolist()
         msg.effort = s.effort.tolist()
-        self._js_out.offer(msg)
+        self.js_pub.publish(msg)
 
     def _on_cmd(self, msg: JointState) -> None:
         self.driver.command(list(msg.name), list(msg.position), list(msg.velocity), list(msg.effort))
@@ -152,7 +149,6 @@ class AllegroCanNode(Node):
 
     def destroy_node(self) -> None:
         self.driver.stop()
-        self._js_out.close()
         self._driver_log.close()
         if self.emulator is not None:
             self.emulator.stop()
@@ -190,7 +186,6 @@ def diagnostic_array(st: dict[str, Any], stamp: Any) -> DiagnosticArray:
     for group in ("cycle_gap", "loop_gap"):
         for k, v in st[group].items():
             values[f"{group}.{k}"] = f"{v:.2f}"
-    values.update({f"joint_states.{k}": v for k, v in st.get("joint_states", {}).items()})
     values.update({f"emulator.{k}": v for k, v in st.get("emulator", {}).items()})
     status = DiagnosticStatus(level=level, name="allegro_can", message=message, hardware_id="allegro_v4")
     status.values = [KeyValue(key=k, value=f"{v}") for k, v in values.items()]

@@ -1,5 +1,5 @@
 """What the hardware_bridge nodes share beyond :mod:`avo_rclpy` (QoS profiles, ``run_node``, stamps):
-a logger and a publisher for the rclpy-free driver loop, so that its thread never calls rclpy.
+a logger for the rclpy-free driver code that never runs rclpy's logging in the caller's thread.
 
 Why a queue: every rclpy log call finds its caller with ``inspect.getframeinfo`` (``_find_caller``
 walks the frames, reads their source, maps files to modules with ``realpath`` over
@@ -19,7 +19,6 @@ import sys
 import threading
 
 from rclpy.node import Node
-from rclpy.publisher import Publisher
 
 
 class QueuedLog:
@@ -69,53 +68,3 @@ class QueuedLog:
             self._log.warning(msg)
         else:
             self._log.info(msg)
-
-
-class LatestPublisher:
-    """``offer(msg)`` from the driver's loop: a thread of its own publishes the newest message.
-
-    Why: stacks dumped at start-up stalls of `avo launch hardware --emulate` (the silent-bus
-    fault, 337-355 ms, just as the planner's publisher matched the driver) showed the CAN loop
-    inside ``Publisher.publish`` of joint_states: Fast DDS's write waits on the writer while the
-    middleware matches endpoints. Here a stalled publish delays joint_states (the estimator then
-    sees them stale, as it would a slow network) but never the CAN loop, which keeps reading
-    the hand and sending torques. A message not yet published when a newer one comes is dropped
-    (``superseded``): the stream is best effort and each message is stamped when measured.
-    """
-
-    def __init__(self, publisher: Publisher, name: str) -> None:
-        self._pub = publisher
-        self._cv = threading.Condition()
-        self._pending: object | None = None
-        self._closed = False
-        self.published = 0
-        self.superseded = 0
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def offer(self, msg: object) -> None:
-        with self._cv:
-            if self._pending is not None:
-                self.superseded += 1
-            self._pending = msg
-            self._cv.notify()
-
-    def close(self, timeout: float = 1.0) -> None:
-        with self._cv:
-            self._closed = True
-            self._cv.notify()
-        self._thread.join(timeout)
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while self._pending is None and not self._closed:
-                    self._cv.wait()
-                if self._closed:
-                    return
-                msg, self._pending = self._pending, None
-            try:
-                self._pub.publish(msg)
-            except Exception:  # the context shut down under a publish in flight (the node's exit)
-                return
-            self.published += 1
