@@ -47,27 +47,19 @@ class LaunchError(RuntimeError):
 class NodeProcess:
     """One launched node: the process and the thread that copies its output, prefixed."""
 
-    def __init__(self, module: str, params: Path, out: TextIO, lock: threading.Lock, nice: int = 0) -> None:
+    def __init__(self, module: str, params: Path, out: TextIO, lock: threading.Lock) -> None:
         self.module = module
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        # A terminal's Ctrl-C must reach the launcher only (it stops the nodes in order): each node
-        # gets a process group of its own. Not a session of its own: Linux's autogroup scheduler
-        # shares the CPU equally between sessions, whatever the nice values inside them, so the
-        # CAN driver could not be given priority over the planner's torch imports.
-        group: dict[str, Any] = {"start_new_session": True}  # Python 3.10: no process_group
-        if sys.version_info >= (3, 11):
-            group = {"process_group": 0}
-        # avo_ros.start: a Ctrl-C while the node still imports stops it cleanly too
-        head = [sys.executable, "-m", "avo_ros.start"] + (["--nice", str(nice)] if nice else [])
         self.proc = subprocess.Popen(
-            [*head, module, "--params", str(params)],
+            # avo_ros.start: a Ctrl-C while the node still imports stops it cleanly too
+            [sys.executable, "-m", "avo_ros.start", module, "--params", str(params)],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             env=env,
+            start_new_session=True,  # a terminal's Ctrl-C reaches the launcher only; it stops the nodes
             text=True,
             bufsize=1,
-            **group,
         )
         self._out, self._lock = out, lock
         self._reader = threading.Thread(target=self._copy, name=f"out:{module}", daemon=True)
@@ -147,7 +139,6 @@ class Launcher:
                 f"target '{target}' lists node modules that are not installed: {', '.join(missing)} "
                 "(edit ros.launcher.targets in your parameter file)"
             )
-        self.nice = _niceness(lcfg, self.modules, target)
         self.nodes: list[NodeProcess] = []
         self._stop_requested = threading.Event()
 
@@ -158,10 +149,9 @@ class Launcher:
 
     def start(self) -> None:
         for module in self.modules:
-            nice = self.nice.get(module, 0)
-            node = NodeProcess(module, self.params_file, self.out, self._lock, nice)
+            node = NodeProcess(module, self.params_file, self.out, self._lock)
             self.nodes.append(node)
-            self.say(f"started {module} (pid {node.pid}{f', nice {nice}' if nice else ''})")
+            self.say(f"started {module} (pid {node.pid})")
 
     def request_stop(self, *_: Any) -> None:
         self._stop_requested.set()
@@ -231,22 +221,6 @@ class Launcher:
             for s, h in previous.items():
                 signal.signal(s, h)
             self._tmp.cleanup()
-
-
-def _niceness(lcfg: dict[str, Any], modules: list[str], target: str) -> dict[str, int]:
-    """Module -> niceness from ``targets.<target>.low_priority`` and ``low_priority_nice``."""
-    low = lcfg["targets"][target].get("low_priority") or []
-    key = f"ros.launcher.targets.{target}.low_priority"
-    unknown = [m for m in low if m not in modules]
-    if unknown:
-        raise LaunchError(
-            f"{key} names {', '.join(map(str, unknown))}, which target '{target}' does not start "
-            f"(its nodes: {', '.join(modules)})"
-        )
-    nice = lcfg["low_priority_nice"]
-    if low and (isinstance(nice, bool) or not isinstance(nice, int) or not 1 <= nice <= 19):
-        raise LaunchError(f"ros.launcher.low_priority_nice must be an integer 1..19 (nice), got {nice!r}")
-    return {m: nice for m in low}
 
 
 def _no_module(module: str) -> bool:

@@ -131,10 +131,6 @@ launcher:
   sigterm_timeout_s: 1.0
   # Supervisor poll period.
   poll_period_s: 0.1
-  # Niceness (1..19, Linux `nice`) added for a target's low_priority nodes. Each node runs in a
-  # process group of its own inside the launcher's session, so nice values compare across nodes
-  # (Linux's autogroup scheduler splits the CPU equally between sessions, whatever their nice).
-  low_priority_nice: 10
   targets:
     sim:
       use_sim_time: true
@@ -147,8 +143,6 @@ launcher:
         - avo_ros.sequencer
         - avo_ros.value_server
         - avo_ros.planner_node
-      # Nodes started at a lower priority (niceness + launcher.low_priority_nice).
-      low_priority: []
     hardware:
       use_sim_time: false
       hardware_bridges: true
@@ -157,10 +151,6 @@ launcher:
         - avo_ros.sequencer
         - avo_ros.value_server
         - avo_ros.planner_node
-      # The CAN driver's 333 Hz loop must not wait for the torch nodes: on a loaded core their
-      # start-up (imports, model loading) and solves go after it. Measured with
-      # bench/launch_emulate_repeat.py (see hardware.yaml fault.silent_ms).
-      low_priority: [avo_ros.value_server, avo_ros.planner_node]
 
 tools:
   # How long `avo topic` / `avo bag` wait for discovery before deciding a topic does not exist.

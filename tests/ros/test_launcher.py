@@ -19,12 +19,9 @@ NODES = ["avo_ros.state_estimator", "avo_ros.sequencer", "avo_ros.value_server"]
 
 
 class Launch:
-    def __init__(
-        self, tmp_path: Path, nodes=NODES, target: str = "sim", cli: bool = True, low_priority=()
-    ) -> None:
+    def __init__(self, tmp_path: Path, nodes=NODES, target: str = "sim", cli: bool = True) -> None:
         params = tmp_path / "params.yaml"
-        spec = {"nodes": nodes, "low_priority": list(low_priority)}
-        params.write_text(yaml.safe_dump({"ros": {"launcher": {"targets": {target: spec}}}}))
+        params.write_text(yaml.safe_dump({"ros": {"launcher": {"targets": {target: {"nodes": nodes}}}}}))
         self.proc = subprocess.Popen(
             [
                 sys.executable,
@@ -61,7 +58,7 @@ class Launch:
         out = {}
         for m in nodes:
             line = self.wait_for(f"started {m} (pid ")
-            out[m] = int(line.rsplit("(pid ", 1)[1].split(",")[0].rstrip(")"))
+            out[m] = int(line.rsplit("pid ", 1)[1].rstrip(")"))
         return out
 
 
@@ -93,46 +90,6 @@ def test_launch_prefixes_output_and_stops_all_nodes_on_sigint_within_5s(tmp_path
     stopped = [ln for ln in la.lines if ln.startswith("[launcher] stopped: ")][0]
     for m in NODES:
         assert f"{m} (0)" in stopped, "\n".join(la.lines)  # clean exit on SIGINT, no SIGTERM/SIGKILL
-
-
-def test_low_priority_nodes_are_niced_and_share_the_launchers_session(tmp_path: Path) -> None:
-    # One session for the whole graph (autogroup scheduling shares the CPU equally between
-    # sessions, so a nice value only counts inside one), a process group per node (a terminal's
-    # Ctrl-C reaches the launcher only), the low-priority node at launcher + low_priority_nice.
-    nodes = ["avo_ros.state_estimator", "avo_ros.sequencer"]
-    la = Launch(tmp_path, nodes=nodes, low_priority=["avo_ros.sequencer"])
-    pids = la.pids(nodes)
-    la.wait_for("started avo_ros.sequencer (pid ", suffix=", nice 10)")
-    for m in nodes:  # (avo_ros.start lowers the priority first thing, once Python is up)
-        la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
-    try:
-        for m, pid in pids.items():
-            assert os.getpgid(pid) == pid and os.getsid(pid) == os.getsid(la.proc.pid), m
-        base = os.getpriority(os.PRIO_PROCESS, la.proc.pid)
-        assert os.getpriority(os.PRIO_PROCESS, pids["avo_ros.state_estimator"]) == base
-        assert os.getpriority(os.PRIO_PROCESS, pids["avo_ros.sequencer"]) == min(19, base + 10)
-    finally:
-        la.proc.send_signal(signal.SIGINT)
-        assert la.proc.wait(timeout=10) == 0
-
-
-@pytest.mark.parametrize(
-    "launcher, message",
-    [
-        ({"targets": {"sim": {"low_priority": ["avo_ros.no_node"]}}}, "names avo_ros.no_node, which target"),
-        (
-            {"low_priority_nice": 0, "targets": {"sim": {"low_priority": ["avo_ros.planner_node"]}}},
-            "low_priority_nice must be an integer 1..19",
-        ),
-    ],
-)
-def test_a_wrong_low_priority_setting_is_refused_before_starting(tmp_path: Path, launcher, message) -> None:
-    from avo_ros.launcher import Launcher, LaunchError
-
-    params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"ros": {"launcher": launcher}}))
-    with pytest.raises(LaunchError, match=message):
-        Launcher("sim", params)
 
 
 def test_a_dying_node_is_named_and_stops_the_rest_with_nonzero_exit(tmp_path: Path) -> None:

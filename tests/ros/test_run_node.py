@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -109,31 +108,4 @@ def test_a_started_node_stops_on_sigint_with_exit_code_0() -> None:
 
 def test_start_without_a_module_says_how_to_use_it() -> None:
     proc = subprocess.run([sys.executable, "-m", "avo_ros.start"], capture_output=True, text=True, timeout=30)
-    assert proc.returncode == 2 and "usage: python -m avo_ros.start [--nice N] MODULE" in proc.stderr
-    for bad in (["--nice", "-3", "avo_ros.sequencer"], ["--nice", "x"], ["--nice"]):
-        proc = subprocess.run(
-            [sys.executable, "-m", "avo_ros.start", *bad], capture_output=True, text=True, timeout=30
-        )
-        assert proc.returncode == 2 and "--nice needs an integer 0..19" in proc.stderr, (bad, proc.stderr)
-
-
-def test_start_nice_lowers_the_priority_of_every_thread_of_the_node(tmp_path: Path) -> None:
-    # A module that reports its own niceness and a new thread's (the thread inherits it)
-    mod = tmp_path / "report_nice.py"
-    mod.write_text(
-        "import os, threading\n"
-        "seen = []\n"
-        "t = threading.Thread(target=lambda: seen.append(os.getpriority(os.PRIO_PROCESS, 0)))\n"
-        "t.start(); t.join()\n"
-        "print(os.nice(0), seen[0])\n"
-    )
-    base = os.nice(0)
-    proc = subprocess.run(
-        [sys.executable, "-m", "avo_ros.start", "--nice", "7", "report_nice"],
-        capture_output=True,
-        text=True,
-        timeout=30,
-        env=dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"),
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == [str(min(19, base + 7))] * 2, proc.stdout
+    assert proc.returncode == 2 and "usage: python -m avo_ros.start MODULE" in proc.stderr
