@@ -1,4 +1,4 @@
-# Two user-facing targets: `make test` (ruff, mypy on avo_core, pytest) and `make demo`. Each creates the local virtual
+# Two user-facing targets: `make test` (ruff, mypy on avo_core, import contracts, pytest) and `make demo`. Each creates the local virtual
 # environment (.venv) from scratch when it is missing and is quick when it is there.
 
 PYTHON ?= python3
@@ -16,6 +16,7 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 	$(BIN)/pytest
 
 # The main job: the whole node graph against the pybullet sim, one full task, the result printed.
@@ -25,6 +26,7 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
 
 env: $(STAMP)
 

@@ -126,12 +126,7 @@ class Launcher:
         # Wonik's stack, + the Vicon adapter), then the graph's own nodes.
         bridges: list[str] = []
         if targets[target]["hardware_bridges"]:
-            from hardware_bridge.launch_plan import bridge_modules
-
-            try:
-                bridges = bridge_modules(node_cfg)
-            except ValueError as exc:
-                raise LaunchError(str(exc)) from None
+            bridges = bridge_modules(node_cfg)
         self.modules: list[str] = bridges + list(targets[target]["nodes"])
         missing = [m for m in self.modules if _no_module(m)]
         if missing:
@@ -221,6 +216,18 @@ class Launcher:
             for s, h in previous.items():
                 signal.signal(s, h)
             self._tmp.cleanup()
+
+
+def bridge_modules(cfg: dict[str, Any], emulate: bool | None = None) -> list[str]:
+    """The modules ``ros.launcher.bridges`` names for the lab's ``hardware.bridge`` (``emulate``,
+    default ``hardware.emulate``: the emulated hand and Vicon), each runnable as
+    ``python -m MODULE --params FILE``."""
+    hw, plans = cfg["hardware"], cfg["ros"]["launcher"]["bridges"]
+    emulate = bool(hw["emulate"]) if emulate is None else emulate
+    labs = [k for k in plans if k != "emulate"]
+    if hw["bridge"] not in labs:
+        raise LaunchError(f"hardware.bridge is {hw['bridge']!r}; use one of {', '.join(labs)}")
+    return list(plans["emulate" if emulate else hw["bridge"]])
 
 
 def _no_module(module: str) -> bool:

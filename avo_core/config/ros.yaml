@@ -131,11 +131,20 @@ launcher:
   sigterm_timeout_s: 1.0
   # Supervisor poll period.
   poll_period_s: 0.1
+  # What a target with hardware_bridges: true starts before its nodes, per lab (hardware.bridge):
+  # `can`, our CAN driver + the Vicon adapter; `wonik`, the adapter on Wonik's ros2_control stack
+  # + the Vicon adapter (Wonik's stack and the Vicon bridge are the lab's own processes). With
+  # --emulate (hardware.emulate) always `emulate`: the CAN driver against its firmware emulator and
+  # the Vicon adapter publishing a steady pose, no hand, no Vicon.
+  bridges:
+    can: [hardware_bridge.allegro_can, hardware_bridge.vicon_adapter]
+    wonik: [hardware_bridge.wonik_adapter, hardware_bridge.vicon_adapter]
+    emulate: [hardware_bridge.allegro_can, hardware_bridge.vicon_adapter]
   targets:
     sim:
       use_sim_time: true
-      # true: first start the hardware bridges that hardware.bridge names (allegro_can or
-      # wonik_adapter, + vicon_adapter; hardware_bridge.launch_plan), emulated with --emulate.
+      # true: first start the modules of launcher.bridges that hardware.bridge names (or
+      # `emulate` with --emulate).
       hardware_bridges: false
       nodes:
         - sim_bridge.node

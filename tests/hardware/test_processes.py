@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 
 from avo_core.config import load_config  # noqa: E402
 from avo_rclpy import latched_qos, qos  # noqa: E402
-from hardware_bridge.launch_plan import bridge_modules, node_commands  # noqa: E402
+from avo_ros.launcher import LaunchError, bridge_modules  # noqa: E402
 
 
 def _stop_outputs(procs: list[subprocess.Popen], commands: list[list[str]], timeout: float = 10.0):
@@ -95,17 +95,15 @@ def test_launch_plan_per_lab_variant():
         ("wonik", "hardware_bridge.wonik_adapter"),
     ):
         cfg = load_config(overrides={"hardware": {"bridge": bridge}})
-        cmds = node_commands(cfg, "lab.yaml", emulate=False)
-        assert [c[2:] for c in cmds] == [
-            [module, "--params", "lab.yaml"],
-            ["hardware_bridge.vicon_adapter", "--params", "lab.yaml"],
+        assert bridge_modules(cfg) == [module, "hardware_bridge.vicon_adapter"]
+        assert bridge_modules(cfg, emulate=True) == [
+            "hardware_bridge.allegro_can",
+            "hardware_bridge.vicon_adapter",
         ]
-        assert node_commands(cfg, None, emulate=True)[0][2:] == ["hardware_bridge.allegro_can", "--emulate"]
-        assert bridge_modules(cfg)[0] == module
         dry = load_config(overrides={"hardware": {"bridge": bridge, "emulate": True}})
         assert bridge_modules(dry) == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
-    with pytest.raises(ValueError, match="hardware.bridge is 'ethercat'"):
-        node_commands(load_config(overrides={"hardware": {"bridge": "ethercat"}}), None, False)
+    with pytest.raises(LaunchError, match="hardware.bridge is 'ethercat'; use one of can, wonik"):
+        bridge_modules(load_config(overrides={"hardware": {"bridge": "ethercat"}}))
 
 
 def test_sigusr1_prints_every_thread_of_a_node_and_leaves_it_running(tmp_path):
