@@ -257,9 +257,10 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
         description="`avo launch sim`, then `avo task start` once the state is valid, follow the task "
         "to its end (one line per action), print the result (angle difference to the goal, yaw "
         "turned, drop, planning time per action) and stop the graph. Exit 0 when the task finished "
-        "and the graph shut down cleanly.",
+        "and the graph shut down cleanly. The default method is the project's own, AVO (value-guided "
+        "CSVTO, its J_V from the value server).",
     )
-    add_method(d)
+    add_method(d, default="avo")
     add_budget(d)
     d.add_argument("--seed", type=int, default=0, help="start-state and planner seed (default 0)")
     add_params(d, "the launched nodes read it too")

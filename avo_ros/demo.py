@@ -400,6 +400,7 @@ def demo(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, interrupt)
     try:
         with tempfile.TemporaryDirectory(prefix="avo_demo_") as tmp:
+            from avo_core.cli import METHOD_NAMES
             from avo_core.eval.paper import method_label
             from avo_core.runtime import default_budget, torch_threads
             from avo_core.task import task_from_config
@@ -447,6 +448,14 @@ def demo(args: argparse.Namespace) -> int:
                 )
                 return 1
             print("avo demo: graph stopped")
+            others = [m for m in METHOD_NAMES if m != args.method]
+            budgets = [b for b in user_cfg["solver"]["budgets"] if b != budget]
+            print(
+                f"avo demo: that was {method_label(args.method)} at the {budget} budget; try "
+                + ", ".join(f"--method {m} ({method_label(m)})" for m in others)
+                + " (single_vf with ros.planner.value_source: local in --params), "
+                + ", ".join(f"--budget {b}" for b in budgets)
+            )
             return 0 if trial.finished else 1
     except KeyboardInterrupt:
         print("\navo demo: interrupted; the graph was stopped", file=sys.stderr)

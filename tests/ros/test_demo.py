@@ -59,7 +59,11 @@ def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
     m = re.search(r"planning per action\s+([\d.]+) s mean, ([\d.]+) s max \((\d+) actions\)", out)
     assert m and int(m.group(3)) == 25 and 0 < float(m.group(1)) <= float(m.group(2))
     assert "pregrasp -> regrasp -> turn" in out
-    assert out.rstrip().endswith("avo demo: graph stopped")
+    assert "\navo demo: graph stopped\n" in out
+    # the default method is AVO, and the last line says how to run the others
+    assert out.startswith("avo demo: AVO, "), out[:200]
+    last = out.rstrip().splitlines()[-1]
+    assert last.startswith("avo demo: that was AVO at the ") and "--method to (T.O.)" in last, last
     # one progress line per executed action
     assert len(re.findall(r"^  (pregrasp|regrasp|turn) step \d+: solve", out, flags=re.M)) == 25
 
