@@ -48,6 +48,8 @@ def hand_servo_problem(msg: DiagnosticArray) -> str | None:
         servos = values.get("servos", "")
         if servos == "on":
             return None
+        if servos == "starting":  # the driver's start-up arm: nothing to do but wait
+            return "hand starting: servos on once its reports are steady (hardware.driver.startup_settle_s)"
         fault = values.get("fault", "")
         why = f"hand servos {servos or 'unknown'}" + (f" (fault: {fault})" if fault else "")
         return f"{why}; re-arm with `avo hand pdControl` (or `avo hand home`)"

@@ -8,7 +8,8 @@ by name, optional velocities; checked and clipped or refused by the driver, reas
 sends them). The driver's status goes out on ``hardware.driver.diagnostics_topic``
 (diagnostic_msgs/DiagnosticArray, one DiagnosticStatus named ``allegro_can``, reliable and
 transient local): level OK with the servos on, WARN with a warning or the servos off by
-``lib_cmd off`` (or not yet on), ERROR on a fault; key ``servos`` is ``on``, ``off`` or ``fault``,
+``lib_cmd off`` (or not yet on), ERROR on a fault; key ``servos`` is ``on``, ``off``, ``starting``
+(off while the start-up arm waits for steady position reports) or ``fault``,
 ``fault`` the latched reason; then the hand's report, temperatures, counters and pause statistics.
 The state estimator and the sequencer read it (a hand whose servos are off is no valid state,
 and no task starts on it).
@@ -161,6 +162,8 @@ def diagnostic_array(st: dict[str, Any], stamp: Any) -> DiagnosticArray:
         level, message = DiagnosticStatus.ERROR, f"servos off, fault: {st['fault']}"
     elif st["servos"] == "off":
         level, message = DiagnosticStatus.WARN, "servos off"
+    elif st["servos"] == "starting":
+        level, message = DiagnosticStatus.WARN, "servos on once the position reports are steady"
     elif st["warnings"]:
         level, message = DiagnosticStatus.WARN, "; ".join(st["warnings"].values())
     else:

@@ -425,7 +425,8 @@ class AllegroDriver:
         with self._lock:
             info = self.hand_info
             out: dict[str, Any] = {
-                "servos": "on" if self.mode == ENABLED else self.mode,
+                # "starting": off, and the start-up arm still waits for steady reports (no fault yet)
+                "servos": "on" if self.mode == ENABLED else ("starting" if self._starting() else self.mode),
                 "fault": self.fault,
                 "warnings": dict(self.warnings),
                 "serial": self.serial or "",
@@ -455,7 +456,16 @@ class AllegroDriver:
     def status_key(self) -> tuple:
         """Changes whenever the servo state, the fault, a warning or a lib_cmd result does."""
         with self._lock:
-            return (self.mode, self.fault, tuple(sorted(self.warnings.items())), self.lib_cmd_count)
+            return (
+                self.mode,
+                self._starting(),
+                self.fault,
+                tuple(sorted(self.warnings.items())),
+                self.lib_cmd_count,
+            )
+
+    def _starting(self) -> bool:
+        return self.mode == OFF and self._startup_arm
 
     # ------------------------------------------------------------------ mode changes (lock held)
 

@@ -471,3 +471,16 @@ def test_config_cannot_raise_the_pwm_clamps_above_the_hands():
         AllegroDriver(lowered, bus=bus).stop()  # lowering is fine
     finally:
         bus.shutdown()
+
+
+def test_the_status_says_starting_until_the_start_up_arm_then_on(rig_factory):
+    # Before the start-up arm the servos are off by design, not by a fault: the status says so, so
+    # the estimator and the sequencer do not tell the user to re-arm a hand that is about to arm.
+    rig = rig_factory({"driver": {"startup_settle_s": 0.3}}, start_driver=False)
+    drv = rig.driver
+    assert drv.status()["servos"] == "starting"
+    before = drv.status_key()
+    drv.start()
+    wait_for(lambda: drv.mode == "enabled", timeout=3.0, what="the start-up arm")
+    assert drv.status()["servos"] == "on" and drv.status_key() != before
+    assert drv.lib_cmd("off").accepted and drv.status()["servos"] == "off"  # a chosen off is "off"

@@ -182,3 +182,18 @@ def test_a_hand_whose_servos_are_off_makes_the_state_invalid(setup) -> None:
     assert "avo hand pdControl" in s.invalid_reason
     hand.publish(status("on"))
     assert latest_after(graph, got, pubs, lambda s: s.valid, quat=q).valid
+
+
+def test_a_starting_hand_is_not_told_to_re_arm() -> None:
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from avo_ros.state_estimator import hand_servo_problem
+
+    def status(servos: str) -> DiagnosticArray:
+        st = DiagnosticStatus(name="allegro_can", values=[KeyValue(key="servos", value=servos)])
+        return DiagnosticArray(status=[st])
+
+    starting = hand_servo_problem(status("starting"))
+    assert starting is not None and "startup_settle_s" in starting and "re-arm" not in starting
+    assert "re-arm with `avo hand pdControl`" in (hand_servo_problem(status("off")) or "")
+    assert hand_servo_problem(status("on")) is None
