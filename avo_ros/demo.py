@@ -404,7 +404,7 @@ def demo(args: argparse.Namespace) -> int:
             from avo_core.eval.paper import method_label
             from avo_core.runtime import default_budget, torch_threads
             from avo_core.task import task_from_config
-            from avo_ros.planner_node import resolve_method
+            from avo_ros.planner_io import resolve_method
 
             try:
                 user_cfg = load_config(args.params)

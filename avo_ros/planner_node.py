@@ -49,34 +49,41 @@ import functools
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
 from avo_msgs.srv import EvaluateValue
-from builtin_interfaces.msg import Duration
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeError
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from trajectory_msgs.msg import JointTrajectoryPoint
 
-from avo_core.estimation import JOINT_NAMES
-from avo_core.eval.experiment import build_method
-from avo_core.eval.methods import VALUE_METHODS
-from avo_core.eval.runner import Method
-from avo_core.grasp import press_offsets
-from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
-from avo_core.runtime import default_budget, torch_threads
-from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state, task_from_config
+from avo_core.planner import ExtraCostFactory, SubtaskPlanner
+from avo_core.task import TaskSpec, task_from_config
+from avo_core.task.spec import SubTask
 from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
 from avo_ros.common import node_options, now_s
+from avo_ros.planner_io import (
+    EVENT_NAMES,
+    Settings,
+    action_target,
+    check_contact_mode,
+    diagnostics_message,
+    joint_command,
+    plan_message,
+    remote_value_costs,
+    resolve_method,
+    stamp_s,
+    task_event,
+    tensor_state,
+    zeta_tensor,
+)
 from avo_ros.remote_value import RemoteValueCost
 
-DIAGNOSTIC_NAME = "avo_planner"
+__all__ = ["PlannerNode", "Settings", "main", "resolve_method"]
 
 
 class TaskEnded(Exception):
@@ -85,48 +92,6 @@ class TaskEnded(Exception):
 
 class PlannerAbort(Exception):
     """The planner cannot go on; the message is the ABORTED event's detail."""
-
-
-@dataclass
-class Settings:
-    method: str
-    budget: str
-    seed: int
-    action_duration: float
-    max_state_age: float
-    stall_timeout: float
-    value_source: str
-    device: str
-    torch_threads: int
-
-    @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> Settings:
-        p = cfg["ros"]["planner"]
-        duration = p["action_duration_s"]
-        duration = float(cfg["sim"]["action_duration"] if duration is None else duration)
-        if not duration > 0:
-            raise ValueError(f"ros.planner.action_duration_s must be > 0 (or null), got {duration}")
-        budget = default_budget(cfg, p["budget"])
-        if budget not in cfg["solver"]["budgets"]:
-            where = "ros.planner.budget" if p["budget"] is not None else "commands.budget"
-            raise ValueError(
-                f"{where} '{budget}' is not in solver.budgets ({', '.join(cfg['solver']['budgets'])})"
-            )
-        threads = torch_threads(cfg, p["torch_threads"], "ros.planner.torch_threads")
-        for key in ("max_state_age_s", "stall_timeout_s"):
-            if not float(p[key]) > 0:
-                raise ValueError(f"ros.planner.{key} must be > 0, got {p[key]}")
-        return cls(
-            method=str(p["method"]),
-            budget=budget,
-            seed=int(p["seed"]),
-            action_duration=duration,
-            max_state_age=float(p["max_state_age_s"]),
-            stall_timeout=float(p["stall_timeout_s"]),
-            value_source=str(p["value_source"]),
-            device=str(p["device"]),
-            torch_threads=threads,
-        )
 
 
 class PlannerNode(Node):
@@ -174,19 +139,8 @@ class PlannerNode(Node):
         # J_V over the service, one cost object per sub-task with a value-function mode.
         self.remote: dict[str, RemoteValueCost] = {}
         if remote_subtasks:
-            vcfg = cfg["value"]
             client = self.create_client(EvaluateValue, ros["services"]["evaluate_value"])
-            for name in remote_subtasks:
-                spec = vcfg["modes"][name]
-                self.remote[name] = RemoteValueCost(
-                    client,
-                    name,
-                    float(spec["alpha"]),
-                    float(spec["beta"]),
-                    int(spec["zeta_dim"]),
-                    float(vcfg["service_timeout_s"]),
-                    log=self.get_logger().warning,
-                )
+            self.remote = remote_value_costs(cfg, client, remote_subtasks, self.get_logger().warning)
         self._cond = threading.Condition()
         self._state: TaskState | None = None  # latest valid state
         self._mode: ContactMode | None = None
@@ -227,7 +181,7 @@ class PlannerNode(Node):
             if msg.event == TaskEvent.STARTED:
                 self._running = True
                 self._task_serial += 1
-                self._started_stamp = _stamp(msg.header)
+                self._started_stamp = stamp_s(msg.header)
             elif msg.event in (TaskEvent.FINISHED, TaskEvent.ABORTED):
                 self._running = False
             self._cond.notify_all()
@@ -304,9 +258,9 @@ class PlannerNode(Node):
                 planner = self._subtask_planner(index)
                 planner_index = index
                 state = state or self._fresh_state(serial, since=None)
-                planner.begin(_tensor_state(state))
+                planner.begin(tensor_state(state))
                 for cost in self._remote_for(sub.name):
-                    cost.set_context(_zeta(state, cost.zeta_dim), 0)
+                    cost.set_context(zeta_tensor(state, cost.zeta_dim), 0)
             elif planner is None or planner_index != index or planner.step_index != step:
                 raise PlannerAbort(
                     f"the planner joined sub-task '{sub.name}' at step {step}: it plans a sub-task only "
@@ -317,8 +271,8 @@ class PlannerNode(Node):
             for cost in self._remote_for(sub.name):
                 cost.begin_solve()
             stamp = self.get_clock().now()
-            plan = planner.plan(_tensor_state(state))
-            target = self._action(planner, plan, state, pregrasp)
+            plan = planner.plan(tensor_state(state))
+            target = action_target(self.cfg, planner, plan, state, pregrasp)
             # Sent under the lock: an ABORTED this node receives now is handled after the send,
             # never between the check and the send. (The sequencer's hold may still precede it.)
             with self._cond:
@@ -326,8 +280,10 @@ class PlannerNode(Node):
                     raise TaskEnded  # ended during the solve: the sequencer holds the hand; send nothing
                 self._send(target)
             sent = now_s(self)
-            self._publish_plan(plan, sub.name, step, stamp)
-            self._publish_diagnostics(plan, sub.name, step, state)
+            dt = self.settings.action_duration
+            self.plan_pub.publish(plan_message(self.cfg, self.task, plan, sub.name, step, stamp.to_msg(), dt))
+            remote = self.remote.get(sub.name)
+            self.diag_pub.publish(diagnostics_message(plan, sub.name, step, state, remote, self._now()))
             self._wait_ros_time(serial, sent + self.settings.action_duration)
             state = self._fresh_state(serial, since=sent + self.settings.action_duration)
             self.steps_done += 1
@@ -347,31 +303,17 @@ class PlannerNode(Node):
     def _mode_ready(self, expected: tuple[int, int] | None) -> ContactMode | None:
         """The current task's contact mode, if it is at ``expected`` (or any, when None); under the lock."""
         m = self._mode
-        if m is None or _stamp(m.header) < self._started_stamp:
+        if m is None or stamp_s(m.header) < self._started_stamp:
             return None
         if expected is not None and (m.subtask_index, m.step) != expected:
             return None
         return m
 
-    def _check_mode(self, mode: ContactMode) -> Any:
-        index = int(mode.subtask_index)
-        if index >= len(self.task.sequence):
-            raise PlannerAbort(
-                f"contact mode names sub-task {index} but the task has {len(self.task.sequence)} sub-tasks"
-            )
-        sub = self.task.sequence[index]
-        bits = tuple(bool(b) for b in sub.mode.bits)
-        if mode.subtask != sub.name or tuple(bool(b) for b in mode.in_contact) != bits:
-            raise PlannerAbort(
-                f"contact mode '{mode.subtask}' {list(mode.in_contact)} at index {index} does not match the "
-                f"task file's '{sub.name}' {list(bits)}: planner and sequencer read different task files"
-            )
-        if int(mode.horizon) + int(mode.step) != int(sub.horizon):
-            raise PlannerAbort(
-                f"contact mode '{sub.name}' has horizon {mode.horizon} at step {mode.step}; the task file's "
-                f"horizon is {sub.horizon}"
-            )
-        return sub
+    def _check_mode(self, mode: ContactMode) -> SubTask:
+        try:
+            return check_contact_mode(self.task, mode)
+        except ValueError as exc:
+            raise PlannerAbort(str(exc)) from None
 
     def _subtask_planner(self, index: int) -> SubtaskPlanner:
         sub = self.task.sequence[index]
@@ -393,20 +335,6 @@ class PlannerNode(Node):
         cost = self.remote.get(subtask)
         return [cost] if cost is not None else []
 
-    def _action(
-        self, planner: SubtaskPlanner, plan: PlanStep, state: TaskState, pregrasp: bool
-    ) -> np.ndarray:
-        """Joint targets (16,) for the hand."""
-        if not pregrasp:
-            return plan.q_target[0].detach().cpu().numpy()
-        q = planner.final_configuration(plan.best)
-        press = self.cfg["runner"]["pregrasp"]
-        euler = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3).to(q)
-        q = planner.clamp(
-            q + press_offsets(self.cfg, q, euler, press["fingers"], float(press["press_force"]))
-        )
-        return q[0].detach().cpu().numpy()
-
     def _fresh_state(self, serial: int, since: float | None) -> TaskState:
         """The latest valid state, measured at or after ``since`` (ROS time), young enough to plan from."""
         max_age = self.settings.max_state_age
@@ -415,7 +343,7 @@ class PlannerNode(Node):
             s = self._state
             if s is None:
                 return None
-            t = _stamp(s.header)
+            t = stamp_s(s.header)
             if since is not None and t < since:
                 return None
             if now_s(self) - t > max_age:
@@ -444,159 +372,28 @@ class PlannerNode(Node):
                 self._cond.wait(0.005)
 
     # ------------------------------------------------------------------ outputs
+    def _now(self) -> Any:
+        return self.get_clock().now().to_msg()
+
     def _send(self, target: np.ndarray) -> None:
-        if not np.all(np.isfinite(target)):
-            raise PlannerAbort("the planned joint targets are not finite")
-        msg = JointState()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.name = list(JOINT_NAMES)
-        msg.position = [float(v) for v in target]
-        self.cmd_pub.publish(msg)
+        try:
+            self.cmd_pub.publish(joint_command(target, self._now()))
+        except ValueError as exc:
+            raise PlannerAbort(str(exc)) from None
 
     def _report(self, kind: int, index: int, step: int, detail: str = "", level: str = "info") -> None:
-        msg = TaskEvent()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.event = int(kind)
-        msg.subtask = self.task.sequence[index].name if index < len(self.task.sequence) else ""
-        msg.subtask_index = int(index)
-        msg.step = int(step)
-        msg.detail = detail
+        msg = task_event(self.task, kind, index, step, detail, self._now())
         try:
             self.event_pub.publish(msg)
         except Exception:  # the context is going down
             if not self._stop.is_set():
                 raise
             return
-        text = f"report {_EVENT_NAMES.get(kind, kind)} {msg.subtask}[{index}] step {step} {detail}".rstrip()
+        text = f"report {EVENT_NAMES.get(kind, kind)} {msg.subtask}[{index}] step {step} {detail}".rstrip()
         if level == "error":
             self.get_logger().error(text)
         else:
             self.get_logger().info(text)
-
-    def _publish_plan(self, plan: PlanStep, subtask: str, step: int, stamp: Any) -> None:
-        layout = KnotLayout.of(self.task.subtask(subtask).mode)
-        best = plan.best[0].detach().to(torch.float64).cpu()  # (T, nv)
-        ring = self.cfg["scene"]["hand"]["ring_hold"]
-        q = full_joints(best[:, layout.q], ring).numpy()  # (T, 16)
-        msg = Plan()
-        msg.header.stamp = stamp.to_msg()
-        msg.header.frame_id = "world"
-        msg.subtask = subtask
-        msg.step = int(step)
-        msg.joints.header = msg.header
-        msg.joints.joint_names = list(JOINT_NAMES)
-        dt = self.settings.action_duration
-        for t in range(q.shape[0]):
-            point = JointTrajectoryPoint()
-            point.positions = [float(v) for v in q[t]]
-            sec = t * dt
-            point.time_from_start = Duration(sec=int(sec), nanosec=int(round((sec - int(sec)) * 1e9)) % 10**9)
-            msg.joints.points.append(point)
-        msg.object_euler = best[:, layout.o].reshape(-1).numpy()
-        forces = np.zeros((q.shape[0], len(self.task.fingers), 3))
-        for j, finger in enumerate(layout.contact):
-            forces[:, finger] = best[:, layout.force(j)].numpy()
-        msg.contact_forces = forces.reshape(-1)
-        self.plan_pub.publish(msg)
-
-    def _publish_diagnostics(self, plan: PlanStep, subtask: str, step: int, state: TaskState) -> None:
-        res = plan.result
-        b = int(res.best_index[0])
-        remote = self._remote_for(subtask)
-        j_v = 0.0
-        value_status = "none (the method has no remote value term)"
-        level = DiagnosticStatus.OK
-        message = f"{subtask} step {step}: solved"
-        if remote:
-            cost = remote[0]
-            if cost.error is not None:
-                value_status = f"unavailable: {cost.error}; J_V = 0 for this solve"
-                level = DiagnosticStatus.WARN
-                message = f"{subtask} step {step}: solved without the value function ({cost.error})"
-            else:
-                value_status = f"ok ({cost.calls} queries, {cost.query_s:.3f} s)"
-                if cost.last_cost is not None:
-                    j_v = float(cost.last_cost[0, b])
-        values = {
-            "subtask": subtask,
-            "step": str(step),
-            "solve_time_s": f"{plan.plan_s:.6f}",
-            "iterations": str(plan.iterations),
-            "cost": f"{float(res.cost[0, b]):.9g}",
-            "constraint_violation": f"{float(res.violation[0, b]):.9g}",
-            "J_V": f"{j_v:.9g}",
-            "value_service": value_status,
-            "fallbacks": str(res.fallbacks),
-        }
-        if step == 0:  # the goal's reference: the yaw the sub-task started from
-            values["subtask_start_yaw"] = f"{planner_zeta(state):.9g}"
-        status = DiagnosticStatus(
-            level=level,
-            name=DIAGNOSTIC_NAME,
-            message=message,
-            hardware_id="",
-            values=[KeyValue(key=k, value=v) for k, v in values.items()],
-        )
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        arr.status = [status]
-        self.diag_pub.publish(arr)
-
-
-def resolve_method(cfg: dict[str, Any], task: TaskSpec) -> tuple[Method, list[str]]:
-    """The planner's method (extra costs, initialisers) and the sub-tasks whose J_V the service gives.
-
-    ``ros.planner.method`` names an entry of the experiment registry or of
-    :data:`avo_core.eval.methods.VALUE_METHODS`. A value-guided method with
-    ``value_source: service`` is AVO's J_V (alpha, beta of ``value.modes``) over the service,
-    so no checkpoint is loaded here; single VF needs its member selection, which the server
-    does not offer, so it runs only with ``value_source: local``. Raises ValueError naming
-    the setting.
-    """
-    p = cfg["ros"]["planner"]
-    name, source = str(p["method"]), str(p["value_source"])
-    if source not in ("service", "local"):
-        raise ValueError(f"ros.planner.value_source must be 'service' or 'local', got '{source}'")
-    if name in VALUE_METHODS and source == "service":
-        if name != "avo":
-            raise ValueError(
-                f"ros.planner.method '{name}' cannot take its value function from the service (the server "
-                "evaluates whole ensembles); set ros.planner.value_source: local"
-            )
-        return Method(name), [s.name for s in task.sequence if s.name in cfg["value"]["modes"]]
-    return build_method(name, cfg, task), []
-
-
-_EVENT_NAMES = {
-    TaskEvent.STARTED: "STARTED",
-    TaskEvent.SUBTASK_SWITCHED: "SUBTASK_SWITCHED",
-    TaskEvent.STEP_DONE: "STEP_DONE",
-    TaskEvent.DROPPED: "DROPPED",
-    TaskEvent.FINISHED: "FINISHED",
-    TaskEvent.ABORTED: "ABORTED",
-}
-
-
-def _stamp(header: Any) -> float:
-    return header.stamp.sec + header.stamp.nanosec * 1e-9
-
-
-def _tensor_state(state: TaskState) -> torch.Tensor:
-    """A TaskState as the planner state (1, 15)."""
-    q = torch.as_tensor(np.asarray(state.position, dtype=float)).reshape(1, 16)
-    e = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3)
-    return planner_state(q, e)
-
-
-def planner_zeta(state: TaskState) -> float:
-    """Start yaw of a sub-task begun from ``state`` (the planner's zeta, the goal's reference)."""
-    return float(state.object_euler[2])
-
-
-def _zeta(state: TaskState, dim: int) -> torch.Tensor | None:
-    if dim == 0:
-        return None
-    return torch.full((1, dim), planner_zeta(state), dtype=torch.float64)
 
 
 def _remote_factory(cost: RemoteValueCost) -> ExtraCostFactory:

@@ -446,7 +446,7 @@ def test_planner_refuses_a_contact_sequence_it_does_not_share_with_the_sequencer
 
 def test_method_resolution_value_source() -> None:
     from avo_core.task import task_from_config
-    from avo_ros.planner_node import resolve_method
+    from avo_ros.planner_io import resolve_method
 
     def resolve(**planner):
         cfg = load_config(overrides={"ros": {"planner": planner}})

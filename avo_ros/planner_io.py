@@ -1,0 +1,283 @@
+"""What the planner node reads and sends, as pure functions (no node, no threads).
+
+:mod:`avo_ros.planner_node` is the node shell and its worker protocol; here are its settings,
+the method it resolves, the checks of a contact mode against the task file, the conversion of
+a measured state into the planner's, the action sent to the hand, and every outgoing message:
+the joint command, the planner events, ``/avo/plan`` and ``/avo/planner/diagnostics``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
+from builtin_interfaces.msg import Duration, Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectoryPoint
+
+from avo_core.estimation import JOINT_NAMES
+from avo_core.eval.experiment import build_method
+from avo_core.eval.methods import VALUE_METHODS
+from avo_core.eval.runner import Method
+from avo_core.grasp import press_offsets
+from avo_core.planner import PlanStep, SubtaskPlanner
+from avo_core.runtime import default_budget, torch_threads
+from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state
+from avo_core.task.spec import SubTask
+from avo_ros.remote_value import RemoteValueCost
+
+DIAGNOSTIC_NAME = "avo_planner"
+
+EVENT_NAMES = {
+    TaskEvent.STARTED: "STARTED",
+    TaskEvent.SUBTASK_SWITCHED: "SUBTASK_SWITCHED",
+    TaskEvent.STEP_DONE: "STEP_DONE",
+    TaskEvent.DROPPED: "DROPPED",
+    TaskEvent.FINISHED: "FINISHED",
+    TaskEvent.ABORTED: "ABORTED",
+}
+
+
+@dataclass
+class Settings:
+    method: str
+    budget: str
+    seed: int
+    action_duration: float
+    max_state_age: float
+    stall_timeout: float
+    value_source: str
+    device: str
+    torch_threads: int
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> Settings:
+        p = cfg["ros"]["planner"]
+        duration = p["action_duration_s"]
+        duration = float(cfg["sim"]["action_duration"] if duration is None else duration)
+        if not duration > 0:
+            raise ValueError(f"ros.planner.action_duration_s must be > 0 (or null), got {duration}")
+        budget = default_budget(cfg, p["budget"])
+        if budget not in cfg["solver"]["budgets"]:
+            where = "ros.planner.budget" if p["budget"] is not None else "commands.budget"
+            raise ValueError(
+                f"{where} '{budget}' is not in solver.budgets ({', '.join(cfg['solver']['budgets'])})"
+            )
+        threads = torch_threads(cfg, p["torch_threads"], "ros.planner.torch_threads")
+        for key in ("max_state_age_s", "stall_timeout_s"):
+            if not float(p[key]) > 0:
+                raise ValueError(f"ros.planner.{key} must be > 0, got {p[key]}")
+        return cls(
+            method=str(p["method"]),
+            budget=budget,
+            seed=int(p["seed"]),
+            action_duration=duration,
+            max_state_age=float(p["max_state_age_s"]),
+            stall_timeout=float(p["stall_timeout_s"]),
+            value_source=str(p["value_source"]),
+            device=str(p["device"]),
+            torch_threads=threads,
+        )
+
+
+def resolve_method(cfg: dict[str, Any], task: TaskSpec) -> tuple[Method, list[str]]:
+    """The planner's method (extra costs, initialisers) and the sub-tasks whose J_V the service gives.
+
+    ``ros.planner.method`` names an entry of the experiment registry or of
+    :data:`avo_core.eval.methods.VALUE_METHODS`. A value-guided method with
+    ``value_source: service`` is AVO's J_V (alpha, beta of ``value.modes``) over the service,
+    so no checkpoint is loaded here; single VF needs its member selection, which the server
+    does not offer, so it runs only with ``value_source: local``. Raises ValueError naming
+    the setting.
+    """
+    p = cfg["ros"]["planner"]
+    name, source = str(p["method"]), str(p["value_source"])
+    if source not in ("service", "local"):
+        raise ValueError(f"ros.planner.value_source must be 'service' or 'local', got '{source}'")
+    if name in VALUE_METHODS and source == "service":
+        if name != "avo":
+            raise ValueError(
+                f"ros.planner.method '{name}' cannot take its value function from the service (the server "
+                "evaluates whole ensembles); set ros.planner.value_source: local"
+            )
+        return Method(name), [s.name for s in task.sequence if s.name in cfg["value"]["modes"]]
+    return build_method(name, cfg, task), []
+
+
+def remote_value_costs(
+    cfg: dict[str, Any], client: Any, subtasks: list[str], log: Any
+) -> dict[str, RemoteValueCost]:
+    """J_V over the value service: one cost object per sub-task with a ``value.modes`` entry."""
+    vcfg = cfg["value"]
+    out: dict[str, RemoteValueCost] = {}
+    for name in subtasks:
+        spec = vcfg["modes"][name]
+        out[name] = RemoteValueCost(
+            client,
+            name,
+            float(spec["alpha"]),
+            float(spec["beta"]),
+            int(spec["zeta_dim"]),
+            float(vcfg["service_timeout_s"]),
+            log=log,
+        )
+    return out
+
+
+def check_contact_mode(task: TaskSpec, mode: ContactMode) -> SubTask:
+    """The task file's sub-task that ``mode`` announces; ValueError when they disagree."""
+    index = int(mode.subtask_index)
+    if index >= len(task.sequence):
+        raise ValueError(
+            f"contact mode names sub-task {index} but the task has {len(task.sequence)} sub-tasks"
+        )
+    sub = task.sequence[index]
+    bits = tuple(bool(b) for b in sub.mode.bits)
+    if mode.subtask != sub.name or tuple(bool(b) for b in mode.in_contact) != bits:
+        raise ValueError(
+            f"contact mode '{mode.subtask}' {list(mode.in_contact)} at index {index} does not match the "
+            f"task file's '{sub.name}' {list(bits)}: planner and sequencer read different task files"
+        )
+    if int(mode.horizon) + int(mode.step) != int(sub.horizon):
+        raise ValueError(
+            f"contact mode '{sub.name}' has horizon {mode.horizon} at step {mode.step}; the task file's "
+            f"horizon is {sub.horizon}"
+        )
+    return sub
+
+
+def stamp_s(header: Any) -> float:
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def tensor_state(state: TaskState) -> torch.Tensor:
+    """A TaskState as the planner state (1, 15)."""
+    q = torch.as_tensor(np.asarray(state.position, dtype=float)).reshape(1, 16)
+    e = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3)
+    return planner_state(q, e)
+
+
+def planner_zeta(state: TaskState) -> float:
+    """Start yaw of a sub-task begun from ``state`` (the planner's zeta, the goal's reference)."""
+    return float(state.object_euler[2])
+
+
+def zeta_tensor(state: TaskState, dim: int) -> torch.Tensor | None:
+    if dim == 0:
+        return None
+    return torch.full((1, dim), planner_zeta(state), dtype=torch.float64)
+
+
+def action_target(
+    cfg: dict[str, Any], planner: SubtaskPlanner, plan: PlanStep, state: TaskState, pregrasp: bool
+) -> np.ndarray:
+    """Joint targets (16,) for the hand: the first knot's, or for the pregrasp (every finger
+    regrasping) the plan's final configuration pressed onto the screwdriver (``runner.pregrasp``)."""
+    if not pregrasp:
+        return plan.q_target[0].detach().cpu().numpy()
+    q = planner.final_configuration(plan.best)
+    press = cfg["runner"]["pregrasp"]
+    euler = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3).to(q)
+    q = planner.clamp(q + press_offsets(cfg, q, euler, press["fingers"], float(press["press_force"])))
+    return q[0].detach().cpu().numpy()
+
+
+def joint_command(target: np.ndarray, stamp: Time) -> JointState:
+    """The command for ``target`` (16,) by name; ValueError when a target is not finite."""
+    if not np.all(np.isfinite(target)):
+        raise ValueError("the planned joint targets are not finite")
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(JOINT_NAMES)
+    msg.position = [float(v) for v in target]
+    return msg
+
+
+def task_event(task: TaskSpec, kind: int, index: int, step: int, detail: str, stamp: Time) -> TaskEvent:
+    msg = TaskEvent()
+    msg.header.stamp = stamp
+    msg.event = int(kind)
+    msg.subtask = task.sequence[index].name if index < len(task.sequence) else ""
+    msg.subtask_index = int(index)
+    msg.step = int(step)
+    msg.detail = detail
+    return msg
+
+
+def plan_message(
+    cfg: dict[str, Any], task: TaskSpec, plan: PlanStep, subtask: str, step: int, stamp: Time, dt: float
+) -> Plan:
+    """``/avo/plan``: the best particle's joints (a trajectory, knots ``dt`` apart), object
+    angles and contact forces."""
+    layout = KnotLayout.of(task.subtask(subtask).mode)
+    best = plan.best[0].detach().to(torch.float64).cpu()  # (T, nv)
+    q = full_joints(best[:, layout.q], cfg["scene"]["hand"]["ring_hold"]).numpy()  # (T, 16)
+    msg = Plan()
+    msg.header.stamp = stamp
+    msg.header.frame_id = "world"
+    msg.subtask = subtask
+    msg.step = int(step)
+    msg.joints.header = msg.header
+    msg.joints.joint_names = list(JOINT_NAMES)
+    for t in range(q.shape[0]):
+        point = JointTrajectoryPoint()
+        point.positions = [float(v) for v in q[t]]
+        sec = t * dt
+        point.time_from_start = Duration(sec=int(sec), nanosec=int(round((sec - int(sec)) * 1e9)) % 10**9)
+        msg.joints.points.append(point)
+    msg.object_euler = best[:, layout.o].reshape(-1).numpy()
+    forces = np.zeros((q.shape[0], len(task.fingers), 3))
+    for j, finger in enumerate(layout.contact):
+        forces[:, finger] = best[:, layout.force(j)].numpy()
+    msg.contact_forces = forces.reshape(-1)
+    return msg
+
+
+def diagnostics_message(
+    plan: PlanStep, subtask: str, step: int, state: TaskState, remote: RemoteValueCost | None, stamp: Time
+) -> DiagnosticArray:
+    """``/avo/planner/diagnostics`` of one solve: time, iterations, cost, violation, J_V and the
+    value service's status (WARN when the solve ran without it)."""
+    res = plan.result
+    b = int(res.best_index[0])
+    j_v = 0.0
+    value_status = "none (the method has no remote value term)"
+    level = DiagnosticStatus.OK
+    message = f"{subtask} step {step}: solved"
+    if remote is not None:
+        if remote.error is not None:
+            value_status = f"unavailable: {remote.error}; J_V = 0 for this solve"
+            level = DiagnosticStatus.WARN
+            message = f"{subtask} step {step}: solved without the value function ({remote.error})"
+        else:
+            value_status = f"ok ({remote.calls} queries, {remote.query_s:.3f} s)"
+            if remote.last_cost is not None:
+                j_v = float(remote.last_cost[0, b])
+    values = {
+        "subtask": subtask,
+        "step": str(step),
+        "solve_time_s": f"{plan.plan_s:.6f}",
+        "iterations": str(plan.iterations),
+        "cost": f"{float(res.cost[0, b]):.9g}",
+        "constraint_violation": f"{float(res.violation[0, b]):.9g}",
+        "J_V": f"{j_v:.9g}",
+        "value_service": value_status,
+        "fallbacks": str(res.fallbacks),
+    }
+    if step == 0:  # the goal's reference: the yaw the sub-task started from
+        values["subtask_start_yaw"] = f"{planner_zeta(state):.9g}"
+    status = DiagnosticStatus(
+        level=level,
+        name=DIAGNOSTIC_NAME,
+        message=message,
+        hardware_id="",
+        values=[KeyValue(key=k, value=v) for k, v in values.items()],
+    )
+    arr = DiagnosticArray()
+    arr.header.stamp = stamp
+    arr.status = [status]
+    return arr
