@@ -24,11 +24,11 @@ Run: ``python -m hardware_bridge.allegro_can --params FILE [--emulate]``.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 from collections.abc import Sequence
 from typing import Any
 
-import can
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.context import Context
 from rclpy.node import Node
@@ -39,20 +39,8 @@ from avo_rclpy import exit_process, latched_qos, qos, run_node, to_time
 from hardware_bridge.driver import AllegroDriver, DriverState
 from hardware_bridge.emulator import HandEmulator
 from hardware_bridge.joints import JOINT_NAMES
+from hardware_bridge.loop_process import LoopProcess, open_bus
 from hardware_bridge.rosnode import QueuedLog
-
-
-def open_bus(cfg: dict[str, Any], emulate: bool) -> can.BusABC:
-    c = cfg["hardware"]["can"]
-    if emulate:
-        return can.Bus(interface="virtual", channel=cfg["hardware"]["emulator"]["channel"])
-    try:
-        return can.Bus(interface=c["interface"], channel=c["channel"], bitrate=int(c["bitrate"]))
-    except (can.CanError, OSError, ValueError) as exc:
-        raise OSError(
-            f"cannot open CAN {c['interface']}:{c['channel']} ({exc}); check the cable and "
-            "`ip link show`, set hardware.can.interface/channel, or run with --emulate"
-        ) from None
 
 
 class AllegroCanNode(Node):
@@ -62,7 +50,6 @@ class AllegroCanNode(Node):
         super().__init__("allegro_can", context=context)
         self._raise_priority(int(cfg["hardware"]["driver"]["nice"]))
         topics, depth = cfg["ros"]["topics"], cfg["ros"]["qos"]
-        self.emulator = HandEmulator(cfg, interface="virtual").start() if emulate else None
         self.js_pub = self.create_publisher(
             JointState, topics["joint_states"], qos(depth["sensor_depth"], False)
         )
@@ -73,15 +60,17 @@ class AllegroCanNode(Node):
             String, cfg["hardware"]["driver"]["lib_cmd_topic"], self._on_lib_cmd, qos(10, True)
         )
         self._driver_log = QueuedLog(self)  # the loop thread never runs rclpy's logging itself
+        self.emulator: HandEmulator | None = None
+        self.driver: AllegroDriver | LoopProcess
         try:
-            bus = open_bus(cfg, emulate)
-            try:
-                self.driver = AllegroDriver(
-                    cfg, bus=bus, on_cycle=self._publish, log=self._driver_log, owns_bus=True
-                )
-            except Exception:
-                bus.shutdown()
-                raise
+            if cfg["hardware"]["driver"]["loop_process"]:
+                # the loop (and the emulated hand) in a process without rclpy: hardware_bridge.loop_process
+                self.driver = LoopProcess(cfg, emulate, self._publish, self._driver_log, self._loop_exited)
+                where = self.driver.where
+            else:
+                self.emulator = HandEmulator(cfg, interface="virtual").start() if emulate else None
+                self.driver = self._inline_driver(cfg, emulate)
+                where = "the in-process emulator" if emulate else f"{cfg['hardware']['can']['channel']}"
         except Exception:
             if self.emulator is not None:
                 self.emulator.stop()
@@ -92,10 +81,27 @@ class AllegroCanNode(Node):
         self._diag_every = 1.0 / float(drv["diagnostics_rate"])
         self._diag_last = -1e9
         self._diag_key: tuple = ()
-        where = "the in-process emulator" if emulate else f"{cfg['hardware']['can']['channel']}"
         self.get_logger().info(f"Allegro V4 driver on {where}")
-        self.driver.start()
+        if isinstance(self.driver, AllegroDriver):
+            self.driver.start()
         self.create_timer(float(drv["diagnostics_check_s"]), self._diagnostics)
+
+    def _inline_driver(self, cfg: dict[str, Any], emulate: bool) -> AllegroDriver:
+        bus = open_bus(cfg, emulate)
+        try:
+            return AllegroDriver(cfg, bus=bus, on_cycle=self._publish, log=self._driver_log, owns_bus=True)
+        except Exception:
+            bus.shutdown()
+            raise
+
+    def _loop_exited(self, code: int | None) -> None:
+        """The loop process ended by itself (a crash, a kill): nothing drives the hand any more."""
+        self._driver_log(
+            logging.ERROR,
+            f"[fault] the CAN loop process exited with code {code}: the hand is not driven; stopping",
+        )
+        self._driver_log.close()
+        exit_process(1)  # the launcher names the driver and applies its policy
 
     def _raise_priority(self, nice: int) -> None:
         """``hardware.driver.nice`` for this thread and the threads started after it (the driver's
@@ -114,13 +120,21 @@ class AllegroCanNode(Node):
             )
 
     def _diagnostics(self) -> None:
-        key = self.driver.status_key()
+        try:
+            key = self.driver.status_key()
+        except (ConnectionError, TimeoutError) as exc:  # the loop process is gone (its exit stops us) or slow
+            self._driver_log(logging.WARNING, f"[diagnostics] {exc}")
+            return
         now = self.get_clock().now()
         t = now.nanoseconds * 1e-9
         if key == self._diag_key and t - self._diag_last < self._diag_every:
             return
         self._diag_key, self._diag_last = key, t
-        st = self.driver.status()
+        try:
+            st = self.driver.status()
+        except (ConnectionError, TimeoutError) as exc:
+            self._driver_log(logging.WARNING, f"[diagnostics] {exc}")
+            return
         if self.emulator is not None:  # a low rate: the driver's or its emulated hand's (stalls)?
             em = self.emulator
             st["emulator"] = {
@@ -141,10 +155,17 @@ class AllegroCanNode(Node):
         self.js_pub.publish(msg)
 
     def _on_cmd(self, msg: JointState) -> None:
-        self.driver.command(list(msg.name), list(msg.position), list(msg.velocity), list(msg.effort))
+        try:
+            self.driver.command(list(msg.name), list(msg.position), list(msg.velocity), list(msg.effort))
+        except (ConnectionError, TimeoutError) as exc:
+            self._driver_log(logging.WARNING, f"[refuse] joint_cmd not delivered: {exc}")
 
     def _on_lib_cmd(self, msg: String) -> None:
-        res = self.driver.lib_cmd(msg.data)
+        try:
+            res = self.driver.lib_cmd(msg.data)
+        except (ConnectionError, TimeoutError) as exc:
+            self._driver_log(logging.WARNING, f"[lib_cmd] {msg.data!r} not delivered: {exc}")
+            return
         if res.accepted:
             self.get_logger().info(f"lib_cmd {msg.data!r}: {res.message}")
 

@@ -92,6 +92,12 @@ driver:
   # thread's stack (Python's faulthandler; works while another thread holds the GIL). 0 = off.
   # A lab seeing `[late] position set` or silent-bus faults sets e.g. 50 and reads the stacks.
   stall_dump_ms: 0
+  # Run the CAN loop (and, with --emulate, the emulated hand) in a process of its own, without rclpy
+  # (hardware_bridge/loop_process.py). rclpy's publish keeps the GIL while Fast DDS blocks the write
+  # as it matches a new endpoint, so in the node's process the loop stopped 337-355 ms whenever a
+  # node joined (stacks at the start-up silent-bus faults of `avo launch hardware --emulate`).
+  # false: the loop on a thread of the node (the node's tests look inside it).
+  loop_process: true
   # Scheduling priority (Linux nice, -20..19) of the driver's threads (and, with --emulate, of
   # the emulated hand's, in the same process); 0 leaves it. Lowering it needs CAP_SYS_NICE (root,
   # or a limits.conf `nice` entry); without, a warning and normal priority. Measured with

@@ -22,7 +22,12 @@ from hardware_bridge.joints import JOINT_NAMES  # noqa: E402
 
 def test_node_publishes_states_and_follows_commands(ros_graph):
     # lenient silent-bus threshold: scheduler jitter on a loaded machine must not trip it here
-    hw = {"emulator": {"channel": f"node-{uuid.uuid4().hex}"}, "fault": {"silent_ms": 500}}
+    # (the loop on a thread of the node, so that the test can look inside the driver)
+    hw = {
+        "emulator": {"channel": f"node-{uuid.uuid4().hex}"},
+        "fault": {"silent_ms": 500},
+        "driver": {"loop_process": False},
+    }
     cfg = load_config(overrides={"hardware": hw})
     node = ros_graph.add(AllegroCanNode(cfg, context=ros_graph.context, emulate=True))
     probe = ros_graph.node("probe")
@@ -68,11 +73,15 @@ def test_node_publishes_states_and_follows_commands(ros_graph):
     ros_graph.spin_until(lambda: em.servo_on and node.driver.mode == "enabled", what="servos on by lib_cmd")
 
 
-def test_node_refuses_a_bad_config_and_a_missing_bus(ros_graph):
-    bad = load_config(overrides={"hardware": {"command": {"out_of_range": "ignore"}}})
+@pytest.mark.parametrize("loop_process", [True, False], ids=["loop process", "inline"])
+def test_node_refuses_a_bad_config_and_a_missing_bus(ros_graph, loop_process):
+    drv = {"loop_process": loop_process}
+    bad = load_config(overrides={"hardware": {"command": {"out_of_range": "ignore"}, "driver": drv}})
     with pytest.raises(ValueError, match="out_of_range is 'ignore'; use one of clip, refuse"):
         AllegroCanNode(bad, context=ros_graph.context, emulate=True)
-    missing = load_config(overrides={"hardware": {"can": {"interface": "virtual_nonexistent"}}})
+    missing = load_config(
+        overrides={"hardware": {"can": {"interface": "virtual_nonexistent"}, "driver": drv}}
+    )
     with pytest.raises(OSError, match="cannot open CAN virtual_nonexistent:can0.*--emulate"):
         AllegroCanNode(missing, context=ros_graph.context)
 
@@ -105,7 +114,7 @@ def test_a_faulted_hand_is_visible_and_avo_hand_rearms_it(ros_graph, tmp_path):
     params = tmp_path / "params.yaml"
     params.write_text(
         f"hardware:\n  emulator:\n    channel: {channel}\n  fault:\n    silent_ms: 500\n"
-        "  driver:\n    info_poll_s: 0.05\n"
+        "  driver:\n    info_poll_s: 0.05\n    loop_process: false\n"
     )
     cfg = load_config(params)
     node = ros_graph.add(AllegroCanNode(cfg, context=ros_graph.context, emulate=True))
