@@ -243,6 +243,10 @@ def serve(fd: int) -> int:
         _, cfg, emulate = conn.recv()
     except (EOFError, OSError):
         return 1
+    # hardware.driver.switch_interval_ms: how long a thread here waits for the GIL at most
+    switch_ms = float(cfg["hardware"]["driver"]["switch_interval_ms"])
+    if switch_ms > 0:
+        sys.setswitchinterval(switch_ms / 1000.0)
     out = _Outbox(conn)
     emulator: HandEmulator | None = None
     try:

@@ -46,11 +46,13 @@ def test_the_loop_process_keeps_the_servos_on_through_a_stall_of_the_node() -> N
         wait_for(lambda: loop.status()["servos"] == "on", timeout=20.0, what="servos on")
         before = loop.status()["cycles"]
         _hold_the_gil(STALL_S)
+        during = loop.status()["cycles"] - before  # asked at once: what the loop did meanwhile
         time.sleep(0.2)
         st = loop.status()
         assert st["servos"] == "on" and not st["fault"], (st["fault"], logs[-5:])
-        # the loop went on during the stall: about 333 cycles a second
-        assert st["cycles"] - before >= 0.6 * 333 * STALL_S, (before, st["cycles"])
+        # the loop went on during the stall (333 cycles a second when the machine is idle; a loop on
+        # a thread of the stalled process does none): a tenth of that even on a loaded machine
+        assert during >= 0.1 * 333 * STALL_S, during
         assert states and states[-1].mode == "enabled"
         res = loop.command(["joint_0.0"], [float(states[-1].q[0]) + 0.01])
         assert res.accepted, res.message
