@@ -100,8 +100,9 @@ driver:
   loop_process: true
   # Python's GIL switch interval in the loop process (ms; 0 leaves Python's 5 ms): a thread that
   # wants the GIL (the loop, the emulated hand's, the outbox to the node) waits this long at most.
-  # bench/launch_emulate_repeat.py, 2-core machine, loop process: 5 ms 243-321 Hz (2 of 10 within
-  # 333 +- 5 %), 0.5 ms 293-333 Hz (3 of 5); no fault in either.
+  # bench/launch_emulate_repeat.py, 2-core machine, loop process, no fault in any run: 5 ms
+  # 243-321 Hz (2 of 10 within 333 +- 5 %); 0.5 ms 293-333 Hz (3 of 5), then 225-352 Hz (4 of 10,
+  # bench/launch_emulate_2cores_quiet.json). The rest is the CPU: six node processes on 2 cores.
   switch_interval_ms: 0.5
   # Scheduling priority (Linux nice, -20..19) of the driver's threads (and, with --emulate, of
   # the emulated hand's, in the same process); 0 leaves it. Lowering it needs CAP_SYS_NICE (root,
