@@ -161,7 +161,9 @@ def _chain_qp_optimum(a: Tensor, cap: Tensor, start: Tensor, rise: float) -> Ten
         jac=lambda v: 2 * (v.reshape(T, 3) - an).ravel(),
         constraints=[{"type": "eq", "fun": eqf}, {"type": "ineq", "fun": ineqf}],
         method="SLSQP",
-        options={"ftol": 1e-15, "maxiter": 500},
+        # ftol 1e-15 made scipy 1.17's SLSQP stop with "Positive directional derivative for
+        # linesearch"; 1e-12 still puts the active rows within 1e-9 (the test checks that)
+        options={"ftol": 1e-12, "maxiter": 500},
     )
     if not res.success:
         raise RuntimeError(f"ChainQP reference solve failed: {res.message}")
