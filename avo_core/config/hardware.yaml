@@ -92,6 +92,18 @@ driver:
   # thread's stack (Python's faulthandler; works while another thread holds the GIL). 0 = off.
   # A lab seeing `[late] position set` or silent-bus faults sets e.g. 50 and reads the stacks.
   stall_dump_ms: 0
+  # Run the CAN loop (and, with --emulate, the emulated hand) in a process of its own, without rclpy
+  # (hardware_bridge/loop_process.py). rclpy's publish keeps the GIL while Fast DDS blocks the write
+  # as it matches a new endpoint, so in the node's process the loop stopped 337-355 ms whenever a
+  # node joined (stacks at the start-up silent-bus faults of `avo launch hardware --emulate`).
+  # false: the loop on a thread of the node (the node's tests look inside it).
+  loop_process: true
+  # Python's GIL switch interval in the loop process (ms; 0 leaves Python's 5 ms): a thread that
+  # wants the GIL (the loop, the emulated hand's, the outbox to the node) waits this long at most.
+  # bench/launch_emulate_repeat.py, 2-core machine, loop process, no fault in any run: 5 ms
+  # 243-321 Hz (2 of 10 within 333 +- 5 %); 0.5 ms 293-333 Hz (3 of 5), then 225-352 Hz (4 of 10,
+  # bench/launch_emulate_2cores_quiet.json). The rest is the CPU: six node processes on 2 cores.
+  switch_interval_ms: 0.5
   # Scheduling priority (Linux nice, -20..19) of the driver's threads (and, with --emulate, of
   # the emulated hand's, in the same process); 0 leaves it. Lowering it needs CAP_SYS_NICE (root,
   # or a limits.conf `nice` entry); without, a warning and normal priority. Measured with
