@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from avo_core.config import load_config
+from avo_core.network import apply_network_defaults
 from avo_ros.faults import FaultRig, _alive
 
 
@@ -97,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args(argv)
     cfg = load_config(args.params)
+    # this process's observer joins the graph's network (the launcher's domain and discovery)
+    print(apply_network_defaults(cfg, os.environ), flush=True)
     params = Path(args.params) if args.params else None
     if params is None:
         import tempfile
