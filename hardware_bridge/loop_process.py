@@ -234,6 +234,34 @@ class _Outbox:
                 return
 
 
+def real_time_priority(priority: Any) -> tuple[int, str] | None:
+    """``hardware.driver.rt_priority``: SCHED_FIFO at ``priority`` (1-99) for this thread and
+    the threads started after it; 0 leaves normal scheduling. Returns the log line to send.
+
+    Why: Linux's autogroup shares the CPU equally between sessions, and every node of the
+    graph is a session of its own, so a nice value only ranks threads inside one node; a
+    real-time policy runs the loop (and, with ``--emulate``, the emulated hand) whenever it is
+    ready, whatever else the machine runs. The loop sleeps in every receive, so it never holds
+    a CPU for long (and the kernel keeps 5 % for other tasks: ``sched_rt_runtime_us``).
+    """
+    if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
+        raise ValueError(
+            f"hardware.driver.rt_priority must be an integer 0..99 (0: normal scheduling), got {priority!r}"
+        )
+    if priority == 0:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        return (
+            logging.WARNING,
+            f"[loop] cannot run at real-time priority {priority} ({exc}): normal scheduling, so other "
+            "processes can delay the loop; allow it with CAP_SYS_NICE or an `rtprio` entry in "
+            "/etc/security/limits.conf (ulimit -r), or set hardware.driver.rt_priority: 0",
+        )
+    return logging.INFO, f"[loop] real-time priority SCHED_FIFO {priority} (hardware.driver.rt_priority)"
+
+
 def serve(fd: int) -> int:
     """The loop process: build the driver from the node's configuration and serve its calls."""
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -247,6 +275,14 @@ def serve(fd: int) -> int:
     switch_ms = float(cfg["hardware"]["driver"]["switch_interval_ms"])
     if switch_ms > 0:
         sys.setswitchinterval(switch_ms / 1000.0)
+    # Before any thread starts: the driver's, the emulated hand's and the outbox inherit it.
+    try:
+        scheduling = real_time_priority(cfg["hardware"]["driver"]["rt_priority"])
+    except ValueError as exc:
+        out = _Outbox(conn)
+        out.put(("error", "ValueError", str(exc)))
+        out.close()
+        return 2
     out = _Outbox(conn)
     emulator: HandEmulator | None = None
     try:
@@ -266,6 +302,8 @@ def serve(fd: int) -> int:
     driver.start()
     where = "the in-process emulator" if emulate else f"{cfg['hardware']['can']['channel']}"
     out.put(("ready", f"{where} (loop process {os.getpid()})"))
+    if scheduling is not None:  # (after "ready": the node takes the first message as the answer)
+        out.log(*scheduling)
     try:
         while True:
             try:

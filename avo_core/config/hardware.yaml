@@ -113,6 +113,12 @@ driver:
   # 2 runs of 10 faulted (silent 332 and 335 ms just after servo on, while the graph's other nodes
   # started). No evidence that it helps there, so 0; a lab PC may want it.
   nice: 0
+  # Real-time priority (SCHED_FIFO 1-99; 0: normal scheduling) of the loop process (loop_process:
+  # true): the driver's loop and, with --emulate, the emulated hand. Linux's autogroup shares the
+  # CPU equally between sessions (every node is one), which is why `nice` above did not help;
+  # a real-time policy runs the loop whenever it is ready. Needs CAP_SYS_NICE or a limits.conf
+  # `rtprio` entry; without, a warning and normal scheduling. Measured in the README (Hardware).
+  rt_priority: 40
 
 command:
   # Largest allowed distance (rad) between a commanded target and the measured joint position.

@@ -88,3 +88,40 @@ def test_a_loop_process_that_dies_is_reported() -> None:
             loop.status()
     finally:
         loop.stop()
+
+
+def test_the_loop_process_runs_at_the_configured_real_time_priority_or_says_why_not() -> None:
+    import os
+
+    cfg = load_config(
+        overrides={
+            "hardware": {
+                "emulator": {"channel": f"loop-{uuid.uuid4().hex}"},
+                "driver": {"rt_priority": 7},
+            }
+        }
+    )
+    logs: list[str] = []
+    loop = LoopProcess(cfg, True, lambda s: None, lambda lvl, msg: logs.append(msg), lambda c: None)
+    try:
+        wait_for(lambda: any("real-time priority" in m for m in logs), timeout=10.0, what="its log line")
+        line = next(m for m in logs if "real-time priority" in m)
+        try:
+            policy = os.sched_getscheduler(loop.pid)
+            priority = os.sched_getparam(loop.pid).sched_priority
+        except OSError:
+            pytest.skip("the loop process's scheduling cannot be read here")
+        if "cannot run" in line:  # no CAP_SYS_NICE / rtprio: normal scheduling, and the fix named
+            assert policy == os.SCHED_OTHER and "rt_priority: 0" in line and "rtprio" in line, line
+        else:
+            assert (policy, priority) == (os.SCHED_FIFO, 7), (policy, priority, line)
+    finally:
+        loop.stop()
+
+
+@pytest.mark.parametrize("bad", [100, -1, 2.5, True])
+def test_a_bad_real_time_priority_is_refused_naming_the_key(bad) -> None:
+    from hardware_bridge.loop_process import real_time_priority
+
+    with pytest.raises(ValueError, match=r"hardware\.driver\.rt_priority must be an integer 0\.\.99"):
+        real_time_priority(bad)
