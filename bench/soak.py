@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import sys
 import time
 from pathlib import Path
@@ -97,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--params", default=None, help="parameter file of the graph")
     parser.add_argument("--json", default=None, help="write the results here")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, _interrupt)  # a stop asked for: the summary, then the graph down
     cfg = load_config(args.params)
     # this process's observer joins the graph's network (the launcher's domain and discovery)
     print(apply_network_defaults(cfg, os.environ), flush=True)
