@@ -226,12 +226,29 @@ class PlannerNode(Node):
             except TaskEnded:
                 pass
             except PlannerAbort as exc:
-                self._report(TaskEvent.ABORTED, *self._position(), str(exc), level="error")
+                self._abort(str(exc))
             except Exception as exc:  # a bug or a solver failure: abort the task, keep the node up
                 if self._stop.is_set():
                     return
                 self.get_logger().error(f"planning failed: {type(exc).__name__}: {exc}")
-                self._report(TaskEvent.ABORTED, *self._position(), f"planning failed: {exc}", level="error")
+                self._abort(f"planning failed: {exc}")
+
+    def _abort(self, detail: str) -> None:
+        """Report ABORTED (the sequencer then holds the hand). Never raises: the worker must survive
+        to plan the next task. A contact mode that names no sub-task of the task (a foreign or
+        corrupt message, which the abort's reason names) is reported at sub-task 0."""
+        index, step = self._position()
+        if not 0 <= index < len(self.task.sequence):
+            index, step = 0, 0
+        try:
+            self._report(TaskEvent.ABORTED, index, step, detail, level="error")
+        except Exception as exc:
+            if self._stop.is_set():
+                return
+            self.get_logger().error(
+                f"the abort ({detail}) could not be reported: {type(exc).__name__}: {exc}; the sequencer's "
+                "planner_stall_s watchdog aborts the task and holds the hand"
+            )
 
     def _position(self) -> tuple[int, int]:
         with self._cond:
