@@ -272,6 +272,13 @@ def register_faults(sub: argparse._SubParsersAction) -> None:
         f"`expect` says, 1 otherwise. Rows: {rows}.",
     )
     add_params(f, "the launched nodes read it too")
+    f.add_argument(
+        "--graph",
+        choices=("sim", "hardware"),
+        default="sim",
+        help="sim: ros.faults.rows through `avo launch sim`; hardware: ros.faults.hardware_rows through "
+        "`avo launch hardware --emulate` (the README's second table)",
+    )
     f.add_argument("--rows", default=None, metavar="NAME,...", help="only these rows, in this order")
     f.add_argument("--json", default=None, metavar="FILE", help="write the results as JSON")
     f.add_argument(

@@ -17,6 +17,14 @@ the graph), ``stream`` (the sim bridge's ``/sim/fault`` silences mocap, joint_st
 ``duration_s``), ``signal`` (SIGTERM, SIGINT or SIGKILL to the launcher). Rows that keep the graph up share
 one graph, a ``/sim/reset`` before each task; each row that stops it runs on a graph of its own.
 
+``--graph hardware`` runs ``ros.faults.hardware_rows`` the same way through ``avo launch hardware
+--emulate`` (the CAN driver against its firmware emulator in the driver's loop process, the Vicon
+adapter publishing an emulated pose): no world to reset (each task starts where the hand is), kill
+targets include ``hardware_bridge.loop_process`` (its pid from the driver's start-up line), and a
+``stream`` row silences the emulated Vicon through ``ros.faults.emulator_fault_service``. Its stop
+rows also record the hand's servo-off line (the driver's stop, or the loop process's when its node
+died) and count the loop process among the processes that must be gone.
+
 :func:`run_matrix` is the command; :class:`FaultRig` and :func:`run_row` are what the tests use.
 """
 
@@ -40,8 +48,16 @@ from avo_core.config import ConfigError, load_config
 
 FAULT_KINDS = ("kill", "stream", "starve", "signal")
 OUTCOMES = ("finished", "aborted", "stopped")
-README_BEGIN = "<!-- faults:begin -->"
-README_END = "<!-- faults:end -->"
+GRAPHS = ("sim", "hardware")
+# the README's two tables: sim, hardware (--emulate)
+README_MARKERS = {
+    "sim": ("<!-- faults:begin -->", "<!-- faults:end -->"),
+    "hardware": ("<!-- faults-hardware:begin -->", "<!-- faults-hardware:end -->"),
+}
+README_BEGIN, README_END = README_MARKERS["sim"]
+# the CAN driver's loop process (hardware_bridge.loop_process): not the launcher's child but the
+# driver node's; its pid is on the node's start-up line "... (loop process PID)"
+LOOP_PROCESS = "hardware_bridge.loop_process"
 
 
 class FaultError(RuntimeError):
@@ -62,6 +78,8 @@ class FaultRow:
 
     def title(self) -> str:
         if self.fault == "kill":
+            if self.target == LOOP_PROCESS:
+                return f"CAN loop process ({LOOP_PROCESS}) killed (SIGKILL)"
             return f"{self.target} killed (SIGKILL)"
         if self.fault == "stream":
             what = {
@@ -75,11 +93,15 @@ class FaultRow:
         return f"{self.target} to the launcher"
 
 
-def read_rows(cfg: dict[str, Any], names: Sequence[str] | None = None) -> list[FaultRow]:
-    """The rows of ``ros.faults.rows`` (those named, in their order); ValueError naming what is wrong."""
+def read_rows(cfg: dict[str, Any], names: Sequence[str] | None = None, graph: str = "sim") -> list[FaultRow]:
+    """The rows of ``ros.faults.rows`` (``graph`` sim) or ``ros.faults.hardware_rows`` (hardware),
+    those named in their order; ValueError naming what is wrong."""
+    if graph not in GRAPHS:
+        raise ValueError(f"graph '{graph}'; use one of {', '.join(GRAPHS)}")
+    key = "rows" if graph == "sim" else "hardware_rows"
     rows = []
-    for i, entry in enumerate(cfg["ros"]["faults"]["rows"]):
-        where = f"ros.faults.rows[{i}]"
+    for i, entry in enumerate(cfg["ros"]["faults"][key]):
+        where = f"ros.faults.{key}[{i}]"
         if not isinstance(entry, dict) or set(entry) != {"name", "fault", "target", "duration_s", "expect"}:
             raise ValueError(
                 f"{where}: expected a mapping with name, fault, target, duration_s, expect; got {entry!r}"
@@ -104,12 +126,18 @@ def read_rows(cfg: dict[str, Any], names: Sequence[str] | None = None) -> list[F
             )
         if row.fault in ("stream", "starve") and not row.duration_s > 0:
             raise ValueError(f"{where} ({row.name}): duration_s must be > 0, got {row.duration_s}")
+        if graph == "hardware" and row.fault == "stream" and row.target != "mocap":
+            raise ValueError(
+                f"{where} ({row.name}): the hardware graph's emulators silence only mocap, got '{row.target}'"
+            )
+        if graph == "sim" and row.target == LOOP_PROCESS:
+            raise ValueError(f"{where} ({row.name}): the sim graph has no {LOOP_PROCESS}")
         rows.append(row)
     if names:
         known = {r.name: r for r in rows}
         unknown = [n for n in names if n not in known]
         if unknown:
-            raise ValueError(f"unknown rows {', '.join(unknown)}; the rows: {', '.join(known)}")
+            raise ValueError(f"unknown {graph} rows {', '.join(unknown)}; the rows: {', '.join(known)}")
         rows = [known[n] for n in names]
     return rows
 
@@ -168,17 +196,35 @@ class _Lines:
         return pid
 
     def pids(self) -> list[int]:
+        """Every pid the launcher started, and every CAN loop process its driver nodes started."""
         out = []
         for _, line in list(self.items):
             if line.startswith("[launcher] started ") and "(pid " in line:
                 out.append(int(line.rsplit("pid ", 1)[1].rstrip(")")))
+            loop = _loop_pid(line)
+            if loop is not None:
+                out.append(loop)
         return out
+
+    def loop_pid(self) -> int | None:
+        """The newest CAN loop process's pid (the driver node's start-up line)."""
+        pid = None
+        for _, line in list(self.items):
+            pid = _loop_pid(line) or pid
+        return pid
 
     def tail(self, n: int = 30) -> str:
         return "\n".join(line for _, line in self.items[-n:])
 
     def join(self, timeout: float) -> None:
         self._thread.join(timeout)
+
+
+def _loop_pid(line: str) -> int | None:
+    if not line.startswith("[hardware_bridge.allegro_can]") or "(loop process " not in line:
+        return None
+    digits = line.rsplit("(loop process ", 1)[1].split(")", 1)[0]
+    return int(digits) if digits.isdigit() else None
 
 
 def _alive(pid: int) -> bool:
@@ -195,9 +241,12 @@ def _alive(pid: int) -> bool:
 
 
 class FaultRig:
-    """A launched sim graph and an observer node in this process: tasks, injections, what happened."""
+    """A launched graph (``graph``: sim, or hardware with ``--emulate``) and an observer node in
+    this process: tasks, injections, what happened."""
 
-    def __init__(self, cfg: dict[str, Any], params: Path, node_output: TextIO | None = None) -> None:
+    def __init__(
+        self, cfg: dict[str, Any], params: Path, node_output: TextIO | None = None, graph: str = "sim"
+    ) -> None:
         import rclpy
         from avo_msgs.msg import TaskEvent, TaskState
         from avo_msgs.srv import InjectFault, ResetSim
@@ -210,14 +259,18 @@ class FaultRig:
 
         from avo_rclpy import latched_qos, reliable_qos
 
+        if graph not in GRAPHS:
+            raise ValueError(f"graph '{graph}'; use one of {', '.join(GRAPHS)}")
         self.cfg = cfg
+        self.graph = graph
         self.fcfg = cfg["ros"]["faults"]
         ros = cfg["ros"]
         topics = ros["topics"]
         self.TaskEvent = TaskEvent
         self.WARN = DiagnosticStatus.WARN
+        launch = ["sim"] if graph == "sim" else ["hardware", "--emulate"]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
+            [sys.executable, "-m", "avo_ros.launcher", *launch, "--params", str(params)],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -250,7 +303,10 @@ class FaultRig:
         self.start_client = self.node.create_client(Trigger, ros["services"]["task_start"])
         self.abort_client = self.node.create_client(Trigger, ros["services"]["task_abort"])
         self.reset_client = self.node.create_client(ResetSim, cfg["sim"]["node"]["reset_service"])
-        self.fault_client = self.node.create_client(InjectFault, cfg["sim"]["node"]["fault_service"])
+        self.fault_service = str(
+            cfg["sim"]["node"]["fault_service"] if graph == "sim" else self.fcfg["emulator_fault_service"]
+        )
+        self.fault_client = self.node.create_client(InjectFault, self.fault_service)
         self.Trigger, self.ResetSim, self.InjectFault = Trigger, ResetSim, InjectFault
         self.planner_events_topic = topics["planner_events"]
         from avo_msgs.srv import EvaluateValue
@@ -297,7 +353,7 @@ class FaultRig:
                 and self.last_state.valid
                 and self.node.get_publishers_info_by_topic(self.planner_events_topic)
                 and self.start_client.service_is_ready()
-                and self.reset_client.service_is_ready()
+                and (self.graph != "sim" or self.reset_client.service_is_ready())
                 and self.fault_client.service_is_ready()
                 and self.value_client.service_is_ready()
             )
@@ -321,12 +377,14 @@ class FaultRig:
 
     # --------------------------------------------------------------------- one task
     def start_task(self, timeout: float) -> int:
-        """Reset the world, start a task; the index of its STARTED event in ``events``."""
-        reset = self.ResetSim.Request()
-        reset.seed = int(self.fcfg["seed"])
-        resp = self.call(self.reset_client, reset, timeout, "/sim/reset")
-        if not resp.success:
-            raise FaultError(f"/sim/reset refused: {resp.message}")
+        """Reset the world (sim; the hardware's task starts where the hand is), start a task; the
+        index of its STARTED event in ``events``."""
+        if self.graph == "sim":
+            reset = self.ResetSim.Request()
+            reset.seed = int(self.fcfg["seed"])
+            resp = self.call(self.reset_client, reset, timeout, "/sim/reset")
+            if not resp.success:
+                raise FaultError(f"/sim/reset refused: {resp.message}")
         first = len(self.events)
         give_up = time.monotonic() + timeout
         while True:
@@ -391,7 +449,7 @@ class FaultRig:
 def _inject(rig: FaultRig, row: FaultRow) -> Callable[[], None]:
     """Inject ``row``'s fault now; returns a clean-up (stops busy processes)."""
     if row.fault == "kill":
-        pid = rig.lines.pid(row.target)
+        pid = rig.lines.loop_pid() if row.target == LOOP_PROCESS else rig.lines.pid(row.target)
         if pid is None:
             raise FaultError(f"{row.name}: the launcher started no {row.target}")
         os.kill(pid, signal.SIGKILL)
@@ -399,9 +457,9 @@ def _inject(rig: FaultRig, row: FaultRow) -> Callable[[], None]:
     if row.fault == "stream":
         req = rig.InjectFault.Request()
         req.fault, req.duration_s = row.target, float(row.duration_s)
-        resp = rig.call(rig.fault_client, req, 10.0, "/sim/fault")
+        resp = rig.call(rig.fault_client, req, 10.0, rig.fault_service)
         if not resp.success:
-            raise FaultError(f"{row.name}: /sim/fault refused: {resp.message}")
+            raise FaultError(f"{row.name}: {rig.fault_service} refused: {resp.message}")
         return lambda: None
     if row.fault == "starve":
         code = (
@@ -477,12 +535,48 @@ def _observe_stop(rig: FaultRig, row: FaultRow, result: RowResult, t0: float, ti
         result.detail += "; " + stopped[1].removeprefix("[launcher] ")
     if row.target == "SIGKILL":  # no launcher to stop them: each node notices its parent is gone
         result.detail = "SIGKILL: no stop sequence; each node saw its launcher gone (AVO_LAUNCHER_PID)"
+    if rig.graph == "hardware":
+        _hardware_stop(rig, result, t0)
     result.detections.append(("every node gone", result.stop_s))
     result.outcome = "stopped" if not result.leftover_pids else "failed"
-    if row.target == "sim_bridge.node":
+    if rig.graph == "hardware":
+        pass  # _hardware_stop said what the hand did
+    elif row.target == "sim_bridge.node":
         result.hand = "the simulated hand ends with its bridge; the others are stopped"
     else:
         result.hand = "sim: stops with the bridge (hardware: the CAN driver's exit switches the servos off)"
+
+
+def _hardware_stop(rig: FaultRig, result: RowResult, t0: float) -> None:
+    """The hardware graph's stop: who noticed, and what the hand's driver did with the servos."""
+    invalid = next(((t, r) for t, v, r in rig.states if t >= t0 and not v), None)
+    if invalid is not None:
+        result.detections.append((f"estimator: state invalid ({invalid[1]})", invalid[0] - t0))
+    driver = "[hardware_bridge.allegro_can]"
+
+    def said(text: str) -> tuple[float, str] | None:
+        return rig.lines.first(lambda ln: ln.startswith(driver) and text in ln, t0)
+
+    loop_exit = said("the CAN loop process exited")
+    orphan = said("[loop] [fault] the driver node is gone")
+    stop = said("servos off: driver stopped")
+    if loop_exit is not None:
+        result.detections.insert(0, ("driver node: its loop process exited", loop_exit[0] - t0))
+        result.hand = (
+            "not driven: the emulated hand ended with the loop process; the driver node said so and exited "
+            "(a real hand gets no more torque frames; the launcher stops the graph)"
+        )
+    elif orphan is not None:
+        result.detections.append(("loop process: servos off, its node gone", orphan[0] - t0))
+        servos = orphan[1].rsplit("the emulated hand's servos: ", 1)
+        result.hand = "servos switched off by the loop process once its node's socket closed" + (
+            f" (the emulated hand reports servos {servos[1]})" if len(servos) == 2 else ""
+        )
+    elif stop is not None:
+        result.detections.append(("driver: servos off (its stop)", stop[0] - t0))
+        result.hand = "servos switched off by the driver's stop (zero torque, servo off), then the loop ended"
+    else:
+        result.hand = "no servo-off line from the driver seen"
 
 
 def _observe_task(
@@ -549,8 +643,10 @@ def matrix_params(user_params: str | Path | None, out_dir: Path) -> tuple[Path, 
 
 
 @contextmanager
-def rig_for(cfg: dict[str, Any], params: Path, node_output: TextIO | None = None) -> Iterator[FaultRig]:
-    rig = FaultRig(cfg, params, node_output)
+def rig_for(
+    cfg: dict[str, Any], params: Path, node_output: TextIO | None = None, graph: str = "sim"
+) -> Iterator[FaultRig]:
+    rig = FaultRig(cfg, params, node_output, graph)
     try:
         yield rig
     finally:
@@ -563,16 +659,17 @@ def run_matrix(
     rows: Sequence[FaultRow],
     progress: Callable[[str], None] | None = None,
     node_output: TextIO | None = None,
+    graph: str = "sim",
 ) -> list[RowResult]:
     """Every row: those that keep the graph up on one graph, in order, then each stopping row on its own."""
     results: dict[str, RowResult] = {}
     keep = [r for r in rows if not r.ends_graph]
     if keep:
-        with rig_for(cfg, params, node_output) as rig:
+        with rig_for(cfg, params, node_output, graph) as rig:
             for row in keep:
                 results[row.name] = _guarded(rig, row, progress)
     for row in (r for r in rows if r.ends_graph):
-        with rig_for(cfg, params, node_output) as rig:
+        with rig_for(cfg, params, node_output, graph) as rig:
             results[row.name] = _guarded(rig, row, progress)
     return [results[r.name] for r in rows]
 
@@ -634,13 +731,16 @@ def faults_command(args: Any) -> int:
     """``avo faults``: exit 0 when every row ended as expected, 1 otherwise, 2 for bad arguments."""
     from avo_core.eval.report import ReportError, check_marked_section, replace_marked_section
 
+    graph = str(getattr(args, "graph", "sim"))
+    begin, end = README_MARKERS.get(graph, README_MARKERS["sim"])
+    what = "fault matrix" if graph == "sim" else f"fault matrix ({graph} graph)"
     try:
         if args.update and not (args.json and Path(args.json).is_file()):
             raise ValueError("--update needs --json FILE of an earlier run (its other rows are kept)")
         cfg0 = load_config(args.params)
-        rows = read_rows(cfg0, args.rows.split(",") if args.rows else None)
+        rows = read_rows(cfg0, args.rows.split(",") if args.rows else None, graph)
         if args.readme:
-            check_marked_section(args.readme, README_BEGIN, README_END, "fault matrix")
+            check_marked_section(args.readme, begin, end, what)
     except (ConfigError, ValueError, ReportError) as exc:
         print(f"avo faults: {exc}", file=sys.stderr)
         return 2
@@ -655,11 +755,12 @@ def faults_command(args: Any) -> int:
             print(f"avo faults: {exc}", file=sys.stderr)
             return 2
         say(
-            f"avo faults: {len(rows)} rows through the sim graph "
-            f"(planner method {cfg['ros']['planner']['method']})"
+            f"avo faults: {len(rows)} rows through the "
+            + ("sim graph" if graph == "sim" else "hardware graph (avo launch hardware --emulate)")
+            + f" (planner method {cfg['ros']['planner']['method']})"
         )
         t0 = time.monotonic()
-        results = run_matrix(cfg, params, rows, say, sys.stderr if args.verbose else None)
+        results = run_matrix(cfg, params, rows, say, sys.stderr if args.verbose else None, graph)
         wall = time.monotonic() - t0
     if args.update:  # the rows run now replace theirs in the JSON file; the others are kept from it
         old = json.loads(Path(args.json).read_text(encoding="utf-8"))
@@ -669,13 +770,19 @@ def faults_command(args: Any) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     seq = cfg["ros"]["sequencer"]
     header = (
-        f"Generated by `avo faults{' --params ' + str(args.params) if args.params else ''}"
+        f"Generated by `avo faults{' --graph hardware' if graph == 'hardware' else ''}"
+        f"{' --params ' + str(args.params) if args.params else ''}"
         f"{' --json ' + str(args.json) if args.json else ''} --readme README.md`"
         + (f" (rows {args.rows} rerun with --update)" if args.update else "")
         + f" in {wall:.0f} s "
         f"(load average {load:.1f} at the end), planner `{cfg['ros']['planner']['method']}`, budget "
         f"`{cfg['ros']['planner']['budget'] or cfg['commands']['budget']}`, sequencer invalid_grace_s "
-        f"{seq['invalid_grace_s']:g} s, planner_stall_s {seq['planner_stall_s']:g} s."
+        f"{seq['invalid_grace_s']:g} s, planner_stall_s {seq['planner_stall_s']:g} s"
+        + (
+            f", driver silent_ms {cfg['hardware']['fault']['silent_ms']:g} ms."
+            if graph == "hardware"
+            else "."
+        )
     )
     table = render_table(results, header)
     print(table)
@@ -683,6 +790,7 @@ def faults_command(args: Any) -> int:
         Path(args.json).write_text(
             json.dumps(
                 {
+                    "graph": graph,
                     "wall_s": wall,
                     "load_average": load,
                     "rows": [asdict(r) | {"matches": r.matches} for r in results],
@@ -693,5 +801,5 @@ def faults_command(args: Any) -> int:
             encoding="utf-8",
         )
     if args.readme:
-        replace_marked_section(args.readme, table, README_BEGIN, README_END, "fault matrix")
+        replace_marked_section(args.readme, table, begin, end, what)
     return 0 if all(r.matches for r in results) else 1

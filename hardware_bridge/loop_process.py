@@ -12,7 +12,8 @@ messages with it over a socket pair and only ever waits on that.
 
 ``python -m hardware_bridge.loop_process FD`` is the child (the node starts it); it ignores
 SIGINT/SIGTERM (the node stops it) and stops the driver, servos off, when the node asks or
-when the node's end of the socket closes (the node died).
+when the node's end of the socket closes (the node died; then it says so on stderr, which it
+shares with the node: the launcher prints the line under the node's name).
 
 Messages (pickled tuples): node -> loop ``("cfg", cfg, emulate)`` first, then ``("call", id,
 method, args)``; loop -> node ``("ready", where)`` or ``("error", kind, message)``, then
@@ -266,11 +267,13 @@ def serve(fd: int) -> int:
     driver.start()
     where = "the in-process emulator" if emulate else f"{cfg['hardware']['can']['channel']}"
     out.put(("ready", f"{where} (loop process {os.getpid()})"))
+    node_gone = False
     try:
         while True:
             try:
                 _, call_id, method, args = conn.recv()
             except (EOFError, OSError):
+                node_gone = True
                 break  # the node died: servos off
             if method == "stop":
                 break
@@ -286,6 +289,13 @@ def serve(fd: int) -> int:
             out.put(("reply", call_id, value))
     finally:
         driver.stop()
+        if node_gone:  # nobody reads the driver's log any more: say it on the node's (inherited) stderr
+            servos = None if emulator is None else ("on" if emulator.servo_on else "off")
+            hand = "" if servos is None else f"; the emulated hand's servos: {servos}"
+            sys.stderr.write(
+                f"[loop] [fault] the driver node is gone (its socket closed): servos switched off{hand}\n"
+            )
+            sys.stderr.flush()
         if emulator is not None:
             emulator.stop()
         out.close()

@@ -20,7 +20,10 @@ STALE past ``stale_age``).
 
 ``--emulate`` (or ``hardware.emulate: true``) also publishes a steady upright screwdriver at
 ``scene.screwdriver.pivot_pos`` on the source topic, as the configured bridge would (a dry run
-without a Vicon).
+without a Vicon), and serves ``ros.faults.emulator_fault_service`` (avo_msgs/srv/InjectFault, as
+the sim's ``/sim/fault``; ``avo faults --graph hardware``): fault ``mocap`` silences the emulated
+Vicon for ``duration_s`` seconds of this node's clock (at most ``ros.faults.emulator_max_fault_s``),
+then it publishes again. The adapter itself is untouched: it sees the bridge go quiet.
 
 Run: ``python -m hardware_bridge.vicon_adapter --params FILE [--emulate]``.
 """
@@ -34,6 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from avo_msgs.srv import InjectFault
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.context import Context
@@ -161,6 +165,10 @@ class ViconAdapterNode(Node):
             pivot = np.asarray(cfg["scene"]["screwdriver"]["pivot_pos"], dtype=np.float64)
             self._emu_pose = self.filter.to_mocap(pivot, np.array([0.0, 0.0, 0.0, 1.0]))
             self.create_timer(1.0 / float(vc["emulator_rate"]), self._emulate)
+            faults = cfg["ros"]["faults"]
+            self._emu_silent_until = -math.inf
+            self._emu_max_fault = float(faults["emulator_max_fault_s"])
+            self.create_service(InjectFault, str(faults["emulator_fault_service"]), self._on_fault)
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -230,7 +238,28 @@ class ViconAdapterNode(Node):
         arr.header.stamp = to_time(self._now())
         self.diag_pub.publish(arr)
 
+    def _on_fault(self, request: InjectFault.Request, response: InjectFault.Response) -> InjectFault.Response:
+        """The emulated Vicon's fault hook: ``mocap`` silent for ``duration_s`` seconds."""
+        fault, duration = str(request.fault), float(request.duration_s)
+        if fault != "mocap":
+            response.message = f"unknown fault '{fault}'; the emulated Vicon has one: mocap"
+        elif not 0 < duration <= self._emu_max_fault:
+            response.message = (
+                f"fault duration {duration} s is outside (0, {self._emu_max_fault:g}] s "
+                "(ros.faults.emulator_max_fault_s)"
+            )
+        else:
+            now = self._now()
+            self._emu_silent_until = now + duration
+            response.success = True
+            response.message = f"emulated Vicon silent for {duration:g} s, from {now:.3f} s"
+        log = self.get_logger().warning
+        log(f"fault {'injected' if response.success else 'refused'}: {response.message}")
+        return response
+
     def _emulate(self) -> None:
+        if self._now() < self._emu_silent_until:
+            return
         p, q = self._emu_pose
         if self.source == "transform":
             msg = TransformStamped()

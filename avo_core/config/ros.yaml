@@ -258,3 +258,22 @@ faults:
     - {name: launcher_sigterm, fault: signal, target: SIGTERM, duration_s: 0.0, expect: stopped}
     - {name: launcher_sigint, fault: signal, target: SIGINT, duration_s: 0.0, expect: stopped}
     - {name: launcher_sigkill, fault: signal, target: SIGKILL, duration_s: 0.0, expect: stopped}
+  # `avo faults --graph hardware`: the same kinds of row through `avo launch hardware --emulate` (the
+  # CAN driver against its firmware emulator in the driver's loop process, the emulated Vicon). kill
+  # targets: a node module or hardware_bridge.loop_process (the driver's CAN loop); stream: mocap
+  # only (the emulated Vicon's fault hook below). No world to reset: each task starts where the
+  # hand is.
+  hardware_rows:
+    - {name: mocap_silent_0.5s, fault: stream, target: mocap, duration_s: 0.5, expect: finished}
+    - {name: mocap_silent_3s, fault: stream, target: mocap, duration_s: 3.0, expect: finished}
+    - {name: mocap_silent_5s, fault: stream, target: mocap, duration_s: 5.0, expect: aborted}
+    - {name: vicon_adapter_killed, fault: kill, target: hardware_bridge.vicon_adapter, duration_s: 0.0, expect: finished}
+    - {name: can_driver_killed, fault: kill, target: hardware_bridge.allegro_can, duration_s: 0.0, expect: stopped}
+    - {name: can_loop_killed, fault: kill, target: hardware_bridge.loop_process, duration_s: 0.0, expect: stopped}
+    - {name: launcher_sigterm, fault: signal, target: SIGTERM, duration_s: 0.0, expect: stopped}
+    - {name: launcher_sigint, fault: signal, target: SIGINT, duration_s: 0.0, expect: stopped}
+  # The emulated Vicon's fault hook (hardware_bridge.vicon_adapter with --emulate; avo_msgs/srv/
+  # InjectFault as the sim's /sim/fault): `mocap` silences the emulated bridge for duration_s
+  # seconds (wall clock: the hardware graph has no /clock), at most emulator_max_fault_s.
+  emulator_fault_service: /vicon/emulator/fault
+  emulator_max_fault_s: 30.0
