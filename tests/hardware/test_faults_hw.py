@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 
 from avo_core.config import load_config
-from avo_ros.faults import FaultRig, read_rows, run_row
+from avo_ros.faults import LOOP_PROCESS, FaultRig, read_rows, run_row
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -50,6 +50,53 @@ def rig(tmp_path_factory):
         yield r
     finally:
         r.close()
+
+
+def test_hardware_rows_are_checked() -> None:
+    cfg = load_config()
+    assert {r.target for r in read_rows(cfg, graph="hardware") if r.fault == "kill"} >= {
+        "hardware_bridge.allegro_can",
+        LOOP_PROCESS,
+    }
+    bad = {"name": "x", "fault": "stream", "target": "joint_states", "duration_s": 1.0, "expect": "finished"}
+    cfg["ros"]["faults"]["hardware_rows"] = [bad]
+    with pytest.raises(ValueError, match=r"hardware_rows\[0\] \(x\): .* silence only mocap"):
+        read_rows(cfg, graph="hardware")
+    with pytest.raises(ValueError, match="use one of sim, hardware"):
+        read_rows(cfg, graph="wonik")
+
+
+def test_the_emulated_vicon_fault_hook_silences_it_and_refuses_bad_requests(ros_graph) -> None:
+    from avo_msgs.srv import InjectFault
+    from geometry_msgs.msg import TransformStamped
+
+    from avo_rclpy import qos
+    from hardware_bridge.vicon_adapter import ViconAdapterNode
+
+    cfg = load_config()
+    node = ros_graph.add(ViconAdapterNode(cfg, context=ros_graph.context, emulate=True))
+    out: list[TransformStamped] = []  # the emulated bridge's samples, stamped when it sends them
+    ros_graph.node("probe").create_subscription(
+        TransformStamped, cfg["hardware"]["vicon"]["source_topic"], out.append, qos(50, False)
+    )
+    ros_graph.spin_until(lambda: len(out) >= 3, what="emulated samples")
+
+    def inject(fault: str, duration: float) -> InjectFault.Response:
+        req = InjectFault.Request(fault=fault, duration_s=duration)
+        return node._on_fault(req, InjectFault.Response())
+
+    assert not inject("joint_states", 1.0).success
+    too_long = inject("mocap", 1e3)
+    assert not too_long.success and "emulator_max_fault_s" in too_long.message
+    t0 = node._now()
+    assert inject("mocap", 0.4).success
+
+    def stamp(m: TransformStamped) -> float:
+        return m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
+
+    # back: samples stamped after the silence (the emulator stamps each when it publishes it)
+    ros_graph.spin_until(lambda: out and stamp(out[-1]) > t0 + 0.45, timeout=10.0, what="the Vicon back")
+    assert not [m for m in out if t0 + 0.01 < stamp(m) < t0 + 0.39]  # none published while silent
 
 
 def _show(rig, res) -> str:
