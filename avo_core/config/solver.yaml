@@ -37,6 +37,16 @@ slack_clamp: 1.0e3
 # A = dC dC^T + regularisation * I, factorised in linalg_dtype.
 regularisation: 1.0e-6
 linalg_dtype: float64
+# Ours (issue 19): how A = dC dC^T + reg I is factorised and solved. dense: block Cholesky of
+# the full per-knot blocks (the reference). structured: from the problem's declared sparsity
+# (``sparsity``), the rows whose part of A is diagonal (joint_limits) are eliminated first
+# (Schur complement), the rest is factorised by the same block Cholesky, and the solves run
+# the knot-to-knot recursion on the low-rank coupling only. Both give the same step (tests:
+# relative 1e-8 in float64). A problem without a declared sparsity is solved dense.
+linalg: dense
+# Debug check (on in the tests): every evaluated Jacobian entry outside the declared sparsity
+# is an error naming the family, knot and column. Costs a pass over the Jacobian per iteration.
+check_sparsity: false
 # Ours: the block-Cholesky knot recursions (factorisation and solves) run on `count` threads
 # (0: as many as torch uses, torch.get_num_threads(), so OMP_NUM_THREADS=1 keeps a solve on
 # one core), each on a slice of the particles, when a solve has at least `min_particles` of

@@ -35,6 +35,7 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from torch import Tensor
@@ -435,7 +436,13 @@ def factor_gram(
     return BlockCholesky(G=G, WT=WT, reg=regs, U=U, workers=workers)
 
 
-def project(jac: KnotJacobian, chol: BlockCholesky, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
+class Factor(Protocol):
+    """What the projections need of a factor of A: BlockCholesky, or structured.StructuredFactor."""
+
+    def solve(self, r: Tensor) -> Tensor: ...
+
+
+def project(jac: KnotJacobian, chol: Factor, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
     """Tangent projection P v = v - dC^T A^{-1} dC v, matrix-free.
 
     vx (T, M, nv, K), vz (T, M, ni, K) or None (= 0) -> (Pv_x, Pv_z) of the same shapes.

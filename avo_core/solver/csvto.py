@@ -31,6 +31,13 @@ from torch import Tensor
 
 from avo_core.solver.banded import BlockCholesky, KnotJacobian, Workspace, factor_gram, project
 from avo_core.solver.problem import Evaluation, ExtraCost, Initializer, TrajectoryProblem
+from avo_core.solver.structured import (
+    Elimination,
+    StructuredFactor,
+    check_sparsity,
+    factor_structured,
+    plan_elimination,
+)
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -126,6 +133,8 @@ _REQUIRED = (
     "seed",
     "freeze_at_bounds",
     "linalg_threads",
+    "linalg",
+    "check_sparsity",
 )
 
 
@@ -182,6 +191,10 @@ class CSVTO:
                 f"solver.linalg_dtype must be one of {sorted(_DTYPES)}, got {cfg['linalg_dtype']!r}"
             )
         self.ldtype = _DTYPES[cfg["linalg_dtype"]]
+        self.linalg = str(cfg["linalg"])
+        if self.linalg not in ("dense", "structured"):
+            raise ValueError(f"solver.linalg must be 'dense' or 'structured', got {cfg['linalg']!r}")
+        self.check_sparsity = bool(cfg["check_sparsity"])
         if cfg["kernel"]["type"] != "rbf":
             raise ValueError(f"solver.kernel.type must be 'rbf', got {cfg['kernel']['type']!r}")
 
@@ -217,6 +230,10 @@ class CSVTO:
         )
         B, T = int(problem.batch_size), int(problem.horizon)
         nv, ne = int(problem.knot_dim), int(problem.num_eq)
+        self._sparsity = getattr(problem, "sparsity", None)
+        self._elim: Elimination | None = None
+        if self.linalg == "structured" and self._sparsity is not None:
+            self._elim = plan_elimination(self._sparsity, self._prev_columns, ne, self.device)
         if iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if generators is None:
@@ -330,6 +347,14 @@ class CSVTO:
             ineq_jac_cur=ev.ineq_jac_cur if jacobians else None,
         )
         _check_finite(out, problem, jacobians)
+        if jacobians and self.check_sparsity and self._sparsity is not None:
+            assert ev.eq_jac_cur is not None and ev.eq_jac_prev is not None
+            assert ev.ineq_jac_cur is not None and ev.ineq_jac_prev is not None
+            check_sparsity(
+                self._sparsity,
+                (ev.eq_jac_cur, ev.eq_jac_prev, ev.ineq_jac_cur, ev.ineq_jac_prev),
+                (problem.eq_names, problem.ineq_names),
+            )
         self._eval_s += time.perf_counter() - t0
         return out
 
@@ -403,10 +428,16 @@ class CSVTO:
             return 1
         return self.threads or torch.get_num_threads()
 
-    def _factor(self, jac: KnotJacobian, ws: Workspace) -> tuple[BlockCholesky, int]:
+    def _factor(self, jac: KnotJacobian, ws: Workspace) -> tuple[BlockCholesky | StructuredFactor, int]:
         t0 = time.perf_counter()
         workers = self.linalg_workers(jac.cur.shape[1])
-        chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, ws)
+        chol: BlockCholesky | StructuredFactor
+        if self.linalg == "structured":
+            chol = factor_structured(
+                jac, self._elim, self.reg, self.fallback_factor, self.fallback_tries, workers, ws
+            )
+        else:
+            chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, ws)
         self._factor_s += time.perf_counter() - t0
         return chol, int((chol.reg > self.reg).sum())
 

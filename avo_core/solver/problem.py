@@ -80,6 +80,34 @@ class TrajectoryProblem(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class Sparsity:
+    """Which Jacobian entries a problem's constraint rows may write, the same at every knot.
+
+    Rows are the knot's equality rows, then its inequality rows (m = ne + ni).
+    cur:  (m, nv) bool, True where row r may depend on x_t[c]
+    prev: (m, nv) bool, True where row r may depend on x_{t-1}[c]
+    An entry left False must be exactly zero in every evaluation (the solver's
+    ``check_sparsity`` verifies it); a True entry may be zero.
+    """
+
+    cur: Tensor
+    prev: Tensor
+
+    def __post_init__(self) -> None:
+        if self.cur.dtype != torch.bool or self.prev.dtype != torch.bool:
+            raise ValueError("Sparsity.cur and Sparsity.prev must be bool tensors")
+        if self.cur.dim() != 2 or self.cur.shape != self.prev.shape:
+            raise ValueError(
+                f"Sparsity.cur and .prev must both be (m, nv), got {tuple(self.cur.shape)} and "
+                f"{tuple(self.prev.shape)}"
+            )
+
+
+# Optional attribute of a problem: ``sparsity: Sparsity``, the Jacobian entries its rows may
+# write (see Sparsity). The solver's structured linear algebra (``solver.linalg: structured``)
+# uses it; without it the solve is dense.
+
 # Optional attribute of a problem: ``prev_columns: Sequence[int]``, the columns of x[t-1]
 # that the rows of knot t may depend on (e.g. the state part of the knot vector). The
 # solver then reads only those columns of eq_jac_prev / ineq_jac_prev and keeps the

@@ -50,6 +50,7 @@ from avo_core.objects.rotations import euler_to_matrix_and_axes, matrix_jacobian
 from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots.allegro import FINGERS as HAND_FINGERS
 from avo_core.robots.allegro import PLANNED_JOINTS, HandModel
+from avo_core.solver.problem import Sparsity
 from avo_core.task.geometry import angular_displacement, cross, skew, tangent_frame
 from avo_core.task.kinematics import FingerFrames, planned_frames
 from avo_core.task.modes import ContactMode
@@ -281,6 +282,84 @@ class ModeConstraints:
     @property
     def num_ineq(self) -> int:
         return len(self.ineq_names)
+
+    def sparsity(self) -> Sparsity:
+        """The Jacobian entries each row may write (``avo_core.solver.problem.Sparsity``), declared
+        per family in the row order of ``eq_names`` then ``ineq_names``; fixed for the mode.
+
+        Columns: q of finger f (``finger_q``), o, dq of finger f, the forces of contact finger j,
+        the pivot force. A family's rows read the previous knot through q_{t-1} and o_{t-1} only.
+        """
+        lay = self.layout
+        nv = lay.dim
+        rows: list[tuple[set[int], set[int]]] = []
+        o = set(range(lay.o.start, lay.o.stop))
+
+        def q(f: int) -> set[int]:
+            return set(range(4 * f, 4 * f + 4))
+
+        def dq(f: int) -> set[int]:
+            return set(range(lay.dq.start + 4 * f, lay.dq.start + 4 * f + 4))
+
+        def span(s: slice) -> set[int]:
+            return set(range(s.start, s.stop))
+
+        def add(count: int, cur: set[int], prev: set[int] | None = None) -> None:
+            rows.extend((cur, prev or set()) for _ in range(count))
+
+        ci, ri = lay.contact, lay.regrasp
+        nc = len(ci)
+        k = self.facets.shape[0]
+        q_contact = set().union(*(q(f) for f in ci)) if nc else set()
+        # equalities
+        for j, f in enumerate(ci):
+            add(1, o | q(f))  # contact
+        for j, f in enumerate(ci):
+            add(2, o | q(f), o | q(f))  # rolling
+        if nc:
+            add(3, span(lay.forces) | span(lay.env_force))  # force_balance
+            add(3, o | span(lay.forces) | q_contact)  # torque_balance
+        if self.cap_spin:
+            assert self.cap is not None
+            add(1, o | q(self.cap) | span(lay.force(ci.index(self.cap))))  # cap_spin
+        for j, f in enumerate(ci):
+            add(4, o | q(f) | dq(f) | span(lay.force(j)), q(f))  # joint_balance
+        for f in ri:
+            add(4, q(f) | dq(f), q(f))  # free_motion
+        for f in ri:
+            add(1, o | q(f))  # recontact
+        if not nc:
+            add(3, o, o)  # object_still
+        # inequalities
+        for j, f in enumerate(ci):
+            add(k, o | q(f) | span(lay.force(j)))  # friction
+        for j, f in enumerate(ci):
+            add(1, o | q(f) | span(lay.force(j)))  # min_force
+        if nc:
+            add(k, span(lay.env_force))  # pivot_cone
+        if self.cap is not None:
+            add(1, o | q(self.cap))  # index_region
+        for f in ri:
+            add(1, o | q(f))  # avoid_contact
+        for f in ci:  # joint_limits: one joint each, its dq_{t-1} and q_{t-1}
+            for c in range(4):
+                rows.append(({lay.dq.start + 4 * f + c}, {4 * f + c}))
+        if self.max_object_step is not None:
+            add(1, o, o)  # object_step
+        if self.links is not None:
+            for f in range(len(self.mode.fingers)):
+                add(self.links.ns, o | q(f))  # link_clearance
+            for pa, pb, ia, _, _ in self.links.pairs:
+                cols = set().union(*(q(p) for p in (pa, pb) if p is not None))
+                add(int(ia.shape[0]), cols)  # finger_clearance
+        assert len(rows) == self.num_eq + self.num_ineq, (len(rows), self.num_eq, self.num_ineq)
+        cur = torch.zeros(len(rows), nv, dtype=torch.bool)
+        prev = torch.zeros(len(rows), nv, dtype=torch.bool)
+        for r, (c, p) in enumerate(rows):
+            cur[r, sorted(c)] = True
+            if p:
+                prev[r, sorted(p)] = True
+        return Sparsity(cur=cur.to(self.device), prev=prev.to(self.device))
 
     def evaluate(self, prev: Tensor, cur: Tensor, last: Tensor, jacobians: bool = True) -> KnotConstraints:
         """Rows of knots with previous state ``prev`` (M, 15) and knot vector ``cur`` (M, nv).

@@ -154,6 +154,8 @@ class ContactTrajectoryProblem:
         # The rows of knot t read the previous knot's state part only (solver.problem): the solver
         # then takes just these columns of the prev blocks instead of scanning them for zeros.
         self.prev_columns = tuple(range(STATE_DIM))
+        # The Jacobian entries each row family writes (solver.linalg: structured).
+        self.sparsity = self.constraints.sparsity()
 
     # ---------------------------------------------------------------- protocol
 

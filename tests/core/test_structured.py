@@ -1,0 +1,196 @@
+"""The structured linear algebra (solver.linalg: structured) against the dense reference path,
+and the sparsity declarations it reads (solver.check_sparsity)."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+
+import pytest
+import torch
+import yaml
+
+from avo_core.config import CONFIG_DIR, load_config
+from avo_core.solver.banded import KnotJacobian, Workspace, factor_gram, project
+from avo_core.solver.csvto import CSVTO, make_generators
+from avo_core.solver.problem import Sparsity
+from avo_core.solver.structured import SparsityError, factor_structured, plan_elimination
+from avo_core.solver.toys import ChainQP, CircleProblem
+from avo_core.task import make_problem, planner_state, task_from_dict
+
+F64 = torch.float64
+CFG = load_config()
+ALL_MODES = list(itertools.product((0, 1), repeat=3))
+NOMINAL = torch.tensor(CFG["scene"]["hand"]["nominal_grasp"], dtype=F64)
+RTOL = 1e-8
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _modes_task():
+    """The shipped task (link clearance on) with one sub-task per contact mode, horizon 4."""
+    data = yaml.safe_load((CONFIG_DIR / "task.yaml").read_text(encoding="utf-8"))
+    data["sequence"] = [
+        {"name": "m" + "".join(map(str, b)), "mode": list(b), "horizon": 4, "goal": {"yaw_offset": -0.3}}
+        for b in ALL_MODES
+    ]
+    return task_from_dict(data, "all-modes test task")
+
+
+TASK = _modes_task()
+
+
+def _solver(linalg: str, **overrides) -> CSVTO:
+    cfg = copy.deepcopy(CFG["solver"])
+    cfg.update(linalg=linalg, check_sparsity=True, **overrides)
+    return CSVTO(cfg, dtype=F64)
+
+
+def _problem(bits, b: int = 2, horizon: int = 4, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    q = NOMINAL + 0.05 * torch.randn(b, 16, generator=gen, dtype=F64)
+    tilt = 0.03 * torch.randn(b, 2, generator=gen, dtype=F64)
+    yaw = 2 * math.pi * torch.rand(b, 1, generator=gen, dtype=F64)
+    start = planner_state(q, torch.cat([tilt, yaw], -1))
+    return make_problem(TASK, "m" + "".join(map(str, bits)), start, CFG, horizon=horizon)
+
+
+def _particles(problem, n: int = 3, seed: int = 1) -> torch.Tensor:
+    """Default initial particles with every variable perturbed (objects moving, forces on)."""
+    gens = make_generators(range(problem.batch_size))
+    x = problem.initial_particles(n, gens)
+    g = torch.Generator().manual_seed(seed)
+    x = x + 0.02 * torch.randn(x.shape, generator=g, dtype=F64)
+    f = slice(problem.layout.forces.start, problem.layout.dim)
+    x[..., f] += torch.randn(x[..., f].shape, generator=g, dtype=F64)
+    lo, hi = problem.bounds()
+    return torch.maximum(torch.minimum(x, hi[:, None]), lo[:, None])
+
+
+def _jacobian(solver: CSVTO, problem, x: torch.Tensor, held: torch.Tensor | None = None) -> KnotJacobian:
+    """The knot-major Jacobian the solver builds for particles x (slacks from the values)."""
+    solver._prev_columns = torch.tensor(problem.prev_columns)
+    solver._sparsity = problem.sparsity
+    solver._eval_s = solver._extra_s = 0.0
+    ev = solver._evaluate(problem, x, jacobians=True, extra_costs=())
+    z = torch.sqrt(2.0 * ev.ineq.abs()).clamp(max=solver.slack_clamp)
+    return solver._jacobian(ev, z, problem.num_eq, Workspace(), held)
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
+    err = float((a - b).abs().max() / b.abs().max().clamp_min(1e-300))
+    assert err <= RTOL, f"{what}: relative difference {err:.2e} > {RTOL:g}"
+
+
+@pytest.mark.parametrize("bits", ALL_MODES, ids=lambda b: "".join(map(str, b)))
+def test_structured_solve_and_projection_equal_dense_in_every_mode(bits) -> None:
+    problem = _problem(bits)
+    s = _solver("structured")
+    x = _particles(problem)
+    # Some variables held at a bound: their columns are dropped, as after a clamped step.
+    held = torch.zeros_like(x, dtype=torch.bool)
+    held[:, 0, 1, 15:20] = True
+    for h in (None, held):
+        jac = _jacobian(s, problem, x, h)
+        elim = plan_elimination(problem.sparsity, s._prev_columns, problem.num_eq, s.device)
+        # the joint limits of the contact fingers' joints, 4 per finger (none in the pregrasp)
+        assert (elim is None) if bits == (0, 0, 0) else (elim is not None and elim.rows_l.numel() == 4 * sum(bits))
+        dense = factor_gram(jac, s.reg)
+        struct = factor_structured(jac, elim, s.reg)
+        g = torch.Generator().manual_seed(2)
+        T, M, m = jac.horizon, jac.cur.shape[1], jac.rows
+        r = torch.randn(T, M, m, 5, generator=g, dtype=F64)
+        _close(struct.solve(r), dense.solve(r), f"solve, mode {bits}")
+        vx = torch.randn(T, M, problem.knot_dim, 3, generator=g, dtype=F64)
+        vz = torch.randn(T, M, problem.num_ineq, 3, generator=g, dtype=F64)
+        for got, want in zip(project(jac, struct, vx, vz), project(jac, dense, vx, vz), strict=True):
+            _close(got, want, f"projection, mode {bits}")
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 3])
+def test_short_horizons_equal_dense(horizon: int) -> None:
+    problem = _problem((1, 1, 1), horizon=horizon)
+    s = _solver("structured")
+    jac = _jacobian(s, problem, _particles(problem))
+    elim = plan_elimination(problem.sparsity, s._prev_columns, problem.num_eq, s.device)
+    r = torch.randn(horizon, jac.cur.shape[1], jac.rows, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
+    _close(factor_structured(jac, elim, s.reg).solve(r), factor_gram(jac, s.reg).solve(r), f"T = {horizon}")
+
+
+@pytest.mark.parametrize("bits", [(1, 1, 1), (1, 0, 1), (0, 0, 0)], ids=lambda b: "".join(map(str, b)))
+def test_structured_steps_and_solve_equal_dense(bits) -> None:
+    problem = _problem(bits)
+    x0 = _particles(problem, n=4)
+    a = _solver("dense").solve(problem, 4, x0=x0, resample=True)
+    b = _solver("structured").solve(problem, 4, x0=x0, resample=True)
+    for k in ("particles", "slacks"):
+        _close(getattr(b, k), getattr(a, k), f"{k} after 4 iterations, mode {bits}")
+    assert torch.equal(a.best_index, b.best_index)
+
+
+def test_structured_batched_solve_equals_single_solves() -> None:
+    problem = _problem((1, 1, 1), b=3)
+    s = _solver("structured", linalg_threads={"count": 2, "min_particles": 1})
+    x0 = _particles(problem, n=3)
+    both = s.solve(problem, 3, x0=x0, generators=make_generators([5, 6, 7]))
+    for i in range(3):
+        one = make_problem(TASK, "m111", problem.start_state[i : i + 1], CFG, horizon=4)
+        single = s.solve(one, 3, x0=x0[i : i + 1], generators=make_generators([5 + i]))
+        _close(both.particles[i : i + 1], single.particles, f"problem {i}")
+
+
+def test_toys_solve_equal_dense() -> None:
+    g = torch.Generator().manual_seed(1)
+    a = torch.randn(2, 4, 3, generator=g, dtype=F64)
+
+    class Declared(ChainQP):
+        prev_columns = (0, 1)
+
+    for problem in (
+        ChainQP(a, torch.zeros(2, 4, dtype=F64), torch.zeros(2, 3, dtype=F64)),
+        Declared(a, torch.full((2, 4), 0.2, dtype=F64), torch.zeros(2, 3, dtype=F64)),
+        CircleProblem(torch.tensor([[2.0, 1.0], [-1.0, 3.0]], dtype=F64)),
+    ):
+        want = _solver("dense").solve(problem, 15)
+        got = _solver("structured").solve(problem, 15)
+        _close(got.particles, want.particles, type(problem).__name__)
+
+
+def test_declared_sparsity_covers_every_jacobian_entry_in_every_mode() -> None:
+    for bits in ALL_MODES:
+        problem = _problem(bits, b=1, horizon=3)
+        s = _solver("structured")
+        _jacobian(s, problem, _particles(problem, n=2))  # check_sparsity on: raises if an entry is missed
+        sp = problem.sparsity
+        assert sp.cur.shape == (problem.num_eq + problem.num_ineq, problem.knot_dim)
+        # rows read few columns: the structure the structured path is for
+        assert float(sp.cur.float().mean()) < 0.35, bits
+
+
+def test_a_missed_entry_names_family_knot_and_column() -> None:
+    problem = _problem((1, 1, 1), b=1)
+    rolling = problem.eq_names.index("rolling")
+    cur = problem.sparsity.cur.clone()
+    cur[rolling, 13] = False  # rolling reads the object's pitch
+    problem.sparsity = Sparsity(cur=cur, prev=problem.sparsity.prev)
+    with pytest.raises(SparsityError, match=r"family 'rolling' \(row \d+\) at knot 0 writes d/d x_t\[13\]"):
+        _solver("structured").solve(problem, 1, x0=_particles(problem, n=2))
+    prev = problem.sparsity.prev.clone()
+    cur[rolling, 13] = True
+    jl = problem.ineq_names.index("joint_limits") + problem.num_eq
+    prev[jl] = False
+    problem.sparsity = Sparsity(cur=cur, prev=prev)
+    with pytest.raises(SparsityError, match=r"family 'joint_limits' .* at knot 1 writes d/d x_\{t-1\}\[0\]"):
+        _solver("dense").solve(problem, 1, x0=_particles(problem, n=2))
+
+
+def test_bad_linalg_setting_is_refused() -> None:
+    with pytest.raises(ValueError, match="solver.linalg must be 'dense' or 'structured'"):
+        _solver("sparse")
