@@ -13,7 +13,11 @@
   and knot, so it bounds what batching can reach (with 32 problems the particles are split
   over ``solver.linalg_threads`` threads, one LAPACK call stream per core;
   ``csvto_linalg_split_speedup_batched`` is the solver time without that split over the time
-  with it, from alternating solves).
+  with it, from alternating solves). ``csvto_structured_speedup`` (B = 1) and
+  ``csvto_structured_speedup_batched`` (B = 32): per problem-iteration, ``solver.linalg: dense``
+  over ``structured``, from alternating solves of the same problem in one run, with both
+  medians (``csvto_dense_iter_ms``, ``csvto_structured_iter_ms`` and the ``_problem_iter_ms_batched``
+  pair).
 
 Each figure is the median over repeats of (wall time of a solve / iterations).
 """
@@ -102,7 +106,30 @@ def csvto(args: argparse.Namespace) -> dict[str, float]:
             out["csvto_evaluate_problem_iter_ms_batched"] = round(t["evaluate"] / B, 3)
             out["csvto_factor_problem_iter_ms_batched"] = round(t["factor"] / B, 3)
             out["csvto_linalg_split_speedup_batched"] = _split_speedup(cfg["solver"], solver, problem)
+        out.update(_structured_speedup(cfg["solver"], problem, "" if B == 1 else "_batched"))
     return out
+
+
+def _structured_speedup(cfg: Any, problem: Any, suffix: str) -> dict[str, float]:
+    """Whole iterations with ``solver.linalg: dense`` over ``structured`` on the same problem, the
+    solves alternating so that the ratio holds however busy the machine is; with both medians
+    (ms per problem-iteration)."""
+    solvers = {k: CSVTO(dict(cfg, linalg=k), device=problem.device) for k in ("dense", "structured")}
+    B = problem.batch_size
+    times: dict[str, list[float]] = {k: [] for k in solvers}
+    for s in solvers.values():  # warm-up
+        s.solve(problem, 2, generators=make_generators(range(B), s.device))
+    for _ in range(REPEATS):
+        for name, s in solvers.items():
+            res = s.solve(problem, ITERS, generators=make_generators(range(B), s.device))
+            times[name].append(res.timing["total"] * 1e3 / ITERS / B)
+    dense, structured = (statistics.median(times[k]) for k in ("dense", "structured"))
+    per = "iter_ms" if B == 1 else "problem_iter_ms"
+    return {
+        f"csvto_dense_{per}{suffix}": round(dense, 3),
+        f"csvto_structured_{per}{suffix}": round(structured, 3),
+        f"csvto_structured_speedup{suffix}": round(dense / structured, 3),
+    }
 
 
 def _split_speedup(cfg: Any, solver: CSVTO, problem: Any) -> float:

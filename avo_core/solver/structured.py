@@ -50,6 +50,51 @@ class SparsityError(ValueError):
     """A problem's Jacobian has an entry its declared sparsity leaves out."""
 
 
+class _Index:
+    """Indices along one dimension, applied as slices where they form a few contiguous runs."""
+
+    def __init__(self, idx: list[int], device: torch.device) -> None:
+        self.tensor = torch.tensor(idx, dtype=torch.long, device=device)
+        runs: list[tuple[int, int]] = []
+        for i in idx:
+            if runs and runs[-1][0] + runs[-1][1] == i:
+                runs[-1] = (runs[-1][0], runs[-1][1] + 1)
+            else:
+                runs.append((i, 1))
+        self.runs = runs if len(runs) <= 3 else None
+
+    def numel(self) -> int:
+        return int(self.tensor.numel())
+
+    def take(self, t: Tensor, dim: int) -> Tensor:
+        """t's entries at the indices along dim (a new tensor)."""
+        if self.runs is None:
+            return t.index_select(dim, self.tensor)
+        if len(self.runs) == 1:
+            return t.narrow(dim, *self.runs[0]).clone()
+        return torch.cat([t.narrow(dim, a, n) for a, n in self.runs], dim)
+
+    def take_into(self, dst: Tensor, dim: int, src: Tensor) -> None:
+        """dst = src's entries at the indices along dim, written into dst."""
+        if self.runs is None:
+            dst.copy_(src.index_select(dim, self.tensor))
+            return
+        off = 0
+        for a, n in self.runs:
+            dst.narrow(dim, off, n).copy_(src.narrow(dim, a, n))
+            off += n
+
+    def put(self, dst: Tensor, dim: int, src: Tensor) -> None:
+        """dst[..., idx, ...] = src along dim, in place."""
+        if self.runs is None:
+            dst.index_copy_(dim, self.tensor, src)
+            return
+        off = 0
+        for a, n in self.runs:
+            dst.narrow(dim, a, n).copy_(src.narrow(dim, off, n))
+            off += n
+
+
 @dataclass(frozen=True)
 class Elimination:
     """The rows eliminated first (see the module docstring), from a problem's sparsity.
@@ -60,13 +105,13 @@ class Elimination:
     z_l (nL,), z_r: their slack numbers (of the ni); ne_r: equality rows kept (all of them)
     """
 
-    rows_l: Tensor
-    rows_r: Tensor
-    cur_col: Tensor
-    prev_col: Tensor
-    prev_pos: Tensor
-    z_l: Tensor
-    z_r: Tensor
+    rows_l: _Index
+    rows_r: _Index
+    cur_col: _Index
+    prev_col: _Index
+    prev_pos: _Index
+    z_l: _Index
+    z_r: _Index
     ne_r: int
 
 
@@ -107,8 +152,8 @@ def plan_elimination(
         return None
     rows_r = [r for r in range(m) if r not in set(rows_l)]
 
-    def t(v: list[int]) -> Tensor:
-        return torch.tensor(v, dtype=torch.long, device=device)
+    def t(v: list[int]) -> _Index:
+        return _Index(v, device)
 
     return Elimination(
         rows_l=t(rows_l),
@@ -258,9 +303,9 @@ class StructuredFactor:
             assert self.jc is not None and self.jpp is not None and self.jcp is not None
             a, b, d = self.a[:, s, :, None], self.b[:, s, :, None], self.d[:, s, :, None]
             jc, jpp, jcp = self.jc[:, s], self.jpp[:, s], self.jcp[:, s]
-            sl = rs.index_select(2, e.rows_l) / d  # A_LL^{-1} r_L, (T, M, nL, K)
+            sl = e.rows_l.take(rs, 2) / d  # A_LL^{-1} r_L, (T, M, nL, K)
             bs = b * sl
-            rhs = rs.index_select(2, e.rows_r)
+            rhs = e.rows_r.take(rs, 2)
             rhs -= jc @ (a * sl)
             rhs -= jpp @ bs
             rhs[:-1] -= jcp[:-1] @ bs[1:]
@@ -269,8 +314,8 @@ class StructuredFactor:
             back[1:] += jcp[:-1].transpose(-1, -2) @ wr[:-1]
             wl = sl - (a * (jc.transpose(-1, -2) @ wr) + b * back) / d
             o = out[:, s]
-            o.index_copy_(2, e.rows_r, wr)
-            o.index_copy_(2, e.rows_l, wl)
+            e.rows_r.put(o, 2, wr)
+            e.rows_l.put(o, 2, wl)
 
         _run_split(part, r.shape[1], self.workers)
         return out
@@ -307,9 +352,9 @@ def _reduce(
     T, M, _, nv = cur.shape
     p = prev.shape[-1]
     nr = int(e.rows_r.numel())
-    a = cur[:, :, e.rows_l, e.cur_col]  # (T, M, nL)
-    b = prev[:, :, e.rows_l, e.prev_pos]
-    zl = jac.z.index_select(-1, e.z_l)
+    a = cur[:, :, e.rows_l.tensor, e.cur_col.tensor]  # (T, M, nL)
+    b = prev[:, :, e.rows_l.tensor, e.prev_pos.tensor]
+    zl = e.z_l.take(jac.z, -1)
     a2, b2 = a.square(), b.square()
     d = a2 + b2 + zl.square() + reg
     db = d - b2
@@ -317,23 +362,23 @@ def _reduce(
     f21 = -(a * b) / (d * db).sqrt()
     f22 = ((d - a2 - b2) / db).sqrt()
     joint = (ws if ws is not None else Workspace()).get("jacobian_rest", (T, M, nr, nv + p), cur)
-    if jac.joint is not None:
-        torch.index_select(jac.joint, 2, e.rows_r, out=joint)
-    else:
-        torch.index_select(cur, 2, e.rows_r, out=joint[..., :nv])
-        torch.index_select(prev, 2, e.rows_r, out=joint[..., nv:])
     cur_r, prev_r = joint[..., :nv], joint[..., nv:]
-    jc = cur_r.index_select(-1, e.cur_col)  # (T, M, nR, nL), copies of the original entries
-    jpp = prev_r.index_select(-1, e.prev_pos)
-    jcp = cur_r.index_select(-1, e.prev_col)
-    prev_r.index_copy_(-1, e.prev_pos, jpp * f11[:, :, None] + jc * f21[:, :, None])
-    cur_r.index_copy_(-1, e.cur_col, jc * f22[:, :, None])
+    if jac.joint is not None:
+        e.rows_r.take_into(joint, 2, jac.joint)
+    else:
+        e.rows_r.take_into(cur_r, 2, cur)
+        e.rows_r.take_into(prev_r, 2, prev)
+    jc = e.cur_col.take(cur_r, -1)  # (T, M, nR, nL), copies of the original entries
+    jpp = e.prev_pos.take(prev_r, -1)
+    jcp = e.prev_col.take(cur_r, -1)
+    e.prev_pos.put(prev_r, -1, jpp * f11[:, :, None] + jc * f21[:, :, None])
+    e.cur_col.put(cur_r, -1, jc * f22[:, :, None])
     if T > 1:
-        cur_r[:-1].index_copy_(-1, e.prev_col, jcp[:-1] * f11[1:, :, None])
+        e.prev_col.put(cur_r[:-1], -1, jcp[:-1] * f11[1:, :, None])
     rest = KnotJacobian(
         cur=cur_r,
         prev=prev_r,
-        z=jac.z.index_select(-1, e.z_r),
+        z=e.z_r.take(jac.z, -1),
         ne=e.ne_r,
         prev_cols=jac.prev_cols,
         joint=joint,

@@ -312,9 +312,9 @@ class ModeConstraints:
         k = self.facets.shape[0]
         q_contact = set().union(*(q(f) for f in ci)) if nc else set()
         # equalities
-        for j, f in enumerate(ci):
+        for f in ci:
             add(1, o | q(f))  # contact
-        for j, f in enumerate(ci):
+        for f in ci:
             add(2, o | q(f), o | q(f))  # rolling
         if nc:
             add(3, span(lay.forces) | span(lay.env_force))  # force_balance

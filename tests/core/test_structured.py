@@ -101,7 +101,11 @@ def test_structured_solve_and_projection_equal_dense_in_every_mode(bits) -> None
         jac = _jacobian(s, problem, x, h)
         elim = plan_elimination(problem.sparsity, s._prev_columns, problem.num_eq, s.device)
         # the joint limits of the contact fingers' joints, 4 per finger (none in the pregrasp)
-        assert (elim is None) if bits == (0, 0, 0) else (elim is not None and elim.rows_l.numel() == 4 * sum(bits))
+        assert (
+            (elim is None)
+            if bits == (0, 0, 0)
+            else (elim is not None and elim.rows_l.numel() == 4 * sum(bits))
+        )
         dense = factor_gram(jac, s.reg)
         struct = factor_structured(jac, elim, s.reg)
         g = torch.Generator().manual_seed(2)
@@ -120,7 +124,9 @@ def test_short_horizons_equal_dense(horizon: int) -> None:
     s = _solver("structured")
     jac = _jacobian(s, problem, _particles(problem))
     elim = plan_elimination(problem.sparsity, s._prev_columns, problem.num_eq, s.device)
-    r = torch.randn(horizon, jac.cur.shape[1], jac.rows, 2, generator=torch.Generator().manual_seed(0), dtype=F64)
+    r = torch.randn(
+        horizon, jac.cur.shape[1], jac.rows, 2, generator=torch.Generator().manual_seed(0), dtype=F64
+    )
     _close(factor_structured(jac, elim, s.reg).solve(r), factor_gram(jac, s.reg).solve(r), f"T = {horizon}")
 
 
