@@ -40,9 +40,9 @@ linalg_dtype: float64
 # Ours (issue 19): how A = dC dC^T + reg I is factorised and solved. dense: block Cholesky of
 # the full per-knot blocks (the reference). structured: from the problem's declared sparsity
 # (``sparsity``), the rows whose part of A is diagonal (joint_limits) are eliminated first
-# (Schur complement), the rest is factorised by the same block Cholesky, and the solves run
-# the knot-to-knot recursion on the low-rank coupling only. Both give the same step (tests:
-# relative 1e-8 in float64). A problem without a declared sparsity is solved dense.
+# (Schur complement), the rest is factorised by the same block Cholesky (on a GPU the solves
+# run the knot-to-knot recursion on the low-rank coupling only: fewer launches). Both give the
+# same step (tests: relative 1e-8 in float64). Without a declared sparsity nothing is eliminated.
 linalg: dense
 # Debug check (on in the tests): every evaluated Jacobian entry outside the declared sparsity
 # is an error naming the family, knot and column. Costs a pass over the Jacobian per iteration.

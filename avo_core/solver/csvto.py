@@ -433,8 +433,17 @@ class CSVTO:
         workers = self.linalg_workers(jac.cur.shape[1])
         chol: BlockCholesky | StructuredFactor
         if self.linalg == "structured":
+            # The knot recursion is for devices where the count of launches is the cost: on the CPU
+            # (bench/csvto_structured.py) its preparation cost more than its solves saved.
             chol = factor_structured(
-                jac, self._elim, self.reg, self.fallback_factor, self.fallback_tries, workers, ws
+                jac,
+                self._elim,
+                self.reg,
+                self.fallback_factor,
+                self.fallback_tries,
+                workers,
+                ws,
+                recursion=self.device.type != "cpu",
             )
         else:
             chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, ws)

@@ -12,7 +12,7 @@ Same matrix as ``banded`` (read its docstring for the layout), solved in two sta
 
    has I - J_L^T A_LL^{-1} J_L = F F^T block diagonal with one 2 x 2 block per eliminated row
    (on the column pair x_{t-1}[p], x_t[c]), so S = J' J'^T + D_R with J' = J_R F: the same
-   block-bidiagonal shape with fewer rows (49 of 61 on the turn problem), factorised by the
+   block-bidiagonal shape with fewer rows (66 of 78 on the turn problem), factorised by the
    block Cholesky of ``banded``. A solve is then w_R = S^{-1} (r_R - A_RL r_L / d),
    w_L = (r_L - A_LR w_R) / d, with A_RL and A_LR applied through J_R's entries in the
    eliminated columns (no m x m products).
@@ -21,7 +21,9 @@ Same matrix as ``banded`` (read its docstring for the layout), solved in two sta
    y_t = G_t^{-1} (r_t - U_t V_{t-1}^T y_{t-1}) is carried as h_t = V_t^T y_t (p values):
    h_t = V_t^T G_t^{-1} r_t - M_t h_{t-1}, M_t = V_t^T G_t^{-1} U_t, and the backward sweep
    likewise, so each of the T sequential steps is one p x p product; the triangular solves
-   with G_t run once for all knots together.
+   with G_t run once for all knots together. Its preparation (G_t^{-1} U_t, G_t^{-T} V_t) costs
+   more on the CPU than its fewer operations save (bench/csvto_structured.py), so the solver
+   uses it on a GPU only, where the count of kernel launches is the cost.
 
 The result equals the dense path's up to rounding (the tests hold both to a relative 1e-8
 in float64 on every mode of the real problem). The eliminated rows keep the configured
@@ -329,8 +331,14 @@ def factor_structured(
     max_tries: int = 6,
     workers: int = 1,
     ws: Workspace | None = None,
+    recursion: bool = True,
 ) -> StructuredFactor:
-    """Factorise A = dC dC^T + reg I of jac with the eliminated rows ``elim`` taken out first."""
+    """Factorise A = dC dC^T + reg I of jac with the eliminated rows ``elim`` taken out first.
+
+    recursion: solve with the p-dimensional knot recursion (fewer, larger tensor operations: for
+    small batches, where their count is the cost); else with the block sweeps of ``banded``
+    (no preparation: for large batches, where the flops are).
+    """
     if elim is None:
         rest = jac
         parts: dict[str, Tensor] = {}
@@ -338,7 +346,7 @@ def factor_structured(
         rest, parts = _reduce(jac, elim, reg, ws)
     chol = factor_gram(rest, reg, fallback_factor, max_tries, workers, ws)
     chol.workers = workers
-    if rest.low_rank and chol.U is not None:
+    if recursion and rest.low_rank and chol.U is not None:
         return StructuredFactor(_Recursion.of(chol), None, elim, workers=workers, **parts)
     return StructuredFactor(None, chol, elim, workers=workers, **parts)
 

@@ -107,15 +107,16 @@ def test_structured_solve_and_projection_equal_dense_in_every_mode(bits) -> None
             else (elim is not None and elim.rows_l.numel() == 4 * sum(bits))
         )
         dense = factor_gram(jac, s.reg)
-        struct = factor_structured(jac, elim, s.reg)
-        g = torch.Generator().manual_seed(2)
-        T, M, m = jac.horizon, jac.cur.shape[1], jac.rows
-        r = torch.randn(T, M, m, 5, generator=g, dtype=F64)
-        _close(struct.solve(r), dense.solve(r), f"solve, mode {bits}")
-        vx = torch.randn(T, M, problem.knot_dim, 3, generator=g, dtype=F64)
-        vz = torch.randn(T, M, problem.num_ineq, 3, generator=g, dtype=F64)
-        for got, want in zip(project(jac, struct, vx, vz), project(jac, dense, vx, vz), strict=True):
-            _close(got, want, f"projection, mode {bits}")
+        for recursion in (True, False):
+            struct = factor_structured(jac, elim, s.reg, recursion=recursion)
+            g = torch.Generator().manual_seed(2)
+            T, M, m = jac.horizon, jac.cur.shape[1], jac.rows
+            r = torch.randn(T, M, m, 5, generator=g, dtype=F64)
+            _close(struct.solve(r), dense.solve(r), f"solve, mode {bits}")
+            vx = torch.randn(T, M, problem.knot_dim, 3, generator=g, dtype=F64)
+            vz = torch.randn(T, M, problem.num_ineq, 3, generator=g, dtype=F64)
+            for got, want in zip(project(jac, struct, vx, vz), project(jac, dense, vx, vz), strict=True):
+                _close(got, want, f"projection, mode {bits}, recursion {recursion}")
 
 
 @pytest.mark.parametrize("horizon", [1, 2, 3])
@@ -143,6 +144,7 @@ def test_structured_steps_and_solve_equal_dense(bits) -> None:
 
 def test_structured_batched_solve_equals_single_solves() -> None:
     problem = _problem((1, 1, 1), b=3)
+    # min_particles 1: the particles split over two threads
     s = _solver("structured", linalg_threads={"count": 2, "min_particles": 1})
     x0 = _particles(problem, n=3)
     both = s.solve(problem, 3, x0=x0, generators=make_generators([5, 6, 7]))
