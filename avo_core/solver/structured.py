@@ -33,6 +33,7 @@ rest of the rows.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -172,7 +173,7 @@ def plan_elimination(
 def check_sparsity(
     sparsity: Sparsity,
     blocks: tuple[Tensor, Tensor, Tensor, Tensor],
-    names: tuple[list[str] | tuple[str, ...], list[str] | tuple[str, ...]],
+    names: tuple[Sequence[str], Sequence[str]],
 ) -> None:
     """Raise SparsityError naming family, knot and column for the first Jacobian entry outside
     the declared sparsity. blocks: eq_jac_cur, eq_jac_prev, ineq_jac_cur, ineq_jac_prev, each

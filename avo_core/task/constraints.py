@@ -350,15 +350,15 @@ class ModeConstraints:
             for f in range(len(self.mode.fingers)):
                 add(self.links.ns, o | q(f))  # link_clearance
             for pa, pb, ia, _, _ in self.links.pairs:
-                cols = set().union(*(q(p) for p in (pa, pb) if p is not None))
+                cols = set().union(*(q(fi) for fi in (pa, pb) if fi is not None))
                 add(int(ia.shape[0]), cols)  # finger_clearance
         assert len(rows) == self.num_eq + self.num_ineq, (len(rows), self.num_eq, self.num_ineq)
         cur = torch.zeros(len(rows), nv, dtype=torch.bool)
         prev = torch.zeros(len(rows), nv, dtype=torch.bool)
-        for r, (c, p) in enumerate(rows):
-            cur[r, sorted(c)] = True
-            if p:
-                prev[r, sorted(p)] = True
+        for r, (cur_cols, prev_cols) in enumerate(rows):
+            cur[r, sorted(cur_cols)] = True
+            if prev_cols:
+                prev[r, sorted(prev_cols)] = True
         return Sparsity(cur=cur.to(self.device), prev=prev.to(self.device))
 
     def evaluate(self, prev: Tensor, cur: Tensor, last: Tensor, jacobians: bool = True) -> KnotConstraints:
