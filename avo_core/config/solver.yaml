@@ -43,7 +43,7 @@ linalg_dtype: float64
 # (Schur complement), the rest is factorised by the same block Cholesky (on a GPU the solves
 # run the knot-to-knot recursion on the low-rank coupling only: fewer launches). Both give the
 # same step (tests: relative 1e-8 in float64). Without a declared sparsity nothing is eliminated.
-linalg: dense
+linalg: dense  # structured measured no faster on the CPU yet (bench/csvto_structured_2cores.json)
 # Debug check (on in the tests): every evaluated Jacobian entry outside the declared sparsity
 # is an error naming the family, knot and column. Costs a pass over the Jacobian per iteration.
 check_sparsity: false
