@@ -32,6 +32,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
@@ -290,7 +291,12 @@ def serve(fd: int) -> int:
     finally:
         driver.stop()
         if node_gone:  # nobody reads the driver's log any more: say it on the node's (inherited) stderr
-            servos = None if emulator is None else ("on" if emulator.servo_on else "off")
+            servos = None
+            if emulator is not None:  # the servo-off frame reaches the emulated hand on its receive thread
+                end = time.monotonic() + 1.0
+                while emulator.servo_on and time.monotonic() < end:
+                    time.sleep(0.01)
+                servos = "on" if emulator.servo_on else "off"
             hand = "" if servos is None else f"; the emulated hand's servos: {servos}"
             sys.stderr.write(
                 f"[loop] [fault] the driver node is gone (its socket closed): servos switched off{hand}\n"
