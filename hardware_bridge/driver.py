@@ -68,8 +68,8 @@ from typing import Any
 import can
 import numpy as np
 
+from avo_core.robots.command_policy import CommandResult, check_joint_command
 from hardware_bridge import protocol as P
-from hardware_bridge.checks import CommandResult, check_joint_command
 from hardware_bridge.joints import JOINT_NAMES, N_JOINTS, effort_limits, joint_limits
 from hardware_bridge.rt import GcPolicy, PauseStats
 

@@ -1,7 +1,6 @@
-"""Joint naming and the joint limits the hardware bridges enforce.
+"""The joint limits the hardware bridges enforce (the names are :mod:`avo_core.robots.names`).
 
-Our convention (ARCHITECTURE.md): ``joint_0.0`` .. ``joint_15.0`` = index 0-3, middle 4-7,
-ring 8-11, thumb 12-15. The limits come from the shipped URDF (``avo_core/assets``), the single
+The limits come from the shipped URDF (``avo_core/assets``), the single
 source the robot model (``avo_core.robots.allegro``), the planner and the simulator read too. They
 are read here from its ``<limit>`` elements directly: the robot model's parser imports torch and
 pytorch_kinematics, which made the driver process take 10-20 s to start on a loaded 2-core
@@ -17,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-N_JOINTS = 16
-JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(N_JOINTS))
-JOINT_INDEX: dict[str, int] = {n: i for i, n in enumerate(JOINT_NAMES)}
+from avo_core.robots.names import JOINT_INDEX, JOINT_NAMES, N_JOINTS
+
+__all__ = ["JOINT_INDEX", "JOINT_NAMES", "N_JOINTS", "URDF_PATH", "effort_limits", "joint_limits"]
 
 
 URDF_PATH = Path(str(resources.files("avo_core") / "assets" / "allegro_right.urdf"))

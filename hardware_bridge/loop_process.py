@@ -37,7 +37,7 @@ from typing import Any
 
 import can
 
-from hardware_bridge.checks import CommandResult
+from avo_core.robots.command_policy import CommandResult
 from hardware_bridge.driver import AllegroDriver, DriverState
 from hardware_bridge.emulator import HandEmulator
 

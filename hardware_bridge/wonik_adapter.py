@@ -29,8 +29,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from avo_core.robots.command_policy import check_joint_command
 from avo_rclpy import exit_process, qos, run_node
-from hardware_bridge.checks import check_joint_command
 from hardware_bridge.joints import JOINT_INDEX, JOINT_NAMES, N_JOINTS, joint_limits
 
 # Wonik finger digit -> our finger block (index 0, middle 1, ring 2, thumb 3)

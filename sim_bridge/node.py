@@ -6,11 +6,15 @@ time, best effort), ``/vicon/screwdriver/screwdriver`` (geometry_msgs/TransformS
 ``world`` -> ``vicon/screwdriver/screwdriver``, the screwdriver frame with its origin at the
 pivot, with the configured rate, noise, latency and drop-outs, best effort) and ``/clock``
 (``sim.node.clock_rate`` Hz of sim time). Takes ``/allegroHand_0/joint_cmd`` (position
-targets by name; invalid commands are refused with a logged reason and the last valid
-target is held) and serves ``/sim/reset`` (avo_msgs/srv/ResetSim). Sim time keeps running
-across resets. ``/sim/fault`` (avo_msgs/srv/InjectFault) silences one stream (``mocap``,
-``joint_states``, ``clock``, or ``all``) for a span of sim time while the physics goes on: the
-faults of a lab's graph (a mocap drop-out, a stalled driver, a stopped clock), injected mid-task.
+targets by name) under the hand's command policy (:mod:`avo_core.robots.command_policy`, the
+CAN driver's: any subset of joints, targets beyond the limits or further than
+``hardware.command.max_step`` from the measured position clipped and logged, malformed commands
+refused with a logged reason and the last valid target held; the sim's PD has no velocity
+feed-forward, so a command's velocities are checked and not used) and serves ``/sim/reset``
+(avo_msgs/srv/ResetSim). Sim time keeps running across resets. ``/sim/fault``
+(avo_msgs/srv/InjectFault) silences one stream (``mocap``, ``joint_states``, ``clock``, or
+``all``) for a span of sim time while the physics goes on: the faults of a lab's graph (a mocap
+drop-out, a stalled driver, a stopped clock), injected mid-task.
 
 The physics runs on its own thread at ``sim.node.real_time_factor`` x real time (0: as fast
 as it goes); callbacks run on the executor and share the world under a lock.
@@ -33,9 +37,10 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from avo_core.robots.command_policy import CommandPolicy, CommandResult
+from avo_core.robots.names import JOINT_NAMES
 from avo_rclpy import exit_process, qos, run_node, to_time
-from sim_bridge.env import JOINT_NAMES, InfeasibleStartError, ScrewdriverEnv
-from sim_bridge.joint_command import validate_joint_command
+from sim_bridge.env import InfeasibleStartError, ScrewdriverEnv
 from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
 
 # The streams /sim/fault can silence.
@@ -76,7 +81,7 @@ class SimBridgeNode(Node):
         )
         self._parent, self._child = str(v["parent_frame"]), str(v["child_frame"])
         self._pivot = np.asarray(cfg["scene"]["screwdriver"]["pivot_pos"], dtype=float)
-        self._cmd_cfg = node_cfg["commands"]
+        self.command_policy = CommandPolicy.from_config(cfg)
         topics, depths = ros["topics"], ros["qos"]
         self.js_pub = self.create_publisher(
             JointState, topics["joint_states"], qos(depths["sensor_depth"], False)
@@ -175,22 +180,33 @@ class SimBridgeNode(Node):
 
     # --------------------------------------------------------------------- callbacks
     def _on_cmd(self, msg: JointState) -> None:
+        self.command(msg.name, msg.position, msg.velocity, msg.effort)
+
+    def command(
+        self,
+        names: Sequence[str],
+        positions: Sequence[float],
+        velocities: Sequence[float] = (),
+        efforts: Sequence[float] = (),
+    ) -> CommandResult:
+        """Set position targets of the named joints, as the CAN driver's ``command`` does."""
         with self._lock:
-            check = validate_joint_command(
-                msg.name,
-                msg.position,
-                self.env.q_target,
-                self.env.lower,
-                self.env.upper,
-                require_all=bool(self._cmd_cfg["require_all_joints"]),
-                limit_tolerance=float(self._cmd_cfg["limit_tolerance"]),
+            q, _ = self.env.joint_state()
+            res = self.command_policy.check(
+                names, positions, velocities, efforts, q, self.env.lower, self.env.upper
             )
-            if check.ok:
-                self.env.set_target(check.target)
-                return
-            self.rejected += 1
-            self.last_rejection = check.reason
-        self.get_logger().warning(f"{check.reason}; holding the last valid target")
+            if res.accepted:
+                target = self.env.q_target.copy()
+                target[res.index] = res.position
+                self.env.set_target(target)
+            else:
+                self.rejected += 1
+                self.last_rejection = res.message
+        if not res.accepted:
+            self.get_logger().warning(f"{res.message}; holding the last valid target")
+        elif res.clipped:
+            self.get_logger().warning(res.message)
+        return res
 
     def _on_reset(self, request: ResetSim.Request, response: ResetSim.Response) -> ResetSim.Response:
         with self._lock:

@@ -47,9 +47,26 @@ def default_sections() -> list[str]:
     return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 
 
+# Keys that were moved or removed: a parameter file that still sets one is refused with the key
+# to use instead (dotted old key -> what to do).
+RETIRED_KEYS: dict[str, str] = {
+    "sim.node.commands.require_all_joints": (
+        "the sim bridge follows the hand's command policy (any subset of joints; "
+        "hardware.command.max_step, hardware.command.out_of_range); remove it"
+    ),
+    "ros.sequencer.drop_tilt_rad": (
+        "the drop tilt is sim.drop.max_tilt, one setting for the sim, the evaluation, the demo and "
+        "the sequencer; set that key instead (or ros.sequencer.abort_on_drop: false to let a task "
+        "run on past a drop)"
+    ),
+}
+
+
 def _merge(base: Config, override: Mapping[str, Any], source: str, where: str = "") -> None:
     for key, value in override.items():
         dotted = f"{where}.{key}" if where else str(key)
+        if dotted in RETIRED_KEYS:
+            raise ConfigError(f"{source}: '{dotted}' is no longer a setting: {RETIRED_KEYS[dotted]}")
         if key not in base:
             allowed = ", ".join(sorted(map(str, base))) or "(none)"
             raise ConfigError(f"{source}: unknown key '{dotted}'; allowed here: {allowed}")

@@ -115,6 +115,8 @@ driver:
   nice: 0
 
 command:
+  # The hand's joint-command policy (avo_core/robots/command_policy.py), applied by the CAN driver,
+  # the Wonik adapter and the sim bridge alike. A command may name any subset of the joints.
   # Largest allowed distance (rad) between a commanded target and the measured joint position.
   max_step: 0.25
   # A target beyond a joint limit or further than max_step from the measured position is

@@ -130,8 +130,6 @@ node:
     dropout: 0.0
     dropout_mode: skip
   commands:
-    # A joint_cmd must name all 16 joints (true), or may name a subset, the rest holding
-    # their targets (false).
-    require_all_joints: true
-    # Targets outside the joint limits by more than this (rad) are rejected.
+    # The bridge's joint_cmd follows the hand's command policy (hardware.command). In-process
+    # runs (env.step) refuse targets outside the joint limits by more than this (rad).
     limit_tolerance: 1.0e-6

@@ -1,19 +1,29 @@
-"""Checks every joint command passes before it reaches a hand (CAN driver and Wonik adapter).
+"""The one joint-command policy of the hand, applied by the CAN driver, the Wonik adapter and the
+sim bridge alike (``/allegroHand_0/joint_cmd``: position targets by name).
 
 Refused (nothing changes, the reason says what was wrong): no positions (effort-only commands
-are not supported), unknown or repeated names, length mismatches, NaN/inf. Clipped (or refused
-when ``refuse_out_of_range``), naming joints and amounts: targets beyond the joint limits, and
+are not supported), unknown or repeated names, length mismatches, NaN/inf. A command may name
+any subset of the joints; the others keep their targets. Clipped (or refused when the policy's
+``out_of_range`` is ``refuse``), naming joints and amounts: targets beyond the joint limits, and
 targets further than ``max_step`` from the measured position.
+
+The numbers are ``hardware.command.max_step`` and ``hardware.command.out_of_range``
+(``avo_core/config/hardware.yaml``), read by every bridge: the sim behaves like the hand.
+No ROS, no torch.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from hardware_bridge.joints import JOINT_INDEX
+from avo_core.robots.names import JOINT_INDEX
+
+OUT_OF_RANGE = ("clip", "refuse")
 
 
 @dataclass
@@ -24,6 +34,44 @@ class CommandResult:
     index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (k,) joint indices
     position: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) checked targets, rad
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (k,) target velocities
+
+
+@dataclass(frozen=True)
+class CommandPolicy:
+    """``max_step`` (rad, > 0) and whether an out-of-range target refuses the whole command."""
+
+    max_step: float
+    refuse_out_of_range: bool
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> CommandPolicy:
+        """The policy of a loaded configuration (``cfg["hardware"]["command"]``)."""
+        cmd = cfg["hardware"]["command"]
+        max_step = float(cmd["max_step"])
+        if not (math.isfinite(max_step) and max_step > 0):
+            raise ValueError(f"hardware.command.max_step must be > 0 (rad), got {cmd['max_step']!r}")
+        if cmd["out_of_range"] not in OUT_OF_RANGE:
+            raise ValueError(
+                f"hardware.command.out_of_range is {cmd['out_of_range']!r}; "
+                f"use one of {', '.join(OUT_OF_RANGE)}"
+            )
+        return cls(max_step, cmd["out_of_range"] == "refuse")
+
+    def check(
+        self,
+        names: Sequence[str],
+        positions: Sequence[float],
+        velocities: Sequence[float],
+        efforts: Sequence[float],
+        q_measured: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+    ) -> CommandResult:
+        """Validate a by-name command against the measured positions (16,) and limits (16,)."""
+        return check_joint_command(
+            names, positions, velocities, efforts, q_measured, lower, upper, self.max_step,
+            self.refuse_out_of_range,
+        )  # fmt: skip
 
 
 def check_joint_command(
