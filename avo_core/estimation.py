@@ -8,8 +8,8 @@ tracked body), converted to XYZ Euler angles and unwrapped so the angles are con
 
 Conventions: quaternions are (x, y, z, w); XYZ Euler means R = Rx(phi) Ry(theta) Rz(psi),
 the screwdriver's pivot joints about x, then y, then z (FORMULATION.md section 1).
-The rotation helpers below are numpy twins of ``avo_core.objects.rotations`` (same
-conventions, checked by the tests), so the ROS nodes that use them start without torch.
+The numpy rotation helpers are :mod:`avo_core.objects.rotations_np` (the ROS nodes start
+without torch).
 """
 
 from __future__ import annotations
@@ -21,63 +21,8 @@ from typing import Any
 
 import numpy as np
 
-# Joint order everywhere in the project (index 0-3, middle 4-7, ring 8-11, thumb 12-15).
-JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(16))
-
-
-# ---------------------------------------------------------------------- rotations
-# numpy, per message, mirroring avo_core.objects.rotations (the torch implementation the
-# planner uses; tests check they agree). Kept separate so the ROS nodes start without torch.
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of (..., 4) quaternions (x, y, z, w)."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions (x, y, z, w) -> (..., 3, 3) rotation matrices."""
-    x, y, z, w = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-2,
-    )
-
-
-def quat_to_euler_xyz(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions -> (..., 3) XYZ Euler (phi, theta, psi), R = Rx Ry Rz.
-
-    theta in [-pi/2, pi/2], phi and psi in (-pi, pi].
-    """
-    r = quat_to_matrix(q)
-    theta = np.arcsin(np.clip(r[..., 0, 2], -1.0, 1.0))
-    phi = np.arctan2(-r[..., 1, 2], r[..., 2, 2])
-    psi = np.arctan2(-r[..., 0, 1], r[..., 0, 0])
-    return np.stack([phi, theta, psi], axis=-1)
-
-
-def euler_xyz_to_quat(e: np.ndarray) -> np.ndarray:
-    """(..., 3) XYZ Euler (phi, theta, psi) -> (..., 4) quaternions (x, y, z, w), w >= 0 not enforced."""
-    e = np.asarray(e, dtype=float)
-    half = e / 2.0
-    c, s = np.cos(half), np.sin(half)
-    zeros = np.zeros_like(half[..., 0])
-    qx = np.stack([s[..., 0], zeros, zeros, c[..., 0]], -1)
-    qy = np.stack([zeros, s[..., 1], zeros, c[..., 1]], -1)
-    qz = np.stack([zeros, zeros, s[..., 2], c[..., 2]], -1)
-    return quat_multiply(quat_multiply(qx, qy), qz)
+from avo_core.objects.rotations_np import quat_multiply, quat_to_euler_xyz
+from avo_core.robots.names import JOINT_NAMES
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
@@ -91,12 +36,6 @@ def unwrap_near(angles: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
     if previous is None:
         return angles.copy()
     return previous + wrap_angle(angles - previous)
-
-
-def tilt_from_vertical(q: np.ndarray) -> np.ndarray:
-    """Angle between the body z axis of (..., 4) quaternions and world z, rad."""
-    x, y = np.asarray(q, dtype=float)[..., 0], np.asarray(q, dtype=float)[..., 1]
-    return np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))
 
 
 def quaternion_problem(q: Sequence[float] | np.ndarray, tolerance: float) -> str | None:

@@ -105,7 +105,7 @@ def _graph_trial(planner: dict[str, Any], what: str, solver: dict[str, Any] | No
     from avo_ros.demo import demo_params, run_graph_trial
 
     overrides: dict[str, Any] = {
-        "ros": {"planner": {"budget": "low", "seed": SEED, **planner}, "sequencer": {"drop_tilt_rad": 3.2}},
+        "ros": {"planner": {"budget": "low", "seed": SEED, **planner}, "sequencer": {"abort_on_drop": False}},
         "sim": {"node": {"seed": SEED}},
     }
     if solver is not None:

@@ -299,7 +299,7 @@ class _StateTrack:
         self.max_tilt = 0.0
 
     def on_state(self, msg: Any) -> None:
-        from avo_core.estimation import tilt_from_vertical
+        from avo_core.objects.rotations_np import tilt_from_vertical
 
         self.last = msg
         if not msg.valid or self.since is None or _stamp(msg.header) < self.since:
@@ -321,6 +321,7 @@ def _result(
 
     from avo_core.eval.metrics import angle_difference
     from avo_core.task import task_from_config
+    from avo_core.task.outcome import DropRule
 
     task = task_from_config(cfg)
     last_sub = task.sequence[-1]
@@ -339,8 +340,8 @@ def _result(
             zeta = float(values["subtask_start_yaw"])
     end = events[-1]
     finished = end.event == TaskEvent.FINISHED
-    dropped = any(e.event == TaskEvent.DROPPED for e in events) or states.max_tilt > float(
-        cfg["sim"]["drop"]["max_tilt"]
+    dropped = any(e.event == TaskEvent.DROPPED for e in events) or DropRule.from_config(cfg).tilted(
+        states.max_tilt
     )
     if zeta is None:  # the last sub-task never began (aborted earlier): measure against the start yaw
         zeta = float(states.first_euler[2])

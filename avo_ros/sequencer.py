@@ -4,14 +4,16 @@
   task starts and whenever the sub-task or step changes, and ``/avo/events``
   (avo_msgs/TaskEvent, reliable, transient local, depth 20).
 - Advances on the planner's reports on ``/avo/planner/events`` (protocol in
-  :mod:`avo_ros.sequencing`).
+  :mod:`avo_core.task.sequence`, built from the task file's :class:`avo_core.task.TaskSpec`).
 - Services ``/avo/task/start`` and ``/avo/task/abort`` (std_srvs/Trigger). Start is refused
   while a task runs, when the task file's sequence is malformed (the message says what is
   wrong), or unless the latest ``/avo/state`` is valid and arrived within
   ``start_requires_state_within_s``, or while the hand driver's status
   (``hardware.driver.diagnostics_topic``) says its servos are off (the reason names the fault
   and ``avo hand pdControl``).
-- Safety, while a task runs: a screwdriver tilt above ``drop_tilt_rad`` is a drop; a state
+- Safety, while a task runs: a screwdriver tilt above ``sim.drop.max_tilt`` (the task outcome's
+  one drop setting, :mod:`avo_core.task.outcome`) is a drop and aborts (unless
+  ``abort_on_drop`` is false: benches that execute every action); a state
   that stays invalid (or stops) for more than ``invalid_grace_s`` aborts; the hand's servos going
   off aborts at once (the ABORTED event's detail says so); no report from the planner for
   ``planner_stall_s`` (steady clock, since the start or its last report: a planner that died or
@@ -41,10 +43,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from avo_core.estimation import JOINT_NAMES, tilt_from_vertical
+from avo_core.objects.rotations_np import tilt_from_vertical
+from avo_core.robots.names import JOINT_NAMES
+from avo_core.task.outcome import DropRule
+from avo_core.task.sequence import Event, EventKind, TaskSequencer
+from avo_core.task.spec import TaskSpecError, task_from_config
 from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
 from avo_ros.common import node_options, now_s
-from avo_ros.sequencing import Event, EventKind, SequenceError, TaskSequencer, read_sequence
 from avo_ros.state_estimator import HAND_STATUS, hand_servo_problem
 
 
@@ -54,7 +59,8 @@ class SequencerNode(Node):
         ros = cfg["ros"]
         scfg = ros["sequencer"]
         self.grace = float(scfg["invalid_grace_s"])
-        self.drop_tilt = float(scfg["drop_tilt_rad"])
+        self.drop = DropRule.from_config(cfg)
+        self.abort_on_drop = bool(scfg["abort_on_drop"])
         self.start_window = float(scfg["start_requires_state_within_s"])
         self.rehold_window = float(scfg["rehold_window_s"])
         self.planner_stall = float(scfg["planner_stall_s"])
@@ -64,12 +70,11 @@ class SequencerNode(Node):
         self.sequence_error: str | None = None
         self.seq: TaskSequencer | None = None
         try:
-            fingers, subtasks = read_sequence(cfg.get("task"))
-            self.seq = TaskSequencer(fingers, subtasks)
+            self.seq = TaskSequencer(task_from_config(cfg))
             self.get_logger().info(
-                "contact sequence: " + ", ".join(f"{s.name} {s.in_contact}" for s in subtasks)
+                "contact sequence: " + ", ".join(f"{s.name} {s.mode.bits}" for s in self.seq.subtasks)
             )
-        except SequenceError as exc:
+        except TaskSpecError as exc:
             # Stay up and say why on every start request instead of crashing the graph.
             self.sequence_error = str(exc)
             self.get_logger().error(f"task file rejected, /avo/task/start will refuse: {exc}")
@@ -134,9 +139,11 @@ class SequencerNode(Node):
         if self.seq is not None and self.seq.running:
             q = msg.object_orientation
             tilt = float(tilt_from_vertical(np.array([q.x, q.y, q.z, q.w])))
-            if tilt > self.drop_tilt:
+            if self.abort_on_drop and self.drop.tilted(tilt):
                 self._abort(
-                    f"screwdriver dropped: tilt {tilt:.3f} rad > {self.drop_tilt:.3f} rad", dropped=True
+                    f"screwdriver dropped: tilt {tilt:.3f} rad > sim.drop.max_tilt "
+                    f"{self.drop.max_tilt:.3f} rad",
+                    dropped=True,
                 )
 
     def _on_hand_status(self, msg: DiagnosticArray) -> None:

@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from avo_ros.sequencing import EventKind
+from avo_core.task.sequence import EventKind
 from avo_ros.tools import Interrupted, Tool, ToolError, tool
 
 ENDS = (EventKind.FINISHED, EventKind.ABORTED)

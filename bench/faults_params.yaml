@@ -9,4 +9,4 @@ task:
     - {name: regrasp, mode: [1, 0, 0], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
     - {name: turn, mode: [1, 1, 1], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5707963267948966}}
 ros:
-  sequencer: {drop_tilt_rad: 3.2, planner_stall_s: 60.0}
+  sequencer: {abort_on_drop: false, planner_stall_s: 60.0}

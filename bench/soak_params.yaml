@@ -8,4 +8,4 @@ task:
 ros:
   planner: {method: avo, action_duration_s: 0.3}
   # 60 s: on the loaded 2-core machine a first solve went past the shipped 30 s
-  sequencer: {drop_tilt_rad: 3.2, planner_stall_s: 60.0}
+  sequencer: {abort_on_drop: false, planner_stall_s: 60.0}

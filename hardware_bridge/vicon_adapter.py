@@ -39,23 +39,8 @@ from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.context import Context
 from rclpy.node import Node
 
-from avo_core.estimation import quat_multiply
+from avo_core.objects.rotations_np import quat_angle, quat_conjugate, quat_multiply, quat_rotate
 from avo_rclpy import exit_process, qos, run_node, to_time
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([-1.0, -1.0, -1.0, 1.0])
-
-
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
-    vq = np.concatenate([v, np.zeros(v.shape[:-1] + (1,))], axis=-1)
-    return quat_multiply(quat_multiply(q, vq), quat_conj(q))[..., :3]
-
-
-def quat_angle(a: np.ndarray, b: np.ndarray) -> float:
-    """Rotation angle (rad) between two unit quaternions (sign-invariant)."""
-    return 2.0 * math.acos(min(1.0, abs(float(np.dot(a, b)))))
 
 
 @dataclass
@@ -90,7 +75,7 @@ class MocapFilter:
         return quat_rotate(self.q_cal, p) + self.t_cal, quat_multiply(self.q_cal, q)
 
     def to_mocap(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        inv = quat_conj(self.q_cal)
+        inv = quat_conjugate(self.q_cal)
         return quat_rotate(inv, p - self.t_cal), quat_multiply(inv, q)
 
     def age(self, now: float) -> float:

@@ -45,11 +45,12 @@ import pybullet as p
 import torch
 
 import avo_core
+from avo_core.objects.rotations_np import tilt_from_euler
 from avo_core.objects.screwdriver import Screwdriver
+from avo_core.robots.names import FINGERS, JOINT_NAMES
 from avo_core.robots.urdf_gen import allegro_urdf, screwdriver_urdf
+from avo_core.task.outcome import DropRule
 
-FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")
-JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(16))
 OBJECT_JOINTS: tuple[str, ...] = ("pivot_x", "pivot_y", "pivot_z")
 CAP_JOINT = "cap_joint"
 ASSETS_DIR = Path(avo_core.__file__).resolve().parent / "assets"
@@ -147,16 +148,16 @@ class SimState:
 
 def tilt_of(euler: np.ndarray) -> float:
     """Angle (rad) between the screwdriver axis and the world z axis for XYZ Euler angles."""
-    c = math.cos(float(euler[0])) * math.cos(float(euler[1]))
-    return math.acos(max(-1.0, min(1.0, c)))
+    return float(tilt_from_euler(euler))
 
 
 def drop_check(obs: Observation, cfg: dict[str, Any]) -> bool:
     """FORMULATION section 9: dropped if the tilt ever exceeded the limit or, at the end of a
-    task, a grasp fingertip is farther than ``sim.drop.max_fingertip_distance`` from the surface."""
+    task, a grasp fingertip is farther than ``sim.drop.max_fingertip_distance`` from the surface
+    (:class:`avo_core.task.outcome.DropRule`)."""
     fingers = cfg["sim"]["reset"]["grasp_fingers"]
     dist = np.array([obs.fingertip_distance[FINGERS.index(f)] for f in fingers])
-    return bool(obs.dropped or np.any(dist > cfg["sim"]["drop"]["max_fingertip_distance"]))
+    return bool(DropRule.from_config(cfg).dropped(np.asarray(obs.max_tilt), dist))
 
 
 class ScrewdriverEnv:
@@ -580,7 +581,7 @@ class ScrewdriverEnv:
             contact_normal=normal,
             tilt=tilt,
             max_tilt=self.max_tilt,
-            dropped=bool(self.max_tilt > float(self.cfg["sim"]["drop"]["max_tilt"])),
+            dropped=bool(DropRule.from_config(self.cfg).tilted(self.max_tilt)),
             max_link_penetration=self.max_link_penetration,
             max_link_penetration_link=self.max_link_penetration_link,
         )

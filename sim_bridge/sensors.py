@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from avo_core.objects.rotations_np import quat_multiply, rotvec_to_quat
+
 
 class RateSampler:
     """Instants ``k / rate`` (k = 1, 2, ...) of a fixed-rate stream, handed out as time advances."""
@@ -44,28 +46,6 @@ def interpolate(t0: float, x0: np.ndarray, t1: float, x1: np.ndarray, t: float) 
         return x1.copy()
     s = min(1.0, max(0.0, (t - t0) / (t1 - t0)))
     return x0 + s * (x1 - x0)
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
-    )
-
-
-def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
-    """Quaternion xyzw of the rotation vector ``v`` (3,)."""
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.array([0.0, 0.0, 0.0, 1.0])
-    axis = v / angle
-    return np.concatenate([axis * math.sin(angle / 2), [math.cos(angle / 2)]])
 
 
 @dataclass
@@ -128,7 +108,7 @@ class ViconEmulator:
             if self.position_noise > 0:
                 pos = pos + self.rng.normal(0.0, self.position_noise, 3)
             if self.rotation_noise > 0:
-                q = _quat_mul(rotvec_to_quat(self.rng.normal(0.0, self.rotation_noise, 3)), q)
+                q = quat_multiply(rotvec_to_quat(self.rng.normal(0.0, self.rotation_noise, 3)), q)
                 q /= np.linalg.norm(q)
             self._queue.append(MocapFrame(stamp, stamp + self.latency, pos, q))
 

@@ -70,8 +70,9 @@ sequencer:
   # first `make demo` on a fresh 2-core clone, whose graph paused its state stream for 2 s while
   # the planner's first solve started.
   invalid_grace_s: 3.0
-  # Screwdriver axis tilt from vertical above this is a drop (FORMULATION.md section 9).
-  drop_tilt_rad: 0.5
+  # A screwdriver tilt above sim.drop.max_tilt (the one drop setting) aborts the task as a drop;
+  # false lets it run on (benches that execute every action).
+  abort_on_drop: true
   # Period of the watchdog that checks the state's age and validity during a task.
   check_period_s: 0.05
   # /avo/task/start is refused unless a valid state arrived within this many seconds.

@@ -60,14 +60,14 @@ from avo_core.data.dataset import (
     write_shard,
 )
 from avo_core.eval.runner import BatchedEnvironment, BatchOutcome, Method, run_batch
+from avo_core.objects.rotations_np import tilt_from_euler
+from avo_core.robots.names import FINGER_INDEX
 from avo_core.task import TaskSpec, task_from_config
 from avo_core.task.spec import TaskSpecError
 
 EnvFactory = Callable[[Mapping[str, Any], int], AbstractContextManager[BatchedEnvironment]]
 # (actions just executed, summed over the shard's worlds) -> None
 ProgressFn = Callable[[int], None]
-
-FINGER_INDEX = {"index": 0, "middle": 1, "ring": 2, "thumb": 3}
 
 
 class CollectError(ValueError):
@@ -146,7 +146,7 @@ class _RecordingEnv:
     def _keep(self, obs: Any) -> Any:
         e = np.asarray(obs.object_euler, dtype=np.float64)
         self.tip_distance.append(np.asarray(obs.fingertip_distance, dtype=np.float64).copy())
-        self.tilt.append(np.arccos(np.clip(np.cos(e[:, 0]) * np.cos(e[:, 1]), -1.0, 1.0)))
+        self.tilt.append(tilt_from_euler(e))
         return obs
 
     def reset(self, seeds: Sequence[int]) -> Any:

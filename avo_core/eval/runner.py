@@ -16,13 +16,13 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from avo_core.eval.metrics import angle_difference, degrees, is_dropped
+from avo_core.eval.metrics import angle_difference, degrees
 from avo_core.grasp import press_offsets
 from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
+from avo_core.robots.names import FINGER_INDEX
 from avo_core.solver.problem import Initializer
 from avo_core.task import TaskSpec, planner_state
-
-FINGER_INDEX = {"index": 0, "middle": 1, "ring": 2, "thumb": 3}
+from avo_core.task.outcome import DropRule
 
 
 class BatchedObservationLike(Protocol):
@@ -231,12 +231,7 @@ def run_batch(
     fingers = [FINGER_INDEX[f] for f in task.fingers]
     tips = np.asarray(obs.fingertip_distance)
     max_tilt = np.asarray(obs.max_tilt, dtype=float)
-    drop = is_dropped(
-        torch.as_tensor(max_tilt),
-        torch.as_tensor(tips[:, fingers]),
-        float(cfg["sim"]["drop"]["max_tilt"]),
-        float(cfg["sim"]["drop"]["max_fingertip_distance"]),
-    ).numpy()
+    drop = DropRule.from_config(cfg).dropped(max_tilt, tips[:, fingers])
     actions = sum(len(r.plan_s) for r in records)
     total_plan = sum(sum(r.plan_s) for r in records)
     return BatchOutcome(

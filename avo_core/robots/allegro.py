@@ -28,18 +28,18 @@ import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from torch import Tensor
 
+from avo_core.robots.names import (
+    FINGER_JOINTS,
+    FINGERS,
+    JOINT_NAMES,
+    N_JOINTS,
+    PLANNED_FINGERS,
+    PLANNED_JOINTS,
+    TIP_LINKS,
+)
+
 URDF_PATH: Path = Path(str(resources.files("avo_core") / "assets" / "allegro_right.urdf"))
 
-N_JOINTS = 16
-JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(N_JOINTS))
-FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")
-FINGER_JOINTS: dict[str, tuple[int, int, int, int]] = {
-    name: (4 * f, 4 * f + 1, 4 * f + 2, 4 * f + 3) for f, name in enumerate(FINGERS)
-}
-TIP_LINKS: tuple[str, ...] = tuple(f"{name}_tip" for name in FINGERS)
-PLANNED_FINGERS: tuple[str, ...] = ("index", "middle", "thumb")
-PLANNED_JOINTS: tuple[int, ...] = tuple(i for name in PLANNED_FINGERS for i in FINGER_JOINTS[name])
-RING_JOINTS: tuple[int, ...] = FINGER_JOINTS["ring"]
 ROOT_LINK = "palm_link"
 
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+from avo_core.robots.names import PLANNED_FINGERS
+
 # The planned fingers, in the order of the mode bits (the ring finger is held, never planned).
-FINGERS: tuple[str, ...] = ("index", "middle", "thumb")
+FINGERS: tuple[str, ...] = PLANNED_FINGERS
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import Any
 
 import yaml
 
-from avo_core.robots.allegro import PLANNED_FINGERS
+from avo_core.robots.names import PLANNED_FINGERS
 from avo_core.task.modes import ContactMode
 
 

@@ -12,14 +12,16 @@ from avo_core.estimation import (
     EstimatorConfig,
     Pacer,
     StateFuser,
-    euler_xyz_to_quat,
     map_joint_state,
+    quaternion_problem,
+    unwrap_near,
+)
+from avo_core.objects.rotations_np import (
+    euler_xyz_to_quat,
     quat_multiply,
     quat_to_euler_xyz,
     quat_to_matrix,
-    quaternion_problem,
     tilt_from_vertical,
-    unwrap_near,
 )
 
 angles = st.floats(-3.1, 3.1)

@@ -16,8 +16,9 @@ pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PoseStamped, TransformStamped  # noqa: E402
 
+from avo_core.objects.rotations_np import quat_angle  # noqa: E402
 from avo_rclpy import qos, to_time  # noqa: E402
-from hardware_bridge.vicon_adapter import MocapFilter, ViconAdapterNode, quat_angle  # noqa: E402
+from hardware_bridge.vicon_adapter import MocapFilter, ViconAdapterNode  # noqa: E402
 
 S2 = math.sqrt(0.5)
 CAL = {"mocap_to_world_xyz": [1.0, 2.0, 3.0], "mocap_to_world_quat": [0.0, 0.0, S2, S2]}  # 90 deg about z

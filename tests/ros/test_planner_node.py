@@ -61,7 +61,7 @@ ros:
   # protocol and the topics, so the sequencer's drop abort is off.
   # On a loaded 2-core CI machine the state stream can pause for a second or two while
   # the planner process warms up; the grace before an invalid-state abort is widened too.
-  sequencer: {drop_tilt_rad: 3.2, invalid_grace_s: 5.0}
+  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
 """
 
 

@@ -10,17 +10,18 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from avo_core.config import load_config
-from avo_core.estimation import JOINT_NAMES, euler_xyz_to_quat
+from avo_core.objects.rotations_np import euler_xyz_to_quat
+from avo_core.robots.names import JOINT_NAMES
+from avo_core.task.sequence import EventKind
 from avo_rclpy import latched_qos, reliable_qos
 from avo_ros.sequencer import SequencerNode
-from avo_ros.sequencing import EventKind
 
 pytestmark = pytest.mark.ros
 
 SHORT = [
-    {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4},
-    {"name": "regrasp", "mode": [1, 0, 0], "horizon": 2},
-    {"name": "turn", "mode": [1, 1, 1], "horizon": 2},
+    {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4, "goal": {}},
+    {"name": "regrasp", "mode": [1, 0, 0], "horizon": 2, "goal": {}},
+    {"name": "turn", "mode": [1, 1, 1], "horizon": 2, "goal": {"yaw_offset": -1.5}},
 ]
 
 
@@ -199,7 +200,7 @@ def test_tilt_beyond_limit_is_a_drop(graph) -> None:
     rig.euler = [0.6, 0.0, 0.2]
     assert graph.spin_until(lambda: TaskEvent.ABORTED in rig.kinds() and rig.cmds)
     assert rig.kinds()[-2:] == [TaskEvent.DROPPED, TaskEvent.ABORTED]
-    assert "tilt 0.600 rad > 0.500 rad" in rig.events[-1].detail
+    assert "tilt 0.600 rad > sim.drop.max_tilt 0.500 rad" in rig.events[-1].detail
 
 
 def test_operator_abort_and_abort_when_idle(graph) -> None:
@@ -264,14 +265,15 @@ def test_a_new_task_drops_the_old_hold(graph) -> None:
 
 def test_unknown_contact_mode_in_task_file_refuses_start_but_stays_up(graph) -> None:
     bad = [
-        {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4},
-        {"name": "turn", "mode": [1, 1], "horizon": 2},
+        {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4, "goal": {}},
+        {"name": "turn", "mode": [1, 1], "horizon": 2, "goal": {}},
     ]
     rig = Rig(graph, task_sequence=bad)
     graph.spin_until(lambda: rig.seqnode.last_state is not None)
     resp = rig.call(rig.start_cli)
     assert not resp.success
-    assert "contact sequence is invalid" in resp.message and "unknown contact mode [1, 1]" in resp.message
+    assert "contact sequence is invalid" in resp.message
+    assert "'sequence[1].mode' must be a list of 3 bits" in resp.message and "got [1, 1]" in resp.message
     assert rig.events == [] and rig.modes == []
 
 

@@ -12,7 +12,8 @@ from geometry_msgs.msg import TransformStamped
 from sensor_msgs.msg import JointState
 
 from avo_core.config import load_config
-from avo_core.estimation import JOINT_NAMES, euler_xyz_to_quat
+from avo_core.objects.rotations_np import euler_xyz_to_quat
+from avo_core.robots.names import JOINT_NAMES
 from avo_rclpy import reliable_qos, sensor_qos
 from avo_ros.state_estimator import StateEstimatorNode
 

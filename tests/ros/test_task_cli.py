@@ -89,7 +89,7 @@ solver:
       turn: {first: 1, online: 1}
 ros:
   planner: {action_duration_s: 0.3}
-  sequencer: {drop_tilt_rad: 3.2, invalid_grace_s: 5.0}
+  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
 """
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate, rotvec_to_quat
+from avo_core.objects.rotations_np import rotvec_to_quat
+from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
 
 DT = 1.0 / 240.0
 

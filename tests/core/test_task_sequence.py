@@ -1,64 +1,48 @@
-"""The sequence state machine and the task-file reader (pure Python, no ROS needed)."""
+"""The contact sequence's state machine, built from the task file's TaskSpec (no ROS, no torch)."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import pytest
 
 from avo_core.config import load_config
-from avo_ros.sequencing import EventKind, SequenceError, SubTaskSpec, TaskSequencer, read_sequence
+from avo_core.task.sequence import EventKind, SequenceError, TaskSequencer, in_contact
+from avo_core.task.spec import task_from_config, task_from_dict
 
 
-def test_reads_the_shipped_task_sequence() -> None:
-    fingers, subtasks = read_sequence(load_config()["task"])
-    assert fingers == ("index", "middle", "thumb")
-    assert [(s.name, s.in_contact) for s in subtasks] == [
+def test_walks_the_shipped_task_sequence() -> None:
+    s = TaskSequencer(task_from_config(load_config()))
+    assert s.fingers == ("index", "middle", "thumb")
+    assert [(sub.name, in_contact(sub)) for sub in s.subtasks] == [
         ("pregrasp", (False, False, False)),
         ("regrasp", (True, False, False)),
         ("turn", (True, True, True)),
     ]
-    assert all(s.horizon >= 1 for s in subtasks)
+    assert all(sub.horizon >= 1 for sub in s.subtasks)
 
 
-@pytest.mark.parametrize(
-    ("task", "match"),
-    [
-        ({"sequence": [{"name": "turn", "mode": [1, 1], "horizon": 12}]}, r"unknown contact mode \[1, 1\]"),
-        (
-            {"sequence": [{"name": "turn", "mode": "sideways", "horizon": 12}]},
-            "unknown contact mode 'sideways'",
-        ),
-        (
-            {"sequence": [{"name": "turn", "mode": {"pinky": 1}, "horizon": 12}]},
-            r"unknown fingers \['pinky'\]",
-        ),
-        ({"sequence": [{"name": "turn", "mode": [1, 2, 1], "horizon": 12}]}, "bits must be 0/1"),
-        (
-            {"sequence": [{"name": "turn", "mode": [1, 1, 1], "horizon": 0}]},
-            r"sequence\[0\] \(turn\).horizon",
-        ),
-        ({"sequence": []}, "non-empty list"),
-        (None, "no task section"),
-    ],
-)
-def test_malformed_sequences_are_rejected_with_the_key(task, match) -> None:
-    with pytest.raises(SequenceError, match=match):
-        read_sequence(task)
-
-
-def test_mode_as_mapping() -> None:
-    _, subs = read_sequence({"sequence": [{"name": "regrasp", "mode": {"index": 1}, "horizon": 3}]})
-    assert subs[0].in_contact == (True, False, False)
+def test_the_sequencer_reads_the_task_file_without_torch() -> None:
+    # The sequencer node walks the sequence only: the task reader and the state machine load no torch.
+    code = (
+        "import sys; from avo_core.config import load_config; "
+        "from avo_core.task.spec import task_from_config; from avo_core.task.sequence import TaskSequencer; "
+        "TaskSequencer(task_from_config(load_config())); "
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 def make() -> TaskSequencer:
-    return TaskSequencer(
-        ("index", "middle", "thumb"),
-        [
-            SubTaskSpec("pregrasp", (False,) * 3, 4),
-            SubTaskSpec("regrasp", (True, False, False), 2),
-            SubTaskSpec("turn", (True,) * 3, 2),
-        ],
-    )
+    task = dict(load_config()["task"])
+    task["sequence"] = [
+        {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4, "goal": {}},
+        {"name": "regrasp", "mode": [1, 0, 0], "horizon": 2, "goal": {}},
+        {"name": "turn", "mode": [1, 1, 1], "horizon": 2, "goal": {"yaw_offset": -1.5}},
+    ]
+    return TaskSequencer(task_from_dict(task, "test task"))
 
 
 def test_walks_the_sequence_on_planner_reports() -> None:

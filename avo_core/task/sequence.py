@@ -1,11 +1,6 @@
-"""The contact-mode sequence as a state machine, without ROS (the sequencer node drives it).
-
-The task YAML (``cfg["task"]``) supplies, and this module relies on, only:
-
-- ``fingers``: list of planned finger names, the bit order (default index, middle, thumb);
-- ``sequence``: non-empty list of sub-tasks, each a mapping with ``name`` (str),
-  ``mode`` (one 0/1 per finger, or a mapping finger -> 0/1) and ``horizon`` (int >= 1).
-  Other keys of an entry (goal, costs, ...) are the planner's and ignored here.
+"""The task's contact sequence as a state machine, built from the task file's :class:`TaskSpec`
+(the one reader of the task file, :mod:`avo_core.task.spec`). No ROS, no torch: the sequencer
+node (``avo_ros.sequencer``) drives it.
 
 Protocol with the planner (``/avo/planner/events``, avo_msgs/TaskEvent, reliable):
 
@@ -26,11 +21,9 @@ STARTED, SUBTASK_SWITCHED, FINISHED (whole task), DROPPED and ABORTED.
 from __future__ import annotations
 
 import enum
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
-DEFAULT_FINGERS = ("index", "middle", "thumb")
+from avo_core.task.spec import SubTask, TaskSpec
 
 
 class EventKind(enum.IntEnum):
@@ -46,14 +39,7 @@ class EventKind(enum.IntEnum):
 
 
 class SequenceError(ValueError):
-    """The task's contact sequence is malformed, or a request does not fit the sequencer's phase."""
-
-
-@dataclass(frozen=True)
-class SubTaskSpec:
-    name: str
-    in_contact: tuple[bool, ...]
-    horizon: int
+    """A request does not fit the sequencer's phase (or the task has no sub-task)."""
 
 
 @dataclass(frozen=True)
@@ -77,75 +63,23 @@ class ModeInfo:
     horizon: int
 
 
-def _bit(value: Any, where: str) -> bool:
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, int) and value in (0, 1):
-        return bool(value)
-    raise SequenceError(f"{where}: contact bits must be 0/1 (or true/false), got {value!r}")
-
-
-def read_sequence(
-    task: Mapping[str, Any] | None, source: str = "task"
-) -> tuple[tuple[str, ...], list[SubTaskSpec]]:
-    """(finger names, sub-tasks) from the task section; raises SequenceError naming the key."""
-    if not isinstance(task, Mapping):
-        raise SequenceError(f"{source}: no task section (expected a mapping with 'fingers' and 'sequence')")
-    fingers = task.get("fingers", list(DEFAULT_FINGERS))
-    if not isinstance(fingers, Sequence) or isinstance(fingers, str) or not fingers:
-        raise SequenceError(f"{source}.fingers: expected a non-empty list of finger names, got {fingers!r}")
-    if not all(isinstance(f, str) for f in fingers) or len(set(fingers)) != len(fingers):
-        raise SequenceError(f"{source}.fingers: names must be distinct strings, got {list(fingers)!r}")
-    fingers = tuple(fingers)
-    seq = task.get("sequence")
-    if not isinstance(seq, Sequence) or isinstance(seq, str) or not seq:
-        raise SequenceError(f"{source}.sequence: expected a non-empty list of sub-tasks, got {seq!r}")
-    out: list[SubTaskSpec] = []
-    for i, entry in enumerate(seq):
-        where = f"{source}.sequence[{i}]"
-        if not isinstance(entry, Mapping):
-            raise SequenceError(f"{where}: expected a mapping with name, mode, horizon; got {entry!r}")
-        name = entry.get("name")
-        if not isinstance(name, str) or not name:
-            raise SequenceError(f"{where}.name: expected a sub-task name, got {name!r}")
-        where = f"{source}.sequence[{i}] ({name})"
-        mode = entry.get("mode")
-        if isinstance(mode, Mapping):
-            unknown = sorted(set(map(str, mode)) - set(fingers))
-            if unknown:
-                raise SequenceError(
-                    f"{where}.mode: unknown fingers {unknown}; the fingers are {list(fingers)}"
-                )
-            bits = tuple(_bit(mode.get(f, 0), f"{where}.mode.{f}") for f in fingers)
-        elif isinstance(mode, Sequence) and not isinstance(mode, str):
-            if len(mode) != len(fingers):
-                raise SequenceError(
-                    f"{where}.mode: unknown contact mode {list(mode)!r}: needs one bit per finger "
-                    f"{list(fingers)} ({len(fingers)} bits)"
-                )
-            bits = tuple(_bit(b, f"{where}.mode") for b in mode)
-        else:
-            raise SequenceError(
-                f"{where}.mode: unknown contact mode {mode!r}; give one 0/1 bit per finger {list(fingers)}"
-            )
-        horizon = entry.get("horizon")
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise SequenceError(f"{where}.horizon: expected an integer >= 1, got {horizon!r}")
-        out.append(SubTaskSpec(name, bits, horizon))
-    names = [s.name for s in out]
-    if len(set(names)) != len(names):
-        raise SequenceError(f"{source}.sequence: sub-task names repeat: {names}")
-    return fingers, out
+def in_contact(sub: SubTask) -> tuple[bool, ...]:
+    """The sub-task's contact bits as booleans, one per planned finger of the task."""
+    return tuple(bool(b) for b in sub.mode.bits)
 
 
 class TaskSequencer:
-    """Phases: idle -> running -> finished | aborted (-> running again on the next start)."""
+    """The contact sequence of ``task`` as a state machine.
 
-    def __init__(self, fingers: Sequence[str], subtasks: Sequence[SubTaskSpec]) -> None:
-        if not subtasks:
-            raise SequenceError("the contact sequence is empty")
-        self.fingers = tuple(fingers)
-        self.subtasks = list(subtasks)
+    Phases: idle -> running -> finished | aborted (-> running again on the next start).
+    """
+
+    def __init__(self, task: TaskSpec) -> None:
+        if not task.sequence:
+            raise SequenceError(f"{task.source}: the contact sequence is empty")
+        self.task = task
+        self.fingers = tuple(task.fingers)
+        self.subtasks: tuple[SubTask, ...] = tuple(task.sequence)
         self.phase = "idle"
         self.index = 0
         self.step = 0
@@ -155,13 +89,13 @@ class TaskSequencer:
         return self.phase == "running"
 
     @property
-    def current(self) -> SubTaskSpec:
+    def current(self) -> SubTask:
         return self.subtasks[self.index]
 
     def mode(self) -> ModeInfo:
         s = self.current
         return ModeInfo(
-            self.fingers, s.in_contact, s.name, self.index, self.step, max(s.horizon - self.step, 0)
+            self.fingers, in_contact(s), s.name, self.index, self.step, max(s.horizon - self.step, 0)
         )
 
     def _event(self, kind: EventKind, detail: str = "") -> Event:
