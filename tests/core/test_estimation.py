@@ -193,3 +193,14 @@ def test_pacer_keeps_the_average_rate_and_restarts_after_a_pause() -> None:
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="rate must be > 0"):
             Pacer(bad)
+
+
+@settings(max_examples=100, deadline=None)
+@given(angles, pitch, angles)
+def test_the_two_tilts_agree(phi, theta, psi) -> None:
+    # tilt from XYZ Euler angles (the sim, the runner, the dataset) and from the quaternion (the nodes)
+    from avo_core.objects.rotations_np import tilt_from_euler
+
+    e = np.array([phi, theta, psi])
+    from_quat = float(tilt_from_vertical(euler_xyz_to_quat(e)))
+    assert float(tilt_from_euler(e)) == pytest.approx(from_quat, abs=1e-7)

@@ -94,10 +94,10 @@ def test_topics_rates_and_commands(graph):
     assert all(t - math.floor(t * 100 + 1e-6) / 100 < dt for t in ticks)
 
     held = bridge.env.q_target.copy()
-    bad = JointState(name=list(JOINT_NAMES[:12]), position=[0.1] * 12)
+    bad = JointState(name=list(JOINT_NAMES[:12]) + ["ah_joint00"], position=[0.1] * 13)
     cmd.publish(bad)
     assert spin_until(lambda: bridge.rejected == 1)
-    assert "12 names, expected 16" in bridge.last_rejection
+    assert "unknown joint names ['ah_joint00']" in bridge.last_rejection
     cmd.publish(JointState(name=list(JOINT_NAMES), position=[float("nan")] * 16))
     assert spin_until(lambda: bridge.rejected == 2)
     assert np.array_equal(bridge.env.q_target, held)
