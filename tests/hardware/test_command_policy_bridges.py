@@ -3,6 +3,8 @@ command from the same measured positions (out of range, too large a step, a subs
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -33,8 +35,18 @@ def _outcome(res) -> tuple:
     return res.accepted, res.message, list(res.clipped), res.index.tolist(), res.position.tolist()
 
 
-def test_same_command_same_result_on_the_sim_bridge_and_the_can_driver(sim_bridge, rig) -> None:
-    # (the sim first: its reset is CPU-heavy and would starve a running driver on a loaded machine)
+def test_same_command_same_result_on_the_sim_bridge_and_the_can_driver(sim_bridge, rig_factory) -> None:
+    # The sim first: its reset is CPU-heavy and would starve a running driver on a loaded machine.
+    # A start-up that saw no reports in time (a loaded machine) latches a fault: re-armed, as on a hand.
+    rig = rig_factory(start_driver=False)
+    rig.driver.start()
+    end = time.monotonic() + 30.0
+    while rig.driver.mode != "enabled" and time.monotonic() < end:
+        time.sleep(0.3)
+        if rig.driver.mode == "fault":
+            rig.driver.lib_cmd("pdControl")
+    assert rig.driver.mode == "enabled", rig.driver.fault
+    time.sleep(0.3)  # the filtered position settles on the resting hand
     drv, env = rig.driver, sim_bridge.env
     q = drv.state().q_measured  # the emulated hand at rest, servos on, holding its start position
     env.reset_to(q)  # the sim's hand at the same measured positions
