@@ -28,15 +28,15 @@ import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from torch import Tensor
 
-from avo_core.robots.names import (
-    FINGER_JOINTS,
-    FINGERS,
-    JOINT_NAMES,
-    N_JOINTS,
-    PLANNED_FINGERS,
-    PLANNED_JOINTS,
-    TIP_LINKS,
-)
+# The hand's names and orders live in avo_core.robots.names; re-exported for the robot model's users.
+from avo_core.robots.names import FINGER_JOINTS as FINGER_JOINTS
+from avo_core.robots.names import FINGERS as FINGERS
+from avo_core.robots.names import JOINT_NAMES as JOINT_NAMES
+from avo_core.robots.names import N_JOINTS as N_JOINTS
+from avo_core.robots.names import PLANNED_FINGERS as PLANNED_FINGERS
+from avo_core.robots.names import PLANNED_JOINTS as PLANNED_JOINTS
+from avo_core.robots.names import RING_JOINTS as RING_JOINTS
+from avo_core.robots.names import TIP_LINKS as TIP_LINKS
 
 URDF_PATH: Path = Path(str(resources.files("avo_core") / "assets" / "allegro_right.urdf"))
 
