@@ -28,18 +28,18 @@ import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 from torch import Tensor
 
+# The hand's names and orders live in avo_core.robots.names; re-exported for the robot model's users.
+from avo_core.robots.names import FINGER_JOINTS as FINGER_JOINTS
+from avo_core.robots.names import FINGERS as FINGERS
+from avo_core.robots.names import JOINT_NAMES as JOINT_NAMES
+from avo_core.robots.names import N_JOINTS as N_JOINTS
+from avo_core.robots.names import PLANNED_FINGERS as PLANNED_FINGERS
+from avo_core.robots.names import PLANNED_JOINTS as PLANNED_JOINTS
+from avo_core.robots.names import RING_JOINTS as RING_JOINTS
+from avo_core.robots.names import TIP_LINKS as TIP_LINKS
+
 URDF_PATH: Path = Path(str(resources.files("avo_core") / "assets" / "allegro_right.urdf"))
 
-N_JOINTS = 16
-JOINT_NAMES: tuple[str, ...] = tuple(f"joint_{i}.0" for i in range(N_JOINTS))
-FINGERS: tuple[str, ...] = ("index", "middle", "ring", "thumb")
-FINGER_JOINTS: dict[str, tuple[int, int, int, int]] = {
-    name: (4 * f, 4 * f + 1, 4 * f + 2, 4 * f + 3) for f, name in enumerate(FINGERS)
-}
-TIP_LINKS: tuple[str, ...] = tuple(f"{name}_tip" for name in FINGERS)
-PLANNED_FINGERS: tuple[str, ...] = ("index", "middle", "thumb")
-PLANNED_JOINTS: tuple[int, ...] = tuple(i for name in PLANNED_FINGERS for i in FINGER_JOINTS[name])
-RING_JOINTS: tuple[int, ...] = FINGER_JOINTS["ring"]
 ROOT_LINK = "palm_link"
 
 
