@@ -1,4 +1,4 @@
-"""Sub-commands of ``avo`` provided by avo_ros: launch, task, topic, bag, demo.
+"""Sub-commands of ``avo`` provided by avo_ros: launch, task, topic, bag, demo, view.
 
 ROS is imported when a command runs, not when ``avo --help`` builds the parser.
 """
@@ -251,6 +251,61 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     register_demo(sub)
     register_faults(sub)
+    register_view(sub)
+
+
+@_guard
+def _view(args: argparse.Namespace) -> int:
+    from avo_ros import tools
+    from avo_ros.view import view
+
+    timeout = args.timeout if args.timeout is not None else tools.discovery_timeout(args.params)
+    return view(_config(args), args.host, args.port, args.mcap, not args.no_server, args.duration, timeout)
+
+
+def register_view(sub: argparse._SubParsersAction) -> None:
+    """``avo view``: the running graph in 3D for Foxglove (websocket and MCAP)."""
+    ros = shipped("ros")  # one read of ros.yaml for the defaults below
+    v = sub.add_parser(
+        "view",
+        help="the running graph in 3D for Foxglove: hand, screwdriver, plans, contact forces (live, MCAP)",
+        description="Run beside a launched graph (sim or hardware): draw the hand's links at the measured "
+        "joints, the screwdriver at its measured pose, the best plan's fingertip paths and every "
+        "particle's, the planned contact forces as arrows, the contact mode and the task events, and "
+        "serve them with the foxglove-sdk on ws://HOST:PORT (in Foxglove: Open connection -> Foxglove "
+        "WebSocket) and, with --mcap FILE, write the same channels into an MCAP file Foxglove opens. "
+        "Ctrl-C or SIGTERM stops it (exit 0).",
+    )
+    v.add_argument(
+        "--host",
+        default=None,
+        help=f"address to serve on (default ros.view.host: {ros['view']['host']})",
+    )
+    v.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help=f"websocket port (default ros.view.port: {ros['view']['port']}; 0 picks a free one)",
+    )
+    v.add_argument(
+        "--mcap", default=None, metavar="FILE", help="also write the scene channels to this new MCAP file"
+    )
+    v.add_argument("--no-server", action="store_true", help="with --mcap: record only, serve no websocket")
+    v.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        help="stop after this many seconds (exit 1 if no /avo/state arrived by then)",
+    )
+    add_params(v, "topic names (ros.topics), QoS depths and ros.view")
+    v.add_argument(
+        "--timeout",
+        type=positive_float,
+        default=None,
+        help="after this many seconds, name the topics that have no publisher yet (default "
+        f"ros.tools.discovery_timeout_s: {ros['tools']['discovery_timeout_s']})",
+    )
+    v.set_defaults(func=_view)
 
 
 def _faults(args: argparse.Namespace) -> int:

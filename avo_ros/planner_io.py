@@ -28,6 +28,7 @@ from avo_core.planner import PlanStep, SubtaskPlanner
 from avo_core.runtime import default_budget, torch_threads
 from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state
 from avo_core.task.spec import SubTask
+from avo_ros.common import float64_field
 from avo_ros.remote_value import RemoteValueCost
 
 DIAGNOSTIC_NAME = "avo_planner"
@@ -212,7 +213,7 @@ def plan_message(
     cfg: dict[str, Any], task: TaskSpec, plan: PlanStep, subtask: str, step: int, stamp: Time, dt: float
 ) -> Plan:
     """``/avo/plan``: the best particle's joints (a trajectory, knots ``dt`` apart), object
-    angles and contact forces."""
+    angles and contact forces, and every particle's joints (for viewers)."""
     layout = KnotLayout.of(task.subtask(subtask).mode)
     best = plan.best[0].detach().to(torch.float64).cpu()  # (T, nv)
     q = full_joints(best[:, layout.q], cfg["scene"]["hand"]["ring_hold"]).numpy()  # (T, 16)
@@ -234,6 +235,9 @@ def plan_message(
     for j, finger in enumerate(layout.contact):
         forces[:, finger] = best[:, layout.force(j)].numpy()
     msg.contact_forces = forces.reshape(-1)
+    particles = plan.result.particles[0].detach().to(torch.float64).cpu()  # (N, T, nv)
+    ring = cfg["scene"]["hand"]["ring_hold"]
+    msg.particle_joints = float64_field(full_joints(particles[..., layout.q], ring).numpy())  # (N, T, 16)
     return msg
 
 

@@ -258,3 +258,34 @@ faults:
     - {name: launcher_sigterm, fault: signal, target: SIGTERM, duration_s: 0.0, expect: stopped}
     - {name: launcher_sigint, fault: signal, target: SIGINT, duration_s: 0.0, expect: stopped}
     - {name: launcher_sigkill, fault: signal, target: SIGKILL, duration_s: 0.0, expect: stopped}
+
+view:
+  # `avo view` (avo_ros/view.py, README "Live 3D in Foxglove"): the foxglove-sdk websocket server's
+  # address (ws://host:port; --host/--port override it, port 0 picks a free one).
+  host: 127.0.0.1
+  port: 8765
+  # Scene updates of the measured hand and screwdriver per second at most (/avo/state comes at
+  # estimator.publish_rate_hz; every update is ~25 small messages to each client and the MCAP file).
+  rate_hz: 20.0
+  # Planned contact force arrows: length per newton, shaft and head diameters.
+  force_scale_m_per_n: 0.02
+  arrow_shaft_diameter_m: 0.002
+  arrow_head_diameter_m: 0.005
+  # Line widths of the best plan's fingertip paths and of every particle's.
+  path_width_m: 0.002
+  particle_width_m: 0.0007
+  # Contact-mode marker on each planned fingertip: this times the tip sphere's diameter.
+  contact_marker_scale: 1.25
+  # Height of the caption (sub-task, step, fingers in contact, last event) above the screwdriver.
+  caption_height_m: 0.012
+  colors:
+    best_path: [0.1, 0.8, 0.2, 1.0]
+    particle_path: [0.3, 0.6, 1.0, 0.35]
+    cap_path: [1.0, 0.8, 0.1, 1.0]
+    force: [1.0, 0.2, 0.1, 1.0]
+    in_contact: [0.1, 0.9, 0.2, 0.45]
+    regrasp: [1.0, 0.6, 0.0, 0.45]
+    caption: [1.0, 1.0, 1.0, 1.0]
+    screwdriver_shaft: [0.6, 0.6, 0.6, 1.0]
+    screwdriver_handle: [0.8, 0.1, 0.1, 1.0]
+    screwdriver_cap: [0.1, 0.2, 0.8, 1.0]

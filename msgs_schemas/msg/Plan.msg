@@ -15,3 +15,7 @@ float64[] object_euler
 # Planned contact forces per knot, row-major (knots x fingers x 3), N, world frame; fingers
 # in the order of ContactMode.finger_names.
 float64[] contact_forces
+
+# Planned joint positions of every particle of the solve (the best one included), row-major
+# (particles x knots x 16), rad, ring held: what a viewer draws as the particles' fingertip paths.
+float64[] particle_joints
