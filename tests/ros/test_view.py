@@ -93,12 +93,13 @@ def decoder(encoding: str, schema_name: str, schema: bytes) -> Any:
 
 
 class FoxgloveWsClient:
-    """A Foxglove ws-protocol client: subscribes to every advertised channel, decodes what arrives."""
+    """A Foxglove ws-protocol client (subprotocol foxglove.sdk.v1, the SDK server's): subscribes to every
+    advertised channel, decodes what arrives."""
 
     def __init__(self, url: str) -> None:
         from websockets.sync.client import connect
 
-        self.ws = connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=20, max_size=None)
+        self.ws = connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=20, max_size=None)
         self.channels: dict[int, dict[str, Any]] = {}
         self.subs: dict[int, tuple[str, Any]] = {}
         self.messages: list[tuple[str, int, Any]] = []  # (topic, log time ns, decoded)
@@ -244,7 +245,7 @@ class ViewProcess:
             target=lambda: [self.lines.append(ln.rstrip()) for ln in self.proc.stdout], daemon=True
         ).start()
 
-    def url(self, timeout: float = 60.0) -> str:
+    def url(self, timeout: float = 240.0) -> str:  # the start imports torch: 30 s at load 30
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             for ln in self.lines:
