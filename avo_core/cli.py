@@ -19,7 +19,7 @@ from avo_core import __version__
 
 # The methods of avo_core.eval.experiment's registry (METHODS), named here so that `avo --help`
 # lists them without importing torch (tests/core/test_cli_help.py checks the two agree).
-METHOD_NAMES = ("avo", "single_vf", "to")
+METHOD_NAMES = ("avo", "diffusion_to", "diffusion_to_contact", "hybrid", "single_vf", "to")
 
 
 def shipped(section: str, *keys: str) -> Any:

@@ -6,6 +6,7 @@ import argparse
 
 from avo_core import bench
 from avo_core.data import cli as data_cli
+from avo_core.diffusion import cli as diffusion_cli
 from avo_core.eval import report
 
 
@@ -13,3 +14,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench.register(sub)
     report.register(sub)
     data_cli.register(sub)
+    diffusion_cli.register(sub)

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from avo_core.eval.methods import VALUE_METHODS
+from avo_core.eval.methods import DIFFUSION_METHODS, VALUE_METHODS
 from avo_core.eval.report import SUMMARY_FILE, TRIALS_FILE, read_trials, trial_statistics
 from avo_core.eval.runner import BatchedEnvironment, BatchOutcome, Method, run_batch
 from avo_core.planner import PlanStep
@@ -64,6 +64,7 @@ def _trajectory_optimisation(cfg: Mapping[str, Any], task: TaskSpec) -> Method:
 METHODS: dict[str, MethodBuilder] = {
     "to": _trajectory_optimisation,
     **VALUE_METHODS,
+    **DIFFUSION_METHODS,
 }
 
 

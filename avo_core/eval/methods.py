@@ -127,3 +127,49 @@ def single_vf_method(cfg: Mapping[str, Any], task: TaskSpec) -> Method:
 
 # name -> builder(cfg, task) -> Method, merged into avo_core.eval.experiment.METHODS.
 VALUE_METHODS = {"avo": avo_method, "single_vf": single_vf_method}
+
+
+# ---------------------------------------------------------------- diffusion baselines
+# The paper's Diffusion+T.O., Diffusion+T.O.+Contact Cost and Hybrid (FORMULATION section 8):
+# every sub-task of diffusion.modes starts its particles from the mode's trajectory diffusion
+# model (avo_core.diffusion.planning.DiffusionInitializer); the rest is the same planner.
+
+
+def diffusion_to_method(cfg: Mapping[str, Any], task: TaskSpec) -> Method:
+    """Diffusion+T.O.: diffusion samples as the N initial particles, then CSVTO with J_V = 0."""
+    from avo_core.diffusion.planning import load_initializers
+
+    return Method("diffusion_to", initializers=dict(load_initializers(cfg, task)))
+
+
+def diffusion_to_contact_method(cfg: Mapping[str, Any], task: TaskSpec) -> Method:
+    """Diffusion+T.O.+Contact Cost: plus, in diffusion.contact_cost.subtasks, the distance of the
+    last knot's regrasping fingertips to those of the diffusion samples (object frame)."""
+    from avo_core.diffusion.planning import contact_cost_factory, load_initializers
+
+    inits = load_initializers(cfg, task)
+    ccfg = cfg["diffusion"]["contact_cost"]
+    costs: dict[str, list[ExtraCostFactory]] = {}
+    for sub in ccfg["subtasks"]:
+        if sub not in inits:
+            raise ValueError(
+                f"diffusion.contact_cost.subtasks names '{sub}', which has no diffusion model "
+                f"(diffusion.modes: {', '.join(inits)})"
+            )
+        costs[sub] = [contact_cost_factory(inits[sub], float(ccfg["weight"]))]
+    return Method("diffusion_to_contact", extra_costs=costs, initializers=dict(inits))
+
+
+def hybrid_method(cfg: Mapping[str, Any], task: TaskSpec) -> Method:
+    """Hybrid: the diffusion initialisation plus AVO's J_V (every value mode's ensemble and weights)."""
+    from avo_core.diffusion.planning import load_initializers
+
+    avo = avo_method(cfg, task)
+    return Method("hybrid", extra_costs=avo.extra_costs, initializers=dict(load_initializers(cfg, task)))
+
+
+DIFFUSION_METHODS = {
+    "diffusion_to": diffusion_to_method,
+    "diffusion_to_contact": diffusion_to_contact_method,
+    "hybrid": hybrid_method,
+}

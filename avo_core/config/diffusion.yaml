@@ -1,0 +1,59 @@
+# Trajectory diffusion baselines (FORMULATION.md section 8; the paper's Diffusion+T.O.,
+# Diffusion+T.O.+Contact Cost and Hybrid, after Kumar et al. 2024). Model: avo_core/diffusion/.
+# Read as cfg["diffusion"]. Not part of an evaluation's config hash (EVALUATION_SECTIONS in
+# avo_core/eval/experiment.py covers runner, scene, sim, solver, task, value).
+
+# Knot sizes the model generates: planner state (12 planned joints + screwdriver XYZ Euler)
+# and joint steps dq (12). The forces of the knot vector come from the problem's default
+# particles (the dataset stores none).
+state_dim: 15
+action_dim: 12
+# Standard deviations below this are replaced by it when z-scoring (constant features).
+std_floor: 1.0e-5
+# Trials whose rho = min(|o_T - o_g|^2, value.rho_max) is at most this are "successful" and
+# train the model (the paper's rho_successful 1.0: 2,860 of its 10,000 trials). Dropped trials
+# and failed pregrasps are left out too, and so are value.train.holdout_seeds.
+rho_successful: 1.0
+
+# One model per sub-task that plans with a receding horizon. zeta_dim: 1 conditions on the
+# sub-task's start yaw (as the value function of the turn). checkpoint: absolute, or relative
+# to the working directory or, failing that, to the avo_core package directory; written by
+# `avo train-diffusion --data data/screwdriver --mode MODE --out avo_core/models/diffusion_MODE.pt`.
+modes:
+  regrasp:
+    zeta_dim: 0
+    checkpoint: models/diffusion_regrasp.pt
+  turn:
+    zeta_dim: 1
+    checkpoint: models/diffusion_turn.pt
+
+# Denoiser: an MLP on the flattened z-scored trajectory (H x 27), the condition and a
+# sinusoidal timestep embedding (hidden width 128 in the reference's U-Net; ours is an MLP).
+model:
+  hidden: 256
+  layers: 3
+  time_embedding: 64
+
+# diffusers' schedulers: DDPM for training (the reference's 256 steps), DDIM (eta 0) for
+# sampling in sampling_steps steps; the sampling time counts in the planning time.
+schedule:
+  num_train_timesteps: 256
+  beta_schedule: squaredcos_cap_v2
+  sampling_steps: 16
+
+train:
+  epochs: 400
+  batch_size: 64
+  lr: 1.0e-3
+  weight_decay: 1.0e-4
+  # Fraction of the successful trials held out (by trial) for the held-out loss.
+  val_fraction: 0.1
+  torch_threads: 1
+
+# Diffusion+T.O.+Contact Cost (method diffusion_to_contact): in these sub-tasks, a cost
+# weight * min_k |p_tip,T(x) - p_tip,T(sample k)|^2 over the regrasping fingers' tips at the last
+# knot, in the screwdriver's frame, against the N diffusion samples of the sub-task's first
+# solve (the nearest, so resampling the particles keeps each one's target). Reference w = 1000.
+contact_cost:
+  weight: 1000.0
+  subtasks: [regrasp]
