@@ -96,15 +96,18 @@ def main() -> None:
     ap.add_argument("--data", default=str(ROOT / "data" / "screwdriver"))
     ap.add_argument("--params", default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--modes", nargs="*", default=None, help="sub-tasks of diffusion.modes (default: all)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg = load_config(args.params)
+    if args.modes:
+        cfg["diffusion"]["modes"] = {m: cfg["diffusion"]["modes"][m] for m in args.modes}
     task = task_from_config(cfg)
     inits = load_initializers(cfg, task)
     n = int(cfg["solver"]["num_particles"])
     out: dict[str, Any] = {
         "command": "bench/diffusion_raw_samples.py "
-        + " ".join(f"--{k} {v}" for k, v in vars(args).items() if v is not None and k != "data"),
+        + " ".join(f"--{k} {v}" for k, v in vars(args).items() if v and k != "data"),
         "load_before": os.getloadavg()[0],
         "particles": n,
         "sampling_steps": int(cfg["diffusion"]["schedule"]["sampling_steps"]),
