@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -40,7 +40,7 @@ class PlanStep:
     q_target:   (B, 16) joint targets to send (planned joints q + dq of the first knot, ring held)
     best:       (B, T, nv) best particle of each trial (knot 0 is the action being executed)
     result:     the solver's result (particles, penalties, history, timing)
-    iterations: CSVTO iterations run
+    iterations: CSVTO iterations run (fewer than the budget's when the solve was stopped early)
     plan_s:     wall-clock seconds of this step (problem build + solve)
     step:       0-based step within the sub-task
     extra_cost_s: the part of plan_s spent on the method's extra cost terms (building them for
@@ -54,6 +54,14 @@ class PlanStep:
     plan_s: float
     step: int
     extra_cost_s: float = 0.0
+    # How the action came about: "solved" from the measured state, "prepared" (solved beforehand
+    # from the predicted state and sent as it was) or "corrected" (re-solved from the measured
+    # state, warm-started from the prepared particles); prepare_s: the prepared solve's seconds
+    # (spent while the previous action executed, not in plan_s); stopped_early: the solve ended
+    # before its budget's iterations (an anytime solve stopped at its deadline).
+    source: str = "solved"
+    prepare_s: float = 0.0
+    stopped_early: bool = False
 
 
 class SubtaskPlanner:
@@ -126,6 +134,58 @@ class SubtaskPlanner:
 
     def plan(self, state: Tensor) -> PlanStep:
         """Plan from measured planner states (B, 15) and return the first action."""
+        return self._commit(self._solve(state))
+
+    def prepare(self, predicted: Tensor, stop: Callable[[], bool] | None = None) -> PlanStep:
+        """The next step solved from predicted states (B, 15), not yet taken (:meth:`take`).
+
+        The same solve as :meth:`plan` would make from ``predicted`` (warm start, resampling,
+        budget), stopped early when ``stop()`` turns true (then with fewer iterations). The
+        planner's particles and step are left as they are until the step is taken."""
+        return self._solve(predicted, stop=stop)
+
+    def take(self, prepared: PlanStep, measured: Tensor, correction_iterations: int | None) -> PlanStep:
+        """Execute a prepared step from the measured states (B, 15).
+
+        correction_iterations None: the prepared plan as it is (the action is its first knot's dq
+        applied to the measured joints); else re-solve from ``measured`` with that many
+        iterations, warm-started from the prepared particles. At a sub-task's first step the
+        goal's reference yaw (zeta) becomes the measured one."""
+        if prepared.step != self.step_index:
+            raise RuntimeError(
+                f"prepared step {prepared.step} is not the planner's next step {self.step_index}"
+            )
+        t0 = time.perf_counter()
+        state = measured.to(self.device, self.dtype)
+        if self.step_index == 0:
+            self._zeta = state[:, 14].clone()
+        if correction_iterations is None:
+            return self._commit(
+                replace(
+                    prepared,
+                    q_target=self.action(state, prepared.best),
+                    plan_s=time.perf_counter() - t0,
+                    source="prepared",
+                    prepare_s=prepared.plan_s,
+                )
+            )
+        step = self._solve(state, iterations=correction_iterations, x0=prepared.result.particles)
+        return self._commit(replace(step, source="corrected", prepare_s=prepared.plan_s))
+
+    def predicted_state(self, step: PlanStep, pregrasp: bool = False) -> Tensor:
+        """Planner states (B, 15) the plan of ``step`` predicts once its action has executed: the
+        state of its first knot, or of its last for the pregrasp (which executes only that)."""
+        return step.best[:, -1 if pregrasp else 0, self.layout.state].clone()
+
+    def _solve(
+        self,
+        state: Tensor,
+        stop: Callable[[], bool] | None = None,
+        iterations: int | None = None,
+        x0: Tensor | None = None,
+    ) -> PlanStep:
+        """Solve the planner's next step from planner states (B, 15); iterations and x0 given:
+        a correction solve (no resampling, no initialiser); else the budget's."""
         if self._zeta is None or self._generators is None:
             raise RuntimeError("call begin(state) before plan(state)")
         if self.done:
@@ -145,9 +205,14 @@ class SubtaskPlanner:
         t_extra = time.perf_counter()
         extra = [factory(problem, self.step_index) for factory in self.extra_cost_factories]
         build_extra_s = time.perf_counter() - t_extra
-        first = self._particles is None
-        iterations = self.first_iterations if first else self.online_iterations
-        x0 = None if first else shift_particles(self._particles)  # type: ignore[arg-type]
+        first = self._particles is None and x0 is None
+        if iterations is None:
+            iterations = self.first_iterations if first else self.online_iterations
+            resample = not first
+            if not first:
+                x0 = shift_particles(self._particles)  # type: ignore[arg-type]
+        else:
+            resample = False
         result = self.solver.solve(
             problem,
             iterations,
@@ -155,20 +220,26 @@ class SubtaskPlanner:
             generators=self._generators,
             extra_costs=extra,
             initializer=self.initializer if first else None,
-            resample=not first,
+            resample=resample,
             num_particles=self.num_particles,
+            stop=stop,
         )
-        self._particles = result.particles
+        ran = int(result.history["cost_mean"].shape[0]) - 1
         q_target = self.action(state, result.best)
-        step = PlanStep(
+        return PlanStep(
             q_target=q_target,
             best=result.best,
             result=result,
-            iterations=iterations,
+            iterations=ran,
             plan_s=time.perf_counter() - t0,
             step=self.step_index,
             extra_cost_s=build_extra_s + result.timing["extra"] if extra else 0.0,
+            stopped_early=ran < iterations,
         )
+
+    def _commit(self, step: PlanStep) -> PlanStep:
+        """Take ``step`` as executed: its particles warm-start the next solve."""
+        self._particles = step.result.particles
         self.step_index += 1
         return step
 
@@ -184,3 +255,141 @@ class SubtaskPlanner:
     def clamp(self, q: Tensor) -> Tensor:
         """Joint targets (B, 16) clamped inside the joint limits less the task's margin."""
         return torch.minimum(torch.maximum(q, self._q_lo), self._q_hi)
+
+
+DEADLINE_POLICIES = ("anytime", "hold")
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    """``runner.planner`` (runner.yaml): pipelined planning, its tolerances and deadline policy."""
+
+    enabled: bool
+    joint_tolerance: float
+    object_tolerance: float
+    correction_iterations: int
+    deadline: str
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> PipelineSettings:
+        p = cfg["runner"]["planner"]
+        enabled = p["pipeline"]
+        if not isinstance(enabled, bool):
+            raise ValueError(f"runner.planner.pipeline must be true or false, got {enabled!r}")
+        deadline = str(p["deadline"])
+        if deadline not in DEADLINE_POLICIES:
+            raise ValueError(
+                f"runner.planner.deadline must be one of {', '.join(DEADLINE_POLICIES)}, got '{deadline}'"
+            )
+        tol = {k: float(p[k]) for k in ("tolerance_joint_rad", "tolerance_object_rad")}
+        for key, value in tol.items():
+            if not value >= 0:
+                raise ValueError(f"runner.planner.{key} must be >= 0 (rad), got {value}")
+        corr = p["correction_iterations"]
+        if isinstance(corr, bool) or not float(corr).is_integer() or int(corr) < 0:
+            raise ValueError(f"runner.planner.correction_iterations must be an integer >= 0, got {corr!r}")
+        return cls(
+            enabled=enabled,
+            joint_tolerance=tol["tolerance_joint_rad"],
+            object_tolerance=tol["tolerance_object_rad"],
+            correction_iterations=int(corr),
+            deadline=deadline,
+        )
+
+
+@dataclass
+class PipelineStats:
+    """What the pipeline did: actions sent as prepared, re-solved (corrected) or solved from the
+    measured state (no prediction: the task's first solve, or pipelining off), and prepared
+    solves not done at their deadline."""
+
+    prepared: int = 0
+    corrected: int = 0
+    solved: int = 0
+    deadline_misses: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {
+            "prepared": self.prepared,
+            "corrected": self.corrected,
+            "solved": self.solved,
+            "deadline_misses": self.deadline_misses,
+        }
+
+
+@dataclass
+class Prepared:
+    """A step solved from a predicted state before that state was measured.
+
+    planner: the sub-task planner the step belongs to (the next sub-task's, begun from the
+    prediction, at a sub-task switch); predicted: (B, 15); missed: not done by its deadline."""
+
+    planner: SubtaskPlanner
+    step: PlanStep
+    predicted: Tensor
+    missed: bool
+
+
+class Pipeline:
+    """Pipelined planning over a task, shared by the offline runner and the planner node.
+
+        pipe = Pipeline(PipelineSettings.from_config(cfg))
+        step = pipe.plan(planner, measured)           # the action to send now
+        ...send step's action; while it executes:
+        ready = pipe.prepare(planner, planner.predicted_state(step), deadline)
+        ...measure; then for the next step:
+        step = pipe.plan(planner, measured, ready)    # prepared, or corrected
+
+    With ``enabled`` false (or no prepared step) :meth:`plan` is ``planner.plan(measured)``.
+    ``deadline()`` turns true at the switch (the end of the executing action): with the
+    ``anytime`` policy the prepared solve stops there and its best particle so far is used;
+    with ``hold`` it runs to its end (the hand holding its last target meanwhile). Either way
+    a prepared solve not done at the switch counts as a deadline miss.
+    """
+
+    def __init__(self, settings: PipelineSettings) -> None:
+        self.settings = settings
+        self.stats = PipelineStats()
+
+    @property
+    def enabled(self) -> bool:
+        return self.settings.enabled
+
+    def prepare(
+        self, planner: SubtaskPlanner, predicted: Tensor, deadline: Callable[[], bool] | None = None
+    ) -> Prepared:
+        """Solve the planner's next step from ``predicted`` (B, 15) (begin the planner first for
+        a new sub-task). ``deadline`` None: no deadline (the offline world waits)."""
+        anytime = self.settings.deadline == "anytime"
+        step = planner.prepare(predicted, stop=deadline if anytime else None)
+        missed = step.stopped_early or (deadline is not None and not anytime and deadline())
+        if missed:
+            self.stats.deadline_misses += 1
+        return Prepared(planner, step, predicted.detach().clone(), bool(missed))
+
+    def within_tolerance(self, predicted: Tensor, measured: Tensor) -> bool:
+        """Every trial's measured state (B, 15) within the tolerances of the prediction."""
+        err = (measured.to(predicted) - predicted).abs()
+        return bool(
+            (err[:, :12].amax() <= self.settings.joint_tolerance)
+            and (err[:, 12:15].amax() <= self.settings.object_tolerance)
+        )
+
+    def plan(self, planner: SubtaskPlanner, measured: Tensor, ready: Prepared | None = None) -> PlanStep:
+        """The step to execute from the measured states (B, 15)."""
+        if ready is None or not self.enabled:
+            self.stats.solved += 1
+            return planner.plan(measured)
+        if ready.planner is not planner:
+            raise RuntimeError("the prepared step belongs to another sub-task's planner")
+        if self.within_tolerance(ready.predicted, measured):
+            self.stats.prepared += 1
+            return planner.take(ready.step, measured, None)
+        self.stats.corrected += 1
+        return planner.take(ready.step, measured, self.settings.correction_iterations)
+
+    @staticmethod
+    def prediction_error(ready: Prepared, measured: Tensor) -> tuple[float, float]:
+        """Largest |measured - predicted| over the joints and over the object angles (rad)."""
+        err = (measured.to(ready.predicted) - ready.predicted).abs()
+        return float(err[:, :12].amax()), float(err[:, 12:15].amax())

@@ -24,7 +24,7 @@ from avo_core.eval.experiment import build_method
 from avo_core.eval.methods import VALUE_METHODS
 from avo_core.eval.runner import Method
 from avo_core.grasp import press_offsets
-from avo_core.planner import PlanStep, SubtaskPlanner
+from avo_core.planner import Pipeline, PlanStep, SubtaskPlanner
 from avo_core.runtime import default_budget, torch_threads
 from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state
 from avo_core.task.spec import SubTask
@@ -237,11 +237,41 @@ def plan_message(
     return msg
 
 
+def pipeline_values(
+    pipeline: Pipeline, plan: PlanStep, error: tuple[float, float] | None, missed: bool
+) -> dict[str, str]:
+    """The diagnostics' pipelining entries for ``plan``: how it came about (solved / prepared /
+    corrected), its prepared solve's time, the prediction's error (rad: joints, object angles)
+    and whether that solve missed its deadline, and the task's counts so far."""
+    values = {
+        "pipeline": "on" if pipeline.enabled else "off",
+        "action_source": plan.source,
+        "prepare_time_s": f"{plan.prepare_s:.6f}",
+        "deadline_missed": str(bool(missed)).lower(),
+        "stopped_early": str(bool(plan.stopped_early)).lower(),
+    }
+    if error is not None:
+        values["prediction_error_joint_rad"] = f"{error[0]:.6g}"
+        values["prediction_error_object_rad"] = f"{error[1]:.6g}"
+    values.update(
+        {f"actions_{k}" if k != "deadline_misses" else k: str(v) for k, v in pipeline.stats.as_dict().items()}
+    )
+    return values
+
+
 def diagnostics_message(
-    plan: PlanStep, subtask: str, step: int, state: TaskState, remote: RemoteValueCost | None, stamp: Time
+    plan: PlanStep,
+    subtask: str,
+    step: int,
+    state: TaskState,
+    remote: RemoteValueCost | None,
+    stamp: Time,
+    extra: dict[str, str] | None = None,
 ) -> DiagnosticArray:
     """``/avo/planner/diagnostics`` of one solve: time, iterations, cost, violation, J_V and the
-    value service's status (WARN when the solve ran without it)."""
+    value service's status (WARN when the solve ran without it); ``extra`` entries appended
+    (:func:`pipeline_values`). solve_time_s is the time from the measured state to the action (for
+    a prepared action, without the prepared solve: prepare_time_s)."""
     res = plan.result
     b = int(res.best_index[0])
     j_v = 0.0
@@ -270,6 +300,7 @@ def diagnostics_message(
     }
     if step == 0:  # the goal's reference: the yaw the sub-task started from
         values["subtask_start_yaw"] = f"{planner_zeta(state):.9g}"
+    values.update(extra or {})
     status = DiagnosticStatus(
         level=level,
         name=DIAGNOSTIC_NAME,

@@ -21,6 +21,13 @@ feeds it measured states and executes its actions. It plans only while a task ru
    sub-task, or FINISHED after the pregrasp's single action; then wait for the sequencer
    to acknowledge (a contact mode at the next step or sub-task, or the end of the task).
 
+Pipelined (``runner.planner.pipeline``, :class:`avo_core.planner.Pipeline`): after the send in
+3., the worker solves the next step (at a sub-task's end: the next sub-task's first) from the
+state the plan predicts at the end of the action, during the action's wait in 4., stopped at
+the action's end under the ``anytime`` deadline policy; step 2. then takes that prepared action
+when the measured state is within the tolerances of the prediction, else re-solves it with the
+correction budget. The diagnostics say which (``action_source``) and count them per task.
+
 Failures abort the task with an ABORTED event naming the reason (the sequencer then
 commands a hold): no fresh valid state, the ROS clock not advancing, no acknowledgement
 within ``ros.planner.stall_timeout_s``, a contact mode that does not match the task file,
@@ -61,7 +68,15 @@ from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeErr
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from avo_core.planner import ExtraCostFactory, SubtaskPlanner
+from avo_core.planner import (
+    ExtraCostFactory,
+    Pipeline,
+    PipelineSettings,
+    PipelineStats,
+    PlanStep,
+    Prepared,
+    SubtaskPlanner,
+)
 from avo_core.task import TaskSpec, task_from_config
 from avo_core.task.spec import SubTask
 from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
@@ -73,6 +88,7 @@ from avo_ros.planner_io import (
     check_contact_mode,
     diagnostics_message,
     joint_command,
+    pipeline_values,
     plan_message,
     remote_value_costs,
     resolve_method,
@@ -106,6 +122,7 @@ class PlannerNode(Node):
         )
         self.task: TaskSpec = task_from_config(cfg)
         self.method, remote_subtasks = resolve_method(cfg, self.task)
+        self.pipeline = Pipeline(PipelineSettings.from_config(cfg))
         ros = cfg["ros"]
         topics, qos = ros["topics"], ros["qos"]
         # Commands are not latched: one sent before a reader is matched never reaches it, so every
@@ -240,11 +257,14 @@ class PlannerNode(Node):
 
     def _run_task(self, serial: int) -> None:
         stall = self.settings.stall_timeout
-        self.get_logger().info("task started")
+        self.get_logger().info("task started" + (" (pipelined)" if self.pipeline.enabled else ""))
+        self.pipeline.stats = PipelineStats()
         expected: tuple[int, int] | None = None  # (sub-task index, step) the sequencer should show next
         planner: SubtaskPlanner | None = None
         planner_index = -1
         state: TaskState | None = None
+        ready: Prepared | None = None  # the next step, solved during the last action (pipelined)
+        ready_index = -1
         while True:
             mode = self._wait(
                 serial,
@@ -254,11 +274,16 @@ class PlannerNode(Node):
             )
             index, step = int(mode.subtask_index), int(mode.step)
             sub = self._check_mode(mode)
+            if ready is not None and (ready_index, ready.step.step) != (index, step):
+                ready = None  # prepared for another step than the sequencer's: plan from the measurement
             if step == 0:
-                planner = self._subtask_planner(index)
-                planner_index = index
                 state = state or self._fresh_state(serial, since=None)
-                planner.begin(tensor_state(state))
+                if ready is not None:
+                    planner = ready.planner  # begun from the predicted end of the previous sub-task
+                else:
+                    planner = self._subtask_planner(index)
+                    planner.begin(tensor_state(state))
+                planner_index = index
                 for cost in self._remote_for(sub.name):
                     cost.set_context(zeta_tensor(state, cost.zeta_dim), 0)
             elif planner is None or planner_index != index or planner.step_index != step:
@@ -271,7 +296,11 @@ class PlannerNode(Node):
             for cost in self._remote_for(sub.name):
                 cost.begin_solve()
             stamp = self.get_clock().now()
-            plan = planner.plan(tensor_state(state))
+            measured = tensor_state(state)
+            error = Pipeline.prediction_error(ready, measured) if ready is not None else None
+            missed = ready is not None and ready.missed
+            plan = self.pipeline.plan(planner, measured, ready)
+            ready = None
             target = action_target(self.cfg, planner, plan, state, pregrasp)
             # Sent under the lock: an ABORTED this node receives now is handled after the send,
             # never between the check and the send. (The sequencer's hold may still precede it.)
@@ -283,9 +312,14 @@ class PlannerNode(Node):
             dt = self.settings.action_duration
             self.plan_pub.publish(plan_message(self.cfg, self.task, plan, sub.name, step, stamp.to_msg(), dt))
             remote = self.remote.get(sub.name)
-            self.diag_pub.publish(diagnostics_message(plan, sub.name, step, state, remote, self._now()))
-            self._wait_ros_time(serial, sent + self.settings.action_duration)
-            state = self._fresh_state(serial, since=sent + self.settings.action_duration)
+            piped = pipeline_values(self.pipeline, plan, error, missed)
+            self.diag_pub.publish(
+                diagnostics_message(plan, sub.name, step, state, remote, self._now(), piped)
+            )
+            if self.pipeline.enabled:  # the next step, solved while this action executes
+                ready, ready_index = self._prepare(serial, planner, plan, index, pregrasp, sent + dt)
+            self._wait_ros_time(serial, sent + dt)
+            state = self._fresh_state(serial, since=sent + dt)
             self.steps_done += 1
             if pregrasp or planner.done:
                 self._report(
@@ -299,6 +333,35 @@ class PlannerNode(Node):
             else:
                 self._report(TaskEvent.STEP_DONE, index, planner.step_index)
                 expected = (index, planner.step_index)
+
+    def _prepare(
+        self, serial: int, planner: SubtaskPlanner, plan: PlanStep, index: int, pregrasp: bool, switch: float
+    ) -> tuple[Prepared | None, int]:
+        """Solve the step after ``plan`` from its predicted state, by ``switch`` (ROS time) under
+        the anytime policy; at a sub-task's end the next sub-task's first step (none after the last)."""
+        predicted = planner.predicted_state(plan, pregrasp)
+        if not (pregrasp or planner.done):
+            following, at = planner, index
+        elif index + 1 < len(self.task.sequence):
+            following, at = self._subtask_planner(index + 1), index + 1
+            following.begin(predicted)
+            for cost in self._remote_for(self.task.sequence[at].name):
+                dim = cost.zeta_dim
+                cost.set_context(None if dim == 0 else predicted[:, 14:15].expand(1, dim).clone(), 0)
+        else:
+            return None, -1
+        for cost in self._remote_for(self.task.sequence[at].name):
+            cost.begin_solve()
+
+        def deadline() -> bool:
+            return (
+                now_s(self) >= switch
+                or self._stop.is_set()
+                or not self._running
+                or self._task_serial != serial
+            )
+
+        return self.pipeline.prepare(following, predicted, deadline), at
 
     def _mode_ready(self, expected: tuple[int, int] | None) -> ContactMode | None:
         """The current task's contact mode, if it is at ``expected`` (or any, when None); under the lock."""

@@ -18,3 +18,28 @@ pregrasp:
 protocol:
   final_seeds: {first: 0, count: 50}
   tuning_seed_min: 2000
+
+# The one planning step (avo_core.planner.Pipeline), in the offline runner and the planner node alike.
+planner:
+  # Pipelined planning. true: while action k executes, action k + 1 is solved from the state the
+  # plan predicts at the end of action k (its first knot's state; the pregrasp's last), warm-started
+  # as usual; once the state is measured, that prepared action is sent if the measurement is within
+  # the tolerances below of the prediction (its dq applied to the measured joints), else it is
+  # re-solved from the measurement with correction_iterations, warm-started from the prepared
+  # particles. A sub-task's last action prepares the next sub-task's first solve (from the
+  # predicted end state; the goal's reference yaw is the measured one). false: each action is
+  # planned from the measured state while the hand holds still.
+  pipeline: false
+  # Largest |measured - predicted| (rad) over the 12 planned joints, and over roll, pitch, yaw.
+  # Measured in the batched sim (T.O., low budget, seeds 2000-2001, the largest error of the two
+  # per action, 25 actions): joints 0.002-0.066 rad (median 0.008), the object 0.011-0.074 rad
+  # (median 0.025, all of it yaw); 0.05 takes 21 of those 25 as prepared. A correction costs
+  # correction_iterations at the switch, while the hand holds.
+  tolerance_joint_rad: 0.05
+  tolerance_object_rad: 0.05
+  correction_iterations: 3
+  # A prepared solve not done at the switch (the end of the executing action): anytime: stopped
+  # there, its best particle so far is used; hold: it runs to its end, the hand holding its last
+  # target meanwhile. Counted in the planner's diagnostics (deadline_misses) either way. The offline
+  # runner has no clock (its world waits for the planner): its prepared solves have no deadline.
+  deadline: anytime

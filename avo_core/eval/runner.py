@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -18,7 +18,7 @@ import torch
 
 from avo_core.eval.metrics import angle_difference, degrees, is_dropped
 from avo_core.grasp import press_offsets
-from avo_core.planner import ExtraCostFactory, PlanStep, SubtaskPlanner
+from avo_core.planner import ExtraCostFactory, Pipeline, PipelineSettings, PlanStep, Prepared, SubtaskPlanner
 from avo_core.solver.problem import Initializer
 from avo_core.task import TaskSpec, planner_state
 
@@ -82,6 +82,8 @@ class BatchOutcome:
     # where: the simulator's record (its observation's max_link_penetration*), None without one.
     max_link_penetration: np.ndarray | None = None  # (B,)
     max_link_penetration_link: list[str] | None = None
+    # Actions sent prepared / corrected / solved and deadline misses (avo_core.planner.PipelineStats).
+    pipeline: dict[str, int] = field(default_factory=dict)
 
     def trials(self, method: str, budget: str) -> list[dict[str, Any]]:
         """One JSON-ready dict per trial."""
@@ -139,6 +141,7 @@ def run_batch(
     device: str = "cpu",
     dtype: torch.dtype = torch.float64,
     on_step: Callable[[str, int, PlanStep], None] | None = None,
+    pipeline: bool | None = None,
 ) -> BatchOutcome:
     """Run the whole task (every sub-task of ``task.sequence`` in order) for len(seeds) trials.
 
@@ -147,6 +150,11 @@ def run_batch(
 
     The first sub-task with all fingers regrasping (the pregrasp) executes only its final
     configuration; every other sub-task executes each planned action.
+
+    pipeline: pipelined planning (:class:`avo_core.planner.Pipeline`; None: ``runner.planner.
+    pipeline``): each next step is solved from the state the plan predicts, then taken as it is
+    or corrected once the world has executed the action; ``plan_s`` is then the time from the
+    measurement to the action (the prepared solve's is ``PlanStep.prepare_s``).
     """
     method = method or Method("to")
     seeds = [int(s) for s in seeds]
@@ -154,9 +162,13 @@ def run_batch(
         raise ValueError(f"got {len(seeds)} seeds for {env.num_worlds} worlds")
     obs = env.reset(seeds)
     state = _state(obs, dtype)
-    records: list[SubtaskRecord] = []
-    for k, sub in enumerate(task.sequence):
-        planner = SubtaskPlanner(
+    pipe = Pipeline(PipelineSettings.from_config(cfg))
+    if pipeline is not None:
+        pipe.settings = replace(pipe.settings, enabled=bool(pipeline))
+
+    def subtask_planner(k: int) -> SubtaskPlanner:
+        sub = task.sequence[k]
+        return SubtaskPlanner(
             cfg,
             task,
             sub.name,
@@ -167,18 +179,39 @@ def run_batch(
             device=device,
             dtype=dtype,
         )
-        planner.begin(state)
+
+    records: list[SubtaskRecord] = []
+    ready: Prepared | None = None  # the next step, solved from the predicted state
+    for k, sub in enumerate(task.sequence):
+        if ready is not None:
+            planner = ready.planner  # begun from the state predicted at the end of sub-task k - 1
+        else:
+            planner = subtask_planner(k)
+            planner.begin(state)
         zeta = state[:, 14].numpy().copy()
         pregrasp = not any(sub.mode.bits)
         states, targets, plans, plan_s, iters, viol = [state.numpy().copy()], [], [], [], [], []
-        if pregrasp:
-            step = planner.plan(state)
-            q_target = planner.final_configuration(step.best)
-            press = cfg["runner"]["pregrasp"]
-            q_target = planner.clamp(
-                q_target
-                + press_offsets(cfg, q_target, state[:, 12:15], press["fingers"], float(press["press_force"]))
-            )
+        while True:
+            step = pipe.plan(planner, state, ready)
+            ready = None
+            q_target = step.q_target
+            if pregrasp:
+                q_target = planner.final_configuration(step.best)
+                press = cfg["runner"]["pregrasp"]
+                q_target = planner.clamp(
+                    q_target
+                    + press_offsets(
+                        cfg, q_target, state[:, 12:15], press["fingers"], float(press["press_force"])
+                    )
+                )
+            if pipe.enabled:  # solved here before the world executes the action (no clock offline)
+                predicted = planner.predicted_state(step, pregrasp)
+                if not (pregrasp or planner.done):
+                    ready = pipe.prepare(planner, predicted)
+                elif k + 1 < len(task.sequence):
+                    following = subtask_planner(k + 1)
+                    following.begin(predicted)
+                    ready = pipe.prepare(following, predicted)
             obs = env.step(q_target.numpy())
             state = _state(obs, dtype)
             states.append(state.numpy().copy())
@@ -188,20 +221,9 @@ def run_batch(
             iters.append(step.iterations)
             viol.append(step.result.violation[torch.arange(len(seeds)), step.result.best_index].numpy())
             if on_step:
-                on_step(sub.name, 0, step)
-        else:
-            while not planner.done:
-                step = planner.plan(state)
-                obs = env.step(step.q_target.numpy())
-                state = _state(obs, dtype)
-                states.append(state.numpy().copy())
-                targets.append(step.q_target.numpy().copy())
-                plans.append(step.best.numpy().copy())
-                plan_s.append(step.plan_s / len(seeds))
-                iters.append(step.iterations)
-                viol.append(step.result.violation[torch.arange(len(seeds)), step.result.best_index].numpy())
-                if on_step:
-                    on_step(sub.name, step.step, step)
+                on_step(sub.name, 0 if pregrasp else step.step, step)
+            if pregrasp or planner.done:
+                break
         records.append(
             SubtaskRecord(
                 name=sub.name,
@@ -250,6 +272,7 @@ def run_batch(
         max_tilt=max_tilt,
         final_tip_distance=tips,
         plan_s_per_action=total_plan / max(actions, 1),
+        pipeline=pipe.stats.as_dict(),
         **_link_record(obs),
     )
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -196,6 +196,7 @@ class CSVTO:
         initializer: Initializer | None = None,
         resample: bool = False,
         num_particles: int | None = None,
+        stop: Callable[[], bool] | None = None,
     ) -> SolveResult:
         """Run ``iterations`` CSVTO steps on B problems x N particles.
 
@@ -203,6 +204,8 @@ class CSVTO:
         generators:  one torch.Generator per problem (default: seeded cfg seed + b)
         extra_costs: additional cost terms x -> (cost (B, N), grad (B, N, T, nv))
         resample:    resample by penalty and add tangent-projected noise first (online steps)
+        stop:        checked before each iteration; when it returns True the solve ends there and
+                     returns the particles so far (an anytime solve: fewer rows of ``history``)
         """
         t_start = time.perf_counter()
         self._eval_s = 0.0
@@ -254,6 +257,8 @@ class CSVTO:
         anneal = iterations > self.anneal_above
         held: Tensor | None = None  # variables the last step pushed into a bound, (B, N, T, nv)
         for k in range(iterations):
+            if stop is not None and stop():
+                break
             ev = self._evaluate(problem, x, jacobians=True, extra_costs=extra_costs)
             _record(hist, ev)
             gamma = (k / (iterations - 1)) if anneal else 1.0

@@ -420,6 +420,50 @@ def test_operator_abort_stops_the_planner_and_a_new_task_plans_from_the_start(gr
     assert [e.event for e in events].count(TaskEvent.STARTED) == 2
 
 
+def test_pipelined_planner_prepares_each_next_action_during_the_current_one(graph) -> None:
+    """runner.planner.pipeline: with tolerances wide enough for a hand at rest (it never moves as
+    planned) each action after the first is the one prepared during the previous action, the
+    regrasp's first from the pregrasp's predicted end; the diagnostics count them."""
+    from avo_ros.planner_node import PlannerNode
+    from avo_ros.sequencer import SequencerNode
+
+    cfg = _tiny(
+        runner={"planner": {"pipeline": True, "tolerance_joint_rad": 10.0, "tolerance_object_rad": 10.0}}
+    )
+    HandAtRest(graph, cfg)
+    graph.add(SequencerNode(cfg, context=graph.context))
+    graph.add(PlannerNode(cfg, context=graph.context))
+    seen, start, abort = _observer(graph)
+    diags: list[dict[str, str]] = []
+    graph.node("diag_reader").create_subscription(
+        DiagnosticArray,
+        TOPICS["diagnostics"],
+        lambda m: diags.append({kv.key: kv.value for kv in m.status[0].values}),
+        latched_qos(50),
+    )
+    graph.spin_for(0.3)
+    assert start().success
+    assert graph.spin_until(lambda: len(diags) >= 4, timeout=60), [
+        (e.event, e.detail) for e in seen["events"]
+    ]
+    assert abort().success
+    got = [(d["subtask"], d["step"], d["action_source"]) for d in diags[:4]]
+    assert got == [
+        ("pregrasp", "0", "solved"),
+        ("regrasp", "0", "prepared"),
+        ("regrasp", "1", "prepared"),
+        ("regrasp", "2", "prepared"),
+    ]
+    last = diags[3]
+    assert last["pipeline"] == "on" and (last["actions_prepared"], last["actions_solved"]) == ("3", "1")
+    # (on a loaded machine a prepared solve may not be done within the 0.2 s action: counted)
+    misses = sum(d["deadline_missed"] == "true" for d in diags[1:4])
+    assert last["deadline_misses"] == str(misses) and float(last["prepare_time_s"]) > 0
+    assert float(last["prediction_error_joint_rad"]) >= 0 and float(last["solve_time_s"]) < float(
+        last["prepare_time_s"]
+    )
+
+
 def test_planner_refuses_a_contact_sequence_it_does_not_share_with_the_sequencer(graph) -> None:
     from avo_ros.planner_node import PlannerNode
     from avo_ros.sequencer import SequencerNode
