@@ -1,6 +1,8 @@
 """Pipelined planning in the launched sim graph: the same tasks with ``runner.planner.pipeline`` on and off.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/pipeline.py --json bench/pipeline_2cores.json
+    ROS_DOMAIN_ID=163 OMP_NUM_THREADS=1 .venv/bin/python bench/pipeline.py --json bench/pipeline_2cores.json
+
+(a domain of its own: a graph on the same domain, another bench or test, would answer its calls)
 
 Trials: world seeds 2000-2019 (``--first``, ``--trials``), method AVO (the value server in the
 loop), the high budget, the shipped task (1 + 12 + 12 actions of sim.action_duration, 1 s) at real
