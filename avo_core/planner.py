@@ -269,6 +269,7 @@ class PipelineSettings:
     object_tolerance: float
     correction_iterations: int
     deadline: str
+    first_deadline: str  # the policy of a sub-task's first (warm-up) solve
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> PipelineSettings:
@@ -276,11 +277,12 @@ class PipelineSettings:
         enabled = p["pipeline"]
         if not isinstance(enabled, bool):
             raise ValueError(f"runner.planner.pipeline must be true or false, got {enabled!r}")
-        deadline = str(p["deadline"])
-        if deadline not in DEADLINE_POLICIES:
-            raise ValueError(
-                f"runner.planner.deadline must be one of {', '.join(DEADLINE_POLICIES)}, got '{deadline}'"
-            )
+        policies = {k: str(p[k]) for k in ("deadline", "first_solve_deadline")}
+        for key, value in policies.items():
+            if value not in DEADLINE_POLICIES:
+                raise ValueError(
+                    f"runner.planner.{key} must be one of {', '.join(DEADLINE_POLICIES)}, got '{value}'"
+                )
         tol = {k: float(p[k]) for k in ("tolerance_joint_rad", "tolerance_object_rad")}
         for key, value in tol.items():
             if not value >= 0:
@@ -293,7 +295,8 @@ class PipelineSettings:
             joint_tolerance=tol["tolerance_joint_rad"],
             object_tolerance=tol["tolerance_object_rad"],
             correction_iterations=int(corr),
-            deadline=deadline,
+            deadline=policies["deadline"],
+            first_deadline=policies["first_solve_deadline"],
         )
 
 
@@ -343,8 +346,9 @@ class Pipeline:
     With ``enabled`` false (or no prepared step) :meth:`plan` is ``planner.plan(measured)``.
     ``deadline()`` turns true at the switch (the end of the executing action): with the
     ``anytime`` policy the prepared solve stops there and its best particle so far is used;
-    with ``hold`` it runs to its end (the hand holding its last target meanwhile). Either way
-    a prepared solve not done at the switch counts as a deadline miss.
+    with ``hold`` it runs to its end (the hand holding its last target meanwhile); a sub-task's
+    first (warm-up) solve follows ``first_deadline``. Either way a prepared solve not done at
+    the switch counts as a deadline miss.
     """
 
     def __init__(self, settings: PipelineSettings) -> None:
@@ -360,7 +364,8 @@ class Pipeline:
     ) -> Prepared:
         """Solve the planner's next step from ``predicted`` (B, 15) (begin the planner first for
         a new sub-task). ``deadline`` None: no deadline (the offline world waits)."""
-        anytime = self.settings.deadline == "anytime"
+        policy = self.settings.first_deadline if planner.step_index == 0 else self.settings.deadline
+        anytime = policy == "anytime"
         step = planner.prepare(predicted, stop=deadline if anytime else None)
         missed = step.stopped_early or (deadline is not None and not anytime and deadline())
         if missed:

@@ -1,6 +1,7 @@
 """Pipelined planning in the launched sim graph: the same tasks with ``runner.planner.pipeline`` on and off.
 
-    ROS_DOMAIN_ID=163 OMP_NUM_THREADS=1 .venv/bin/python bench/pipeline.py --json bench/pipeline_2cores.json
+    ROS_DOMAIN_ID=163 OMP_NUM_THREADS=1 .venv/bin/python bench/pipeline.py \
+        --params bench/pipeline_params.yaml --json bench/pipeline_2cores.json
 
 (a domain of its own: a graph on the same domain, another bench or test, would answer its calls)
 
@@ -135,7 +136,8 @@ def _summary(trials: list[dict[str, Any]], action_s: float) -> dict[str, Any]:
     if not trials:
         return {"trials": 0}
     per_trial_wall = [float(np.mean(t["action_wall_s"])) for t in trials if t["action_wall_s"]]
-    steady = [v for t in trials for v in t["action_wall_s"]]
+    steady = [v for t in trials for v in t["action_wall_s"]] or [math.nan]
+    per_trial_wall = per_trial_wall or [math.nan]
     angles = [t["angle_deg"] for t in trials]
     drops = [float(t["dropped"]) for t in trials]
     sent = {k: sum(t[k] for t in trials) for k in ("actions_prepared", "actions_corrected", "actions_solved")}
@@ -152,7 +154,7 @@ def _summary(trials: list[dict[str, Any]], action_s: float) -> dict[str, Any]:
         "action_wall_over_duration": float(np.mean(per_trial_wall)) / action_s,
         "action_wall_s_median_all": float(np.median(steady)),
         "action_wall_s_p90_all": float(np.percentile(steady, 90)),
-        "action_ros_s_mean": float(np.mean([v for t in trials for v in t["action_ros_s"]])),
+        "action_ros_s_mean": float(np.mean([v for t in trials for v in t["action_ros_s"]] or [math.nan])),
         "task_wall_s_mean": float(np.mean([t["task_wall_s"] for t in trials])),
         **sent,
         "fraction_prepared": sent["actions_prepared"] / total,
@@ -172,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default="bench/pipeline_2cores.json")
     parser.add_argument("--resume", action="store_true", help="skip the trials already in --json")
     parser.add_argument("--timeout", type=float, default=600.0, help="longest task (s, wall clock)")
+    parser.add_argument("--verbose", action="store_true", help="stream the nodes' output")
     args = parser.parse_args(argv)
 
     from avo_ros.faults import FaultRig
@@ -216,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 params = _params(base, SETTINGS[name], group[0], tmp)
                 cfg = load_config(params)
-                rig = FaultRig(cfg, params)
+                rig = FaultRig(cfg, params, node_output=sys.stdout if args.verbose else None)
                 tilt = {"max": 0.0, "since": math.inf}
                 _track_tilt(rig, cfg, tilt)
                 try:
@@ -224,11 +227,13 @@ def main(argv: list[str] | None = None) -> int:
                     for seed in todo:
                         trial = _trial(cfg, rig, tilt, seed, args.timeout)
                         done[name].append(trial)
+                        if not trial["finished"]:
+                            print(rig.lines.tail(), flush=True)
                         write(partial=True)
                         ended = "finished" if trial["finished"] else trial["detail"]
                         print(
                             f"pipeline {name} seed {seed}: {ended}, {trial['actions']} actions, "
-                            f"wall/action {np.mean(trial['action_wall_s']):.3f} s, "
+                            f"wall/action {np.mean(trial['action_wall_s'] or [math.nan]):.3f} s, "
                             f"angle {trial['angle_deg']:.1f} deg, prepared {trial['actions_prepared']} "
                             f"corrected {trial['actions_corrected']} misses {trial['deadline_misses']}, "
                             f"load {trial['load_average_1min']:.1f}",

@@ -43,3 +43,8 @@ planner:
   # target meanwhile. Counted in the planner's diagnostics (deadline_misses) either way. The offline
   # runner has no clock (its world waits for the planner): its prepared solves have no deadline.
   deadline: anytime
+  # The same for a sub-task's first solve, prepared during the previous sub-task's last action: its
+  # warm-up budget (80-100 iterations) takes longer than an action, and cut there it left too poor
+  # a plan (in the sim graph at load 30 the regrasp's first plan, cut after one action, tipped the
+  # screwdriver over at its second step), so the hand holds for the rest of it by default.
+  first_solve_deadline: hold

@@ -157,11 +157,18 @@ def test_a_deadline_miss_follows_the_policy(policy: str) -> None:
     # a solve done before its deadline is no miss
     on_time = pipe.prepare(planner, planner.predicted_state(step), lambda: False)
     assert not on_time.missed and pipe.stats.deadline_misses == 1
+    # a sub-task's first (warm-up) solve follows first_solve_deadline: held by default
+    assert cfg["runner"]["planner"]["first_solve_deadline"] == "hold"
+    following = SubtaskPlanner(cfg, TASK, "turn", budget="low", seeds=[6])
+    following.begin(predicted)
+    first = pipe.prepare(following, predicted, lambda: True)
+    assert first.missed and not first.step.stopped_early and first.step.iterations == 4
 
 
 def test_bad_pipeline_settings_are_named() -> None:
     for key, value, said in (
         ("deadline", "later", "runner.planner.deadline must be one of anytime, hold"),
+        ("first_solve_deadline", "soon", "runner.planner.first_solve_deadline must be one of"),
         ("tolerance_joint_rad", -1.0, "runner.planner.tolerance_joint_rad must be >= 0"),
         ("correction_iterations", 2.5, "runner.planner.correction_iterations must be an integer"),
     ):
