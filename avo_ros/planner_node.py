@@ -293,8 +293,9 @@ class PlannerNode(Node):
                 )
             assert planner is not None and state is not None
             pregrasp = not any(sub.mode.bits)
-            for cost in self._remote_for(sub.name):
-                cost.begin_solve()
+            if ready is None:  # (a prepared step's value-service record is its prepared solve's)
+                for cost in self._remote_for(sub.name):
+                    cost.begin_solve()
             stamp = self.get_clock().now()
             measured = tensor_state(state)
             error = Pipeline.prediction_error(ready, measured) if ready is not None else None

@@ -67,6 +67,7 @@ def _trial(
 
     rig.fcfg["seed"] = int(seed)  # the world's /sim/reset seed
     tilt["max"] = 0.0
+    tilt.pop("first_yaw", None)
     diag_from = len(rig.diags)
     t0 = time.monotonic()
     start = rig.start_task(timeout)
@@ -90,8 +91,8 @@ def _trial(
         None,
     )
     final = np.asarray(rig.last_state.object_euler, dtype=float)
-    if zeta is None:
-        zeta = float("nan")
+    if zeta is None:  # the turn never began (dropped earlier): measured against the start yaw (avo demo)
+        zeta = tilt.get("first_yaw", math.nan)
     goal = np.array([last.goal.roll, last.goal.pitch, zeta + last.goal.yaw_offset])
     angle = float(angle_difference(torch.as_tensor(final), torch.as_tensor(goal)))
     wall = np.diff([t for t, _, _ in diags])
@@ -130,6 +131,22 @@ def _trial(
     }
 
 
+def _clean(x: Any) -> Any:
+    """NaN (no value: an interval of nothing, an angle never measured) as JSON null."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+def _angle(t: dict[str, Any]) -> float:
+    v = t.get("angle_deg")
+    return math.nan if v is None else float(v)
+
+
 def _summary(trials: list[dict[str, Any]], action_s: float) -> dict[str, Any]:
     from avo_core.eval.report import bootstrap_interval
 
@@ -138,7 +155,7 @@ def _summary(trials: list[dict[str, Any]], action_s: float) -> dict[str, Any]:
     per_trial_wall = [float(np.mean(t["action_wall_s"])) for t in trials if t["action_wall_s"]]
     steady = [v for t in trials for v in t["action_wall_s"]] or [math.nan]
     per_trial_wall = per_trial_wall or [math.nan]
-    angles = [t["angle_deg"] for t in trials]
+    angles = [_angle(t) for t in trials if math.isfinite(_angle(t))] or [math.nan]
     drops = [float(t["dropped"]) for t in trials]
     sent = {k: sum(t[k] for t in trials) for k in ("actions_prepared", "actions_corrected", "actions_solved")}
     total = max(sum(sent.values()), 1)
@@ -147,6 +164,8 @@ def _summary(trials: list[dict[str, Any]], action_s: float) -> dict[str, Any]:
         "finished": sum(t["finished"] for t in trials),
         "drop_rate": float(np.mean(drops)),
         "drop_rate_95": bootstrap_interval(drops, np.mean),
+        # (a trial dropped before the turn began, recorded before the start-yaw fallback, has none)
+        "trials_with_angle": sum(math.isfinite(_angle(t)) for t in trials),
         "median_angle_deg": float(np.median(angles)),
         "median_angle_deg_95": bootstrap_interval(angles),
         "action_wall_s_mean": float(np.mean(per_trial_wall)),
@@ -175,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="skip the trials already in --json")
     parser.add_argument("--timeout", type=float, default=600.0, help="longest task (s, wall clock)")
     parser.add_argument("--verbose", action="store_true", help="stream the nodes' output")
+    parser.add_argument(
+        "--summarize", action="store_true", help="only rewrite --json's summary from its trials"
+    )
     args = parser.parse_args(argv)
 
     from avo_ros.faults import FaultRig
@@ -184,6 +206,12 @@ def main(argv: list[str] | None = None) -> int:
         load_config(args.params)
         base = yaml.safe_load(Path(args.params).read_text(encoding="utf-8")) or {}
     out = Path(args.json)
+    if args.summarize:
+        prev = json.loads(out.read_text(encoding="utf-8"))
+        prev["summary"] = {k: _summary(prev["trials"][k], float(prev["action_duration_s"])) for k in SETTINGS}
+        out.write_text(json.dumps(_clean(prev), indent=1) + "\n", encoding="utf-8")
+        print(json.dumps(prev["summary"], indent=1))
+        return 0
     done: dict[str, list[dict[str, Any]]] = {"on": [], "off": []}
     if args.resume and out.exists():
         prev = json.loads(out.read_text(encoding="utf-8"))
@@ -208,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             "summary": {k: _summary(done[k], action_s) for k in SETTINGS},
             "trials": done,
         }
-        out.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+        out.write_text(json.dumps(_clean(result), indent=1) + "\n", encoding="utf-8")
 
     try:
         for g, group in enumerate(groups):
@@ -260,6 +288,7 @@ def _track_tilt(rig: Any, cfg: dict[str, Any], tilt: dict[str, float]) -> None:
     def on_state(msg: Any) -> None:
         if msg.valid and _stamp(msg.header) >= tilt["since"]:
             q = msg.object_orientation
+            tilt.setdefault("first_yaw", float(msg.object_euler[2]))
             tilt["max"] = max(tilt["max"], float(tilt_from_vertical(np.array([q.x, q.y, q.z, q.w]))))
 
     rig.node.create_subscription(TaskState, cfg["ros"]["topics"]["state"], on_state, reliable_qos(10))
