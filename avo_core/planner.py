@@ -278,10 +278,10 @@ class PipelineSettings:
         if not isinstance(enabled, bool):
             raise ValueError(f"runner.planner.pipeline must be true or false, got {enabled!r}")
         policies = {k: str(p[k]) for k in ("deadline", "first_solve_deadline")}
-        for key, value in policies.items():
-            if value not in DEADLINE_POLICIES:
+        for key, policy in policies.items():
+            if policy not in DEADLINE_POLICIES:
                 raise ValueError(
-                    f"runner.planner.{key} must be one of {', '.join(DEADLINE_POLICIES)}, got '{value}'"
+                    f"runner.planner.{key} must be one of {', '.join(DEADLINE_POLICIES)}, got '{policy}'"
                 )
         tol = {k: float(p[k]) for k in ("tolerance_joint_rad", "tolerance_object_rad")}
         for key, value in tol.items():
