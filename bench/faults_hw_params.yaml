@@ -13,4 +13,4 @@ task:
 hardware:
   fault: {silent_ms: 500}
 ros:
-  sequencer: {drop_tilt_rad: 3.2, planner_stall_s: 60.0}
+  sequencer: {abort_on_drop: false, planner_stall_s: 60.0}

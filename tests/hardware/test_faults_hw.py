@@ -34,7 +34,7 @@ hardware:
   fault: {silent_ms: 500}
 ros:
   planner: {method: avo, budget: low, action_duration_s: 0.3}
-  sequencer: {drop_tilt_rad: 3.2, planner_stall_s: 6.0}
+  sequencer: {abort_on_drop: false, planner_stall_s: 6.0}
   faults: {inject_after_steps: 2, row_timeout_s: 60.0}
 """
 

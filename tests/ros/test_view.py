@@ -58,7 +58,7 @@ solver:
       turn: {first: 2, online: 1}
 ros:
   planner: {budget: low, action_duration_s: 0.3}
-  sequencer: {drop_tilt_rad: 3.2, invalid_grace_s: 5.0}
+  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
 """
 
 
