@@ -100,7 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, _interrupt)  # a stop asked for: the summary, then the graph down
     cfg = load_config(args.params)
-    # this process's observer joins the graph's network (the launcher's domain and discovery)
+    # A ROS domain of its own unless ROS_DOMAIN_ID is set (another graph on the shipped domain, such
+    # as a second sim whose /clock is behind, breaks the soak's graph); this process's observer and
+    # the launched graph share it.
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 200))
     print(apply_network_defaults(cfg, os.environ), flush=True)
     params = Path(args.params) if args.params else None
     if params is None:
