@@ -61,7 +61,10 @@ def _lines(path):
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
-        (["--method", "diffusion"], "--method: unknown method 'diffusion'; available: avo, single_vf, to"),
+        (
+            ["--method", "diffusion"],
+            "--method: unknown method 'diffusion'; available: avo, diffusion_to, diffusion_to_contact, hybrid, single_vf, to",
+        ),
         (["--budget", "medium"], "--budget: unknown budget 'medium'; available: collect, high, low"),
         (["--trials", "0"], "--trials: the number of trials must be >= 1, got 0"),
         (["--seed", "-1"], "--seed: the seed must be >= 0"),
