@@ -63,7 +63,8 @@ def _lines(path):
     [
         (
             ["--method", "diffusion"],
-            "--method: unknown method 'diffusion'; available: avo, diffusion_to, diffusion_to_contact, hybrid, single_vf, to",
+            "--method: unknown method 'diffusion'; available: avo, diffusion_to, diffusion_to_contact, "
+            "hybrid, single_vf, to",
         ),
         (["--budget", "medium"], "--budget: unknown budget 'medium'; available: collect, high, low"),
         (["--trials", "0"], "--trials: the number of trials must be >= 1, got 0"),
