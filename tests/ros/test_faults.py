@@ -11,27 +11,11 @@ import pytest
 
 from avo_core.config import load_config
 from avo_ros.faults import FaultRig, read_rows, run_row
+from tests.graph_params import fault_rows_params
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-QUICK = """\
-solver:
-  num_particles: 2
-  budgets:
-    low:
-      pregrasp: {first: 2, online: 0}
-      regrasp: {first: 2, online: 1}
-      turn: {first: 2, online: 1}
-task:
-  sequence:
-    - {name: pregrasp, mode: [0, 0, 0], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: regrasp, mode: [1, 0, 0], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: turn, mode: [1, 1, 1], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5708}}
-ros:
-  planner: {method: avo, budget: low, action_duration_s: 0.3}
-  sequencer: {abort_on_drop: false, planner_stall_s: 6.0}
-  faults: {inject_after_steps: 2, row_timeout_s: 60.0}
-"""
+QUICK = fault_rows_params()
 
 ROWS = {r.name: r for r in read_rows(load_config())}
 
