@@ -7,7 +7,7 @@ with the configured mocap-to-world rotation (and the marker-to-object rotation o
 tracked body), converted to XYZ Euler angles and unwrapped so the angles are continuous.
 
 Conventions: quaternions are (x, y, z, w); XYZ Euler means R = Rx(phi) Ry(theta) Rz(psi),
-the screwdriver's pivot joints about x, then y, then z (FORMULATION.md section 1).
+the screwdriver's pivot joints about x, then y, then z (docs/FORMULATION.md section 1).
 The numpy rotation helpers are :mod:`avo_core.objects.rotations_np` (the ROS nodes start
 without torch).
 """

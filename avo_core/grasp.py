@@ -2,7 +2,7 @@
 
 With joint impedance K_p, holding the target q + dq against a contact that stops the finger
 gives a fingertip force f with J^T f = K_p dq. To press with force F along the inward normal
-(-n) of each contact the offsets are dq = J^T (-F n) / K_p (SIMULATION.md "Grasp and turn").
+(-n) of each contact the offsets are dq = J^T (-F n) / K_p (docs/SIMULATION.md section 3).
 """
 
 from __future__ import annotations

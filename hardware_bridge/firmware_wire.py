@@ -1,5 +1,5 @@
 """The hand's side of the V4 CAN wire, for the firmware emulator: written from the documentation
-(HARDWARE.md's CAN section, the V4 manual's protocol as the public drivers and a real hand's
+(docs/HARDWARE.md section 4, the V4 manual's protocol as the public drivers and a real hand's
 capture show it), independently of :mod:`hardware_bridge.protocol`, which it must never import.
 
 The driver decodes with ``protocol``; the emulator encodes with this module. A disagreement

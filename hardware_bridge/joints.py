@@ -52,7 +52,7 @@ def joint_limits() -> tuple[np.ndarray, np.ndarray]:
 def effort_limits() -> np.ndarray:
     """Per-joint torque limits (16,) in Nm, joint_0.0..joint_15.0, from the URDF's ``<limit effort>``.
 
-    The URDF's efforts are the hand's published PWM clamps / 1200 (HARDWARE.md): the ceiling a
+    The URDF's efforts are the hand's published PWM clamps / 1200 (docs/HARDWARE.md section 3): the ceiling a
     configuration may lower, never raise.
     """
     lim = _urdf_limits()

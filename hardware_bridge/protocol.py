@@ -1,7 +1,7 @@
 """Allegro hand V4 CAN protocol, the host's side: encoding of host -> hand frames and decoding
 of everything on the bus. Pure functions, no I/O.
 
-Wire format (HARDWARE.md; the V4 manual's CAN protocol page, read through the public drivers:
+Wire format (docs/HARDWARE.md section 4; the V4 manual's CAN protocol page, read through the public drivers:
 simlabrobotics allegro_hand_ros_v4 / allegro_hand_linux_v4, Wonik's allegro_hand_ros2 v4 SDK and
 a public python-can V4 driver that carries a capture of a real hand, hardware 0x0402, firmware
 0x0406): standard 11-bit identifiers ``(command << 2) | device_id``, little-endian payloads.

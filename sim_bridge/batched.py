@@ -1,8 +1,8 @@
 """B independent screwdriver worlds in one process, stepped together.
 
 Each world is its own pybullet client (:class:`~sim_bridge.env.ScrewdriverEnv` passes
-``physicsClientId`` on every call, pybullet trap 9), so world ``b`` evolves exactly as a
-lone ``ScrewdriverEnv`` would with the same seed and actions. pybullet has no batched
+``physicsClientId`` on every call: docs/SIMULATION.md section 2, trap 9), so world ``b``
+evolves exactly as a lone ``ScrewdriverEnv`` would with the same seed and actions. pybullet has no batched
 stepping: the worlds are stepped one after the other; run several processes (or the data
 collector's workers) to use more cores.
 """

@@ -2,7 +2,8 @@
 
 One :class:`ScrewdriverEnv` is one pybullet client (DIRECT unless ``gui=True``). Every
 pybullet call passes ``physicsClientId``, so several worlds can live in one process
-(:mod:`sim_bridge.batched`). The design notes (SIMULATION.md) explain the choices:
+(:mod:`sim_bridge.batched`). The design notes (docs/SIMULATION.md; "trap N" below is item N
+of its section 2) explain the choices:
 
 - Joints: explicit PD torque ``tau = K_p (q* - q) - K_d qd + g(q)`` at ``dt`` with the
   default motors off, extra link inertia (reflected motor inertia) that keeps the explicit
@@ -12,10 +13,10 @@ pybullet call passes ``physicsClientId``, so several worlds can live in one proc
 - Screwdriver: pivot joints x, y, z with motors off and the damping of the scene applied
   semi-implicitly, ``tau = -b v / (1 + dt b / I)`` (trap 4); implicit cylinders (trap 5);
   a free cap; friction on both bodies (trap 7). Every hand link collides with it and with the
-  other fingers' links (SIMULATION.md's trap 6 filtered all but the tips; a real hand's
+  other fingers' links (trap 6: filtering all but the tips hid real physics; a real hand's
   phalanges push the handle, so nothing is filtered): the links' boxes are the official
   description's, their distal ends where its meshes end (``scene.hand.links``).
-- Reset (FORMULATION section 7): joints around the nominal grasp, small tilt, uniform yaw;
+- Reset (docs/FORMULATION.md section 7): joints around the nominal grasp, small tilt, uniform yaw;
   the grasp fingers start ``approach_gap`` outside the surface and close in onto targets that
   press with ``press_force`` (``dq = J^T (-F n) / K_p``) while a fixture holds the
   screwdriver; then the fixture lets go, the grasp settles and infeasible starts are
@@ -152,7 +153,7 @@ def tilt_of(euler: np.ndarray) -> float:
 
 
 def drop_check(obs: Observation, cfg: dict[str, Any]) -> bool:
-    """FORMULATION section 9: dropped if the tilt ever exceeded the limit or, at the end of a
+    """docs/FORMULATION.md section 9: dropped if the tilt ever exceeded the limit or, at the end of a
     task, a grasp fingertip is farther than ``sim.drop.max_fingertip_distance`` from the surface
     (:class:`avo_core.task.outcome.DropRule`)."""
     fingers = cfg["sim"]["reset"]["grasp_fingers"]
@@ -716,7 +717,7 @@ class ScrewdriverEnv:
         return self.observe()
 
     def sample_start(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Joints (16,) and object XYZ Euler (3,) per FORMULATION section 7 (before placement)."""
+        """Joints (16,) and object XYZ Euler (3,) per docs/FORMULATION.md section 7 (before placement)."""
         r = self.cfg["sim"]["reset"]
         q = self._nominal + rng.normal(0.0, float(r["joint_noise"]), 16)
         q[8:12] = self._ring_hold
@@ -798,7 +799,7 @@ class ScrewdriverEnv:
         return True, ""
 
     def reset(self, seed: int | None = None) -> Observation:
-        """Sample a grasped start state (FORMULATION section 7); the same seed gives the same start.
+        """Sample a grasped start state (docs/FORMULATION.md section 7); the same seed gives the same start.
 
         Infeasible samples are re-drawn from ``SeedSequence([seed, attempt])``; after
         ``sim.reset.max_attempts`` failures :class:`InfeasibleStartError` is raised.

@@ -1,4 +1,4 @@
-# Trajectory diffusion baselines (FORMULATION.md section 8; the paper's Diffusion+T.O.,
+# Trajectory diffusion baselines (docs/FORMULATION.md section 8; the paper's Diffusion+T.O.,
 # Diffusion+T.O.+Contact Cost and Hybrid, after Kumar et al. 2024). Model: avo_core/diffusion/.
 # Read as cfg["diffusion"]. Not part of an evaluation's config hash (EVALUATION_SECTIONS in
 # avo_core/eval/experiment.py covers runner, scene, sim, solver, task, value).

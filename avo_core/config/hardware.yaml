@@ -49,7 +49,7 @@ driver:
            150.0, 200.0, 150.0, 150.0,
            300.0, 200.0, 200.0, 150.0]
   pwm_per_nm: 1200.0
-  # Per-joint PWM clamps at 12 V (HARDWARE.md; = Nm x 1200): finger yaw, proximal, medial,
+  # Per-joint PWM clamps at 12 V (docs/HARDWARE.md section 3; = Nm x 1200): finger yaw, proximal, medial,
   # distal 375 / 675 / 450 / 285; thumb 525 / 405 / 270 / 270. Every torque frame is clamped.
   pwm_limit: [375, 675, 450, 285,
               375, 675, 450, 285,

@@ -1,4 +1,4 @@
-# The ROS 2 node graph (ARCHITECTURE.md, "ROS graph"): names, QoS, rates, thresholds, launch lists.
+# The ROS 2 node graph (docs/ARCHITECTURE.md section 3): names, QoS, rates, thresholds, launch lists.
 # Read by avo_ros (nodes, launcher, topic/bag tools). Seconds, radians.
 
 # Nodes follow /clock (the sim bridge publishes it) when true. The launcher sets it per target.

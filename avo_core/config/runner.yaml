@@ -4,8 +4,7 @@ pregrasp:
   # The pregrasp (all fingers regrasping) executes only its final configuration, a touching
   # grasp with no force. Each finger's target is offset to press with this normal force (N):
   # dq = J^T (-F n) / K_p, so the grasp holds the screwdriver when the regrasp begins.
-  # 0.4 N rather than the simulator's 0.65 N reset squeeze: the regrasp releases middle and
-  # thumb, and a lighter squeeze leaves less to unbalance when they let go.
+  # Lighter than sim.reset.press_force: results/tuning/README.md#pregrasp-press-force.
   press_force: 0.4
   fingers: [index, middle, thumb]
 
@@ -30,10 +29,8 @@ planner:
   # predicted end state; the goal's reference yaw is the measured one). false: each action is
   # planned from the measured state while the hand holds still.
   pipeline: false
-  # Largest |measured - predicted| (rad) over the 12 planned joints, and over roll, pitch, yaw.
-  # Measured in the batched sim (T.O., low budget, seeds 2000-2001, the largest error of the two
-  # per action, 25 actions): joints 0.002-0.066 rad (median 0.008), the object 0.011-0.074 rad
-  # (median 0.025, all of it yaw); 0.05 takes 21 of those 25 as prepared. A correction costs
+  # Largest |measured - predicted| (rad) over the 12 planned joints, and over roll, pitch, yaw
+  # (measured errors: results/tuning/README.md#pipelining-tolerances). A correction costs
   # correction_iterations at the switch, while the hand holds.
   tolerance_joint_rad: 0.05
   tolerance_object_rad: 0.05
@@ -43,8 +40,6 @@ planner:
   # target meanwhile. Counted in the planner's diagnostics (deadline_misses) either way. The offline
   # runner has no clock (its world waits for the planner): its prepared solves have no deadline.
   deadline: anytime
-  # The same for a sub-task's first solve, prepared during the previous sub-task's last action: its
-  # warm-up budget (80-100 iterations) takes longer than an action, and cut there it left too poor
-  # a plan (in the sim graph at load 30 the regrasp's first plan, cut after one action, tipped the
-  # screwdriver over at its second step), so the hand holds for the rest of it by default.
+  # The same for a sub-task's first solve, prepared during the previous sub-task's last action;
+  # hold by default: results/tuning/README.md#pipelining-tolerances.
   first_solve_deadline: hold

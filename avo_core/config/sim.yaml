@@ -48,7 +48,8 @@ reset:
   joint_limit_margin: 0.05
   # Fingers in contact at the start: index (cap), middle, thumb (handle).
   grasp_fingers: [index, middle, thumb]
-  # Each grasp finger starts this far outside the surface (m) and closes in (pybullet trap 10).
+  # Each grasp finger starts this far outside the surface (m) and closes in
+  # (docs/SIMULATION.md section 2, trap 10).
   approach_gap: 0.003
   # Normal force (N) each grasp finger is commanded to press with: q_target = q_contact +
   # J^T (-F n) / K_p.
@@ -78,7 +79,7 @@ reset:
 drop:
   # Dropped when the screwdriver axis tilts more than this from vertical at any time (rad).
   max_tilt: 0.5
-  # End-of-task check (FORMULATION section 9): a grasp tip farther than this from the
+  # End-of-task check (docs/FORMULATION.md section 9): a grasp tip farther than this from the
   # surface (m) counts as lost contact.
   max_fingertip_distance: 0.005
 

@@ -1,4 +1,4 @@
-# CSVTO, the trajectory optimiser (FORMULATION.md section 5). Read as cfg["solver"].
+# CSVTO, the trajectory optimiser (docs/FORMULATION.md section 5). Read as cfg["solver"].
 
 # Update y <- y - step_size * d with d = -alpha_J phi + alpha_C xi (reference values).
 step_size: 0.1
@@ -21,9 +21,7 @@ gamma:
 
 # Step clipping: |d| <= max_norm, the Euclidean norm taken over each particle's whole step
 # (per: particle) or over each knot's part of it (per: knot); slacks included.
-# Ours: max_norm 10 (the reference code's max_norm), not 1: on the screwdriver turn problem
-# from the default initialisation, 100 iterations cut the worst constraint violation only
-# 1.6x with max_norm 1 per particle (15-20x per knot), 130-370x with 10.
+# Ours: max_norm 10 (the reference code's), not 1: results/tuning/README.md#step-clipping.
 clip:
   max_norm: 10.0
   per: particle

@@ -1,5 +1,5 @@
 # The screwdriver task: contact-mode sequence, horizons, goals, constraint parameters and
-# cost weights (FORMULATION.md sections 1-4). Read by avo_core.task.load_task(path) or, as
+# cost weights (docs/FORMULATION.md sections 1-4). Read by avo_core.task.load_task(path) or, as
 # the `task` section of the loaded config, by avo_core.task.task_from_config(cfg).
 # Units: metres, radians, newtons. The joint stiffness K_p is scene.hand.kp (not repeated here).
 name: screwdriver_turn
@@ -31,13 +31,8 @@ constraints:
   pyramid_sides: 4
   # Pivot force cone: |f_e tangential| <= pivot_mu_factor * mu * f_e,z.
   pivot_mu_factor: 0.5
-  # Minimum normal force (N) of each finger while in contact. Ours, not the reference's
-  # (index 1e-4, middle/thumb 0.1): during the regrasp the index alone holds the screwdriver
-  # upright by pressing the cap, and with a weak press the release of middle and thumb tips it
-  # over; during the turn a firmer squeeze keeps the handle from slipping. Measured on seeds
-  # 0-7 in the sim, before sim.object.spinning_friction (drops / 8): index 1e-4 -> 6/6 (low
-  # budget), 2 N -> 4/8, 3 N -> 0/8; then at the high budget middle/thumb 0.1 N -> 2/8,
-  # 0.3 N -> 2/8, 0.5 N -> 1/8.
+  # Minimum normal force (N) of each finger while in contact. Ours, not the reference's (index
+  # 1e-4, middle/thumb 0.1): results/tuning/README.md#minimum-normal-force.
   min_normal_force: {index: 3.0, middle: 0.5, thumb: 0.5}
   # Regrasping fingers keep this signed distance (m) from the object until the last knot.
   avoid_contact_distance: 0.015
@@ -52,21 +47,7 @@ constraints:
   joint_limit_margin: 0.05
   # Trust region on the object: |o_t - o_{t-1}| <= max_object_step (rad per knot, the norm of
   # the Euler-angle change) in every mode with a finger in contact; null: no such rows.
-  # Ours, not in the reference. At the high budget on seeds 2000..2047 (A) and 2048..2095 (B),
-  # outside the dataset and the evaluation, drops and median angle difference per block:
-  #   null: T.O. 1 + 1 of 96, 43.5 / 41.6 deg (results/grid_turn48/to, results/grid_turn48b/to);
-  #         AVO (alpha 100, beta 3000) 0 + 4, 22.4 / 21.8 deg (results/grid_turn48_b3000, grid_turn48b)
-  #   0.2:  T.O. 0 + 0, 43.1 / 43.9 deg (results/grid_turn48_step02/to, grid_turn48b_step02/to);
-  #         AVO (alpha 100, beta 1000) 0 + 1, 23.1 / 25.9 deg (results/grid_turn48_step02, grid_turn48b_step02)
-  #   A only, alpha 100: 0.3: T.O. 0, 42.3 deg; AVO beta 1000 0, 22.7 deg; beta 3000 1, 25.1 deg
-  #         (results/grid_turn48_step03*, grid_turn48_b3000_step03); 0.2: AVO beta 3000 1, 23.8 deg
-  #         (grid_turn48_b3000_step02); 0.15: AVO beta 3000 0, 28.0 deg (grid_turn48_b3000_step015).
-  # Without it, in a traced AVO trial, the plans' first knot turned the handle by up to 0.8 rad,
-  # forward and back from step to step, until the fingers lifted off. With 0.2, T.O. ended no trial of the
-  # 96 with a fingertip more than 1 mm off the handle, AVO (alpha 100) 4 (it turns farther). The price was
-  # at the low budget: AVO with turn alpha 100 reached 46.5 / 49.6 deg there
-  # (results/grid_low48_step02/avo, grid_low48b_step02/avo), above T.O.'s at the high budget;
-  # alpha 300 (value.yaml) gives 35.9 / 37.7 deg.
+  # Ours, not in the reference: results/tuning/README.md#object-trust-region.
   max_object_step: 0.2
   # Clearance of the non-tip links (ours; the paper's formulation has none): every link collides
   # in the simulator, so the planner keeps spheres on the links' axes (radius: half the links'
@@ -83,13 +64,13 @@ constraints:
   # gravity force and torque in the object balance.
   gravity: 9.81
 
-# Default particle initialisation (FORMULATION section 5).
+# Default particle initialisation (docs/FORMULATION.md section 5).
 init:
   dq_std: 0.025
   force_std: 1.5
   force_scale: {index: 0.01, middle: 1.0, thumb: 1.0}
 
-# Cost weights (FORMULATION section 4); the sum is multiplied by `scale`.
+# Cost weights (docs/FORMULATION.md section 4); the sum is multiplied by `scale`.
 costs:
   scale: 10.0
   goal_final: 10.0        # |o_T - o*|^2
@@ -98,11 +79,8 @@ costs:
   force: 1.0              # sum_t sum_i |f_i|^2 (finger contact forces)
   env_force: 0.0          # sum_t |f_e|^2 (pivot force)
   object_delta: 1.0       # sum_t |o_t - o_{t-1}|^2
-  # sum_t (roll_t - roll_{t-1})^2 + (pitch_t - pitch_{t-1})^2. Ours: damps the handle's wobble
-  # (in traced AVO trials that lost a fingertip, the pitch flipped sign every action, growing to
-  # ~0.1 rad). Off: 500 (with the trust region at 0.2, AVO beta 1000) gave AVO 1 + 0 drops,
-  # 25.1 / 25.1 deg and T.O. 0 + 0, 45.5 / 44.9 deg (results/grid_turn48*_step02_td500): no fewer
-  # drops than without it, and 2 deg of AVO's angle.
+  # sum_t (roll_t - roll_{t-1})^2 + (pitch_t - pitch_{t-1})^2. Ours, off:
+  # results/tuning/README.md#tilt-rate-cost.
   tilt_delta: 0.0
   dq: 10.0                # sum_t |dq_t|^2
   state_to_final: 10.0    # sum_{t<T} |s_t - s_T|^2, s = (q, o)

@@ -1,4 +1,4 @@
-# Value-function ensembles (AVO, FORMULATION.md section 6).
+# Value-function ensembles (AVO, docs/FORMULATION.md section 6).
 # One ensemble per sub-task mode; inputs are the 15-D planner state (12 planned joints,
 # then the screwdriver XYZ Euler angles), the knot index t and the auxiliary inputs zeta.
 
@@ -16,30 +16,9 @@ modes:
     hidden: 32
     # zeta = psi_0, the yaw at the start of the turn.
     zeta_dim: 1
-    # J_V = alpha * mu + beta * sigma^2, summed over knots. Ours: alpha 300 (reference 3.3)
-    # and beta 1000 (reference 5.4), from `avo grid-search` on seeds outside the dataset and the
-    # evaluation: 2000..2047 (block A) and 2048..2095 (block B). First at the high budget:
-    # results/grid_turn (alpha 30, 100 x beta 5.4, 50; seeds 2000..2015: alpha 100 19 deg,
-    # alpha 30 25-27 deg); then on block A with alpha 100 and no trust region
-    # (task.constraints.max_object_step null): beta 5.4, 50, 200 (results/grid_turn48), 1000
-    # (results/grid_turn48_b1000) and 3000 (results/grid_turn48_b3000) gave 20.4, 21.5, 22.0,
-    # 18.8 and 22.4 deg with 1, 1, 1, 1, 0 drops in 48 (alpha 50, beta 50: 25.8 deg, 1 drop,
-    # results/grid_turn48_a50), but beta 3000 dropped 4 of block B (results/grid_turn48b). With
-    # the trust region at 0.2 rad (the task.yaml comment at max_object_step has those cells),
-    # drops and median angle difference on blocks A + B:
-    #   alpha 100, beta 1000: high 0 + 1, 23.1 / 25.9 deg (results/grid_turn48_step02,
-    #     grid_turn48b_step02); low 0 + 3, 46.5 / 49.6 deg (results/grid_low48_step02/avo,
-    #     grid_low48b_step02/avo): above T.O.'s at the high budget (43.1 / 43.9 deg);
-    #   alpha 300, beta 1000: high 0 + 1, 18.4 / 23.1 deg (results/grid_turn48_step02_a300,
-    #     grid_turn48b_step02_a300); low 1 + 1, 35.9 / 37.7 deg (results/grid_low48_step02_a300,
-    #     grid_low48b_step02_a300);
-    #   block A only: alpha 100, beta 3000: high 1, 23.8 deg (results/grid_turn48_b3000_step02),
-    #     low 1, 45.1 deg (results/grid_low48_step02_b3000); alpha 1000, beta 1000: high 0,
-    #     36.2 deg (results/grid_turn48_step02_a1000), low 1, 33.0 deg (grid_low48_step02_a1000).
-    # The single-VF ablation with alpha 300, block A, high: 0 drops, 27.4 deg
-    # (results/grid_svf48_step02_a300).
-    # (A first grid, with ensembles of the first 1,088 trials and no trust region: alpha 300
-    # dropped 2 of 16.)
+    # J_V = alpha * mu + beta * sigma^2, summed over knots. Ours: alpha 300 (reference 3.3) and
+    # beta 1000 (reference 5.4), from `avo grid-search` on tuning seeds 2000..2095 (outside the
+    # dataset and the evaluation): results/tuning/README.md#turn-alpha-and-beta.
     alpha: 300.0
     beta: 1000.0
     # Trained ensemble checkpoint (absolute, or relative to the working directory or,
@@ -60,8 +39,7 @@ collect:
   # not the reference code's `collect` budget, which costs twice the iterations per trial.
   budget: high
   # Trials per shard (one batch of worlds planned in one tensor pass). Default for --batch.
-  # Measured on the 2-core development machine in-process with the `collect` budget: batch
-  # 2: 119 trials/h, 8: 227, 16: 352 (407 with --ray, two shards at once).
+  # Measured: results/tuning/README.md#collection-batch.
   batch: 16
   # Also store each planner step's best plan (<s>/plan_knots, and <s>/planned: the executed
   # prefix + the planned states) in the shards. Diagnostics only (training reads the executed
@@ -97,7 +75,7 @@ train:
   # Torch threads while training (0: torch's default). One thread is fastest for these small
   # layers on a shared machine (several threads spin against each other).
   torch_threads: 1
-  # Train only on trials whose pregrasp left a stable grasp (FORMULATION section 7, step 3).
+  # Train only on trials whose pregrasp left a stable grasp (docs/FORMULATION.md section 7, step 3).
   require_pregrasp_ok: true
   # Trials whose seed is in [first, first + count) are never trained on: the seeds `avo evaluate
   # --seed 0 --trials 50` tests every method on. The collection's seeds (0..N-1) include them,

@@ -1,4 +1,4 @@
-"""Data collection (FORMULATION section 7): T.O. trials of the whole task, written as shards.
+"""Data collection (docs/FORMULATION.md section 7): T.O. trials of the whole task, written as shards.
 
     summary = collect(cfg, "data/screwdriver", trials=2000, seed=0, batch=8,
                       make_env=lambda cfg, b: BatchedScrewdriverEnv(cfg, b))

@@ -1,4 +1,4 @@
-"""The data-collection dataset: sharded per-sub-task trajectories with rho labels (FORMULATION section 7).
+"""The data-collection dataset (docs/FORMULATION.md section 7): per-sub-task trajectories, rho labels.
 
 A dataset is a directory::
 
@@ -23,7 +23,7 @@ Shard format (``FORMAT`` / ``VERSION``): a NumPy ``.npz`` archive, readable with
     rho                      (B,) min(|final_euler - goal_euler|^2, rho_max), rad^2 (the label of
                              every state of every sub-task of the trial)
     angle, yaw_turned        (B,) rad: the evaluation metrics of the trial
-    dropped                  (B,) bool: the drop criterion of FORMULATION section 9
+    dropped                  (B,) bool: the drop criterion of docs/FORMULATION.md section 9
     pregrasp_ok              (B,) bool: after the pregrasp every grasp fingertip was within
                              value.collect.pregrasp_check.max_tip_distance of the surface and the
                              tilt below its max_tilt (trials failing it are kept but flagged)

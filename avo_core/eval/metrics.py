@@ -1,4 +1,4 @@
-"""Metrics of the evaluation protocol (FORMULATION section 9); the drop rule is
+"""Metrics of the evaluation protocol (docs/FORMULATION.md section 9); the drop rule is
 :mod:`avo_core.task.outcome`, the tilt :func:`avo_core.objects.rotations_np.tilt_from_euler`."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The paper's reported numbers (FORMULATION section 9), as data for ``avo report``.
+"""The paper's reported numbers (docs/FORMULATION.md section 9), as data for ``avo report``.
 
 Only what the paper states as a number is here: drop rates per method and budget
 (Table "Drop Rates for all Experiments"), planning seconds per action for T.O. and AVO,

@@ -2,7 +2,7 @@
 
 The same conventions (tests check they agree): quaternions are (x, y, z, w); XYZ Euler means
 R = Rx(phi) Ry(theta) Rz(psi), the screwdriver's pivot joints about x, then y, then z
-(FORMULATION.md section 1). For the ROS nodes, the bridges and the simulator, which work per
+(docs/FORMULATION.md section 1). For the ROS nodes, the bridges and the simulator, which work per
 message and start without torch.
 """
 

@@ -1,6 +1,6 @@
 """The hand's joint and finger names and their order: the one home of these conventions.
 
-Our convention (ARCHITECTURE.md): ``joint_0.0`` .. ``joint_15.0`` = index 0-3, middle 4-7,
+Our convention (docs/HARDWARE.md section 1): ``joint_0.0`` .. ``joint_15.0`` = index 0-3, middle 4-7,
 ring 8-11, thumb 12-15, the order of every joint vector in the project. The planned fingers
 (index, middle, thumb) are the order of a contact mode's bits; the ring finger is held.
 

@@ -7,8 +7,8 @@ This script is how they were produced, so the inertias are computed rather than 
     python -m avo_core.robots.urdf_gen            # rewrite both files
     python -m avo_core.robots.urdf_gen --check    # exit 1 if a shipped file differs
 
-The hand's numbers are the published Allegro V4 kinematics (see the design notes,
-HARDWARE.md). The screwdriver's geometry and masses come from ``cfg["scene"]["screwdriver"]``;
+The hand's numbers are the published Allegro V4 kinematics (docs/HARDWARE.md
+section 2). The screwdriver's geometry and masses come from ``cfg["scene"]["screwdriver"]``;
 ``screwdriver_urdf(cfg["scene"]["screwdriver"])`` regenerates it for a changed config, and a
 test keeps the shipped file equal to the default config's.
 """
@@ -346,7 +346,7 @@ def screwdriver_urdf(sd: Mapping[str, Any]) -> str:
     cylinders along the object z axis from the pivot; ``cap`` is the top ``cap_thickness`` of
     the handle's length, a separate disk on the continuous ``cap_joint`` about the same axis,
     its top face at shaft + handle length (the handle's solid ends below it).
-    Damping is deliberately absent (the simulator applies it, see SIMULATION.md).
+    Damping is deliberately absent (the simulator applies it: docs/SIMULATION.md section 2, trap 4).
     """
     rs, ls, ms = float(sd["shaft_radius"]), float(sd["shaft_length"]), float(sd["shaft_mass"])
     rh, lh, mh = float(sd["handle_radius"]), float(sd["handle_length"]), float(sd["handle_mass"])

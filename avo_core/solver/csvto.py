@@ -3,7 +3,7 @@
 One call: ``CSVTO(cfg["solver"]).solve(problem, iterations, ...)``. Each particle is a
 trajectory ``x (T, nv)`` plus one squared slack per inequality row, ``z (T, ni)``; the
 stacked constraints are ``C = [eq; ineq + z^2 / 2]``. Per iteration, for every particle i
-(FORMULATION section 5):
+(docs/FORMULATION.md section 5):
 
     A_i   = dC_i dC_i^T + reg I                      (float64, block Cholesky over knots)
     P_i v = v - dC_i^T A_i^{-1} dC_i v               (applied matrix-free)

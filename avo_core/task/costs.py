@@ -1,4 +1,4 @@
-"""The sub-task cost of FORMULATION section 4 and its analytic gradient.
+"""The sub-task cost of docs/FORMULATION.md section 4 and its analytic gradient.
 
 With o* the goal orientation, s_t = (q_t, o_t) and o_0 the fixed start orientation:
 

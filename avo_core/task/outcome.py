@@ -1,4 +1,4 @@
-"""The task outcome: when the screwdriver counts as dropped (FORMULATION section 9, ours).
+"""The task outcome: when the screwdriver counts as dropped (docs/FORMULATION.md section 9, ours).
 
 One rule and one setting, read by the simulator, the offline runner, the demo and the
 sequencer node alike: ``sim.drop.max_tilt`` (rad), the screwdriver axis tilted further than

@@ -232,7 +232,7 @@ class ContactTrajectoryProblem:
         return lo.expand(shape).clone(), hi.expand(shape).clone()
 
     def initial_particles(self, num_particles: int, generators: Sequence[torch.Generator]) -> Tensor:
-        """Default initialisation (B, N, T, nv), FORMULATION section 5.
+        """Default initialisation (B, N, T, nv), docs/FORMULATION.md section 5.
 
         dq ~ N(0, dq_std^2); joints integrate dq from the start state (kept inside the bounds,
         dq recomputed from the clamped joints); the object is held still; contact forces

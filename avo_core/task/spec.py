@@ -35,7 +35,7 @@ class Goal:
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of FORMULATION section 4; the weighted sum is multiplied by ``scale``."""
+    """Weights of docs/FORMULATION.md section 4; the weighted sum is multiplied by ``scale``."""
 
     scale: float
     goal_final: float

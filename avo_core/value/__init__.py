@@ -1,4 +1,4 @@
-"""Value-function ensembles: model, normalisation, J_V, checkpoints (FORMULATION.md section 6)."""
+"""Value-function ensembles: model, normalisation, J_V, checkpoints (docs/FORMULATION.md section 6)."""
 
 from avo_core.value.ensemble import (
     CHECKPOINT_FORMAT,

@@ -1,4 +1,4 @@
-"""Training a value-function ensemble on a collected dataset (FORMULATION section 6).
+"""Training a value-function ensemble on a collected dataset (docs/FORMULATION.md section 6).
 
     result = train_from_dataset(cfg, "data/screwdriver", "turn", "runs/turn.pt", seed=0)
 
@@ -12,7 +12,7 @@ Trials whose seed lies in ``value.train.holdout_seeds`` (the evaluation's seeds)
 ``require_pregrasp_ok``, trials whose pregrasp failed are left out first. The split is by
 trajectory: a trial's trajectory is either wholly in the training set or wholly in the
 validation set. All M members train at once on the same mini-batches (they
-differ by initialisation, FORMULATION section 6) with Adam on the z-scored MSE; Adam is
+differ by initialisation, docs/FORMULATION.md section 6) with Adam on the z-scored MSE; Adam is
 elementwise, so this is M independent trainings in one tensor pass. After every epoch each
 member's validation loss is measured, and the checkpoint keeps each member's weights from
 its best epoch. Deterministic under ``seed`` (CPU).

@@ -157,7 +157,8 @@ def test_finger_frames_match_jacobians_and_pybullet_angular_jacobian(cfg, bullet
             _, ang = p.calculateJacobian(
                 body, tip_ids[f], [0.0, 0.0, 0.0], qn, zeros, zeros, physicsClientId=bullet
             )
-            ang_world = rot @ np.asarray(ang)  # pybullet: base frame for a fixed base (SIMULATION.md trap 1)
+            # pybullet: base frame for a fixed base (docs/SIMULATION.md section 2, trap 1)
+            ang_world = rot @ np.asarray(ang)
             idx = list(allegro.FINGER_JOINTS[name])
             assert np.abs(ang_world[:, idx] - ff.joint_axis[n, f].numpy().T).max() < 1e-6
 
