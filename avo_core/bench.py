@@ -1,8 +1,9 @@
-"""``avo bench``: performance figures as JSON.
+"""``avo bench``: performance figures as JSON, and the design's targets beside them.
 
 Benchmarks are contributed through the ``avo.benchmarks`` entry-point group, so the
 simulator's figures (pybullet) are reported without avo_core importing pybullet.
-Each provider is a mapping ``name -> fn(args) -> dict[str, float]``.
+Each provider is a mapping ``name -> fn(args) -> dict[str, float]``. The command's parser and
+flag checks are :mod:`avo_core.bench_cli`.
 """
 
 from __future__ import annotations
@@ -14,13 +15,11 @@ import subprocess
 import sys
 import time
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
-
-from avo_core.cli import fail
 
 Benchmark = Callable[[argparse.Namespace], dict[str, Any]]
 
@@ -30,7 +29,7 @@ README_END = "<!-- performance:end -->"
 
 @dataclass(frozen=True)
 class Target:
-    """A performance target of the design (ARCHITECTURE.md, performance targets): ``figure`` <= ``limit``.
+    """A performance target of the design (docs/ARCHITECTURE.md section 5): ``figure`` <= ``limit``.
 
     unit: "s" or "ms" (shown as they are) or "ratio" (a ratio to a reference, shown as the
     overhead in per cent: 1.046 -> +4.6 %). paper: the paper's figure, as text ("" if none).
@@ -150,6 +149,10 @@ def best_ms(fn: Callable[[], object], repeats: int, inner: int = 5) -> float:
     return best * 1e3
 
 
+def _log(message: str) -> None:
+    print(f"avo bench: {message}", file=sys.stderr, flush=True)
+
+
 def collect_benchmarks() -> dict[str, Benchmark]:
     found: dict[str, Benchmark] = {}
     for ep in sorted(entry_points(group="avo.benchmarks"), key=lambda e: e.name):
@@ -163,70 +166,20 @@ def collect_benchmarks() -> dict[str, Benchmark]:
     return found
 
 
-def _command(args: argparse.Namespace) -> str:
-    """The ``avo bench`` command line that made a table (paths relative to the working directory)."""
-    from avo_core.eval.report import shown_path
-
-    command = "avo bench"
-    if getattr(args, "only", None):
-        command += " --only " + " ".join(args.only)
-    for flag, value in (("--from", args.source), ("--json", args.json), ("--readme", args.readme)):
-        if value:
-            command += f" {flag} {shown_path(value)}"
-    return command
-
-
-def _write_readme(report: Mapping[str, Any], args: argparse.Namespace) -> int:
-    from avo_core.eval.report import ReportError, replace_marked_section
-
-    content = render_markdown(report, _command(args))
-    try:
-        replace_marked_section(args.readme, content, README_BEGIN, README_END, "figures")
-    except ReportError as exc:
-        return fail("bench", str(exc))
-    except OSError as exc:
-        return fail("bench", f"--readme {args.readme}: cannot write it ({exc.strerror})")
-    return 0
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.source:
-        if args.only or args.json or args.list:
-            return fail(
-                "bench", "--from renders a saved report and measures nothing; drop --only, --json and --list"
-            )
-        try:
-            saved = load_report(args.source)
-        except BenchReportError as exc:
-            return fail("bench", str(exc))
-        print(render_markdown(saved, _command(args)), end="")
-        return _write_readme(saved, args) if args.readme else 0
-
-    if args.threads < 1:
-        return fail("bench", f"--threads must be >= 1, got {args.threads}")
-    problem = _unwritable_outputs(args)  # refused now, not after minutes of measuring
-    if problem:
-        return fail("bench", problem)
-
+def measure(
+    benches: Mapping[str, Benchmark],
+    selected: Sequence[str],
+    args: argparse.Namespace,
+    threads: int,
+    log: Callable[[str], None] = _log,
+) -> dict[str, Any]:
+    """Run the ``selected`` benchmarks at ``threads`` torch threads: the report of ``avo bench``
+    (``machine``, ``figures``, ``seconds`` per benchmark, ``commit``, and ``errors``: benchmark ->
+    message for each one that raised; one failure does not lose the others' figures).
+    ``args`` goes to every benchmark (``avo bench``'s options, e.g. ``device``)."""
     import torch  # here, not at import: `avo --help` must not pay for torch
 
-    benches = collect_benchmarks()
-    if args.list:
-        for name in sorted(benches):
-            print(name)
-        return 0
-    selected = sorted(benches)
-    if args.only:
-        unknown = [n for n in args.only if n not in benches]
-        if unknown:
-            print(
-                f"avo bench: unknown benchmark(s) {', '.join(unknown)}; "
-                f"available: {', '.join(sorted(benches))}",
-                file=sys.stderr,
-            )
-            return 2
-        selected = list(args.only)
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(threads)
     report: dict[str, Any] = {
         "machine": {
             "python": platform.python_version(),
@@ -243,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     errors: dict[str, str] = {}
     for name in selected:
         t0 = time.perf_counter()
-        print(f"avo bench: {name} ...", file=sys.stderr, flush=True)
+        log(f"{name} ...")
         try:
             report["figures"].update(benches[name](args))
         except KeyboardInterrupt:
@@ -251,69 +204,35 @@ def run(args: argparse.Namespace) -> int:
         except Exception as exc:  # one failed benchmark must not lose the others' minutes of figures
             traceback.print_exc()
             errors[name] = f"{type(exc).__name__}: {exc}"
-            print(f"avo bench: {name} failed ({errors[name]}); going on with the others", file=sys.stderr)
+            log(f"{name} failed ({errors[name]}); going on with the others")
         report["seconds"][name] = round(time.perf_counter() - t0, 2)
     if errors:
         report["errors"] = errors
-    text = json.dumps(report, indent=2, sort_keys=True)
-    print(text, flush=True)  # first: whatever happens to the files, the figures are on the screen
-    code = 0
-    if args.json:
-        try:
-            Path(args.json).write_text(text + "\n", encoding="utf-8")
-        except OSError as exc:
-            print(f"avo bench: --json {args.json}: cannot write it ({exc.strerror})", file=sys.stderr)
-            code = 2
-    if args.readme:
-        code = _write_readme(report, args) or code
-    if errors:
-        print(f"avo bench: {len(errors)} benchmark(s) failed: {', '.join(errors)}", file=sys.stderr)
-        return code or 1
-    return code
+    return report
 
 
-def _unwritable_outputs(args: argparse.Namespace) -> str | None:
-    """Why ``--json`` or ``--readme`` could not be written after the run, or None."""
+def unwritable_outputs(json_path: str | Path | None, readme: str | Path | None) -> str | None:
+    """Why a ``--json`` report or a ``--readme`` table could not be written after a run, or None
+    (asked before measuring, so a bad path is refused before minutes of benchmarks)."""
     from avo_core.eval.report import ReportError, check_marked_section
 
-    if args.json:
-        out = Path(args.json)
+    if json_path:
+        out = Path(json_path)
         if out.is_dir():
             return f"--json {out}: is a directory; give a file name"
         if not out.parent.is_dir():
             return f"--json {out}: its folder {out.parent} does not exist"
-    if args.readme:
+    if readme:
         try:
-            check_marked_section(args.readme, README_BEGIN, README_END, "figures")
+            check_marked_section(readme, README_BEGIN, README_END, "figures")
         except ReportError as exc:
             return str(exc)
     return None
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "bench",
-        help="measure performance figures and print them as JSON",
-        description="Run the benchmarks every installed package contributes (avo.benchmarks entry points; "
-        "--list names them), print the figures as JSON with the design's targets, and optionally write "
-        "the report (--json) and the README's performance table (--readme). Figures are measured at "
-        "--threads torch threads, not commands.torch_threads, so that runs compare.",
-    )
-    p.add_argument("--json", metavar="FILE", help="also write the report to FILE")
-    p.add_argument("--only", nargs="+", metavar="NAME", help="run only these benchmarks")
-    p.add_argument("--list", action="store_true", help="list the available benchmarks")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
-    p.add_argument("--device", default="cpu", help="torch device for solver benchmarks")
-    p.add_argument(
-        "--from",
-        dest="source",
-        metavar="FILE",
-        help="measure nothing: render the targets table of a saved report (--json FILE of an earlier run)",
-    )
-    p.add_argument(
-        "--readme",
-        metavar="README.md",
-        help=f"replace the text between '{README_BEGIN}' and '{README_END}' in this file "
-        "with the targets table",
-    )
-    p.set_defaults(func=run)
+def write_readme(report: Mapping[str, Any], readme: str | Path, command: str) -> None:
+    """Replace the README's performance section with the targets table of ``report``, crediting
+    ``command``. Raises :class:`avo_core.eval.report.ReportError` (no markers) or OSError."""
+    from avo_core.eval.report import replace_marked_section
+
+    replace_marked_section(readme, render_markdown(report, command), README_BEGIN, README_END, "figures")

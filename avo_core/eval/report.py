@@ -11,11 +11,9 @@ results are always generated, never typed.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from avo_core.cli import add_params
 from avo_core.eval.paper import (
     BASELINES,
     BUDGET_ORDER,
@@ -97,7 +94,7 @@ def _bad_trial_field(trial: Mapping[str, Any]) -> str | None:
 
 
 def trial_statistics(trials: Sequence[Mapping[str, Any]]) -> dict[str, float | int]:
-    """The evaluation protocol's numbers over trials (FORMULATION section 9).
+    """The evaluation protocol's numbers over trials (docs/FORMULATION.md section 9).
 
     median_angle_deg, median_yaw_turned_deg: medians over trials; drop_rate: fraction dropped;
     mean_plan_s_per_action: mean over every executed action of every trial.
@@ -499,9 +496,10 @@ def render_markdown(
     base = Path(base)
     parts = [markdown_table(evaluations), ""]
     parts.append(
-        "Paper: simulation, 50 trials per row (FORMULATION section 9); its planning times are from a GPU "
-        "workstation. Ours are CPU seconds per action on 2 cores: with `--batch 1` what one hand waits "
-        "for, otherwise the batch's wall-clock time over its size (the batch named). Intervals: 95 % "
+        "Paper: simulation, 50 trials per row (docs/FORMULATION.md section 9); its planning times are "
+        "from a GPU workstation. Ours are CPU seconds per action on 2 cores: with `--batch 1` what one "
+        "hand waits for, otherwise the batch's wall-clock time over its size (the batch named). "
+        "Intervals: 95 % "
         f"percentile bootstrap over the trials ({BOOTSTRAP_RESAMPLES:,} resamples). Deepest link "
         "penetration: the deepest contact of a non-tip hand link with the screwdriver or another link in "
         "any trial; '(old sim)' marks rows from the simulator in which only the fingertips collided "
@@ -595,63 +593,40 @@ def shown_path(path: str | Path) -> str:
         return str(path)
 
 
-def _run(args: argparse.Namespace) -> int:
-    from avo_core.config import ConfigError, load_config
-
-    try:
-        tilt = float(load_config(args.params)["sim"]["drop"]["max_tilt"])
-    except ConfigError as exc:
-        print(f"avo report: --params: {exc}", file=sys.stderr)
-        return 2
-    try:
-        if args.readme:
-            check_marked_section(args.readme)  # before any file is written
-        evaluations = [load_evaluation(d) for d in args.dirs]
-        ordered(evaluations)  # refuse duplicates before writing anything
-        for e in evaluations:
-            if not e.complete:
-                print(
-                    f"avo report: warning: {e.path} is incomplete ({len(e.trials)} of "
-                    f"{e.summary.get('trials_requested', '?')} trials); rerun its 'avo evaluate' to finish",
-                    file=sys.stderr,
-                )
-        plot = box_plot(evaluations, args.plot) if args.plot else None
-        command = " ".join(["avo report", *(shown_path(d) for d in args.dirs)])
-        for flag, value in (("--out", args.out), ("--plot", args.plot), ("--readme", args.readme)):
-            if value:
-                command += f" {flag} {shown_path(value)}"
-        if args.params:
-            command += f" --params {shown_path(args.params)}"
-        print(render_markdown(evaluations, Path.cwd(), plot, command, tilt), end="")
-        if args.out:
-            out = Path(args.out)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(render_markdown(evaluations, out.parent, plot, command, tilt), encoding="utf-8")
-        if args.readme:
-            readme = Path(args.readme)
-            replace_marked_section(readme, render_markdown(evaluations, readme.parent, plot, command, tilt))
-    except (ReportError, OSError) as exc:
-        print(f"avo report: {exc}", file=sys.stderr)
-        return 2
-    return 0
+def report_command(
+    dirs: Sequence[str | Path],
+    out: str | Path | None = None,
+    plot: str | Path | None = None,
+    readme: str | Path | None = None,
+    params: str | Path | None = None,
+) -> str:
+    """The ``avo report`` command line that makes this report, credited under its table (paths as
+    :func:`shown_path` shows them)."""
+    command = " ".join(["avo report", *(shown_path(d) for d in dirs)])
+    for flag, value in (("--out", out), ("--plot", plot), ("--readme", readme)):
+        if value:
+            command += f" {flag} {shown_path(value)}"
+    if params:
+        command += f" --params {shown_path(params)}"
+    return command
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``avo report`` to the ``avo`` parser."""
-    p = sub.add_parser(
-        "report",
-        help="results table (markdown, the paper's numbers beside ours) and box plots from evaluation dirs",
-        description="Read 'avo evaluate --out' directories and print the results table in the paper's "
-        "format; optionally write it to a file, draw box plots of the angle difference and rewrite the "
-        f"results section of a README between '{README_BEGIN}' and '{README_END}'.",
-    )
-    p.add_argument("dirs", nargs="+", metavar="DIR", help="evaluation directories (avo evaluate --out)")
-    p.add_argument("--out", metavar="FILE.md", help="also write the markdown to this file")
-    p.add_argument("--plot", metavar="FILE.png", help="write box plots of the angle difference (PNG)")
-    p.add_argument(
-        "--readme",
-        metavar="README.md",
-        help=f"replace the text between '{README_BEGIN}' and '{README_END}' in this file",
-    )
-    add_params(p, "its sim.drop.max_tilt is the drop table's tilt")
-    p.set_defaults(func=_run)
+def write_report(
+    evaluations: Sequence[Evaluation],
+    command: str,
+    tilt_limit: float,
+    plot: Path | None = None,
+    out: str | Path | None = None,
+    readme: str | Path | None = None,
+) -> None:
+    """Write the report to ``out`` (a markdown file, its folder created) and into the marked
+    results section of ``readme``, each with links relative to its own folder. Raises
+    :class:`ReportError` (``readme`` without its markers) or OSError."""
+    if out:
+        path = Path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = render_markdown(evaluations, path.parent, plot, command, tilt_limit)
+        path.write_text(text, encoding="utf-8")
+    if readme:
+        path = Path(readme)
+        replace_marked_section(path, render_markdown(evaluations, path.parent, plot, command, tilt_limit))
