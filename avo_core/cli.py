@@ -24,11 +24,9 @@ METHOD_NAMES = ("avo", "diffusion_to", "diffusion_to_contact", "hybrid", "single
 
 def shipped(section: str, *keys: str) -> Any:
     """A value of a shipped config file (no --params), for help texts: ``shipped("solver", "budgets")``."""
-    import yaml
+    from avo_core.config import shipped_defaults
 
-    from avo_core.config import CONFIG_DIR
-
-    value = yaml.safe_load((CONFIG_DIR / f"{section}.yaml").read_text(encoding="utf-8"))
+    value = shipped_defaults(section)
     for key in keys:
         value = value[key]
     return value

@@ -63,9 +63,7 @@ class SequencerNode(Node):
         self.abort_on_drop = bool(scfg["abort_on_drop"])
         self.start_window = float(scfg["start_requires_state_within_s"])
         self.rehold_window = float(scfg["rehold_window_s"])
-        self.planner_stall = float(scfg["planner_stall_s"])
-        if not self.planner_stall > 0:
-            raise ValueError(f"ros.sequencer.planner_stall_s must be > 0 (seconds), got {self.planner_stall}")
+        self.planner_stall = float(scfg["planner_stall_s"])  # > 0: checked at load (config schema)
         self.planner_heard: float | None = None  # time.monotonic() of the start or the last planner report
         self.sequence_error: str | None = None
         self.seq: TaskSequencer | None = None

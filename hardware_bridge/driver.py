@@ -68,6 +68,8 @@ from typing import Any
 import can
 import numpy as np
 
+from avo_core.config import section
+from avo_core.config.schema import Hardware as HardwareSettings
 from avo_core.robots.command_policy import CommandResult, check_joint_command
 from hardware_bridge import protocol as P
 from hardware_bridge.joints import JOINT_NAMES, N_JOINTS, effort_limits, joint_limits
@@ -75,7 +77,6 @@ from hardware_bridge.rt import GcPolicy, PauseStats
 
 _LOG = logging.getLogger("hardware_bridge.driver")
 STARTUP_TIMEOUT = 1.0  # s without any complete position set after start: the hand is not there
-STATUS_ACTIONS = ("servo_off", "warn", "report")
 
 OFF, ENABLED, FAULT = "off", "enabled", "fault"
 
@@ -112,45 +113,35 @@ class AllegroDriver:
         log: Callable[[int, str], None] | None = None,
         owns_bus: bool = False,
     ) -> None:
-        hw = cfg["hardware"]
-        drv, cmd, flt = hw["driver"], hw["command"], hw["fault"]
-        self.device_id = int(hw["can"]["device_id"])
-        self.period = float(drv["period_ms"]) / 1000.0
-        self.p = self._vec(drv["p_gain"], "driver.p_gain")
-        self.d = self._vec(drv["d_gain"], "driver.d_gain")
-        self.pwm_limit = self._vec(drv["pwm_limit"], "driver.pwm_limit")
-        self.pwm_per_nm = float(drv["pwm_per_nm"])
-        self.cutoff = float(drv["velocity_cutoff_hz"])
-        self.home = self._vec(drv["home"], "driver.home")
-        self.home_speed = float(drv["home_speed"])
-        self.servo_on_at_start = bool(drv["servo_on_at_start"])
-        self.startup_settle = float(drv["startup_settle_s"])
-        self.max_step = float(cmd["max_step"])
-        self.refuse_out_of_range = self._choice(
-            cmd["out_of_range"], ("clip", "refuse"), "command.out_of_range"
-        )
-        self.watchdog_timeout = float(cmd["watchdog_timeout"])
-        self.silent = float(flt["silent_ms"]) / 1000.0
-        self.hold_on_silent = self._choice(flt["on_silent"], ("servo_off", "hold"), "fault.on_silent")
-        self.stall_time = float(flt["stall_time"])
-        self.stall_velocity = float(flt["stall_velocity"])
-        self.servo_off_on_stall = self._choice(flt["on_stall"], ("relax", "servo_off"), "fault.on_stall")
-        self.relax_fraction = float(flt["relax_fraction"])
-        if not 0.0 <= self.relax_fraction < 1.0:
-            raise ValueError(f"hardware.fault.relax_fraction must be in [0, 1), got {self.relax_fraction}")
-        self.late = float(flt["late_ms"]) / 1000.0
-        self.temperature_period_ms = int(drv["temperature_period_ms"])
-        self.info_poll = float(drv["info_poll_s"])
-        self.temp_warn = float(flt["temperature_warn_c"])
-        self.temp_off = float(flt["temperature_off_c"])
-        valid = [float(v) for v in flt["temperature_valid_c"]]
-        if len(valid) != 2 or not valid[0] < valid[1] or not self.temp_warn <= self.temp_off:
-            raise ValueError(
-                "hardware.fault: temperature_valid_c needs [low, high] with low < high and "
-                f"temperature_warn_c <= temperature_off_c; got {valid}, {self.temp_warn}, {self.temp_off}"
-            )
-        self.temp_valid = (valid[0], valid[1])
-        status_cfg = dict(flt["status"])
+        hw: HardwareSettings = section(cfg, "hardware")  # kinds and ranges checked by the schema
+        drv, cmd, flt = hw.driver, hw.command, hw.fault
+        self.device_id = hw.can.device_id
+        self.period = drv.period_ms / 1000.0
+        self.p = np.asarray(drv.p_gain, dtype=np.float64)
+        self.d = np.asarray(drv.d_gain, dtype=np.float64)
+        self.pwm_limit = np.asarray(drv.pwm_limit, dtype=np.float64)
+        self.pwm_per_nm = drv.pwm_per_nm
+        self.cutoff = drv.velocity_cutoff_hz
+        self.home = np.asarray(drv.home, dtype=np.float64)
+        self.home_speed = drv.home_speed
+        self.servo_on_at_start = drv.servo_on_at_start
+        self.startup_settle = drv.startup_settle_s
+        self.max_step = cmd.max_step
+        self.refuse_out_of_range = cmd.out_of_range == "refuse"
+        self.watchdog_timeout = cmd.watchdog_timeout
+        self.silent = flt.silent_ms / 1000.0
+        self.hold_on_silent = flt.on_silent == "hold"
+        self.stall_time = flt.stall_time
+        self.stall_velocity = flt.stall_velocity
+        self.servo_off_on_stall = flt.on_stall == "servo_off"
+        self.relax_fraction = flt.relax_fraction
+        self.late = flt.late_ms / 1000.0
+        self.temperature_period_ms = drv.temperature_period_ms
+        self.info_poll = drv.info_poll_s
+        self.temp_warn = flt.temperature_warn_c
+        self.temp_off = flt.temperature_off_c
+        self.temp_valid = (flt.temperature_valid_c[0], flt.temperature_valid_c[1])
+        status_cfg = dict(flt.status)
         unknown = sorted(set(status_cfg) - set(P.STATUS_BITS))
         missing = sorted(set(P.STATUS_BITS) - set(status_cfg))
         if unknown or missing:
@@ -158,25 +149,14 @@ class AllegroDriver:
                 f"hardware.fault.status names {unknown or 'no'} unknown and misses {missing or 'no'} bits; "
                 f"the bits are {', '.join(P.STATUS_BITS)}"
             )
-        for key, action in status_cfg.items():
-            if action not in STATUS_ACTIONS:
-                raise ValueError(
-                    f"hardware.fault.status.{key} is {action!r}; use one of {', '.join(STATUS_ACTIONS)}"
-                )
         self.status_actions: dict[str, str] = status_cfg
-        self.servo_state_grace = float(flt["servo_state_grace_s"])
-        self.gc_freeze = bool(drv["gc_freeze"])
-        self.gc_period = float(drv["gc_collect_period_s"])
-        self.stall_dump = float(drv["stall_dump_ms"]) / 1000.0
-        if not self.stall_dump >= 0:  # (NaN is refused too)
-            raise ValueError(
-                f"hardware.driver.stall_dump_ms must be >= 0 (0 = off), got {drv['stall_dump_ms']}"
-            )
+        self.servo_state_grace = flt.servo_state_grace_s
+        self.gc_freeze = drv.gc_freeze
+        self.gc_period = drv.gc_collect_period_s
+        self.stall_dump = drv.stall_dump_ms / 1000.0
         self.lower, self.upper = joint_limits()
         if np.any(self.home < self.lower) or np.any(self.home > self.upper):
             raise ValueError("hardware.driver.home is outside the joint limits; fix the config")
-        if np.any(self.pwm_limit <= 0) or np.any(self.p < 0) or np.any(self.d < 0):
-            raise ValueError("hardware.driver: pwm_limit must be > 0 and gains >= 0")
         # A configuration may lower the clamps, never raise them above the hand's own.
         ceiling = effort_limits() * self.pwm_per_nm
         above = np.flatnonzero(self.pwm_limit > ceiling + 1e-6)
@@ -185,22 +165,9 @@ class AllegroDriver:
             raise ValueError(
                 f"hardware.driver.pwm_limit above the hand's clamps (URDF effort x pwm_per_nm): {detail}"
             )
-        for key, value in (
-            ("driver.period_ms", self.period),
-            ("command.max_step", self.max_step),
-            ("command.watchdog_timeout", self.watchdog_timeout),
-            ("fault.silent_ms", self.silent),
-            ("fault.servo_state_grace_s", self.servo_state_grace),
-            ("driver.info_poll_s", self.info_poll),
-            ("driver.gc_collect_period_s", self.gc_period),
-        ):
-            if not value > 0:
-                raise ValueError(f"hardware.{key} must be > 0, got {value}")
-
         self._own_bus = bus is None or owns_bus
         if bus is None:
-            c = hw["can"]
-            bus = can.Bus(interface=c["interface"], channel=c["channel"], bitrate=int(c["bitrate"]))
+            bus = can.Bus(interface=hw.can.interface, channel=hw.can.channel, bitrate=hw.can.bitrate)
         self.bus = bus
         self.on_cycle = on_cycle
         self._log = log or (lambda level, msg: _LOG.log(level, msg))
@@ -256,19 +223,6 @@ class AllegroDriver:
         self._t_info = 0.0
 
     # ------------------------------------------------------------------ helpers
-
-    @staticmethod
-    def _vec(values: Sequence[float], key: str) -> np.ndarray:
-        a = np.asarray(values, dtype=np.float64)
-        if a.shape != (N_JOINTS,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"hardware.{key} needs 16 finite values (joint_0.0..joint_15.0), got {values!r}")
-        return a
-
-    @staticmethod
-    def _choice(value: str, allowed: tuple[str, str], key: str) -> bool:
-        if value not in allowed:
-            raise ValueError(f"hardware.{key} is {value!r}; use one of {', '.join(allowed)}")
-        return value == allowed[1]
 
     def _event(self, level: int, kind: str, msg: str) -> None:
         self.events.append((time.monotonic(), kind, msg))

@@ -45,6 +45,8 @@ import pybullet as p
 import torch
 
 import avo_core
+from avo_core.config import section
+from avo_core.config.schema import Sim as SimSettings
 from avo_core.objects.rotations_np import tilt_from_euler
 from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots.names import FINGERS, JOINT_NAMES
@@ -171,23 +173,24 @@ class ScrewdriverEnv:
         if "sim" not in cfg or "scene" not in cfg:
             raise ValueError("ScrewdriverEnv needs the loaded config with 'sim' and 'scene' sections")
         self.cfg = cfg
-        sim, scene = cfg["sim"], cfg["scene"]
-        self.dt = float(sim["dt"])
+        self.sim: SimSettings = section(cfg, "sim")  # kinds and ranges checked by the schema
+        sim, scene = self.sim, cfg["scene"]
+        self.dt = sim.dt
         self.kp = float(scene["hand"]["kp"])
-        self.kd = float(sim["impedance"]["kd"])
-        added = float(sim["impedance"]["added_inertia"])
+        self.kd = sim.impedance.kd
+        added = sim.impedance.added_inertia
         if added < 1.6 * self.kd * self.dt:
             raise ValueError(
                 f"sim.impedance.added_inertia {added} is below 1.6 kd dt = {1.6 * self.kd * self.dt:.3g}: "
                 "the explicit PD would be unstable; raise it or lower kd / dt"
             )
-        self.substeps = max(1, round(float(sim["action_duration"]) / self.dt))
-        unknown = [f for f in sim["reset"]["grasp_fingers"] if f not in FINGERS]
+        self.substeps = max(1, round(sim.action_duration / self.dt))
+        unknown = [f for f in sim.reset.grasp_fingers if f not in FINGERS]
         if unknown:
             raise ValueError(
                 f"sim.reset.grasp_fingers names unknown fingers {unknown}; choose from {FINGERS}"
             )
-        self._gravity = np.asarray(sim["gravity"], dtype=float)
+        self._gravity = np.asarray(sim.gravity, dtype=float)
         if gui:
             if not os.environ.get("DISPLAY"):
                 raise RuntimeError("gui=True needs a display (DISPLAY is not set); use gui=False")
@@ -210,12 +213,12 @@ class ScrewdriverEnv:
     # ----------------------------------------------------------------------------- world
     def _build(self) -> None:
         c = self.cid
-        sim, scene = self.cfg["sim"], self.cfg["scene"]
+        sim, scene = self.sim, self.cfg["scene"]
         p.resetSimulation(physicsClientId=c)
         p.setTimeStep(self.dt, physicsClientId=c)
         p.setGravity(*self._gravity, physicsClientId=c)
         p.setPhysicsEngineParameter(
-            numSolverIterations=int(sim["solver_iterations"]),
+            numSolverIterations=sim.solver_iterations,
             deterministicOverlappingPairs=1,
             physicsClientId=c,
         )
@@ -286,7 +289,7 @@ class ScrewdriverEnv:
         self._handle_link = ojoints["handle_joint"]
 
         # Dynamics: no built-in damping anywhere, added inertia on the moving hand links.
-        added = float(sim["impedance"]["added_inertia"])
+        added = sim.impedance.added_inertia
         for j in self._hj:
             inertia = p.getDynamicsInfo(self.hand, j, physicsClientId=c)[2]
             p.changeDynamics(
@@ -315,8 +318,8 @@ class ScrewdriverEnv:
                 self.obj,
                 j,
                 lateralFriction=mu_side,
-                rollingFriction=float(sim["object"]["rolling_friction"]),
-                spinningFriction=float(sim["object"]["spinning_friction"]),
+                rollingFriction=sim.object.rolling_friction,
+                spinningFriction=sim.object.spinning_friction,
                 physicsClientId=c,
             )
         # Default velocity motors off (trap 3).
@@ -385,7 +388,7 @@ class ScrewdriverEnv:
             self._oj,
             p.POSITION_CONTROL,
             targetPositions=[float(x) for x in euler],
-            forces=[float(self.cfg["sim"]["reset"]["fixture_max_torque"])] * 3,
+            forces=[self.sim.reset.fixture_max_torque] * 3,
             physicsClientId=self.cid,
         )
         self._fixture = True
@@ -428,10 +431,10 @@ class ScrewdriverEnv:
         c = self.cid
         q, qd = self._joint_state()
         tau = self.kp * (self.q_target - q) - self.kd * qd
-        imp = self.cfg["sim"]["impedance"]
-        if imp["gravity_compensation"]:
+        imp = self.sim.impedance
+        if imp.gravity_compensation:
             tau += self.gravity_torque(q)
-        if imp["clamp_to_effort_limits"]:
+        if imp.clamp_to_effort_limits:
             tau = np.clip(tau, -self.effort, self.effort)
         self._tau = tau
         p.setJointMotorControlArray(
@@ -595,7 +598,7 @@ class ScrewdriverEnv:
         bad = ~np.isfinite(q)
         if bad.any():
             raise ValueError(f"q_target is not finite at {[JOINT_NAMES[i] for i in np.flatnonzero(bad)]}")
-        tol = float(self.cfg["sim"]["node"]["commands"]["limit_tolerance"])
+        tol = self.sim.node.commands.limit_tolerance
         out = (q < self.lower - tol) | (q > self.upper + tol)
         if out.any():
             which = ", ".join(
@@ -717,28 +720,28 @@ class ScrewdriverEnv:
 
     def sample_start(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Joints (16,) and object XYZ Euler (3,) per FORMULATION section 7 (before placement)."""
-        r = self.cfg["sim"]["reset"]
-        q = self._nominal + rng.normal(0.0, float(r["joint_noise"]), 16)
+        r = self.sim.reset
+        q = self._nominal + rng.normal(0.0, r.joint_noise, 16)
         q[8:12] = self._ring_hold
-        m = float(r["joint_limit_margin"])
+        m = r.joint_limit_margin
         q = np.clip(q, self.lower + m, self.upper - m)
-        tilt = rng.normal(0.0, float(r["tilt_noise"]), 2)
-        lo, hi = (float(x) for x in r["yaw_range"])
+        tilt = rng.normal(0.0, r.tilt_noise, 2)
+        lo, hi = r.yaw_range
         yaw = rng.uniform(lo, hi)
         return q, np.array([tilt[0], tilt[1], yaw])
 
     def _place(self, q: np.ndarray, finger: int, gap: float) -> np.ndarray:
         """Move one finger's joints so its tip sphere is ``gap`` (m) outside the surface (Newton)."""
-        r = self.cfg["sim"]["reset"]
+        r = self.sim.reset
         cols = slice(4 * finger, 4 * finger + 4)
         q = q.copy()
-        for _ in range(int(r["placement_iterations"])):
+        for _ in range(r.placement_iterations):
             self._set_hand(q)
             d, n = self._closest(finger)
             if not math.isfinite(d):
                 break
             err = gap - d
-            if abs(err) < float(r["placement_tolerance"]):
+            if abs(err) < r.placement_tolerance:
                 break
             g = self.tip_jacobian(finger, q)[:, cols].T @ n  # d(distance)/dq
             q[cols] += g * err / max(float(g @ g), 1e-9)
@@ -750,11 +753,11 @@ class ScrewdriverEnv:
             p.resetJointState(self.hand, j, float(a), 0.0, physicsClientId=self.cid)
 
     def _grasp_start(self, q0: np.ndarray, euler: np.ndarray) -> tuple[bool, str]:
-        r = self.cfg["sim"]["reset"]
+        r = self.sim.reset
         self._restore_clean()
         self._set_joints(q0, np.zeros(16), euler, np.zeros(3), 0.0, 0.0)
-        fingers = [FINGERS.index(f) for f in r["grasp_fingers"]]
-        gap, force = float(r["approach_gap"]), float(r["press_force"])
+        fingers = [FINGERS.index(f) for f in r.grasp_fingers]
+        gap, force = r.approach_gap, r.press_force
         q_out, q_press = q0.copy(), q0.copy()
         for i in fingers:
             cols = slice(4 * i, 4 * i + 4)
@@ -769,31 +772,31 @@ class ScrewdriverEnv:
         q_press = np.clip(q_press, self.lower, self.upper)
         self._set_joints(q_out, np.zeros(16), euler, np.zeros(3), 0.0, 0.0)
         self._hold_fixture(euler)
-        n_app = max(1, round(float(r["approach_time"]) / self.dt))
+        n_app = max(1, round(r.approach_time / self.dt))
         for k in range(n_app):
             s = (k + 1) / n_app
             s = s * s * (3.0 - 2.0 * s)
             self.q_target = q_out + (q_press - q_out) * s
             self._substep()
         self.q_target = q_press
-        self._run(round(float(r["fixture_hold_time"]) / self.dt))
+        self._run(round(r.fixture_hold_time / self.dt))
         self._release_fixture()
         self.max_tilt = 0.0
-        self._run(round(float(r["settle_time"]) / self.dt))
+        self._run(round(r.settle_time / self.dt))
         oq, oqd = self._object_state()
         if not np.all(np.isfinite(oq)):
             return False, "the simulation diverged"
-        if self.max_tilt > float(r["max_tilt"]):
+        if self.max_tilt > r.max_tilt:
             return False, f"tilt {self.max_tilt:.3f} rad > {r['max_tilt']} while settling"
         dist = self.fingertip_distances_pybullet()
-        far = [FINGERS[i] for i in fingers if dist[i] > float(r["max_tip_distance"])]
+        far = [FINGERS[i] for i in fingers if dist[i] > r.max_tip_distance]
         if far:
             return False, f"{', '.join(far)} not in contact after settling"
         speed = float(np.max(np.abs(oqd)))
-        if speed > float(r["max_object_speed"]):
+        if speed > r.max_object_speed:
             return False, f"screwdriver still moving at {speed:.3f} rad/s after settling"
         clearance, link = self.link_clearance()
-        if clearance < float(r["min_link_clearance"]):
+        if clearance < r.min_link_clearance:
             return False, f"{link} is {clearance * 1e3:.2f} mm from the screwdriver after settling"
         return True, ""
 
@@ -809,7 +812,7 @@ class ScrewdriverEnv:
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         reason = ""
-        attempts = int(self.cfg["sim"]["reset"]["max_attempts"])
+        attempts = self.sim.reset.max_attempts
         for attempt in range(attempts):
             rng = np.random.default_rng(np.random.SeedSequence([seed, attempt]))
             q0, euler = self.sample_start(rng)
@@ -829,7 +832,7 @@ class ScrewdriverEnv:
     # ------------------------------------------------------------------------- render
     def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
         """An RGB image (H, W, 3) uint8 from the offscreen renderer (camera in ``sim.render``)."""
-        rc = self.cfg["sim"]["render"]
+        rc = self.sim.render
         ls = p.getLinkState(
             self.obj, self._handle_link, computeForwardKinematics=True, physicsClientId=self.cid
         )
@@ -837,19 +840,19 @@ class ScrewdriverEnv:
             ls[4], ls[5], self._stripe_offset, [0, 0, 0, 1], physicsClientId=self.cid
         )
         p.resetBasePositionAndOrientation(self._stripe, pos, ls[5], physicsClientId=self.cid)
-        w = int(width or rc["width"])
-        h = int(height or rc["height"])
+        w = int(width or rc.width)
+        h = int(height or rc.height)
         view = p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=[float(x) for x in rc["target"]],
-            distance=float(rc["distance"]),
-            yaw=float(rc["yaw"]),
-            pitch=float(rc["pitch"]),
+            cameraTargetPosition=list(rc.target),
+            distance=rc.distance,
+            yaw=rc.yaw,
+            pitch=rc.pitch,
             roll=0.0,
             upAxisIndex=2,
             physicsClientId=self.cid,
         )
         proj = p.computeProjectionMatrixFOV(
-            fov=float(rc["fov"]), aspect=w / h, nearVal=0.01, farVal=5.0, physicsClientId=self.cid
+            fov=rc.fov, aspect=w / h, nearVal=0.01, farVal=5.0, physicsClientId=self.cid
         )
         img = p.getCameraImage(
             w, h, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0, physicsClientId=self.cid

@@ -5,17 +5,28 @@ The shipped defaults are the YAML files beside this module, one per section
 A user's parameter file (``--params FILE``) is a YAML mapping with the same
 sections; it may only override keys that exist in the defaults, so a typo is an
 error naming the file and the key instead of a silently ignored setting.
+
+The merged configuration is checked once, at load, against the typed schema of
+:mod:`avo_core.config.schema` (kinds, ranges, what may be null): a refused value is a
+ConfigError naming the file it came from (the params file, the shipped YAML, or
+"overrides") and its dotted key. :func:`load_config` returns the nested dict every caller
+reads; :func:`load_settings` the same configuration typed, and :func:`section` the typed view
+of one section of a dict a caller was handed.
 """
 
 from __future__ import annotations
 
 import copy
-import numbers
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
+
+if TYPE_CHECKING:
+    from pydantic import ValidationError
+
+    from avo_core.config.schema import Settings
 
 CONFIG_DIR = Path(__file__).resolve().parent
 
@@ -62,7 +73,14 @@ RETIRED_KEYS: dict[str, str] = {
 }
 
 
-def _merge(base: Config, override: Mapping[str, Any], source: str, where: str = "") -> None:
+def _merge(
+    base: Config,
+    override: Mapping[str, Any],
+    source: str,
+    where: str = "",
+    sources: dict[str, str] | None = None,
+) -> None:
+    """Apply ``override`` onto ``base`` (in place); ``sources`` records the file of each key set."""
     for key, value in override.items():
         dotted = f"{where}.{key}" if where else str(key)
         if dotted in RETIRED_KEYS:
@@ -73,63 +91,57 @@ def _merge(base: Config, override: Mapping[str, Any], source: str, where: str = 
         if isinstance(base[key], dict) and not base[key].get("__open__", False):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{source}: '{dotted}' must be a mapping, got {value!r}")
-            _merge(base[key], value, source, dotted)
+            _merge(base[key], value, source, dotted, sources)
         else:
-            wrong = _wrong_kind(base[key], value)
-            if wrong:
-                raise ConfigError(
-                    f"{source}: '{dotted}' must be {wrong}, like its default {base[key]!r}; got {value!r}"
-                )
             base[key] = copy.deepcopy(value)
+            if sources is not None:
+                sources[dotted] = source
 
 
-def _is_number(value: Any) -> bool:
-    """A number, or a string that ``float()`` reads: YAML 1.1 reads ``1.0e3`` or ``1e-3`` (no
-    sign in the exponent, or no dot) as a string, and the code converts settings with float()."""
-    if isinstance(value, bool):
-        return False
-    if isinstance(value, numbers.Real):
-        return True
-    if isinstance(value, str):
-        try:
-            float(value)
-        except ValueError:
-            return False
-        return True
-    return False
+def _parsed() -> tuple[Config, dict[str, str]]:
+    """The shipped defaults as parsed (shared: never change them) and each section's YAML file.
+
+    The files are parsed once per process and again only when one changes (size or mtime), so
+    commands that load the configuration several times do not re-read the YAML each time."""
+    paths = sorted(CONFIG_DIR.glob("*.yaml"))
+    stamp = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in paths)
+    cached = _PARSED.get(str(CONFIG_DIR))
+    if cached is None or cached[0] != stamp:
+        cfg: Config = {}
+        for path in paths:
+            data = _read_yaml(path)
+            if not isinstance(data, dict):
+                raise ConfigError(f"{path}: expected a mapping at the top level")
+            cfg[path.stem] = data
+        cached = (stamp, cfg)
+        _PARSED[str(CONFIG_DIR)] = cached
+    return cached[1], {p.stem: str(p) for p in paths}
 
 
-def _wrong_kind(default: Any, value: Any) -> str | None:
-    """What ``value`` should have been when it is not of its default's kind, else None.
-
-    Kinds: true/false; a number (numeric strings count, see _is_number); a string (a number is
-    taken too: a CAN channel can be an integer); a list (or tuple). Null is always allowed: it
-    switches a setting off where the code allows that (task.constraints.max_object_step, a mode's
-    checkpoint), and defaults that are null or mappings take anything."""
-    if value is None or default is None:
-        return None
-    if isinstance(default, bool):
-        return None if isinstance(value, bool) else "true or false"
-    if _is_number(default):
-        return None if _is_number(value) else "a number"
-    if isinstance(default, str):
-        return None if isinstance(value, str) or _is_number(value) else "a string"
-    if isinstance(default, (list, tuple)):
-        return None if isinstance(value, (list, tuple)) else "a list"
-    return None
+_PARSED: dict[str, tuple[tuple[tuple[str, int, int], ...], Config]] = {}
 
 
-def load_config(params: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
-    """Load the shipped defaults, then apply a parameter file and in-code overrides.
+def _shipped() -> tuple[Config, dict[str, str]]:
+    """A fresh deep copy of the shipped defaults, and each section's YAML file."""
+    cfg, files = _parsed()
+    return copy.deepcopy(cfg), files
 
-    Returns a plain nested dict: ``cfg["sim"]["dt"]``.
-    """
-    cfg: Config = {}
-    for path in sorted(CONFIG_DIR.glob("*.yaml")):
-        data = _read_yaml(path)
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping at the top level")
-        cfg[path.stem] = data
+
+def shipped_defaults(section: str | None = None) -> Any:
+    """The shipped defaults as parsed (no --params, not checked), or one section of them: a deep
+    copy, the caller's to change. For help texts and tools that only read a default."""
+    cfg, _ = _parsed()
+    if section is None:
+        return copy.deepcopy(cfg)
+    if section not in cfg:
+        raise ConfigError(f"unknown section '{section}'; sections: {', '.join(cfg)}")
+    return copy.deepcopy(cfg[section])
+
+
+def _merged(params: str | Path | None, overrides: Mapping[str, Any] | None) -> tuple[Config, dict[str, str]]:
+    """The merged configuration and the source of every key a params file or override set."""
+    cfg, files = _shipped()
+    sources: dict[str, str] = dict(files)
     if params is not None:
         path = Path(params)
         data = _read_yaml(path)
@@ -137,7 +149,128 @@ def load_config(params: str | Path | None = None, overrides: Mapping[str, Any] |
             data = {}
         if not isinstance(data, Mapping):
             raise ConfigError(f"{path}: expected a mapping of sections ({', '.join(cfg)})")
-        _merge(cfg, data, str(path))
+        _merge(cfg, data, str(path), sources=sources)
     if overrides:
-        _merge(cfg, overrides, "overrides")
+        _merge(cfg, overrides, "overrides", sources=sources)
+    return cfg, sources
+
+
+def load_config(params: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
+    """Load the shipped defaults, then apply a parameter file and in-code overrides.
+
+    Returns a plain nested dict: ``cfg["sim"]["dt"]``, every value as written (checked against
+    the schema of :mod:`avo_core.config.schema`; ConfigError naming the file and key otherwise).
+    :func:`load_settings` gives the same configuration typed.
+    """
+    cfg, sources = _merged(params, overrides)
+    _validate(cfg, sources)
     return cfg
+
+
+def load_settings(params: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Settings:
+    """:func:`load_config`, typed: ``load_settings().sim.dt`` is a float > 0."""
+    cfg, sources = _merged(params, overrides)
+    return _validate(cfg, sources)
+
+
+def settings_of(cfg: Mapping[str, Any], source: str = "the configuration") -> Settings:
+    """The typed view of a configuration dict a caller holds (e.g. one it was handed)."""
+    return _validate(cfg, {name: source for name in cfg})
+
+
+def section(cfg: Mapping[str, Any], name: str, source: str = "the configuration") -> Any:
+    """The typed view of one section of a configuration dict: ``section(cfg, "solver").step_size``.
+
+    ``cfg`` is either the whole configuration (``cfg[name]`` is used) or the section itself."""
+    from pydantic import ValidationError
+
+    from avo_core.config.schema import SECTIONS
+
+    if name not in SECTIONS:
+        raise ConfigError(f"unknown section '{name}'; sections: {', '.join(SECTIONS)}")
+    data = cfg[name] if name in cfg and isinstance(cfg[name], Mapping) else cfg
+    try:
+        return SECTIONS[name].model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_explain(exc, {"": source}, _parsed()[0], prefix=(name,))) from None
+
+
+def _validate(cfg: Mapping[str, Any], sources: Mapping[str, str]) -> Settings:
+    from pydantic import ValidationError
+
+    from avo_core.config.schema import Settings
+
+    try:
+        return Settings.model_validate(cfg)
+    except ValidationError as exc:
+        shipped, _ = _parsed()
+        raise ConfigError(_explain(exc, sources, shipped, cfg=cfg)) from None
+
+
+def _dotted(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _at(tree: Any, loc: tuple[Any, ...]) -> tuple[bool, Any]:
+    for part in loc:
+        if isinstance(part, int) and isinstance(tree, list) and -len(tree) <= part < len(tree):
+            tree = tree[part]
+        elif isinstance(part, str) and isinstance(tree, Mapping) and part in tree:
+            tree = tree[part]
+        else:
+            return False, None
+    return True, tree
+
+
+def _source(sources: Mapping[str, str], loc: tuple[Any, ...]) -> str:
+    """The file the value at ``loc`` came from: the deepest key a file or override set."""
+    keys = [p for p in loc if isinstance(p, str)]
+    for n in range(len(keys), 0, -1):
+        hit = sources.get(".".join(keys[:n]))
+        if hit is not None:
+            return hit
+    return sources.get("", "the configuration")
+
+
+def _explain(
+    exc: ValidationError,
+    sources: Mapping[str, str],
+    shipped: Mapping[str, Any],
+    cfg: Mapping[str, Any] | None = None,
+    prefix: tuple[Any, ...] = (),
+) -> str:
+    """One line per refused value: file, dotted key, what was expected, the default, the value."""
+    from avo_core.config.types import ERROR_TYPE, Refusal
+
+    lines = []
+    for err in exc.errors(include_url=False):
+        loc = prefix + tuple(err["loc"])
+        ctx = err.get("ctx") or {}
+        refusal = ctx.get("error")
+        if err["type"] == "value_error" and isinstance(refusal, Refusal):
+            loc = loc + tuple(refusal.key.replace("[", ".[").split("."))
+            loc = tuple(int(p[1:-1]) if p.startswith("[") else p for p in loc if p)
+            lines.append(f"{_source(sources, loc)}: '{_dotted(loc)}' {refusal.message}")
+            continue
+        found, default = _at(shipped, loc)
+        like = f", like its default {default!r}" if found else ""
+        got = f"; got {err['input']!r}"
+        if err["type"] == ERROR_TYPE:
+            what = f"must be {ctx['expected']}{like}{got}"
+        elif err["type"] == "missing":
+            what = "is missing: the schema (avo_core/config/schema.py) expects it; add it to the shipped YAML"
+        elif err["type"] == "extra_forbidden":
+            what = "is not in the schema (avo_core/config/schema.py): add it there, or remove the key"
+        elif err["type"] in ("model_type", "model_attributes_type", "dict_type"):
+            what = f"must be a mapping{like}{got}"
+        elif err["type"] == "list_type":
+            what = f"must be a list{like}{got}"
+        elif err["type"] == "too_short":
+            what = f"must be a list of {ctx.get('min_length', 1)} or more items{like}{got}"
+        else:
+            what = f"is refused ({err['msg']}){like}{got}"
+        lines.append(f"{_source(sources, loc)}: '{_dotted(loc)}' {what}")
+    return "\n".join(lines)

@@ -24,7 +24,7 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
@@ -38,6 +38,9 @@ from avo_core.solver.structured import (
     factor_structured,
     plan_elimination,
 )
+
+if TYPE_CHECKING:
+    from avo_core.config.schema import Solver as SolverSettings
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -116,30 +119,9 @@ def budget_iterations(cfg: Mapping[str, Any], budget: str, subtask: str, online:
     return int(per[subtask]["online" if online else "first"])
 
 
-_REQUIRED = (
-    "step_size",
-    "alpha_J",
-    "alpha_C",
-    "num_particles",
-    "kernel",
-    "gamma",
-    "clip",
-    "slack_clamp",
-    "regularisation",
-    "fallback",
-    "resample",
-    "penalty_weight",
-    "linalg_dtype",
-    "seed",
-    "freeze_at_bounds",
-    "linalg_threads",
-    "linalg",
-    "check_sparsity",
-)
-
-
 class CSVTO:
-    """The solver. Construct from ``cfg["solver"]``; call :meth:`solve`.
+    """The solver. Construct from ``cfg["solver"]`` (or its typed view, :class:`SolverSettings`;
+    a dict is checked against the schema: ConfigError naming the key); call :meth:`solve`.
 
     device: where the particles and all solver tensors live. dtype: the particles' and
     slacks' storage dtype between iterations; the linear algebra and the step are computed
@@ -149,54 +131,39 @@ class CSVTO:
 
     def __init__(
         self,
-        cfg: Mapping[str, Any],
+        cfg: Mapping[str, Any] | SolverSettings,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float64,
     ) -> None:
-        missing = [k for k in _REQUIRED if k not in cfg]
-        if missing:
-            raise KeyError(f"solver config is missing {', '.join(missing)} (see avo_core/config/solver.yaml)")
-        self.cfg = cfg
+        from avo_core.config import section
+        from avo_core.config.schema import Solver
+
+        settings: SolverSettings = cfg if isinstance(cfg, Solver) else section(cfg, "solver")
+        self.settings = settings
         self.device = torch.device(device)
         self.dtype = dtype
-        self.step_size = float(cfg["step_size"])
-        self.alpha_J = float(cfg["alpha_J"])
-        self.alpha_C = float(cfg["alpha_C"])
-        self.num_particles = int(cfg["num_particles"])
-        self.bandwidth_eps = float(cfg["kernel"]["bandwidth_eps"])
-        self.anneal_above = int(cfg["gamma"]["anneal_above"])
-        self.clip = float(cfg["clip"]["max_norm"])
-        self.clip_per = str(cfg["clip"]["per"])
-        if self.clip_per not in ("particle", "knot"):
-            raise ValueError(f"solver.clip.per must be 'particle' or 'knot', got {self.clip_per!r}")
-        self.slack_clamp = float(cfg["slack_clamp"])
-        self.reg = float(cfg["regularisation"])
-        self.fallback_factor = float(cfg["fallback"]["factor"])
-        self.fallback_tries = int(cfg["fallback"]["max_tries"])
-        self.penalty_weight = float(cfg["penalty_weight"])
-        self.resample_temperature = float(cfg["resample"]["temperature"])
-        self.resample_noise = float(cfg["resample"]["noise_std"])
-        self.seed = int(cfg["seed"])
-        self.freeze_at_bounds = bool(cfg["freeze_at_bounds"])
-        threads = cfg["linalg_threads"]
-        self.threads = int(threads["count"])
-        self.split_min = int(threads["min_particles"])
-        if self.threads < 0 or self.split_min < 1:
-            raise ValueError(
-                f"solver.linalg_threads.count must be >= 0 (0: torch's thread count) and .min_particles "
-                f">= 1, got {self.threads} and {self.split_min}"
-            )
-        if cfg["linalg_dtype"] not in _DTYPES:
-            raise ValueError(
-                f"solver.linalg_dtype must be one of {sorted(_DTYPES)}, got {cfg['linalg_dtype']!r}"
-            )
-        self.ldtype = _DTYPES[cfg["linalg_dtype"]]
-        self.linalg = str(cfg["linalg"])
-        if self.linalg not in ("dense", "structured"):
-            raise ValueError(f"solver.linalg must be 'dense' or 'structured', got {cfg['linalg']!r}")
-        self.check_sparsity = bool(cfg["check_sparsity"])
-        if cfg["kernel"]["type"] != "rbf":
-            raise ValueError(f"solver.kernel.type must be 'rbf', got {cfg['kernel']['type']!r}")
+        self.step_size = settings.step_size
+        self.alpha_J = settings.alpha_J
+        self.alpha_C = settings.alpha_C
+        self.num_particles = settings.num_particles
+        self.bandwidth_eps = settings.kernel.bandwidth_eps
+        self.anneal_above = settings.gamma.anneal_above
+        self.clip = settings.clip.max_norm
+        self.clip_per = settings.clip.per
+        self.slack_clamp = settings.slack_clamp
+        self.reg = settings.regularisation
+        self.fallback_factor = settings.fallback.factor
+        self.fallback_tries = settings.fallback.max_tries
+        self.penalty_weight = settings.penalty_weight
+        self.resample_temperature = settings.resample.temperature
+        self.resample_noise = settings.resample.noise_std
+        self.seed = settings.seed
+        self.freeze_at_bounds = settings.freeze_at_bounds
+        self.threads = settings.linalg_threads.count
+        self.split_min = settings.linalg_threads.min_particles
+        self.ldtype = _DTYPES[settings.linalg_dtype]
+        self.linalg = settings.linalg
+        self.check_sparsity = settings.check_sparsity
 
     # ------------------------------------------------------------------ public API
     def solve(

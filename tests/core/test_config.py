@@ -37,8 +37,8 @@ def test_a_params_path_that_is_no_yaml_text_file_is_named(tmp_path: Path) -> Non
 def test_an_override_must_keep_its_defaults_kind(tmp_path: Path) -> None:
     bad = tmp_path / "params.yaml"
     for text, said in (
-        ("value:\n  train:\n    epochs: abc\n", "'value.train.epochs' must be a number"),
-        ("hardware:\n  can:\n    bitrate: fast\n", "'hardware.can.bitrate' must be a number"),
+        ("value:\n  train:\n    epochs: abc\n", "'value.train.epochs' must be an integer >= 1"),
+        ("hardware:\n  can:\n    bitrate: fast\n", "'hardware.can.bitrate' must be an integer > 0"),
         ("solver:\n  freeze_at_bounds: 1\n", "'solver.freeze_at_bounds' must be true or false"),
         ("task:\n  fingers: index\n", "'task.fingers' must be a list"),
     ):

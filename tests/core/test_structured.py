@@ -200,5 +200,5 @@ def test_a_missed_entry_names_family_knot_and_column() -> None:
 
 
 def test_bad_linalg_setting_is_refused() -> None:
-    with pytest.raises(ValueError, match="solver.linalg must be 'dense' or 'structured'"):
+    with pytest.raises(ValueError, match="'solver.linalg' must be 'dense' or 'structured'"):
         _solver("sparse")

@@ -14,7 +14,7 @@ pytest.importorskip("rclpy")
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from avo_core.config import load_config  # noqa: E402
+from avo_core.config import ConfigError, load_config  # noqa: E402
 from avo_rclpy import qos  # noqa: E402
 from hardware_bridge.allegro_can import AllegroCanNode  # noqa: E402
 from hardware_bridge.joints import JOINT_NAMES  # noqa: E402
@@ -76,9 +76,8 @@ def test_node_publishes_states_and_follows_commands(ros_graph):
 @pytest.mark.parametrize("loop_process", [True, False], ids=["loop process", "inline"])
 def test_node_refuses_a_bad_config_and_a_missing_bus(ros_graph, loop_process):
     drv = {"loop_process": loop_process}
-    bad = load_config(overrides={"hardware": {"command": {"out_of_range": "ignore"}, "driver": drv}})
-    with pytest.raises(ValueError, match="out_of_range is 'ignore'; use one of clip, refuse"):
-        AllegroCanNode(bad, context=ros_graph.context, emulate=True)
+    with pytest.raises(ConfigError, match="'hardware.command.out_of_range' must be 'clip' or 'refuse'"):
+        load_config(overrides={"hardware": {"command": {"out_of_range": "ignore"}, "driver": drv}})
     missing = load_config(
         overrides={"hardware": {"can": {"interface": "virtual_nonexistent"}, "driver": drv}}
     )

@@ -17,9 +17,9 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import TransformStamped  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from avo_core.config import load_config  # noqa: E402
+from avo_core.config import ConfigError, load_config  # noqa: E402
 from avo_rclpy import latched_qos, qos  # noqa: E402
-from avo_ros.launcher import LaunchError, bridge_modules  # noqa: E402
+from avo_ros.launcher import bridge_modules  # noqa: E402
 
 
 def _stop_outputs(procs: list[subprocess.Popen], commands: list[list[str]], timeout: float = 10.0):
@@ -102,8 +102,8 @@ def test_launch_plan_per_lab_variant():
         ]
         dry = load_config(overrides={"hardware": {"bridge": bridge, "emulate": True}})
         assert bridge_modules(dry) == ["hardware_bridge.allegro_can", "hardware_bridge.vicon_adapter"]
-    with pytest.raises(LaunchError, match="hardware.bridge is 'ethercat'; use one of can, wonik"):
-        bridge_modules(load_config(overrides={"hardware": {"bridge": "ethercat"}}))
+    with pytest.raises(ConfigError, match="'hardware.bridge' is 'ethercat'; use one of can, wonik"):
+        load_config(overrides={"hardware": {"bridge": "ethercat"}})
 
 
 def test_sigusr1_prints_every_thread_of_a_node_and_leaves_it_running(tmp_path):

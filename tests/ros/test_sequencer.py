@@ -9,7 +9,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from avo_core.config import load_config
+from avo_core.config import ConfigError, load_config
 from avo_core.objects.rotations_np import euler_xyz_to_quat
 from avo_core.robots.names import JOINT_NAMES
 from avo_core.task.sequence import EventKind
@@ -187,10 +187,9 @@ def test_a_silent_planner_aborts_with_a_hold_after_planner_stall_s(graph) -> Non
     assert np.allclose(rig.cmds[-1].position, rig.position)
 
 
-def test_a_planner_stall_setting_that_is_not_positive_is_refused(graph) -> None:
-    cfg = load_config(overrides={"ros": {"sequencer": {"planner_stall_s": 0.0}}})
-    with pytest.raises(ValueError, match="ros.sequencer.planner_stall_s must be > 0"):
-        SequencerNode(cfg, context=graph.context)
+def test_a_planner_stall_setting_that_is_not_positive_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"'ros\.sequencer\.planner_stall_s' must be a number > 0"):
+        load_config(overrides={"ros": {"sequencer": {"planner_stall_s": 0.0}}})
 
 
 def test_tilt_beyond_limit_is_a_drop(graph) -> None:

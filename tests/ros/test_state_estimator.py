@@ -11,7 +11,7 @@ from avo_msgs.msg import TaskState
 from geometry_msgs.msg import TransformStamped
 from sensor_msgs.msg import JointState
 
-from avo_core.config import load_config
+from avo_core.config import ConfigError, load_config
 from avo_core.objects.rotations_np import euler_xyz_to_quat
 from avo_core.robots.names import JOINT_NAMES
 from avo_rclpy import reliable_qos, sensor_qos
@@ -153,10 +153,8 @@ def test_state_is_paced_to_the_publish_rate_and_a_bad_rate_is_refused(graph) -> 
     time.sleep(max(0.0, t0 + 1.01 - time.monotonic()))
     est._on_joints(js)  # a period after the first: the next paced one
     assert est.published == start + 3
-    with pytest.raises(ValueError, match=r"ros\.estimator\.publish_rate_hz must be > 0"):
-        StateEstimatorNode(
-            load_config(overrides={"ros": {"estimator": {"publish_rate_hz": 0.0}}}), context=graph.context
-        )
+    with pytest.raises(ConfigError, match=r"'ros\.estimator\.publish_rate_hz' must be a number > 0"):
+        load_config(overrides={"ros": {"estimator": {"publish_rate_hz": 0.0}}})
 
 
 def test_a_hand_whose_servos_are_off_makes_the_state_invalid(setup) -> None:

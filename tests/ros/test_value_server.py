@@ -12,7 +12,7 @@ import torch
 import yaml
 from avo_msgs.srv import EvaluateValue
 
-from avo_core.config import load_config
+from avo_core.config import ConfigError, load_config
 from avo_core.value import ValueEnsemble, load_checkpoint, save_checkpoint
 from avo_ros.value_server import ValueServerNode
 
@@ -127,9 +127,7 @@ def test_torch_threads_are_set_and_a_negative_count_is_refused(graph) -> None:
         cfg = load_config(overrides={"ros": {"value_server": {"torch_threads": 1}}})
         graph.add(ValueServerNode(cfg, context=graph.context))
         assert torch.get_num_threads() == 1
-        with pytest.raises(ValueError, match=r"ros\.value_server\.torch_threads must be an integer >= 0"):
-            ValueServerNode(
-                load_config(overrides={"ros": {"value_server": {"torch_threads": -1}}}), context=graph.context
-            )
+        with pytest.raises(ConfigError, match=r"'ros\.value_server\.torch_threads' must be an integer >= 0"):
+            load_config(overrides={"ros": {"value_server": {"torch_threads": -1}}})
     finally:
         torch.set_num_threads(before)
