@@ -98,27 +98,28 @@ def _merge(
                 sources[dotted] = source
 
 
-def _parsed() -> tuple[Config, dict[str, str]]:
-    """The shipped defaults as parsed (shared: never change them) and each section's YAML file.
-
-    The files are parsed once per process and again only when one changes (size or mtime), so
-    commands that load the configuration several times do not re-read the YAML each time."""
-    paths = sorted(CONFIG_DIR.glob("*.yaml"))
-    stamp = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in paths)
-    cached = _PARSED.get(str(CONFIG_DIR))
+def _section_file(path: Path) -> dict[str, Any]:
+    """One shipped section as parsed (shared: never change it), parsed again only when the file
+    changes (size or mtime), so that loading the configuration again does not re-read the YAML."""
+    st = path.stat()
+    stamp = (st.st_mtime_ns, st.st_size)
+    cached = _PARSED.get(str(path))
     if cached is None or cached[0] != stamp:
-        cfg: Config = {}
-        for path in paths:
-            data = _read_yaml(path)
-            if not isinstance(data, dict):
-                raise ConfigError(f"{path}: expected a mapping at the top level")
-            cfg[path.stem] = data
-        cached = (stamp, cfg)
-        _PARSED[str(CONFIG_DIR)] = cached
-    return cached[1], {p.stem: str(p) for p in paths}
+        data = _read_yaml(path)
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping at the top level")
+        cached = (stamp, data)
+        _PARSED[str(path)] = cached
+    return cached[1]
 
 
-_PARSED: dict[str, tuple[tuple[tuple[str, int, int], ...], Config]] = {}
+_PARSED: dict[str, tuple[tuple[int, int], dict[str, Any]]] = {}
+
+
+def _parsed() -> tuple[Config, dict[str, str]]:
+    """The shipped defaults as parsed (shared: never change them) and each section's YAML file."""
+    paths = sorted(CONFIG_DIR.glob("*.yaml"))
+    return {p.stem: _section_file(p) for p in paths}, {p.stem: str(p) for p in paths}
 
 
 def _shipped() -> tuple[Config, dict[str, str]]:
@@ -130,12 +131,12 @@ def _shipped() -> tuple[Config, dict[str, str]]:
 def shipped_defaults(section: str | None = None) -> Any:
     """The shipped defaults as parsed (no --params, not checked), or one section of them: a deep
     copy, the caller's to change. For help texts and tools that only read a default."""
-    cfg, _ = _parsed()
     if section is None:
-        return copy.deepcopy(cfg)
-    if section not in cfg:
-        raise ConfigError(f"unknown section '{section}'; sections: {', '.join(cfg)}")
-    return copy.deepcopy(cfg[section])
+        return _shipped()[0]
+    path = CONFIG_DIR / f"{section}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"unknown section '{section}'; sections: {', '.join(default_sections())}")
+    return copy.deepcopy(_section_file(path))
 
 
 def _merged(params: str | Path | None, overrides: Mapping[str, Any] | None) -> tuple[Config, dict[str, str]]:
