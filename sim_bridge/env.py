@@ -787,7 +787,7 @@ class ScrewdriverEnv:
         if not np.all(np.isfinite(oq)):
             return False, "the simulation diverged"
         if self.max_tilt > r.max_tilt:
-            return False, f"tilt {self.max_tilt:.3f} rad > {r['max_tilt']} while settling"
+            return False, f"tilt {self.max_tilt:.3f} rad > {r.max_tilt} while settling"
         dist = self.fingertip_distances_pybullet()
         far = [FINGERS[i] for i in fingers if dist[i] > r.max_tip_distance]
         if far:

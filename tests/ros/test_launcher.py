@@ -219,7 +219,8 @@ def test_a_bad_exit_policy_is_named(tmp_path: Path) -> None:
         timeout=60,
     )
     assert out.returncode == 2 and not out.stdout
-    assert "ros.launcher.on_exit.avo_ros.sequencer is 'reboot'; use one of restart, stop_all" in out.stderr
+    assert "'ros.launcher.on_exit.avo_ros.sequencer' must be 'restart' or 'stop_all'" in out.stderr
+    assert str(params) in out.stderr
 
 
 @pytest.mark.parametrize(

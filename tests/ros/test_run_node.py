@@ -67,7 +67,7 @@ def test_a_spin_timeout_that_is_not_positive_is_refused(tmp_path: Path) -> None:
         timeout=60,
     )
     assert proc.returncode == 2, proc.stderr
-    assert "ros.node.spin_timeout_s must be > 0 (seconds), got 0.0" in proc.stderr, proc.stderr
+    assert f"{params}: 'ros.node.spin_timeout_s' must be a number > 0" in proc.stderr, proc.stderr
 
 
 def _start(argv: list[str]) -> subprocess.Popen:

@@ -273,7 +273,7 @@ def test_bad_task_or_batch_params_and_a_damaged_manifest_are_named(tmp_path, cap
     out = tmp_path / "ds"
     for text, said in (
         ("task:\n  fingers: [index, pinky, thumb]\n", "pinky"),
-        ("value:\n  collect:\n    batch: abc\n", "'value.collect.batch' must be a number"),
+        ("value:\n  collect:\n    batch: abc\n", "'value.collect.batch' must be an integer >= 1"),
     ):
         bad = tmp_path / "bad.yaml"
         bad.write_text(text, encoding="utf-8")

@@ -114,7 +114,7 @@ def test_evaluate_refuses_a_bad_link_shape_before_making_its_directory(tmp_path,
     out = tmp_path / "ev"
     argv = ["evaluate", "--budget", "low", "--trials", "1", "--seed", "2000", "--params", str(params)]
     assert main([*argv, "--out", str(out)]) == 2
-    assert "scene.hand.links.distal_length must be a length" in capsys.readouterr().err
+    assert "'scene.hand.links.distal_length' must be a number > 0" in capsys.readouterr().err
     assert not out.exists()
 
 
