@@ -93,9 +93,15 @@ def test_refuse_mode_drops_the_whole_command() -> None:
     ],
 )
 def test_bad_policy_settings_are_refused_naming_the_key(command, match) -> None:
-    cfg = load_config(overrides={"hardware": {"command": command}})
+    cfg = load_config()
+    cfg["hardware"]["command"].update(command)  # past the load's check (below): the policy's own
     with pytest.raises(ValueError, match=match):
         CommandPolicy.from_config(cfg)
+    from avo_core.config import ConfigError
+
+    key = next(iter(command))
+    with pytest.raises(ConfigError, match=rf"^overrides: 'hardware\.command\.{key}' must be"):
+        load_config(overrides={"hardware": {"command": command}})
 
 
 def test_a_retired_sim_command_key_names_the_policy(tmp_path) -> None:
