@@ -3,9 +3,11 @@ otherwise, and what lets discovery reach other machines."""
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 
-from avo_core.config import load_config
+from avo_core.config import ConfigError, load_config
 from avo_core.network import NetworkError, apply_network_defaults, network_exposure, network_settings
 
 CFG = load_config()
@@ -53,6 +55,12 @@ def test_static_peers_and_an_unset_range_count_as_exposure() -> None:
     ],
 )
 def test_bad_values_are_named(env, overrides, message) -> None:
-    cfg = load_config(overrides={"ros": {"network": overrides}}) if overrides else CFG
+    cfg = copy.deepcopy(CFG)
+    cfg["ros"]["network"].update(overrides)  # past the load's check (a config value is refused there too)
     with pytest.raises(NetworkError, match=message.replace(".", r"\.").replace("(", r"\(")):
         network_settings(cfg, env)
+    if overrides:
+        with pytest.raises(
+            ConfigError, match=rf"^overrides: 'ros\.network\.{next(iter(overrides))}' must be"
+        ):
+            load_config(overrides={"ros": {"network": overrides}})
