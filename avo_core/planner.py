@@ -12,6 +12,11 @@ problem from the measured state with the horizon shrunk by one, warm-starts from
 previous particles with the executed knot dropped, resamples them by penalty, and runs the
 "online" iterations. Methods differ only in the extra cost terms (value function, contact
 cost) and the initialiser passed in, never in a copy of this loop.
+
+What the offline runner and the ROS planner node share lives here and only here: the sub-task
+seed rule (:func:`subtask_seeds`), the planner of sub-task k of a method
+(:func:`subtask_planner`), the budget lookup, zeta (the start yaw, :attr:`SubtaskPlanner.zeta`)
+and the command a step executes, the pregrasp's press included (:meth:`SubtaskPlanner.command`).
 """
 
 from __future__ import annotations
@@ -19,18 +24,28 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
+from avo_core.grasp import press_offsets
 from avo_core.robots import allegro
 from avo_core.solver.csvto import CSVTO, SolveResult, budget_iterations, make_generators, shift_particles
 from avo_core.solver.problem import ExtraCost, Initializer
 from avo_core.task import ContactTrajectoryProblem, KnotLayout, TaskSpec, full_joints, make_problem
 
+if TYPE_CHECKING:
+    from avo_core.methods import Method
+
 # (problem, knot offset of the problem's first knot within the sub-task) -> extra cost term.
 ExtraCostFactory = Callable[[ContactTrajectoryProblem, int], ExtraCost]
+
+
+def subtask_seeds(seeds: Sequence[int], k: int) -> list[int]:
+    """The solver seeds of sub-task k for trials ``seeds``: seed * 1000 + k (trial ``seed``
+    offline and ``ros.planner.seed`` in the graph plan alike)."""
+    return [int(s) * 1000 + k for s in seeds]
 
 
 @dataclass
@@ -62,6 +77,8 @@ class PlanStep:
     source: str = "solved"
     prepare_s: float = 0.0
     stopped_early: bool = False
+    # The extra cost terms of the solve that made this step (their last_cost, error, ...).
+    extra_costs: Sequence[ExtraCost] = ()
 
 
 class SubtaskPlanner:
@@ -99,6 +116,8 @@ class SubtaskPlanner:
         margin = float(task.constraints.joint_limit_margin)
         self._q_lo, self._q_hi = lower + margin, upper - margin
         self._ring = torch.as_tensor(cfg["scene"]["hand"]["ring_hold"], dtype=dtype, device=self.device)
+        # The pregrasp (every finger regrasping) executes only its plan's final configuration.
+        self.pregrasp = not any(self.sub.mode.bits)
         self._particles: Tensor | None = None
         self._zeta: Tensor | None = None
         self._generators: list[torch.Generator] | None = None
@@ -117,6 +136,13 @@ class SubtaskPlanner:
     @property
     def done(self) -> bool:
         return self.step_index >= self.horizon
+
+    @property
+    def zeta(self) -> Tensor:
+        """(B,) the goal's reference yaw: the yaw the sub-task started from."""
+        if self._zeta is None:
+            raise RuntimeError("call begin(state) first")
+        return self._zeta
 
     def begin(self, state: Tensor, zeta: Tensor | None = None) -> None:
         """Start the sub-task from measured planner states (B, 15); zeta (B,) = start yaw by default."""
@@ -172,10 +198,24 @@ class SubtaskPlanner:
         step = self._solve(state, iterations=correction_iterations, x0=prepared.result.particles)
         return self._commit(replace(step, source="corrected", prepare_s=prepared.plan_s))
 
-    def predicted_state(self, step: PlanStep, pregrasp: bool = False) -> Tensor:
+    def predicted_state(self, step: PlanStep, pregrasp: bool | None = None) -> Tensor:
         """Planner states (B, 15) the plan of ``step`` predicts once its action has executed: the
         state of its first knot, or of its last for the pregrasp (which executes only that)."""
+        pregrasp = self.pregrasp if pregrasp is None else pregrasp
         return step.best[:, -1 if pregrasp else 0, self.layout.state].clone()
+
+    def command(self, step: PlanStep, measured: Tensor) -> Tensor:
+        """Joint targets (B, 16) to execute for ``step`` solved from ``measured`` (B, 15): its first
+        knot's, or for the pregrasp the plan's final configuration pressed onto the screwdriver
+        with ``runner.pregrasp`` (press_force along each finger's contact normal), clamped."""
+        if not self.pregrasp:
+            return step.q_target
+        q = self.final_configuration(step.best)
+        press = self.cfg["runner"]["pregrasp"]
+        euler = measured.to(self.device, self.dtype)[:, 12:15]
+        return self.clamp(
+            q + press_offsets(self.cfg, q, euler, press["fingers"], float(press["press_force"]))
+        )
 
     def _solve(
         self,
@@ -235,6 +275,7 @@ class SubtaskPlanner:
             step=self.step_index,
             extra_cost_s=build_extra_s + result.timing["extra"] if extra else 0.0,
             stopped_early=ran < iterations,
+            extra_costs=tuple(extra),
         )
 
     def _commit(self, step: PlanStep) -> PlanStep:
@@ -255,6 +296,32 @@ class SubtaskPlanner:
     def clamp(self, q: Tensor) -> Tensor:
         """Joint targets (B, 16) clamped inside the joint limits less the task's margin."""
         return torch.minimum(torch.maximum(q, self._q_lo), self._q_hi)
+
+
+def subtask_planner(
+    cfg: Mapping[str, Any],
+    task: TaskSpec,
+    method: Method,
+    k: int,
+    seeds: Sequence[int],
+    budget: str,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float64,
+) -> SubtaskPlanner:
+    """The planner of sub-task ``k`` of ``task.sequence`` for trials ``seeds`` under ``method``
+    (its extra costs and initialiser for the sub-task), seeded by :func:`subtask_seeds`."""
+    sub = task.sequence[k]
+    return SubtaskPlanner(
+        cfg,
+        task,
+        sub.name,
+        budget=budget,
+        seeds=subtask_seeds(seeds, k),
+        extra_costs=method.extra_costs.get(sub.name, ()),
+        initializer=method.initializers.get(sub.name),
+        device=device,
+        dtype=dtype,
+    )
 
 
 DEADLINE_POLICIES = ("anytime", "hold")
@@ -325,12 +392,14 @@ class Prepared:
     """A step solved from a predicted state before that state was measured.
 
     planner: the sub-task planner the step belongs to (the next sub-task's, begun from the
-    prediction, at a sub-task switch); predicted: (B, 15); missed: not done by its deadline."""
+    prediction, at a sub-task switch); predicted: (B, 15); missed: not done by its deadline;
+    subtask_index: that sub-task's index in the task's sequence."""
 
     planner: SubtaskPlanner
     step: PlanStep
     predicted: Tensor
     missed: bool
+    subtask_index: int = -1  # the index in the task's sequence of the sub-task it belongs to
 
 
 class Pipeline:
@@ -371,6 +440,29 @@ class Pipeline:
         if missed:
             self.stats.deadline_misses += 1
         return Prepared(planner, step, predicted.detach().clone(), bool(missed))
+
+    def prepare_next(
+        self,
+        planner: SubtaskPlanner,
+        step: PlanStep,
+        index: int,
+        count: int,
+        make: Callable[[int], SubtaskPlanner],
+        deadline: Callable[[], bool] | None = None,
+    ) -> Prepared | None:
+        """The step after ``step`` (of sub-task ``index`` of ``count``), solved from the state its
+        plan predicts: the sub-task's next step, or after its last (and after the pregrasp's one)
+        the first step of sub-task ``index + 1``, whose planner ``make(index + 1)`` is begun from
+        the prediction; None after the task's last step."""
+        predicted = planner.predicted_state(step)
+        if not (planner.pregrasp or planner.done):
+            following, at = planner, index
+        elif index + 1 < count:
+            following, at = make(index + 1), index + 1
+            following.begin(predicted)
+        else:
+            return None
+        return replace(self.prepare(following, predicted, deadline), subtask_index=at)
 
     def within_tolerance(self, predicted: Tensor, measured: Tensor) -> bool:
         """Every trial's measured state (B, 15) within the tolerances of the prediction."""

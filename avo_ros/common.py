@@ -1,5 +1,6 @@
 """What the avo_ros nodes share beyond :mod:`avo_rclpy` (QoS profiles, ``run_node``): the
-sim-time switch, the node clock in seconds and arrays for message fields."""
+sim-time switch, the node clock in seconds, arrays for message fields and a publisher that
+logs its matched readers."""
 
 from __future__ import annotations
 
@@ -7,8 +8,10 @@ import array
 from typing import Any
 
 import numpy as np
+from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeError
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 
 
 def node_options(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -38,3 +41,22 @@ def uint32_field(values: Any) -> array.array:
     if v.size and (v.min() < 0 or v.max() > np.iinfo(np.uint32).max):
         raise ValueError(f"uint32 field: values must lie in [0, 2^32), got {v.min()}..{v.max()}")
     return array.array("I", v.astype(np.uint32).tolist())  # (a few hundred indices: the list is cheap)
+
+
+def logged_publisher(node: Node, msg_type: Any, topic: str, qos: Any) -> Publisher:
+    """A publisher that logs every change of its matched readers (for commands, which are not
+    latched: one sent before a reader is matched never reaches it; on the hardware: is the
+    hand's driver listening?)."""
+    log = node.get_logger()
+    try:
+        return node.create_publisher(
+            msg_type,
+            topic,
+            qos,
+            event_callbacks=PublisherEventCallbacks(
+                matched=lambda status: log.info(f"{topic}: {status.current_count} matched subscriber(s)")
+            ),
+        )
+    except UnsupportedEventTypeError:
+        log.warning(f"this RMW has no matched events: {topic} readers are not logged")
+        return node.create_publisher(msg_type, topic, qos)

@@ -454,7 +454,7 @@ def demo(args: argparse.Namespace) -> int:
             print(
                 f"avo demo: that was {method_label(args.method)} at the {budget} budget; try "
                 + ", ".join(f"--method {m} ({method_label(m)})" for m in others)
-                + " (single_vf with ros.planner.value_source: local in --params), "
+                + ", "
                 + ", ".join(f"--budget {b}" for b in budgets)
             )
             return 0 if trial.finished else 1

@@ -1,9 +1,11 @@
 """What the planner node reads and sends, as pure functions (no node, no threads).
 
 :mod:`avo_ros.planner_node` is the node shell and its worker protocol; here are its settings,
-the method it resolves, the checks of a contact mode against the task file, the conversion of
-a measured state into the planner's, the action sent to the hand, and every outgoing message:
-the joint command, the planner events, ``/avo/plan`` and ``/avo/planner/diagnostics``.
+the method it resolves (its value terms over the value service or local), the checks of a
+contact mode against the task file, the conversion of a measured state into the planner's, and
+every outgoing message: the joint command, the planner events, ``/avo/plan`` and
+``/avo/planner/diagnostics``. The planning step itself (seeds, zeta, the command a step
+executes, the pregrasp's press) is :mod:`avo_core.planner`'s.
 """
 
 from __future__ import annotations
@@ -19,17 +21,15 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectoryPoint
 
-from avo_core.estimation import JOINT_NAMES
-from avo_core.eval.experiment import build_method
-from avo_core.eval.methods import VALUE_METHODS
-from avo_core.eval.runner import Method
-from avo_core.grasp import press_offsets
-from avo_core.planner import Pipeline, PlanStep, SubtaskPlanner
+from avo_core.methods import USES_VALUE, Method, ValueTerm, build_method
+from avo_core.planner import Pipeline, PlanStep
+from avo_core.robots.names import JOINT_NAMES
 from avo_core.runtime import default_budget, torch_threads
 from avo_core.task import KnotLayout, TaskSpec, full_joints, planner_state
 from avo_core.task.spec import SubTask
+from avo_core.value import ValueCost
 from avo_ros.common import float64_field
-from avo_ros.remote_value import RemoteValueCost
+from avo_ros.remote_value import ServiceEvaluator
 
 DIAGNOSTIC_NAME = "avo_planner"
 
@@ -85,48 +85,37 @@ class Settings:
         )
 
 
-def resolve_method(cfg: dict[str, Any], task: TaskSpec) -> tuple[Method, list[str]]:
-    """The planner's method (extra costs, initialisers) and the sub-tasks whose J_V the service gives.
-
-    ``ros.planner.method`` names an entry of the experiment registry or of
-    :data:`avo_core.eval.methods.VALUE_METHODS`. A value-guided method with
-    ``value_source: service`` is AVO's J_V (alpha, beta of ``value.modes``) over the service,
-    so no checkpoint is loaded here; single VF needs its member selection, which the server
-    does not offer, so it runs only with ``value_source: local``. Raises ValueError naming
-    the setting.
-    """
-    p = cfg["ros"]["planner"]
-    name, source = str(p["method"]), str(p["value_source"])
+def value_source(cfg: dict[str, Any]) -> str:
+    """``ros.planner.value_source`` ('service' or 'local'); ValueError naming the setting."""
+    source = str(cfg["ros"]["planner"]["value_source"])
     if source not in ("service", "local"):
         raise ValueError(f"ros.planner.value_source must be 'service' or 'local', got '{source}'")
-    if name in VALUE_METHODS and source == "service":
-        if name != "avo":
-            raise ValueError(
-                f"ros.planner.method '{name}' cannot take its value function from the service (the server "
-                "evaluates whole ensembles); set ros.planner.value_source: local"
-            )
-        return Method(name), [s.name for s in task.sequence if s.name in cfg["value"]["modes"]]
-    return build_method(name, cfg, task), []
+    return source
 
 
-def remote_value_costs(
-    cfg: dict[str, Any], client: Any, subtasks: list[str], log: Any
-) -> dict[str, RemoteValueCost]:
-    """J_V over the value service: one cost object per sub-task with a ``value.modes`` entry."""
-    vcfg = cfg["value"]
-    out: dict[str, RemoteValueCost] = {}
-    for name in subtasks:
-        spec = vcfg["modes"][name]
-        out[name] = RemoteValueCost(
-            client,
-            name,
-            float(spec["alpha"]),
-            float(spec["beta"]),
-            int(spec["zeta_dim"]),
-            float(vcfg["service_timeout_s"]),
-            log=log,
-        )
-    return out
+def uses_value_service(cfg: dict[str, Any]) -> bool:
+    """Whether the planner's method takes J_V from the value service."""
+    return value_source(cfg) == "service" and str(cfg["ros"]["planner"]["method"]) in USES_VALUE
+
+
+def resolve_method(cfg: dict[str, Any], task: TaskSpec, client: Any = None, on_failure: Any = None) -> Method:
+    """The planner's method (extra costs, initialisers) of the registry :data:`avo_core.methods.METHODS`.
+
+    A value method (AVO, Single VF, Hybrid) with ``value_source: service`` evaluates its value
+    terms on the value service through ``client`` (Single VF asks for its one member), so no
+    checkpoint is loaded here; with ``local`` the method's checkpoints load into this process.
+    Either way J_V is :class:`avo_core.value.ValueCost`'s. ``client`` None with the service: the
+    method is resolved for its checks only. Raises ValueError naming the setting.
+    """
+    name = str(cfg["ros"]["planner"]["method"])
+    if not uses_value_service(cfg):
+        return build_method(name, cfg, task)
+    timeout = float(cfg["value"]["service_timeout_s"])
+
+    def service(term: ValueTerm) -> ServiceEvaluator:
+        return ServiceEvaluator(client, term.mode, term.zeta_dim, timeout, term.members)
+
+    return build_method(name, cfg, task, service, on_failure=on_failure)
 
 
 def check_contact_mode(task: TaskSpec, mode: ContactMode) -> SubTask:
@@ -160,31 +149,6 @@ def tensor_state(state: TaskState) -> torch.Tensor:
     q = torch.as_tensor(np.asarray(state.position, dtype=float)).reshape(1, 16)
     e = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3)
     return planner_state(q, e)
-
-
-def planner_zeta(state: TaskState) -> float:
-    """Start yaw of a sub-task begun from ``state`` (the planner's zeta, the goal's reference)."""
-    return float(state.object_euler[2])
-
-
-def zeta_tensor(state: TaskState, dim: int) -> torch.Tensor | None:
-    if dim == 0:
-        return None
-    return torch.full((1, dim), planner_zeta(state), dtype=torch.float64)
-
-
-def action_target(
-    cfg: dict[str, Any], planner: SubtaskPlanner, plan: PlanStep, state: TaskState, pregrasp: bool
-) -> np.ndarray:
-    """Joint targets (16,) for the hand: the first knot's, or for the pregrasp (every finger
-    regrasping) the plan's final configuration pressed onto the screwdriver (``runner.pregrasp``)."""
-    if not pregrasp:
-        return plan.q_target[0].detach().cpu().numpy()
-    q = planner.final_configuration(plan.best)
-    press = cfg["runner"]["pregrasp"]
-    euler = torch.as_tensor(np.asarray(state.object_euler, dtype=float)).reshape(1, 3).to(q)
-    q = planner.clamp(q + press_offsets(cfg, q, euler, press["fingers"], float(press["press_force"])))
-    return q[0].detach().cpu().numpy()
 
 
 def joint_command(target: np.ndarray, stamp: Time) -> JointState:
@@ -267,30 +231,31 @@ def diagnostics_message(
     plan: PlanStep,
     subtask: str,
     step: int,
-    state: TaskState,
-    remote: RemoteValueCost | None,
+    start_yaw: float,
     stamp: Time,
     extra: dict[str, str] | None = None,
 ) -> DiagnosticArray:
     """``/avo/planner/diagnostics`` of one solve: time, iterations, cost, violation, J_V and the
-    value service's status (WARN when the solve ran without it); ``extra`` entries appended
-    (:func:`pipeline_values`). solve_time_s is the time from the measured state to the action (for
-    a prepared action, without the prepared solve: prepare_time_s)."""
+    value term's status (WARN when the solve ran without it: the service failed); ``extra``
+    entries appended (:func:`pipeline_values`). solve_time_s is the time from the measured state
+    to the action (for a prepared action, without the prepared solve: prepare_time_s);
+    ``start_yaw`` (the sub-task's zeta) is reported at step 0."""
     res = plan.result
     b = int(res.best_index[0])
     j_v = 0.0
-    value_status = "none (the method has no remote value term)"
+    value_status = "none (the method has no value term)"
     level = DiagnosticStatus.OK
     message = f"{subtask} step {step}: solved"
-    if remote is not None:
-        if remote.error is not None:
-            value_status = f"unavailable: {remote.error}; J_V = 0 for this solve"
+    value = next((c for c in plan.extra_costs if isinstance(c, ValueCost)), None)
+    if value is not None:
+        if value.error is not None:
+            value_status = f"unavailable: {value.error}; J_V = 0 for this solve"
             level = DiagnosticStatus.WARN
-            message = f"{subtask} step {step}: solved without the value function ({remote.error})"
+            message = f"{subtask} step {step}: solved without the value function ({value.error})"
         else:
-            value_status = f"ok ({remote.calls} queries, {remote.query_s:.3f} s)"
-            if remote.last_cost is not None:
-                j_v = float(remote.last_cost[0, b])
+            value_status = f"ok ({value.calls} queries, {value.eval_s:.3f} s)"
+            if value.last_cost is not None:
+                j_v = float(value.last_cost[0, b])
     values = {
         "subtask": subtask,
         "step": str(step),
@@ -303,7 +268,7 @@ def diagnostics_message(
         "fallbacks": str(res.fallbacks),
     }
     if step == 0:  # the goal's reference: the yaw the sub-task started from
-        values["subtask_start_yaw"] = f"{planner_zeta(state):.9g}"
+        values["subtask_start_yaw"] = f"{start_yaw:.9g}"
     values.update(extra or {})
     status = DiagnosticStatus(
         level=level,

@@ -1,16 +1,17 @@
 """Planner node: receding-horizon CSVTO of the current sub-task, one action per step.
 
-The algorithm is :class:`avo_core.planner.SubtaskPlanner` (the offline runner's, same
-seeds: sub-task k of a task planned with seed ``ros.planner.seed * 1000 + k``); this node
-feeds it measured states and executes its actions. It plans only while a task runs
+The algorithm is :class:`avo_core.planner.SubtaskPlanner` (the offline runner's, built by
+the same :func:`avo_core.planner.subtask_planner`: sub-task k of a task planned with the seeds
+of :func:`avo_core.planner.subtask_seeds` for ``ros.planner.seed``); this node feeds it
+measured states and executes the commands it returns. It plans only while a task runs
 (between STARTED and FINISHED/ABORTED on ``/avo/events``), for the sub-task of the latest
 ``/avo/contact_mode`` of that task (transient local). One step:
 
 1. take the latest valid ``/avo/state`` (at the start of a sub-task: begin the planner,
    warm-up budget; later steps warm-start from the previous particles);
-2. solve; the action is the first knot's target (``q + dq``, ring held, clamped), or for
-   the pregrasp (every finger regrasping) the plan's final configuration pressed onto the
-   screwdriver with ``runner.pregrasp`` (as :func:`avo_core.eval.runner.run_batch` does);
+2. solve; the action is :meth:`avo_core.planner.SubtaskPlanner.command`: the first knot's
+   target (``q + dq``, ring held, clamped), or for the pregrasp (every finger regrasping) the
+   plan's final configuration pressed onto the screwdriver (as the offline runner executes it);
 3. send it on ``/allegroHand_0/joint_cmd`` and publish the best plan on ``/avo/plan`` and
    ``/avo/planner/diagnostics`` (solve time, iterations, cost, constraint violation, J_V,
    value-service status);
@@ -40,12 +41,12 @@ command with the hold again (``ros.sequencer.rehold_window_s``).
 Solving runs on a worker thread; the executor thread only stores incoming messages, so
 subscriptions, services and the value-service client stay responsive during a solve.
 
-Value function (:func:`resolve_method`): a value-guided method of
-:data:`avo_core.eval.methods.VALUE_METHODS` with ``ros.planner.value_source: service`` gets
-J_V for every sub-task with a ``value.modes`` entry from ``/avo/value/evaluate``
-(:class:`avo_ros.remote_value.RemoteValueCost`; policy there: a missing or slow service turns
-the term off for that solve, logged and reported in the diagnostics, never a hang); with
-``local`` the method's own builder loads the checkpoints into this process.
+Value function (:func:`avo_ros.planner_io.resolve_method`): a value-guided method (AVO,
+Single VF, Hybrid) with ``ros.planner.value_source: service`` evaluates its value terms on
+``/avo/value/evaluate`` (:class:`avo_ros.remote_value.ServiceEvaluator` under the one
+:class:`avo_core.value.ValueCost`; a missing or slow service turns the term off for that
+solve, logged once per reason and reported in the diagnostics, never a hang); with ``local``
+the method loads the checkpoints into this process.
 
 Run: ``python -m avo_ros.planner_node --params FILE``.
 """
@@ -64,40 +65,30 @@ from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
 from avo_msgs.srv import EvaluateValue
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
-from rclpy.event_handler import PublisherEventCallbacks, UnsupportedEventTypeError
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from avo_core.planner import (
-    ExtraCostFactory,
-    Pipeline,
-    PipelineSettings,
-    PipelineStats,
-    PlanStep,
-    Prepared,
-    SubtaskPlanner,
-)
+from avo_core.planner import Pipeline, PipelineSettings, PipelineStats, Prepared, SubtaskPlanner
+from avo_core.planner import subtask_planner as make_subtask_planner
 from avo_core.task import TaskSpec, task_from_config
 from avo_core.task.spec import SubTask
+from avo_core.value import LogOnce
 from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
-from avo_ros.common import node_options, now_s
+from avo_ros.common import logged_publisher, node_options, now_s
 from avo_ros.planner_io import (
     EVENT_NAMES,
     Settings,
-    action_target,
     check_contact_mode,
     diagnostics_message,
     joint_command,
     pipeline_values,
     plan_message,
-    remote_value_costs,
     resolve_method,
     stamp_s,
     task_event,
     tensor_state,
-    zeta_tensor,
+    uses_value_service,
 )
-from avo_ros.remote_value import RemoteValueCost
 
 __all__ = ["PlannerNode", "Settings", "main", "resolve_method"]
 
@@ -111,34 +102,25 @@ class PlannerAbort(Exception):
 
 
 class PlannerNode(Node):
+    """The node shell (subscriptions store messages) and the worker protocol (one task at a time,
+    waits that abort on a stall); each step executes what avo_core.planner returns."""
+
     def __init__(self, cfg: dict[str, Any], context: Context | None = None) -> None:
         super().__init__("avo_planner", context=context, **node_options(cfg))
         self.cfg = cfg
         self.settings = Settings.from_config(cfg)
         if self.settings.torch_threads:
             torch.set_num_threads(self.settings.torch_threads)
-        self.get_logger().info(
-            f"{self.settings.method}, {self.settings.budget} budget, torch threads {torch.get_num_threads()}"
-        )
         self.task: TaskSpec = task_from_config(cfg)
-        self.method, remote_subtasks = resolve_method(cfg, self.task)
-        self.pipeline = Pipeline(PipelineSettings.from_config(cfg))
         ros = cfg["ros"]
+        service = ros["services"]["evaluate_value"] if uses_value_service(cfg) else None
+        client = self.create_client(EvaluateValue, service) if service else None
+        self.method = resolve_method(cfg, self.task, client, LogOnce(self.get_logger().warning))
+        self.pipeline = Pipeline(PipelineSettings.from_config(cfg))
         topics, qos = ros["topics"], ros["qos"]
-        # Commands are not latched: one sent before a reader is matched never reaches it, so every
-        # change of the matched readers is logged (on the hardware: is the hand's driver listening?).
-        try:
-            self.cmd_pub = self.create_publisher(
-                JointState,
-                topics["joint_cmd"],
-                reliable_qos(qos["command_depth"]),
-                event_callbacks=PublisherEventCallbacks(matched=self._on_cmd_matched),
-            )
-        except UnsupportedEventTypeError:
-            self.get_logger().warning("this RMW has no matched events: joint_cmd readers are not logged")
-            self.cmd_pub = self.create_publisher(
-                JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
-            )
+        self.cmd_pub = logged_publisher(
+            self, JointState, topics["joint_cmd"], reliable_qos(qos["command_depth"])
+        )
         self.plan_pub = self.create_publisher(Plan, topics["plan"], latched_qos(qos["plan_depth"]))
         self.diag_pub = self.create_publisher(
             DiagnosticArray, topics["diagnostics"], latched_qos(qos["plan_depth"])
@@ -153,11 +135,6 @@ class PlannerNode(Node):
         self.create_subscription(
             TaskEvent, topics["events"], self._on_event, latched_qos(qos["events_depth"])
         )
-        # J_V over the service, one cost object per sub-task with a value-function mode.
-        self.remote: dict[str, RemoteValueCost] = {}
-        if remote_subtasks:
-            client = self.create_client(EvaluateValue, ros["services"]["evaluate_value"])
-            self.remote = remote_value_costs(cfg, client, remote_subtasks, self.get_logger().warning)
         self._cond = threading.Condition()
         self._state: TaskState | None = None  # latest valid state
         self._mode: ContactMode | None = None
@@ -169,19 +146,12 @@ class PlannerNode(Node):
         self._worker = threading.Thread(target=self._work, name="avo_planner_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(
-            f"method '{self.settings.method}', budget '{self.settings.budget}', action "
-            f"{self.settings.action_duration:g} s, value term "
-            + (
-                f"over {ros['services']['evaluate_value']} for {sorted(self.remote)}"
-                if self.remote
-                else "none"
-            )
+            f"method '{self.settings.method}', budget '{self.settings.budget}', torch threads "
+            f"{torch.get_num_threads()}, action {self.settings.action_duration:g} s, value term "
+            + (f"over {service}" if service else "local" if self.method.extra_costs else "none")
         )
 
     # ------------------------------------------------------------- executor side
-    def _on_cmd_matched(self, status: Any) -> None:
-        self.get_logger().info(f"{self.cmd_pub.topic_name}: {status.current_count} matched subscriber(s)")
-
     def _on_state(self, msg: TaskState) -> None:
         if msg.valid:
             with self._cond:
@@ -216,7 +186,7 @@ class PlannerNode(Node):
         deadline = time.monotonic() + timeout
         with self._cond:
             while True:
-                if self._stop.is_set() or not self._running or self._task_serial != serial:
+                if self._ended(serial):
                     raise TaskEnded
                 value = ready()
                 if value:
@@ -281,7 +251,6 @@ class PlannerNode(Node):
         planner_index = -1
         state: TaskState | None = None
         ready: Prepared | None = None  # the next step, solved during the last action (pipelined)
-        ready_index = -1
         while True:
             mode = self._wait(
                 serial,
@@ -291,7 +260,7 @@ class PlannerNode(Node):
             )
             index, step = int(mode.subtask_index), int(mode.step)
             sub = self._check_mode(mode)
-            if ready is not None and (ready_index, ready.step.step) != (index, step):
+            if ready is not None and (ready.subtask_index, ready.step.step) != (index, step):
                 ready = None  # prepared for another step than the sequencer's: plan from the measurement
             if step == 0:
                 state = state or self._fresh_state(serial, since=None)
@@ -301,41 +270,35 @@ class PlannerNode(Node):
                     planner = self._subtask_planner(index)
                     planner.begin(tensor_state(state))
                 planner_index = index
-                for cost in self._remote_for(sub.name):
-                    cost.set_context(zeta_tensor(state, cost.zeta_dim), 0)
             elif planner is None or planner_index != index or planner.step_index != step:
                 raise PlannerAbort(
                     f"the planner joined sub-task '{sub.name}' at step {step}: it plans a sub-task only "
                     "from its start (restart the task)"
                 )
             assert planner is not None and state is not None
-            pregrasp = not any(sub.mode.bits)
-            if ready is None:  # (a prepared step's value-service record is its prepared solve's)
-                for cost in self._remote_for(sub.name):
-                    cost.begin_solve()
+            pregrasp = planner.pregrasp
             stamp = self.get_clock().now()
             measured = tensor_state(state)
             error = Pipeline.prediction_error(ready, measured) if ready is not None else None
             missed = ready is not None and ready.missed
             plan = self.pipeline.plan(planner, measured, ready)
             ready = None
-            target = action_target(self.cfg, planner, plan, state, pregrasp)
+            target = planner.command(plan, measured)[0].detach().cpu().numpy()
             # Sent under the lock: an ABORTED this node receives now is handled after the send,
             # never between the check and the send. (The sequencer's hold may still precede it.)
             with self._cond:
-                if not self._running or self._task_serial != serial or self._stop.is_set():
+                if self._ended(serial):
                     raise TaskEnded  # ended during the solve: the sequencer holds the hand; send nothing
                 self._send(target)
             sent = now_s(self)
             dt = self.settings.action_duration
             self.plan_pub.publish(plan_message(self.cfg, self.task, plan, sub.name, step, stamp.to_msg(), dt))
-            remote = self.remote.get(sub.name)
             piped = pipeline_values(self.pipeline, plan, error, missed)
-            self.diag_pub.publish(
-                diagnostics_message(plan, sub.name, step, state, remote, self._now(), piped)
-            )
+            yaw0 = float(planner.zeta[0])  # the sub-task's start yaw
+            self.diag_pub.publish(diagnostics_message(plan, sub.name, step, yaw0, self._now(), piped))
             if self.pipeline.enabled:  # the next step, solved while this action executes
-                ready, ready_index = self._prepare(serial, planner, plan, index, pregrasp, sent + dt)
+                n, deadline = len(self.task.sequence), self._deadline(serial, sent + dt)
+                ready = self.pipeline.prepare_next(planner, plan, index, n, self._subtask_planner, deadline)
             self._wait_ros_time(serial, sent + dt)
             state = self._fresh_state(serial, since=sent + dt)
             self.steps_done += 1
@@ -352,34 +315,13 @@ class PlannerNode(Node):
                 self._report(TaskEvent.STEP_DONE, index, planner.step_index)
                 expected = (index, planner.step_index)
 
-    def _prepare(
-        self, serial: int, planner: SubtaskPlanner, plan: PlanStep, index: int, pregrasp: bool, switch: float
-    ) -> tuple[Prepared | None, int]:
-        """Solve the step after ``plan`` from its predicted state, by ``switch`` (ROS time) under
-        the anytime policy; at a sub-task's end the next sub-task's first step (none after the last)."""
-        predicted = planner.predicted_state(plan, pregrasp)
-        if not (pregrasp or planner.done):
-            following, at = planner, index
-        elif index + 1 < len(self.task.sequence):
-            following, at = self._subtask_planner(index + 1), index + 1
-            following.begin(predicted)
-            for cost in self._remote_for(self.task.sequence[at].name):
-                dim = cost.zeta_dim
-                cost.set_context(None if dim == 0 else predicted[:, 14:15].expand(1, dim).clone(), 0)
-        else:
-            return None, -1
-        for cost in self._remote_for(self.task.sequence[at].name):
-            cost.begin_solve()
+    def _ended(self, serial: int) -> bool:
+        """The task ``serial`` is over (or the node is stopping)."""
+        return self._stop.is_set() or not self._running or self._task_serial != serial
 
-        def deadline() -> bool:
-            return (
-                now_s(self) >= switch
-                or self._stop.is_set()
-                or not self._running
-                or self._task_serial != serial
-            )
-
-        return self.pipeline.prepare(following, predicted, deadline), at
+    def _deadline(self, serial: int, switch: float) -> Callable[[], bool]:
+        """A prepared solve's deadline: the switch (ROS time) or the end of the task."""
+        return lambda: now_s(self) >= switch or self._ended(serial)
 
     def _mode_ready(self, expected: tuple[int, int] | None) -> ContactMode | None:
         """The current task's contact mode, if it is at ``expected`` (or any, when None); under the lock."""
@@ -397,24 +339,8 @@ class PlannerNode(Node):
             raise PlannerAbort(str(exc)) from None
 
     def _subtask_planner(self, index: int) -> SubtaskPlanner:
-        sub = self.task.sequence[index]
-        factories: list[ExtraCostFactory] = list(self.method.extra_costs.get(sub.name, ()))
-        for cost in self._remote_for(sub.name):
-            factories.append(_remote_factory(cost))
-        return SubtaskPlanner(
-            self.cfg,
-            self.task,
-            sub.name,
-            budget=self.settings.budget,
-            seeds=[self.settings.seed * 1000 + index],
-            extra_costs=factories,
-            initializer=self.method.initializers.get(sub.name),
-            device=self.settings.device,
-        )
-
-    def _remote_for(self, subtask: str) -> list[RemoteValueCost]:
-        cost = self.remote.get(subtask)
-        return [cost] if cost is not None else []
+        s = self.settings
+        return make_subtask_planner(self.cfg, self.task, self.method, index, [s.seed], s.budget, s.device)
 
     def _fresh_state(self, serial: int, since: float | None) -> TaskState:
         """The latest valid state, measured at or after ``since`` (ROS time), young enough to plan from."""
@@ -448,7 +374,7 @@ class PlannerNode(Node):
             elif time.monotonic() - last_change > stall:
                 raise PlannerAbort(f"the ROS clock did not advance for {stall:g} s (is /clock published?)")
             with self._cond:
-                if self._stop.is_set() or not self._running or self._task_serial != serial:
+                if self._ended(serial):
                     raise TaskEnded
                 self._cond.wait(0.005)
 
@@ -470,19 +396,8 @@ class PlannerNode(Node):
             if not self._stop.is_set():
                 raise
             return
-        text = f"report {EVENT_NAMES.get(kind, kind)} {msg.subtask}[{index}] step {step} {detail}".rstrip()
-        if level == "error":
-            self.get_logger().error(text)
-        else:
-            self.get_logger().info(text)
-
-
-def _remote_factory(cost: RemoteValueCost) -> ExtraCostFactory:
-    def make(problem: Any, knot_offset: int) -> RemoteValueCost:
-        cost.set_context(cost.zeta, knot_offset)
-        return cost
-
-    return make
+        log = self.get_logger().error if level == "error" else self.get_logger().info
+        log(f"report {EVENT_NAMES.get(kind, kind)} {msg.subtask}[{index}] step {step} {detail}".rstrip())
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -4,9 +4,10 @@ At start-up it loads one ensemble checkpoint per contact mode named in
 ``cfg["value"]["modes"][mode]["checkpoint"]`` (a missing, corrupt or mismatched file stops
 the node at start with the path and the mismatch). A request is answered with the ensemble
 mean and variance per state and, when asked, their gradients with respect to the state,
-all in one batched evaluation. A request is refused (``success = false`` with a message
+all in one batched evaluation, over the whole ensemble or the members the request names (Single
+VF: one member). A request is refused (``success = false`` with a message
 naming the problem and what to do) when its mode has no checkpoint configured, the mode
-is unknown, the array sizes do not fit (states a multiple of 15, one knot index per
+is unknown, a member does not exist, the array sizes do not fit (states a multiple of 15, one knot index per
 state, zeta K x Z), or a value is not finite. The node never crashes on a request. It runs
 on wall time whatever ``ros.use_sim_time`` says (it has no timers, and does not subscribe to
 ``/clock``).
@@ -26,7 +27,7 @@ from rclpy.context import Context
 from rclpy.node import Node
 
 from avo_core.runtime import torch_threads
-from avo_core.value import ValueEnsemble, load_mode_ensembles
+from avo_core.value import ValueEnsemble, load_mode_ensembles, select_members
 from avo_rclpy import exit_process, run_node
 from avo_ros.common import float64_field
 
@@ -62,6 +63,7 @@ class ValueServerNode(Node):
             )
         self.served = 0
         self.refused = 0
+        self._selected: dict[tuple[str, tuple[int, ...]], ValueEnsemble] = {}
         self.create_service(EvaluateValue, cfg["ros"]["services"]["evaluate_value"], self._on_request)
 
     def _refuse(self, response: EvaluateValue.Response, message: str) -> EvaluateValue.Response:
@@ -84,6 +86,19 @@ class ValueServerNode(Node):
                 f"no value-function checkpoint configured for mode '{mode}' (value.modes.{mode}.checkpoint "
                 "is null); train one with `avo train` and set the path, or plan without the value function",
             )
+        members = tuple(int(m) for m in request.members)
+        if members:
+            bad = [m for m in members if m >= ens.num_members]
+            if bad:
+                return self._refuse(
+                    response,
+                    f"mode '{mode}' has ensemble members 0..{ens.num_members - 1}; member {bad[0]} does not "
+                    "exist (value.single_vf.member must name one of them)",
+                )
+            key = (mode, members)
+            if key not in self._selected:
+                self._selected[key] = select_members(ens, members)
+            ens = self._selected[key]
         s, z = self.state_dim, ens.zeta_dim
         states = np.asarray(request.states, dtype=float)
         if states.size == 0 or states.size % s:

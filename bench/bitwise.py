@@ -6,21 +6,26 @@
 Records every field of the task problems' evaluations (pregrasp, regrasp, turn; float32 and
 float64; with and without Jacobians; three batch and horizon shapes) and short CSVTO solves
 (cold, then a resampled warm start, and one 10-problem batch whose linear algebra is split
-over threads), all from fixed seeds. A change meant to be only faster (fewer tensor
-operations, the same arithmetic) must compare equal everywhere (``torch.equal``: every value
-the same, signed zeros aside); then the evaluations in the
-README still hold without a rerun. Run both sides with the same torch threads (default 2):
+over threads), all from fixed seeds; then T.O., AVO and Single VF planned over every
+sub-task with :class:`avo_core.planner.SubtaskPlanner` (a first solve, an online solve, a
+pipelined prepare and its correction), with a small budget so it stays fast. A change meant
+to be only faster (fewer tensor operations, the same arithmetic) must compare equal
+everywhere (``torch.equal``: every value the same, signed zeros aside); then the evaluations
+in the README still hold without a rerun. Run both sides with the same torch threads (default 2):
 reductions may round differently with another count.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 
 import torch
 
 from avo_core.config import load_config
+from avo_core.eval.experiment import build_method
+from avo_core.planner import Pipeline, PipelineSettings, SubtaskPlanner
 from avo_core.solver.csvto import CSVTO, make_generators
 from avo_core.task.problem import make_problem, perturbed_start_states
 from avo_core.task.spec import task_from_config
@@ -65,6 +70,45 @@ def record() -> dict[str, torch.Tensor]:
     out["solve/turn/B10/T12/split/particles"] = (
         CSVTO(split).solve(problem, 4, generators=make_generators(range(10))).particles
     )
+    out.update(record_methods(cfg, task))
+    return out
+
+
+METHODS = ("to", "avo", "single_vf")
+
+
+def record_methods(cfg: dict, task) -> dict[str, torch.Tensor]:  # type: ignore[no-untyped-def]
+    """Every method planned over every sub-task (float64, as the runner): two trials, a cold
+    solve, an online solve and a pipelined prepare + correction, with a 6/3 iteration budget."""
+    cfg = copy.deepcopy(cfg)
+    cfg["solver"]["budgets"]["bitwise"] = {s.name: {"first": 6, "online": 3} for s in task.sequence}
+    out: dict[str, torch.Tensor] = {}
+    pipe = Pipeline(PipelineSettings.from_config(cfg))
+    for name in METHODS:
+        method = build_method(name, cfg, task)
+        for k, sub in enumerate(task.sequence):
+            start = _start(cfg, 2, torch.float64)
+            planner = SubtaskPlanner(
+                cfg,
+                task,
+                sub.name,
+                budget="bitwise",
+                seeds=[s * 1000 + k for s in (0, 1)],
+                extra_costs=method.extra_costs.get(sub.name, ()),
+                initializer=method.initializers.get(sub.name),
+            )
+            planner.begin(start)
+            key = f"method/{name}/{sub.name}"
+            steps = [planner.plan(start)]
+            if planner.horizon > 2:
+                predicted = planner.predicted_state(steps[0])
+                steps.append(planner.plan(predicted))
+                ready = pipe.prepare(planner, planner.predicted_state(steps[1]))
+                steps.append(planner.take(ready.step, ready.predicted + 1e-3, 2))
+            for i, step in enumerate(steps):
+                out[f"{key}/{i}/q_target"] = step.q_target.clone()
+                out[f"{key}/{i}/particles"] = step.result.particles.clone()
+                out[f"{key}/{i}/cost"] = step.result.cost.clone()
     return out
 
 

@@ -17,10 +17,9 @@ import numpy as np
 import torch
 
 from avo_core.eval.metrics import angle_difference, degrees
-from avo_core.grasp import press_offsets
-from avo_core.planner import ExtraCostFactory, Pipeline, PipelineSettings, PlanStep, Prepared, SubtaskPlanner
+from avo_core.methods import Method
+from avo_core.planner import Pipeline, PipelineSettings, PlanStep, Prepared, SubtaskPlanner, subtask_planner
 from avo_core.robots.names import FINGER_INDEX
-from avo_core.solver.problem import Initializer
 from avo_core.task import TaskSpec, planner_state
 from avo_core.task.outcome import DropRule
 
@@ -41,15 +40,6 @@ class BatchedEnvironment(Protocol):
     def reset(self, seeds: Sequence[int]) -> Any: ...
 
     def step(self, q_targets: np.ndarray) -> Any: ...
-
-
-@dataclass
-class Method:
-    """What distinguishes T.O., AVO, Single VF, ...: extra cost terms and an initialiser per sub-task."""
-
-    name: str
-    extra_costs: Mapping[str, Sequence[ExtraCostFactory]] = field(default_factory=dict)
-    initializers: Mapping[str, Initializer] = field(default_factory=dict)
 
 
 @dataclass
@@ -166,19 +156,8 @@ def run_batch(
     if pipeline is not None:
         pipe.settings = replace(pipe.settings, enabled=bool(pipeline))
 
-    def subtask_planner(k: int) -> SubtaskPlanner:
-        sub = task.sequence[k]
-        return SubtaskPlanner(
-            cfg,
-            task,
-            sub.name,
-            budget=budget,
-            seeds=[s * 1000 + k for s in seeds],
-            extra_costs=method.extra_costs.get(sub.name, ()),
-            initializer=method.initializers.get(sub.name),
-            device=device,
-            dtype=dtype,
-        )
+    def planner_of(k: int) -> SubtaskPlanner:
+        return subtask_planner(cfg, task, method, k, seeds, budget, device=device, dtype=dtype)
 
     records: list[SubtaskRecord] = []
     ready: Prepared | None = None  # the next step, solved from the predicted state
@@ -186,32 +165,17 @@ def run_batch(
         if ready is not None:
             planner = ready.planner  # begun from the state predicted at the end of sub-task k - 1
         else:
-            planner = subtask_planner(k)
+            planner = planner_of(k)
             planner.begin(state)
         zeta = state[:, 14].numpy().copy()
-        pregrasp = not any(sub.mode.bits)
+        pregrasp = planner.pregrasp
         states, targets, plans, plan_s, iters, viol = [state.numpy().copy()], [], [], [], [], []
         while True:
             step = pipe.plan(planner, state, ready)
             ready = None
-            q_target = step.q_target
-            if pregrasp:
-                q_target = planner.final_configuration(step.best)
-                press = cfg["runner"]["pregrasp"]
-                q_target = planner.clamp(
-                    q_target
-                    + press_offsets(
-                        cfg, q_target, state[:, 12:15], press["fingers"], float(press["press_force"])
-                    )
-                )
+            q_target = planner.command(step, state)
             if pipe.enabled:  # solved here before the world executes the action (no clock offline)
-                predicted = planner.predicted_state(step, pregrasp)
-                if not (pregrasp or planner.done):
-                    ready = pipe.prepare(planner, predicted)
-                elif k + 1 < len(task.sequence):
-                    following = subtask_planner(k + 1)
-                    following.begin(predicted)
-                    ready = pipe.prepare(following, predicted)
+                ready = pipe.prepare_next(planner, step, k, len(task.sequence), planner_of)
             obs = env.step(q_target.numpy())
             state = _state(obs, dtype)
             states.append(state.numpy().copy())

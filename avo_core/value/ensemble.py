@@ -16,13 +16,14 @@ The trajectory cost of AVO is
     J_V = alpha * sum_t mean_i V_i(s_t, t, zeta) + beta * sum_t var_i V_i(s_t, t, zeta)
 
 (population variance over members), with analytic gradients with respect to the states.
-:class:`ValueCost` wraps it as the solver's ``ExtraCost`` hook.
+:class:`avo_core.value.cost.ValueCost` wraps it as the solver's ``ExtraCost`` hook, over this
+ensemble or any other evaluator of the same statistics (the ROS value service).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -321,131 +322,27 @@ class ValueEnsemble(nn.Module):
         }
 
 
-def trajectory_value_cost(
-    ensemble: ValueEnsemble,
-    states: Tensor,
-    knots: Tensor,
-    zeta: Tensor | None,
-    alpha: float,
-    beta: float,
-    gradients: bool = True,
-) -> tuple[Tensor, Tensor | None, ValueStats]:
-    """J_V of a batch of trajectories.
-
-    states (B, N, T, S), knots broadcastable to (B, N, T), zeta broadcastable to (B, N, T, Z)
-    -> (J_V (B, N), d J_V / d states (B, N, T, S) or None, per-knot ValueStats (B, N, T)).
-    """
-    stats = ensemble.evaluate(states, knots, zeta, gradients=gradients)
-    cost = alpha * stats.mean.sum(-1) + beta * stats.variance.sum(-1)
-    grad = None
-    if gradients:
-        assert stats.mean_grad is not None and stats.variance_grad is not None
-        grad = alpha * stats.mean_grad + beta * stats.variance_grad
-    return cost, grad, stats
-
-
-class ValueCost:
-    """J_V as the solver's ``ExtraCost``: x (B, N, T, nv) -> (cost (B, N), grad (B, N, T, nv)).
-
-    The planner states are taken from the solver's knot variables in one of two ways:
-
-    - ``state_columns``: the 15 columns of each knot's variables that hold the state
-      (x[..., state_columns] is (B, N, T, 15)); the gradient is scattered back directly,
-      no autograd (the fast path);
-    - ``states_of(x)``: any torch-differentiable map to states (B, N, T', 15); the gradient
-      flows back through it by one vector-Jacobian product.
-
-    The knot index of state j is ``knot_start + j``; ``knot_start`` is an int or a (B,) tensor
-    (the step within the sub-task under a shrinking horizon) and ``zeta`` is (B, Z) (one per
-    problem) or None for a mode without auxiliary inputs. Update both with :meth:`set_context`
-    before each solve. After a call, ``last_stats`` holds the per-knot ensemble statistics and
-    ``last_cost`` the J_V of every particle, for diagnostics.
-    """
-
-    def __init__(
-        self,
-        ensemble: ValueEnsemble,
-        alpha: float,
-        beta: float,
-        states_of: Callable[[Tensor], Tensor] | None = None,
-        zeta: Tensor | None = None,
-        knot_start: int | Tensor = 0,
-        *,
-        state_columns: Sequence[int] | Tensor | None = None,
-    ) -> None:
-        if (states_of is None) == (state_columns is None):
-            raise ValueError("ValueCost: give exactly one of states_of and state_columns")
-        self.ensemble = ensemble
-        self.alpha = float(alpha)
-        self.beta = float(beta)
-        self.states_of = states_of
-        self.columns: Tensor | None = None
-        if state_columns is not None:
-            cols = torch.as_tensor(state_columns, dtype=torch.long).reshape(-1)
-            if cols.numel() != ensemble.state_dim or len(set(cols.tolist())) != cols.numel():
-                raise ValueError(
-                    f"ValueCost: state_columns must name {ensemble.state_dim} distinct columns, "
-                    f"got {cols.tolist()}"
-                )
-            self.columns = cols
-        self.zeta = zeta
-        self.knot_start = knot_start
-        self.last_stats: ValueStats | None = None
-        self.last_cost: Tensor | None = None
-
-    def set_context(self, zeta: Tensor | None, knot_start: int | Tensor) -> None:
-        self.zeta = zeta
-        self.knot_start = knot_start
-
-    def _context(self, states: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Knot indices (B or 1, 1, T') and zeta (B or 1, 1, 1, Z) for states (B, N, T', S)."""
-        b, _, t = states.shape[:3]
-        start = torch.as_tensor(self.knot_start, dtype=states.dtype, device=states.device).reshape(-1)
-        if start.numel() not in (1, b):
-            raise ValueError(f"ValueCost: knot_start must be an int or ({b},), got {tuple(start.shape)}")
-        steps = torch.arange(t, dtype=states.dtype, device=states.device)
-        knots = (start.reshape(-1, 1) + steps).reshape(-1, 1, t)
-        zeta = None
-        if self.zeta is not None:
-            z = torch.as_tensor(self.zeta, dtype=states.dtype, device=states.device)
-            if z.ndim == 1:
-                z = z.unsqueeze(0)
-            zeta = z.reshape(z.shape[0], 1, 1, z.shape[-1])
-        return knots, zeta
-
-    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        if self.columns is not None:
-            cols = self.columns.to(x.device)
-            states = x.detach().index_select(-1, cols)
-            knots, zeta = self._context(states)
-            cost, grad_states, stats = trajectory_value_cost(
-                self.ensemble, states, knots, zeta, self.alpha, self.beta, gradients=True
-            )
-            assert grad_states is not None
-            grad_x = torch.zeros_like(x)
-            grad_x.index_copy_(-1, cols, grad_states.to(dtype=x.dtype, device=x.device))
-        else:
-            assert self.states_of is not None
-            with torch.enable_grad():
-                xr = x.detach().requires_grad_(True)
-                states = self.states_of(xr)
-                if states.ndim != 4 or states.shape[:2] != x.shape[:2]:
-                    raise ValueError(
-                        f"ValueCost: states_of must return (B, N, T', {self.ensemble.state_dim}) for x of "
-                        f"shape {tuple(x.shape)}, got {tuple(states.shape)}"
-                    )
-                knots, zeta = self._context(states)
-                cost, grad_states, stats = trajectory_value_cost(
-                    self.ensemble, states.detach(), knots, zeta, self.alpha, self.beta, gradients=True
-                )
-                assert grad_states is not None
-                grad_states = grad_states.to(dtype=states.dtype, device=states.device)
-                (g,) = torch.autograd.grad(states, xr, grad_outputs=grad_states, allow_unused=True)
-            grad_x = torch.zeros_like(x) if g is None else g.detach()
-        cost = cost.detach().to(dtype=x.dtype, device=x.device)
-        self.last_stats = stats
-        self.last_cost = cost
-        return cost, grad_x
+def select_members(ensemble: ValueEnsemble, members: Sequence[int]) -> ValueEnsemble:
+    """A new ensemble of the given members of ``ensemble`` (same inputs and normalisation):
+    Single VF is member ``value.single_vf.member`` of each mode's ensemble (M = 1)."""
+    idx = [int(i) for i in members]
+    if not idx or any(i < 0 or i >= ensemble.num_members for i in idx):
+        raise ValueError(
+            f"value ensemble '{ensemble.mode}' has members 0..{ensemble.num_members - 1}; cannot select {idx}"
+        )
+    ref = ensemble.input_mean
+    sub = ValueEnsemble(
+        len(idx), ensemble.hidden, ensemble.state_dim, ensemble.zeta_dim, ensemble.mode,
+        device=ref.device, dtype=ref.dtype,
+    )  # fmt: skip
+    rows = torch.as_tensor(idx, dtype=torch.long, device=ref.device)
+    state = ensemble.state_dict()
+    with torch.no_grad():
+        sub.load_state_dict(
+            {k: (v.index_select(0, rows) if k in ("w1", "b1", "w2", "b2") else v) for k, v in state.items()}
+        )
+    sub.eval()
+    return sub
 
 
 # ---------------------------------------------------------------------- checkpoints

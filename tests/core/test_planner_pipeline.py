@@ -292,3 +292,26 @@ def test_the_runner_pipelines_through_the_subtask_switches() -> None:
     assert [s for s, k, _ in steps if k == 0] == ["pregrasp", "regrasp", "turn"]
     off = replace(PipelineSettings.from_config(CFG), enabled=False)
     assert not Pipeline(off).enabled
+
+
+def test_the_planning_step_rules_live_in_the_planner() -> None:
+    """The seed rule, the pregrasp press and zeta: what the runner and the planner node execute."""
+    from avo_core.methods import Method
+    from avo_core.planner import subtask_planner, subtask_seeds
+
+    assert subtask_seeds([0, 7], 2) == [2, 7002]
+    state = perturbed_start_states(CFG, 1, seed=4)
+    pregrasp = subtask_planner(CFG, TASK, Method("to"), 0, [7], "low")
+    assert pregrasp.pregrasp and pregrasp.seeds == [7000]
+    pregrasp.begin(state)
+    step = pregrasp.plan(state)
+    q = pregrasp.final_configuration(step.best)
+    press = CFG["runner"]["pregrasp"]
+    want = pregrasp.clamp(q + press_offsets(CFG, q, state[:, 12:15], press["fingers"], press["press_force"]))
+    assert torch.equal(pregrasp.command(step, state), want) and not torch.equal(want, step.q_target)
+    turn = subtask_planner(CFG, TASK, Method("to"), 2, [7], "low")
+    assert not turn.pregrasp and turn.seeds == [7002]
+    turn.begin(state)
+    assert torch.equal(turn.zeta, state[:, 14])  # the goal's reference: the start yaw
+    step = turn.plan(state)
+    assert torch.equal(turn.command(step, state), step.q_target) and step.extra_costs == ()

@@ -68,6 +68,36 @@ def test_demo_runs_a_task_through_the_graph_and_shuts_down(params) -> None:
     assert len(re.findall(r"^  (pregrasp|regrasp|turn) step \d+: solve", out, flags=re.M)) == 25
 
 
+# Sub-tasks of 2 actions: 1 + 2 + 2 actions, a few seconds of planning.
+SHORT = (
+    TINY
+    + """\
+task:
+  sequence:
+    - {name: pregrasp, mode: [0, 0, 0], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
+    - {name: regrasp, mode: [1, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
+    - {name: turn, mode: [1, 1, 1], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5708}}
+"""
+)
+
+
+@pytest.mark.slow
+def test_demo_single_vf_takes_its_value_function_from_the_service(tmp_path: Path) -> None:
+    p = tmp_path / "short.yaml"
+    p.write_text(SHORT, encoding="utf-8")
+    r = _avo("demo", "--params", str(p), "--method", "single_vf", "--verbose")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert r.stdout.startswith("avo demo: Single VF, "), r.stdout[:200]
+    # the planner evaluates its one member on the value server (ros.planner.value_source: service)
+    assert "value term over /avo/value/evaluate" in r.stderr, r.stderr[-3000:]
+    m = re.search(r"planning per action\s+([\d.]+) s mean, ([\d.]+) s max \((\d+) actions\)", r.stdout)
+    assert m and int(m.group(3)) == 5, r.stdout
+    # (a row only when some solves ran without J_V: the first queries may find the server not yet
+    # discovered)
+    warned = re.search(r"value-function warnings\s+(\d+)", r.stdout)
+    assert warned is None or int(warned.group(1)) < 4, r.stdout
+
+
 def test_demo_refuses_bad_arguments_before_launching(params, tmp_path: Path, capsys) -> None:
     from avo_core.cli import main
 

@@ -7,9 +7,11 @@ plans tip the screwdriver over, so the sequencer's drop abort is switched off he
 plans with method ``avo``: J_V of every regrasp and turn solve comes from the value service,
 which serves the shipped ensembles.
 
-The RemoteValueCost tests call a real value server (a small ensemble made in the test; its
-J_V must equal the in-process ValueCost), a service that does not exist, one that refuses
-and one that is too slow, from a worker thread while the test thread spins the client.
+The value-service tests put the one ValueCost over a ServiceEvaluator and call a real value
+server (a small ensemble made in the test; its J_V must equal ValueCost over the same ensemble
+in-process, for the whole ensemble and for a single member), a service that does not exist,
+one that refuses and one that is too slow, from a worker thread while the test thread spins
+the client.
 """
 
 from __future__ import annotations
@@ -33,14 +35,17 @@ from std_srvs.srv import Trigger
 from avo_core.config import load_config
 from avo_core.estimation import JOINT_NAMES
 from avo_core.robots import allegro
-from avo_core.value import ValueCost, ValueEnsemble
+from avo_core.task import task_from_config
+from avo_core.task.problem import make_problem, perturbed_start_states
+from avo_core.value import LogOnce, ValueCost, ValueEnsemble, select_members
 from avo_rclpy import latched_qos, reliable_qos
-from avo_ros.remote_value import RemoteValueCost
+from avo_ros.remote_value import ServiceEvaluator
 from avo_ros.value_server import ValueServerNode
 
 pytestmark = pytest.mark.ros
 
 CFG = load_config()
+TASK = task_from_config(CFG)
 TOPICS = CFG["ros"]["topics"]
 SERVICES = CFG["ros"]["services"]
 
@@ -235,14 +240,21 @@ def test_planner_runs_a_whole_task_through_the_graph(launched, graph) -> None:
     assert any("stopped:" in ln and "avo_ros.planner_node (0)" in ln for ln in lines), tail()
 
 
-# ------------------------------------------------------------------ RemoteValueCost
+# ------------------------------------------------------ ValueCost over the value service
 def _call_from_worker(graph, cost, x, timeout: float = 20.0):
     """Run cost(x) on a worker thread while this thread spins the client's node."""
     out: dict[str, object] = {}
     t = threading.Thread(target=lambda: out.update(result=cost(x)), daemon=True)
     t.start()
-    assert graph.spin_until(lambda: not t.is_alive(), timeout=timeout), "RemoteValueCost hung"
+    assert graph.spin_until(lambda: not t.is_alive(), timeout=timeout), "the value term hung"
     return out["result"]
+
+
+def _remote(client, mode: str, alpha: float, beta: float, zeta_dim: int, timeout_s: float, **kw) -> ValueCost:
+    """J_V over the service: ValueCost over a ServiceEvaluator (knots from 0, zeta set by the test)."""
+    members = kw.pop("members", None)
+    evaluator = ServiceEvaluator(client, mode, zeta_dim, timeout_s, members)
+    return ValueCost(evaluator, alpha, beta, state_columns=list(range(15)), **kw)
 
 
 def _particles(b: int = 1, n: int = 3, t: int = 4, nv: int = 30) -> torch.Tensor:
@@ -259,34 +271,37 @@ def test_remote_cost_equals_the_in_process_value_cost(graph) -> None:
     graph.add(ValueServerNode(CFG, context=graph.context, ensembles={"turn": ens}))
     client = graph.node("planner_side").create_client(EvaluateValue, SERVICES["evaluate_value"])
     assert graph.spin_until(client.service_is_ready)
-    remote = RemoteValueCost(client, "turn", 3.3, 5.4, 1, timeout_s=5.0)
     zeta = torch.tensor([[0.7]], dtype=torch.float64)
-    remote.set_context(zeta, 2)
-    local = ValueCost(ens, 3.3, 5.4, zeta=zeta, knot_start=2, state_columns=list(range(15)))
     x = _particles()
-    cost, grad = _call_from_worker(graph, remote, x)
-    want_cost, want_grad = local(x)
-    assert remote.error is None and remote.calls == 1
-    torch.testing.assert_close(cost, want_cost)
-    torch.testing.assert_close(grad, want_grad)
-    assert torch.all(grad[..., 15:] == 0) and torch.any(grad[..., :15] != 0)
+    for members, local_ens in ((None, ens), ((2,), select_members(ens, [2]))):  # AVO, then Single VF
+        remote = _remote(client, "turn", 3.3, 5.4, 1, 5.0, members=members, zeta=zeta, knot_start=2)
+        local = ValueCost(local_ens, 3.3, 5.4, zeta=zeta, knot_start=2, state_columns=list(range(15)))
+        cost, grad = _call_from_worker(graph, remote, x)
+        want_cost, want_grad = local(x)
+        assert remote.error is None and remote.calls == 1
+        torch.testing.assert_close(cost, want_cost)
+        torch.testing.assert_close(grad, want_grad)
+        assert torch.all(grad[..., 15:] == 0) and torch.any(grad[..., :15] != 0)
+    assert torch.all(remote.last_stats.variance == 0)  # one member: no ensemble spread
 
 
 def test_remote_cost_without_a_service_is_zero_and_reported(graph) -> None:
     client = graph.node("planner_side").create_client(EvaluateValue, "/avo_test/no_such_value_service")
     logged: list[str] = []
-    remote = RemoteValueCost(client, "regrasp", 5.0, 50.0, 0, timeout_s=0.2, log=logged.append)
+    remote = _remote(client, "regrasp", 5.0, 50.0, 0, 0.2, on_failure=LogOnce(logged.append))
+    service = remote.evaluator
     x = _particles()
     cost, grad = _call_from_worker(graph, remote, x)
     assert torch.all(cost == 0) and torch.all(grad == 0)
-    assert "not available" in remote.error and remote.failures == 1
+    assert "not available" in remote.error and service.failures == 1
     # the rest of the solve does not ask again; the next solve does
     _call_from_worker(graph, remote, x)
-    assert remote.calls == 1 and remote.failures == 1
+    assert remote.calls == 1 and service.failures == 1
     remote.begin_solve()
     assert remote.error is None
     _call_from_worker(graph, remote, x)
-    assert remote.failures == 2 and len(logged) == 1  # the same reason is logged once
+    assert service.failures == 2 and len(logged) == 1  # the same reason is logged once
+    assert logged[0].startswith("value term off for this solve: service /avo_test/no_such_value_service")
 
 
 def test_remote_cost_refused_and_slow_services(graph) -> None:
@@ -294,8 +309,7 @@ def test_remote_cost_refused_and_slow_services(graph) -> None:
     side = graph.node("planner_side")
     client = side.create_client(EvaluateValue, SERVICES["evaluate_value"])
     assert graph.spin_until(client.service_is_ready)
-    remote = RemoteValueCost(client, "turn", 3.3, 5.4, 1, timeout_s=5.0)
-    remote.set_context(torch.zeros(1, 1, dtype=torch.float64), 0)
+    remote = _remote(client, "turn", 3.3, 5.4, 1, 5.0, zeta=torch.zeros(1, 1, dtype=torch.float64))
     cost, _ = _call_from_worker(graph, remote, _particles())
     assert (
         torch.all(cost == 0) and "refused" in remote.error and "no value-function checkpoint" in remote.error
@@ -309,7 +323,7 @@ def test_remote_cost_refused_and_slow_services(graph) -> None:
     graph.node("slow_value").create_service(EvaluateValue, "/avo_test/slow_value", slow)
     slow_client = side.create_client(EvaluateValue, "/avo_test/slow_value")
     assert graph.spin_until(slow_client.service_is_ready)
-    remote = RemoteValueCost(slow_client, "regrasp", 5.0, 50.0, 0, timeout_s=0.1)
+    remote = _remote(slow_client, "regrasp", 5.0, 50.0, 0, 0.1)
     cost, grad = _call_from_worker(graph, remote, _particles())
     assert torch.all(cost == 0) and torch.all(grad == 0)
     assert "did not answer within 0.1 s" in remote.error
@@ -319,9 +333,9 @@ def test_remote_cost_refused_and_slow_services(graph) -> None:
 def test_remote_cost_rejects_bad_settings(graph) -> None:
     client = graph.node("planner_side").create_client(EvaluateValue, SERVICES["evaluate_value"])
     with pytest.raises(ValueError, match="timeout_s must be > 0"):
-        RemoteValueCost(client, "turn", 1.0, 1.0, 1, timeout_s=0.0)
+        ServiceEvaluator(client, "turn", 1, 0.0)
     with pytest.raises(ValueError, match="zeta_dim must be >= 0"):
-        RemoteValueCost(client, "turn", 1.0, 1.0, -1, timeout_s=1.0)
+        ServiceEvaluator(client, "turn", -1, 1.0)
 
 
 # ------------------------------------------------- the protocol, without the simulator
@@ -489,18 +503,25 @@ def test_planner_refuses_a_contact_sequence_it_does_not_share_with_the_sequencer
 
 
 def test_method_resolution_value_source() -> None:
-    from avo_core.task import task_from_config
     from avo_ros.planner_io import resolve_method
 
     def resolve(**planner):
         cfg = load_config(overrides={"ros": {"planner": planner}})
         return resolve_method(cfg, task_from_config(cfg))
 
-    method, remote = resolve(method="to")
-    assert method.name == "to" and remote == [] and not method.extra_costs
-    method, remote = resolve(method="avo", value_source="service")  # no checkpoint is loaded here
-    assert method.name == "avo" and remote == ["regrasp", "turn"] and not method.extra_costs
-    with pytest.raises(ValueError, match="value_source: local"):
-        resolve(method="single_vf", value_source="service")
+    method = resolve(method="to")
+    assert method.name == "to" and not method.extra_costs
+    problem = make_problem(TASK, "turn", perturbed_start_states(CFG, 1, seed=0), CFG, horizon=3)
+    for name, members in (("avo", None), ("single_vf", (0,))):
+        method = resolve(method=name, value_source="service")  # no checkpoint is loaded here
+        assert method.name == name and sorted(method.extra_costs) == ["regrasp", "turn"]
+        (factory,) = method.extra_costs["turn"]
+        cost = factory(problem, 2)
+        assert isinstance(cost, ValueCost) and isinstance(cost.evaluator, ServiceEvaluator)
+        assert cost.evaluator.members == members and cost.knot_start == 2
+        local = resolve(method=name, value_source="local")
+        assert not isinstance(local.extra_costs["turn"][0](problem, 2).evaluator, ServiceEvaluator)
     with pytest.raises(ValueError, match="'service' or 'local'"):
         resolve(method="avo", value_source="cloud")
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        resolve(method="nope")

@@ -13,7 +13,7 @@ import yaml
 from avo_msgs.srv import EvaluateValue
 
 from avo_core.config import load_config
-from avo_core.value import ValueEnsemble, load_checkpoint, save_checkpoint
+from avo_core.value import ValueEnsemble, load_checkpoint, save_checkpoint, select_members
 from avo_ros.value_server import ValueServerNode
 
 pytestmark = pytest.mark.ros
@@ -75,6 +75,28 @@ def test_answers_means_variances_and_gradients_like_in_process(server) -> None:
     assert resp.success and len(resp.mean_grad) == 0 and len(resp.variance_grad) == 0
 
 
+def test_a_member_selection_is_that_sub_ensemble_single_vf(server) -> None:
+    node, call, path = server
+    rng = np.random.default_rng(2)
+    states, knots, zeta = rng.normal(size=(5, 15)), np.arange(5, dtype=np.uint32), rng.normal(size=(5, 1))
+    full = load_checkpoint(path, dtype=torch.float64)
+    for members in ([2], [3, 0]):
+        resp = call(
+            mode="turn", states=states.ravel(), knot_indices=knots, zeta=zeta.ravel(), want_gradients=True,
+            members=members,
+        )  # fmt: skip
+        assert resp.success, resp.message
+        assert resp.ensemble_size == len(members)
+        ref = select_members(full, members).evaluate(
+            torch.from_numpy(states), torch.from_numpy(knots.astype(float)), torch.from_numpy(zeta), True
+        )
+        assert np.allclose(resp.mean, ref.mean.numpy()) and np.allclose(resp.variance, ref.variance.numpy())
+        assert np.allclose(np.reshape(resp.mean_grad, (5, 15)), ref.mean_grad.numpy())
+    assert np.all(np.asarray(call(
+        mode="turn", states=states.ravel(), knot_indices=knots, zeta=zeta.ravel(), members=[1]
+    ).variance) == 0)  # fmt: skip
+
+
 @pytest.mark.parametrize(
     ("fields", "match"),
     [
@@ -93,6 +115,10 @@ def test_answers_means_variances_and_gradients_like_in_process(server) -> None:
         ({"mode": "turn", "states": np.full(15, np.nan), "knot_indices": [0], "zeta": [0.0]}, "NaN"),
         ({"mode": "regrasp", "states": np.zeros(15), "knot_indices": [0]}, "no value-function checkpoint"),
         ({"mode": "spin", "states": np.zeros(15), "knot_indices": [0]}, "unknown mode 'spin'"),
+        (
+            {"mode": "turn", "states": np.zeros(15), "knot_indices": [0], "zeta": [0.0], "members": [1, 4]},
+            "mode 'turn' has ensemble members 0..3; member 4 does not exist",
+        ),
     ],
 )
 def test_bad_requests_are_refused_with_a_message(server, fields, match) -> None:

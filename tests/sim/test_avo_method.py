@@ -98,7 +98,7 @@ def test_value_cost_steers_the_plan_deterministically(setup):
     cost = factory(problem, 0)
     zeta = state[:, 14:15]
     j_avo, _, _ = trajectory_value_cost(
-        cost.ensemble,
+        cost.evaluator,
         avo_step.best[:, None, :, :15],
         torch.arange(float(HORIZON)),
         zeta[:, None, None],
@@ -107,7 +107,7 @@ def test_value_cost_steers_the_plan_deterministically(setup):
         False,
     )
     j_to, _, _ = trajectory_value_cost(
-        cost.ensemble,
+        cost.evaluator,
         to_step.best[:, None, :, :15],
         torch.arange(float(HORIZON)),
         zeta[:, None, None],
@@ -144,15 +144,15 @@ def test_single_vf_is_member_zero_without_variance(setup):
     problem = make_problem(task, "turn", state, cfg)
     single = method.extra_costs["turn"][0](problem, 0)
     full = avo.extra_costs["turn"][0](problem, 0)
-    assert single.ensemble.num_members == 1 and single.beta == 0.0
+    assert single.evaluator.num_members == 1 and single.beta == 0.0
     s = state[:, None, :].expand(2, 5, 15)
     z = state[:, None, 14:15].expand(2, 5, 1)
     assert torch.allclose(
-        single.ensemble(s, torch.arange(5.0), z)[0], full.ensemble(s, torch.arange(5.0), z)[0]
+        single.evaluator(s, torch.arange(5.0), z)[0], full.evaluator(s, torch.arange(5.0), z)[0]
     )
-    assert single.ensemble.evaluate(s, 0, z).variance.abs().max() == 0
+    assert single.evaluator.evaluate(s, 0, z).variance.abs().max() == 0
     with pytest.raises(ValueError, match="cannot select"):
-        select_members(full.ensemble, [16])
+        select_members(full.evaluator, [16])
 
 
 def test_missing_or_mismatched_checkpoint_fails_when_the_method_is_built(setup):
