@@ -20,4 +20,23 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("AVO_TEST_DOMAIN_ID", str(1 + os.getpid() % 200))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
-os.environ.setdefault("OMP_NUM_THREADS", "2")
+# Under pytest-xdist (`make test` runs two worker processes on the two cores) each worker's torch
+# gets one thread: two workers with two OpenMP threads each on two cores spin-wait on each other
+# (a finite-difference test went from 29 s to 516 s that way).
+os.environ.setdefault("OMP_NUM_THREADS", "1" if os.environ.get("PYTEST_XDIST_WORKER") else "2")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Scheduling units for pytest-xdist's ``--dist loadgroup`` (what `make test` runs).
+
+    The tests that launch nodes (tests/ros, tests/hardware) are one unit, so they run one after
+    another on one worker, as they did before the suite ran in parallel: two graphs at once on two
+    cores would starve each other's timers. Every other test module is a unit of its own, so a
+    module's fixtures (a collected dataset, a trained checkpoint) are built once.
+    """
+    import pytest
+
+    for item in items:
+        module = item.nodeid.split("::")[0]
+        graph = module.startswith(("tests/ros/", "tests/hardware/"))
+        item.add_marker(pytest.mark.xdist_group("graph" if graph else module))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+from typing import Any
 
 import pytest
 import torch
@@ -71,44 +72,52 @@ def _fd_check(problem: ContactTrajectoryProblem, x: torch.Tensor, eps: float = 1
     """Relative error (max |analytic - FD| / max |FD|) of each constraint family and the cost.
 
     Central differences, perturbing one variable of every other knot at once: rows of knot t
-    depend on knots t-1 and t only, so each row sees exactly one perturbed knot.
+    depend on knots t-1 and t only, so each row sees exactly one perturbed knot. The cost couples
+    all knots, so its differences perturb one variable of one knot. Every perturbed copy is a
+    particle of one batched evaluation (rows and costs are per particle).
     """
     ev = problem.evaluate(x)
     b, n, t, nv = x.shape
-    blocks = {"eq": (ev.eq_jac_prev, ev.eq_jac_cur), "ineq": (ev.ineq_jac_prev, ev.ineq_jac_cur)}
-    errs: dict[str, list[float]] = {}
-    scales: dict[str, list[float]] = {}
-    names = {"eq": problem.eq_names, "ineq": problem.ineq_names}
-    grad_fd = torch.zeros_like(x)
     knots = torch.arange(t)
+
+    def central(steps: torch.Tensor) -> tuple[Any, Any]:
+        """steps (M, T, nv) -> evaluations of x + steps and x - steps, particles (B, N * M)."""
+        m = steps.shape[0]
+        xs = x[:, :, None].expand(b, n, m, t, nv)
+        plus = (xs + steps).reshape(b, n * m, t, nv)
+        minus = (xs - steps).reshape(b, n * m, t, nv)
+        return problem.evaluate(plus, jacobians=False), problem.evaluate(minus, jacobians=False)
+
+    # constraints: one perturbation per (parity, variable)
+    steps = torch.zeros(2, nv, t, nv, dtype=x.dtype)
     for parity in (0, 1):
-        pert = knots[knots % 2 == parity]
         for v in range(nv):
-            xp, xm = x.clone(), x.clone()
-            xp[:, :, pert, v] += eps
-            xm[:, :, pert, v] -= eps
-            ep, em = problem.evaluate(xp, jacobians=False), problem.evaluate(xm, jacobians=False)
-            for kind in ("eq", "ineq"):
-                fd = (getattr(ep, kind) - getattr(em, kind)) / (2 * eps)  # (B, N, T, rows)
-                jp, jc = blocks[kind]
-                ana = torch.zeros_like(fd)
-                cur = knots % 2 == parity
-                ana[:, :, cur] = jc[:, :, cur, :, v]
-                ana[:, :, ~cur] = jp[:, :, ~cur, :, v]  # the row's previous knot was perturbed
-                for fam in dict.fromkeys(names[kind]):
-                    rows = [i for i, nm in enumerate(names[kind]) if nm == fam]
-                    errs.setdefault(fam, []).append(float((ana[..., rows] - fd[..., rows]).abs().max()))
-                    scales.setdefault(fam, []).append(float(fd[..., rows].abs().max()))
-            # cost: perturb single knots (it couples all knots)
-        for k in pert.tolist():
-            for v in range(nv):
-                xp, xm = x.clone(), x.clone()
-                xp[:, :, k, v] += eps
-                xm[:, :, k, v] -= eps
-                grad_fd[:, :, k, v] = (
-                    problem.evaluate(xp, jacobians=False).cost - problem.evaluate(xm, jacobians=False).cost
-                ) / (2 * eps)
-    out = {fam: max(errs[fam]) / max(max(scales[fam]), 1e-12) for fam in errs}
+            steps[parity, v, knots % 2 == parity, v] = eps
+    ep, em = central(steps.reshape(2 * nv, t, nv))
+    blocks = {"eq": (ev.eq_jac_prev, ev.eq_jac_cur), "ineq": (ev.ineq_jac_prev, ev.ineq_jac_cur)}
+    names = {"eq": problem.eq_names, "ineq": problem.ineq_names}
+    out: dict[str, float] = {}
+    for kind in ("eq", "ineq"):
+        rows_all = getattr(ep, kind).shape[-1]
+        fd = (getattr(ep, kind) - getattr(em, kind)).reshape(b, n, 2, nv, t, rows_all) / (2 * eps)
+        jp, jc = blocks[kind]  # (B, N, T, rows, nv)
+        ana = torch.empty_like(fd)
+        for parity in (0, 1):
+            cur = knots % 2 == parity
+            # a row of a perturbed knot sees d/d cur; the next knot's row sees d/d prev
+            ana[:, :, parity][:, :, :, cur] = jc[:, :, cur].permute(0, 1, 4, 2, 3)
+            ana[:, :, parity][:, :, :, ~cur] = jp[:, :, ~cur].permute(0, 1, 4, 2, 3)
+        for fam in dict.fromkeys(names[kind]):
+            rows = [i for i, nm in enumerate(names[kind]) if nm == fam]
+            err = float((ana[..., rows] - fd[..., rows]).abs().max())
+            out[fam] = err / max(float(fd[..., rows].abs().max()), 1e-12)
+    # cost: one perturbation per (knot, variable)
+    single = torch.zeros(t, nv, t, nv, dtype=x.dtype)
+    for k in range(t):
+        for v in range(nv):
+            single[k, v, k, v] = eps
+    cp, cm = central(single.reshape(t * nv, t, nv))
+    grad_fd = ((cp.cost - cm.cost) / (2 * eps)).reshape(b, n, t, nv)
     out["cost"] = float((ev.cost_grad - grad_fd).abs().max() / grad_fd.abs().max())
     return out
 
