@@ -27,6 +27,7 @@ from avo_core.cli import main as avo
 from avo_core.config import load_config
 from avo_core.value import load_checkpoint
 from avo_rclpy import latched_qos, reliable_qos
+from tests.params import tiny_graph
 from tests.ros.conftest import launched_sim
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -49,18 +50,7 @@ EXPECTED_TYPES = {
 
 # Small budgets so a few planned steps take seconds; the test checks the graph, not the plans,
 # so the sequencer's tilt abort is off (one-iteration plans can tip the screwdriver).
-SMALL = """\
-solver:
-  num_particles: 2
-  budgets:
-    low:
-      pregrasp: {first: 2, online: 0}
-      regrasp: {first: 2, online: 1}
-      turn: {first: 2, online: 1}
-ros:
-  planner: {budget: low, action_duration_s: 0.3}
-  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
-"""
+SMALL = tiny_graph(first=2, extra={"ros": {"planner": {"budget": "low"}}})
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ import pytest
 
 from avo_core.config import load_config
 from avo_ros.sequencer import SequencerNode
+from tests.params import tiny_graph
 from tests.ros.conftest import launched_sim
 
 pytestmark = pytest.mark.ros
@@ -79,18 +80,7 @@ def test_refusals_print_the_sequencer_s_reason(graph) -> None:
 
 # One CSVTO iteration per solve, two particles and 0.3 s actions (as test_demo): the whole task in
 # about a minute. Such plans can tip the screwdriver, so the sequencer's drop abort is off.
-TINY = """\
-solver:
-  num_particles: 2
-  budgets:
-    low:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-ros:
-  planner: {action_duration_s: 0.3}
-  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
-"""
+TINY = tiny_graph()
 
 
 @pytest.mark.slow

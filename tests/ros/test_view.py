@@ -40,6 +40,7 @@ from avo_core.config import load_config
 from avo_core.robots.allegro import JOINT_NAMES, HandModel
 from avo_core.scene import HandScene
 from avo_ros.view import CHANNELS, SceneWriter, ViewSettings
+from tests.params import tiny_graph
 from tests.ros.conftest import launched_sim
 
 pytestmark = pytest.mark.ros
@@ -48,18 +49,7 @@ CFG = load_config()
 HAND = HandScene(CFG)
 FK = HandModel(CFG, dtype=torch.float64)
 
-SMALL = """\
-solver:
-  num_particles: 3
-  budgets:
-    low:
-      pregrasp: {first: 2, online: 0}
-      regrasp: {first: 2, online: 1}
-      turn: {first: 2, online: 1}
-ros:
-  planner: {budget: low, action_duration_s: 0.3}
-  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
-"""
+SMALL = tiny_graph(particles=3, first=2, extra={"ros": {"planner": {"budget": "low"}}})
 
 
 # ----------------------------------------------------------------------------- decoding helpers

@@ -19,28 +19,9 @@ from avo_core.data.collect import collect, collection_config
 from avo_core.data.dataset import load_subtask, read_manifest, read_shard, rho_labels
 from avo_core.eval.experiment import config_hash
 from sim_bridge.collect_cli import make_env
+from tests.params import tiny
 
-TINY = """\
-solver:
-  num_particles: 2
-  budgets:
-    collect:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-    low:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-sim:
-  action_duration: 0.25
-task:
-  sequence:
-    - {name: pregrasp, mode: [0, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: regrasp, mode: [1, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: turn, mode: [1, 1, 1], horizon: 3,
-       goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5707963267948966}}
-"""
+TINY = tiny(budgets=("collect", "low"), horizons=(2, 2, 3), extra={"sim": {"action_duration": 0.25}})
 TIMING = {"pregrasp/plan_s", "regrasp/plan_s", "turn/plan_s"}
 
 

@@ -19,18 +19,9 @@ import pytest
 
 from avo_core.cli import main
 from avo_core.eval.report import trial_statistics
+from tests.params import tiny
 
-TINY = """\
-solver:
-  num_particles: 2
-  budgets:
-    low:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-sim:
-  render: {width: 64, height: 48, fps: 4}
-"""
+TINY = tiny(extra={"sim": {"render": {"width": 64, "height": 48, "fps": 4}}})
 ACTIONS_PER_TRIAL = 1 + 12 + 12  # pregrasp final configuration, regrasp and turn horizons
 SUMMARY_KEYS = {
     "method",

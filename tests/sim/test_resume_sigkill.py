@@ -22,29 +22,11 @@ import numpy as np
 import pytest
 
 from avo_core.cli import main
+from tests.params import tiny
 
 pytestmark = pytest.mark.slow
 
-TINY = """\
-solver:
-  num_particles: 2
-  budgets:
-    collect:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-    low:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-sim:
-  action_duration: 0.25
-task:
-  sequence:
-    - {name: pregrasp, mode: [0, 0, 0], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: regrasp, mode: [1, 0, 0], horizon: 1, goal: {roll: 0.0, pitch: 0.0, yaw_offset: 0.0}}
-    - {name: turn, mode: [1, 1, 1], horizon: 2, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5708}}
-"""
+TINY = tiny(budgets=("collect", "low"), horizons=(2, 1, 2), extra={"sim": {"action_duration": 0.25}})
 TIMING_KEYS = {"plan_s", "batch_wall_s", "wall_s"}  # wall-clock seconds: never equal between runs
 
 
