@@ -52,6 +52,15 @@ class Target:
 TARGETS = (
     Target("plan_s_per_action_low_avo", "planning time per action, low budget (AVO)", 0.4, "s", "2.53 s"),
     Target("plan_s_per_action_high_avo", "planning time per action, high budget (AVO)", 0.8, "s", "5.07 s"),
+    # The baselines at the high budget, diffusion sampling included; held to AVO's target (the paper
+    # gives no time for them).
+    Target(
+        "plan_s_per_action_high_diffusion_to",
+        "planning time per action, high budget (Diffusion+T.O.)",
+        0.8,
+        "s",
+    ),
+    Target("plan_s_per_action_high_hybrid", "planning time per action, high budget (Hybrid)", 0.8, "s"),
     Target("value_overhead_ratio", "value-function overhead per action", 1.05, "ratio", "6.5 %"),
     Target("csvto_iter_ms", "one CSVTO iteration, N = 8, T = 12, turn mode", 15.0, "ms"),
     Target(

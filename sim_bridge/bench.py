@@ -163,9 +163,41 @@ def bench_plan_avo(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def bench_plan_diffusion(args: argparse.Namespace) -> dict[str, Any]:
+    """Diffusion+T.O. and Hybrid planning time per action of one trial (B = 1, seed 0), high budget.
+
+    ``plan_s_per_action_high_{diffusion_to,hybrid}``: the mean over every action of every repeat,
+    the diffusion model's sampling of the N initial particles included (it runs inside the step's
+    solve, before CSVTO's first iteration), as the paper's table counts it. The checkpoints are the
+    configured ones (``diffusion.modes``); a missing one is refused by the method, naming it.
+    """
+    import torch
+
+    from avo_core.eval.experiment import build_method
+    from avo_core.eval.runner import run_batch
+    from avo_core.task import task_from_config
+
+    cfg = load_config(getattr(args, "params", None))
+    task = task_from_config(cfg)
+    device = getattr(args, "device", "cpu")
+    out: dict[str, Any] = {}
+    for name in ("diffusion_to", "hybrid"):
+        method = build_method(name, cfg, task)
+        plan: list[float] = []
+        for _ in range(_PLAN_REPEATS):
+            with BatchedScrewdriverEnv(cfg, 1) as env:
+                outcome = run_batch(
+                    env, cfg, task, [0], method=method, budget="high", device=device, dtype=torch.float64
+                )
+            plan += [s for r in outcome.records for s in r.plan_s]
+        out[f"plan_s_per_action_high_{name}"] = round(float(np.mean(plan)), 3)
+    return out
+
+
 BENCHMARKS = {
     "sim_single": bench_single,
     "sim_batched": bench_batched,
     "plan_to": bench_plan,
     "plan_avo": bench_plan_avo,
+    "plan_diffusion": bench_plan_diffusion,
 }
