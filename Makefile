@@ -5,6 +5,9 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.avo-installed
+# pytest-xdist workers for `make test` (tests/conftest.py: the graph tests are one unit, run in order
+# on one worker; the other modules share the rest). 0 runs everything in this process.
+TEST_WORKERS ?= 2
 CONSTRAINTS := constraints-ci.txt
 MSGS   := $(wildcard msgs_schemas/msg/*.msg msgs_schemas/srv/*.srv) msgs_schemas/CMakeLists.txt \
           msgs_schemas/package.xml msgs_schemas/pyproject.toml msgs_schemas/cmake/wheel_fixups.cmake \
@@ -17,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 	$(BIN)/lint-imports
-	$(BIN)/pytest
+	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadgroup
 
 # The main job: the whole node graph against the pybullet sim, one full task, the result printed.
 demo: $(STAMP)

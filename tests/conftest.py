@@ -11,18 +11,30 @@ again, which the Python handler installed here gives every child started after i
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
-os.environ["ROS_DOMAIN_ID"] = os.environ.get("AVO_TEST_DOMAIN_ID", str(1 + os.getpid() % 200))
+
+def _test_domain() -> int:
+    """1..200: from the process id, or under pytest-xdist from the run's id plus the worker's index,
+    so the workers of one run never share a domain (two pids could)."""
+    worker, run = os.environ.get("PYTEST_XDIST_WORKER", ""), os.environ.get("PYTEST_XDIST_TESTRUNUID", "")
+    if worker.startswith("gw") and worker[2:].isdigit() and run:
+        base = int(hashlib.sha256(run.encode()).hexdigest(), 16) % 100
+        return 1 + (2 * base + int(worker[2:])) % 200
+    return 1 + os.getpid() % 200
+
+
+os.environ["ROS_DOMAIN_ID"] = os.environ.get("AVO_TEST_DOMAIN_ID", str(_test_domain()))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 # Under pytest-xdist (`make test` runs two worker processes on the two cores) each worker's torch
-# gets one thread: two workers with two OpenMP threads each on two cores spin-wait on each other
-# (a finite-difference test went from 29 s to 516 s that way).
+# gets one thread: OpenMP threads of several workers on two cores spin-wait on each other (with
+# three workers of two threads each, a 29 s finite-difference test took 516 s).
 os.environ.setdefault("OMP_NUM_THREADS", "1" if os.environ.get("PYTEST_XDIST_WORKER") else "2")
 
 
