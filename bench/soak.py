@@ -96,6 +96,9 @@ def report(
 
 
 README_MARKERS = ("<!-- soak:begin -->", "<!-- soak:end -->")
+# The first tasks allocate what a node keeps (torch's caches, the first plans' buffers): growth is
+# also shown from this task on, where a leak would show as a trend.
+WARM_UP_TASKS = 5
 
 
 def readme_table(result: dict[str, Any], json_path: str | None) -> str:
@@ -109,15 +112,19 @@ def readme_table(result: dict[str, Any], json_path: str | None) -> str:
         f"launcher exit {result['launcher_exit']}, {len(result['leftover_pids'])} processes left running; "
         f"load average {result['load_average_end']:.1f} at the end ({result['machine']}).",
         "",
-        "| node | RSS first / last / max (MB) | RSS growth (MB) | descriptors first / last | "
-        "threads first / last | restarted |",
-        "|---|---|---|---|---|---|",
+        "| node | RSS first / last / max (MB) | RSS growth (MB) | growth after task "
+        f"{WARM_UP_TASKS} (MB) | descriptors first / last | threads first / last | restarted |",
+        "|---|---|---|---|---|---|---|",
     ]
+    samples = result.get("samples", [])
     for module, v in result["per_node"].items():
         rss, fds, threads = v["rss_kb"], v["fds"], v["threads"]
+        series = [s["nodes"][module]["rss_kb"] for s in samples if module in s["nodes"]]
+        warm = series[WARM_UP_TASKS - 1] if len(series) > WARM_UP_TASKS else None
+        after = f"{(series[-1] - warm) * mb:+.1f}" if warm is not None else "-"
         lines.append(
             f"| {module} | {rss['first'] * mb:.1f} / {rss['last'] * mb:.1f} / {rss['max'] * mb:.1f} | "
-            f"{rss['growth'] * mb:+.1f} | {fds['first']} / {fds['last']} | "
+            f"{rss['growth'] * mb:+.1f} | {after} | {fds['first']} / {fds['last']} | "
             f"{threads['first']} / {threads['last']} | {'yes' if v['restarted'] else 'no'} |"
         )
     return "\n".join(lines)
