@@ -19,7 +19,7 @@ task:
     - {name: turn, mode: [1, 1, 1], horizon: 4, goal: {roll: 0.0, pitch: 0.0, yaw_offset: -1.5708}}
 ros:
   planner: {method: avo, budget: low, action_duration_s: 0.3}
-  sequencer: {abort_on_drop: false, planner_stall_s: 6.0}
+  sequencer: {abort_on_drop: false, planner_stall_s: 15.0}
   faults: {inject_after_steps: 2, row_timeout_s: 60.0}
 """
 

@@ -96,6 +96,12 @@ def test_value_terms_of_avo_and_single_vf() -> None:
     assert value_terms("avo", cfg, task)["turn"] == ValueTerm("turn", turn["alpha"], turn["beta"], 1, None)
     single = value_terms("single_vf", cfg, task)["regrasp"]
     assert single.members == (cfg["value"]["single_vf"]["member"],) and single.beta == 0.0
-    bad = load_config(overrides={"value": {"single_vf": {"member": 16}}})
+    from avo_core.config import ConfigError
+
+    # refused at load; a dict changed after the load is refused by the method too
+    with pytest.raises(ConfigError, match=r"'value\.single_vf\.member' is 16, .* \(members 0\.\.15\)"):
+        load_config(overrides={"value": {"single_vf": {"member": 16}}})
+    bad = load_config()
+    bad["value"]["single_vf"]["member"] = 16
     with pytest.raises(ValueError, match=r"value\.single_vf\.member 16 is not a member .* 0\.\.15"):
         value_terms("single_vf", bad, task)

@@ -16,20 +16,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.params import tiny_graph
+
 pytestmark = pytest.mark.ros
 
-TINY = """\
-solver:
-  num_particles: 2
-  budgets:
-    low:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-ros:
-  planner: {action_duration_s: 0.3}
-  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
-"""
+TINY = tiny_graph()
 
 
 def _avo(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:

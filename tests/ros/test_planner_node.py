@@ -17,8 +17,6 @@ the client.
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -41,6 +39,8 @@ from avo_core.value import LogOnce, ValueCost, ValueEnsemble, select_members
 from avo_rclpy import latched_qos, reliable_qos
 from avo_ros.remote_value import ServiceEvaluator
 from avo_ros.value_server import ValueServerNode
+from tests.params import tiny_graph
+from tests.ros.conftest import launched_sim
 
 pytestmark = pytest.mark.ros
 
@@ -49,58 +49,16 @@ TASK = task_from_config(CFG)
 TOPICS = CFG["ros"]["topics"]
 SERVICES = CFG["ros"]["services"]
 
-TINY = """\
-solver:
-  num_particles: 2
-  budgets:
-    low:
-      pregrasp: {first: 1, online: 0}
-      regrasp: {first: 1, online: 1}
-      turn: {first: 1, online: 1}
-ros:
-  planner:
-    budget: low
-    method: avo
-    action_duration_s: 0.3
-  # One-iteration plans tip the screwdriver over (in-process too): this test checks the
-  # protocol and the topics, so the sequencer's drop abort is off.
-  # On a loaded 2-core CI machine the state stream can pause for a second or two while
-  # the planner process warms up; the grace before an invalid-state abort is widened too.
-  sequencer: {abort_on_drop: false, invalid_grace_s: 5.0}
-"""
-
-
-def _collect(lines: list[str], proc: subprocess.Popen) -> threading.Thread:
-    def run() -> None:
-        assert proc.stdout is not None
-        for ln in proc.stdout:
-            lines.append(ln.rstrip())
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    return t
+# One CSVTO iteration per solve, two particles, 0.3 s actions, AVO over the value service.
+TINY = tiny_graph(extra={"ros": {"planner": {"budget": "low", "method": "avo"}}})
 
 
 @pytest.fixture
 def launched(tmp_path: Path):
     params = tmp_path / "tiny.yaml"
     params.write_text(TINY, encoding="utf-8")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    lines: list[str] = []
-    _collect(lines, proc)
-    yield proc, lines
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    with launched_sim(params) as (proc, lines):
+        yield proc, lines
 
 
 @pytest.mark.slow

@@ -27,8 +27,15 @@ SHORT = [
 
 class Rig:
     def __init__(
-        self, graph, task_sequence=SHORT, rehold_window_s: float = 1.0, planner_stall_s: float = 30.0
+        self,
+        graph,
+        task_sequence=SHORT,
+        rehold_window_s: float = 1.0,
+        planner_stall_s: float = 30.0,
+        checked: bool = True,
     ) -> None:
+        """``checked``: the task sequence goes through load_config's checks (else it is put into
+        the loaded dict afterwards, to reach the node's own refusal)."""
         self.cfg = load_config(
             overrides={
                 "ros": {
@@ -39,9 +46,11 @@ class Rig:
                         "planner_stall_s": planner_stall_s,
                     }
                 },
-                "task": {"sequence": task_sequence},
+                **({"task": {"sequence": task_sequence}} if checked else {}),
             }
         )
+        if not checked:
+            self.cfg["task"]["sequence"] = task_sequence
         self.graph = graph
         self.seqnode = graph.add(SequencerNode(self.cfg, context=graph.context))
         io = self.io = graph.node("test_operator")
@@ -267,7 +276,9 @@ def test_unknown_contact_mode_in_task_file_refuses_start_but_stays_up(graph) -> 
         {"name": "pregrasp", "mode": [0, 0, 0], "horizon": 4, "goal": {}},
         {"name": "turn", "mode": [1, 1], "horizon": 2, "goal": {}},
     ]
-    rig = Rig(graph, task_sequence=bad)
+    with pytest.raises(ConfigError, match=r"'task\.sequence\[1\]\.mode' must have one bit per finger"):
+        load_config(overrides={"task": {"sequence": bad}})
+    rig = Rig(graph, task_sequence=bad, checked=False)  # a dict changed after the load: the node refuses
     graph.spin_until(lambda: rig.seqnode.last_state is not None)
     resp = rig.call(rig.start_cli)
     assert not resp.success
