@@ -41,7 +41,9 @@ def _start(argv: list[str]) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # PYTHONFAULTHANDLER: a tool that hangs after its signal is sent SIGABRT, and prints where
+        # each of its threads was (one hang in `make test`'s run of 24 Dec 2026, not reproduced)
+        env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"},
     )
 
 
@@ -87,7 +89,12 @@ def test_every_tool_stops_cleanly_on_a_signal(sig: int, publisher, tmp_path: Pat
             assert p.poll() is None, (tool, p.communicate())
             p.send_signal(sig)
         for tool, p in procs.items():
-            out, err = p.communicate(timeout=30)
+            try:
+                out, err = p.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.send_signal(signal.SIGABRT)
+                out, err = p.communicate(timeout=10)
+                err = "still running 30 s after the signal; where its threads were:\n" + err
             results[tool] = (p.returncode, out, err)
     finally:
         for p in procs.values():
@@ -118,5 +125,5 @@ def test_every_tool_stops_cleanly_on_a_signal(sig: int, publisher, tmp_path: Pat
         if tool == "topic list" and "/avo/state" not in out:
             problems.append("did not print the topics seen so far")
         if problems:
-            failures.append(f"{tool}: {', '.join(problems)}\nstdout: {out[-800:]}\nstderr: {err[-1500:]}")
+            failures.append(f"{tool}: {', '.join(problems)}\nstdout: {out[-800:]}\nstderr: {err[-4000:]}")
     assert not failures, "\n\n".join(failures)
