@@ -237,6 +237,9 @@ def test_status_0x05_keeps_the_servos_on_for_60_s_with_the_torque_stream_uninter
 
 def test_bit_1_joint_over_temperature_turns_servos_off(rig_factory):
     rig = rig_factory(FAST_INFO)
+    # servos on first (bit 0 in the status): on a loaded machine the start-up arm can come after
+    # the bits are set, and the status then reads 0x06
+    wait_for(lambda: rig.emulator.servo_on, what="servo on at the hand")
     rig.emulator.set_status_bits(0x04 | 0x02)
     wait_for(lambda: rig.driver.mode == "fault", timeout=1.0, what="over-temperature fault")
     assert "0x07" in rig.driver.fault and "joint over temperature" in rig.driver.fault
