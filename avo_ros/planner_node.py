@@ -396,8 +396,11 @@ class PlannerNode(Node):
             if not self._stop.is_set():
                 raise
             return
-        log = self.get_logger().error if level == "error" else self.get_logger().info
-        log(f"report {EVENT_NAMES.get(kind, kind)} {msg.subtask}[{index}] step {step} {detail}".rstrip())
+        text = f"report {EVENT_NAMES.get(kind, kind)} {msg.subtask}[{index}] step {step} {detail}".rstrip()
+        if level == "error":  # a call site per severity: rclpy refuses one whose severity changes
+            self.get_logger().error(text)
+        else:
+            self.get_logger().info(text)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
