@@ -296,7 +296,11 @@ def test_view_beside_the_sim_graph_websocket_and_mcap(graph, tmp_path: Path) -> 
             ents = {e.id: e for e in plan.entities}
             assert len(ents["plan/best"].lines) == 4  # one path per fingertip
             assert len(ents["plan/particles"].lines) == 4 * 3  # every particle's (num_particles: 3)
-            assert client.of(CHANNELS["contact_mode"])[-1][1]["subtask"] == "pregrasp"
+            # the task opens with pregrasp; on a fast machine the sequencer may be past it by now
+            modes = [m for _, m in client.of(CHANNELS["contact_mode"])]
+            assert modes and modes[0]["subtask"] == "pregrasp", modes
+            indices = [m["subtask_index"] for m in modes]
+            assert indices == sorted(indices), indices
             assert any("STARTED" in m.message for _, m in client.of(CHANNELS["events"]))
         finally:
             if client is not None:
