@@ -39,6 +39,7 @@ import numpy as np
 import yaml
 
 from avo_core.config import ConfigError, load_config
+from avo_ros.launcher import start_supervised
 
 
 class DemoError(RuntimeError):
@@ -131,14 +132,7 @@ class _Output:
 
 @contextmanager
 def _launched(params: Path, stream: TextIO | None) -> Iterator[tuple[subprocess.Popen, _Output]]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "avo_ros.launcher", "sim", "--params", str(params)],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        bufsize=1,
-    )
+    proc = start_supervised(["sim", "--params", str(params)])
     out = _Output(proc, stream)
     try:
         yield proc, out

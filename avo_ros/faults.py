@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from avo_core.config import ConfigError, load_config
+from avo_ros.launcher import start_supervised
 
 FAULT_KINDS = ("kill", "stream", "starve", "signal")
 OUTCOMES = ("finished", "aborted", "stopped")
@@ -269,14 +270,7 @@ class FaultRig:
         self.TaskEvent = TaskEvent
         self.WARN = DiagnosticStatus.WARN
         launch = ["sim"] if graph == "sim" else ["hardware", "--emulate"]
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "avo_ros.launcher", *launch, "--params", str(params)],
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            bufsize=1,
-        )
+        self.proc = start_supervised([*launch, "--params", str(params)])
         self.lines = _Lines(self.proc, node_output)
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)

@@ -55,6 +55,24 @@ class LaunchError(RuntimeError):
     """The graph cannot be launched (unknown target, missing module, bad parameter file)."""
 
 
+SUPERVISOR_ENV = "AVO_SUPERVISOR_PID"
+
+
+def start_supervised(args: list[str]) -> subprocess.Popen:
+    """``python -m avo_ros.launcher *args`` for a tool that reads its output (a bench, ``avo demo``,
+    the fault rig): the launcher stops its nodes once this process is gone (a crash, SIGKILL), so
+    no graph outlives the tool that started it, to answer the next graph's calls on its domain."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "avo_ros.launcher", *args],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env=dict(os.environ, **{SUPERVISOR_ENV: str(os.getpid())}),
+        text=True,
+        bufsize=1,
+    )
+
+
 class NodeProcess:
     """One launched node: the process and the thread that copies its output, prefixed."""
 
@@ -141,6 +159,9 @@ class Launcher:
         self._restarts: dict[str, list[float]] = {}
         # The nodes' network: ros.network where the environment names none.
         self.env = dict(os.environ)
+        # start_supervised's caller: when it is gone, wait() stops the graph
+        text = self.env.pop(SUPERVISOR_ENV, "")
+        self.supervisor = int(text) if text.isdigit() else None
         try:
             self.network = apply_network_defaults(cfg, self.env)
         except NetworkError as exc:
@@ -236,6 +257,9 @@ class Launcher:
             for node in self.nodes:
                 if not node.alive():
                     return node
+            if self.supervisor is not None and os.getppid() != self.supervisor:
+                self.say(f"the process that started this launcher (pid {self.supervisor}) is gone")
+                return None
             self._stop_requested.wait(self.poll)
         return None
 

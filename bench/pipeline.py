@@ -249,8 +249,8 @@ def main(argv: list[str] | None = None) -> int:
                 cfg = load_config(params)
                 rig = FaultRig(cfg, params, node_output=sys.stdout if args.verbose else None)
                 tilt = {"max": 0.0, "since": math.inf}
-                _track_tilt(rig, cfg, tilt)
                 try:
+                    _track_tilt(rig, cfg, tilt)
                     rig.ready()
                     for seed in todo:
                         trial = _trial(cfg, rig, tilt, seed, args.timeout)
@@ -282,7 +282,7 @@ def _track_tilt(rig: Any, cfg: dict[str, Any], tilt: dict[str, float]) -> None:
     """The largest tilt of the valid states stamped after the task's start (``tilt['since']``)."""
     from avo_msgs.msg import TaskState
 
-    from avo_core.estimation import tilt_from_vertical
+    from avo_core.objects.rotations_np import tilt_from_vertical
     from avo_rclpy import reliable_qos
 
     def on_state(msg: Any) -> None:

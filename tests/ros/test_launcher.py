@@ -275,3 +275,41 @@ def test_a_launcher_whose_output_is_gone_still_stops_its_nodes(tmp_path: Path) -
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=10) == 0
     assert len(pids) == 2 and not any(alive(p) for p in pids)
+
+
+TOOL = """
+import sys
+from avo_ros.launcher import start_supervised
+
+proc = start_supervised(["sim", "--params", sys.argv[1]])
+print(f"launcher {proc.pid}", flush=True)
+for line in proc.stdout:
+    print(line, end="", flush=True)
+"""
+
+
+def test_a_graph_stops_when_the_tool_that_started_it_is_killed(tmp_path: Path) -> None:
+    # a bench or `avo demo` killed mid-run: its graph must not outlive it on the ROS domain
+    light = NODES[:2]
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"ros": {"launcher": {"targets": {"sim": {"nodes": light}}}}}))
+    tool = subprocess.Popen(
+        [sys.executable, "-c", TOOL, str(params)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    pids, ready, lines = [], 0, []
+    for line in tool.stdout:
+        lines.append(line.rstrip())
+        if line.startswith("launcher "):
+            pids.append(int(line.split()[1]))
+        if line.startswith("[launcher] started "):
+            pids.append(int(line.rsplit("pid ", 1)[1].strip().rstrip(")")))
+        ready += line.rstrip().endswith("]: ready")
+        if ready == len(light):
+            break
+    assert len(pids) == 1 + len(light), "\n".join(lines)
+    tool.kill()  # SIGKILL: no finally, no clean-up in the tool
+    tool.wait(timeout=5)
+    end = time.monotonic() + 20
+    while any(alive(p) for p in pids) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not any(alive(p) for p in pids), "the launcher or its nodes outlived the tool"
