@@ -81,8 +81,8 @@ def bench_plan(args: argparse.Namespace) -> dict[str, Any]:
 
 def _avo_method(cfg: dict[str, Any], task: Any) -> tuple[Any, str]:
     """The AVO method, and whether its ensembles are the configured checkpoints or untrained."""
-    from avo_core.eval.methods import avo_method, value_cost_factory
     from avo_core.eval.runner import Method
+    from avo_core.methods import avo_method, value_cost_factory
     from avo_core.value.ensemble import ensemble_from_config
 
     modes = cfg["value"]["modes"]

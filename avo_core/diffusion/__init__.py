@@ -2,5 +2,5 @@
 
 model.py: the model, its checkpoint; data.py: training trajectories from a dataset; train.py:
 ``avo train-diffusion``; planning.py: the solver hooks (initialiser, contact cost). Methods:
-:mod:`avo_core.eval.methods`.
+:mod:`avo_core.methods`.
 """

@@ -32,16 +32,16 @@ from typing import Any
 
 import numpy as np
 
-from avo_core.eval.methods import DIFFUSION_METHODS, VALUE_METHODS
 from avo_core.eval.report import SUMMARY_FILE, TRIALS_FILE, read_trials, trial_statistics
 from avo_core.eval.runner import BatchedEnvironment, BatchOutcome, Method, run_batch
+from avo_core.methods import DIFFUSION_METHODS, METHODS, method_names
+from avo_core.methods import build_method as _build_method
 from avo_core.planner import PlanStep
 from avo_core.robots.urdf_gen import LinkShapes
 from avo_core.task import TaskSpec
 
 ACTIONS_DIR = "actions"
 
-MethodBuilder = Callable[[Mapping[str, Any], TaskSpec], Method]
 EnvFactory = Callable[[Mapping[str, Any], int], AbstractContextManager[BatchedEnvironment]]
 # (trials in the batch, sub-task name, step within the sub-task) after each executed action.
 ProgressCallback = Callable[[int, str, int], None]
@@ -56,22 +56,6 @@ class ExperimentError(ValueError):
         self.field = field
 
 
-def _trajectory_optimisation(cfg: Mapping[str, Any], task: TaskSpec) -> Method:
-    """T.O.: CSVTO with the task's costs only (J_V = 0), default particle initialisation."""
-    return Method("to")
-
-
-METHODS: dict[str, MethodBuilder] = {
-    "to": _trajectory_optimisation,
-    **VALUE_METHODS,
-    **DIFFUSION_METHODS,
-}
-
-
-def method_names() -> list[str]:
-    return sorted(METHODS)
-
-
 def budget_names(cfg: Mapping[str, Any]) -> list[str]:
     """The iteration budgets of the configuration (solver.budgets)."""
     return sorted(cfg["solver"]["budgets"])
@@ -80,7 +64,7 @@ def budget_names(cfg: Mapping[str, Any]) -> list[str]:
 def build_method(name: str, cfg: Mapping[str, Any], task: TaskSpec) -> Method:
     if name not in METHODS:
         raise ExperimentError(f"unknown method '{name}'; available: {', '.join(method_names())}", "method")
-    return METHODS[name](cfg, task)
+    return _build_method(name, cfg, task)
 
 
 def actions_per_trial(task: TaskSpec) -> int:
@@ -99,12 +83,17 @@ def trial_seeds(seed: int, trials: int) -> list[int]:
 
 # The sections that decide an evaluation's trials (the method's value section included); the ROS,
 # hardware and command-line sections do not, and may change without making a run another one.
+# The diffusion methods' trials also depend on the diffusion section (checkpoints, samples, the
+# contact cost); the other methods never read it, so their hashes leave it out.
 EVALUATION_SECTIONS = ("runner", "scene", "sim", "solver", "task", "value")
+DIFFUSION_SECTION = "diffusion"
 
 
-def evaluation_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """The part of the configuration an evaluation's config hash covers (EVALUATION_SECTIONS)."""
-    return {s: cfg[s] for s in EVALUATION_SECTIONS if s in cfg}
+def evaluation_config(cfg: Mapping[str, Any], method: str | None = None) -> dict[str, Any]:
+    """The part of the configuration the config hash of an evaluation of ``method`` covers:
+    EVALUATION_SECTIONS, plus the diffusion section for the diffusion methods."""
+    sections = EVALUATION_SECTIONS + ((DIFFUSION_SECTION,) if method in DIFFUSION_METHODS else ())
+    return {s: cfg[s] for s in sections if s in cfg}
 
 
 def config_hash(cfg: Mapping[str, Any]) -> str:
@@ -271,7 +260,7 @@ def prepare_evaluation(
         raise ExperimentError(f"{exc} (from --params or the defaults)", "params") from None
     built = build_method(method, cfg, task)
     out = check_output_dir(out_dir)
-    digest = config_hash(evaluation_config(cfg))
+    digest = config_hash(evaluation_config(cfg, method))
     trials_path = out / TRIALS_FILE
     done, valid_bytes = read_trials(trials_path) if trials_path.exists() else ([], 0)
     for t in done:

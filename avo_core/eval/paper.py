@@ -5,9 +5,8 @@ Only what the paper states as a number is here: drop rates per method and budget
 and the relative median-angle claims. The paper gives median angle differences only in a
 box-plot figure, never as numbers, so there is no absolute median angle to compare with.
 
-Method keys are the names of the ``avo evaluate --method`` registry
-(:data:`avo_core.eval.experiment.METHODS`), plus the paper's diffusion baselines, which have no
-method in this project yet.
+Method keys are the names of the method registry (:data:`avo_core.methods.METHODS`), the
+names ``avo evaluate --method`` takes.
 """
 
 from __future__ import annotations

@@ -155,7 +155,7 @@ def value_overhead(args: argparse.Namespace) -> dict[str, float]:
     figures of ``plan_avo`` it has no other difference between the two runs (their plans and
     states are not the same trajectories there), so it isolates the compute of the queries.
     """
-    from avo_core.eval.methods import value_cost_factory
+    from avo_core.methods import value_cost_factory
     from avo_core.task.spec import task_from_config
     from avo_core.value.ensemble import ensemble_from_config
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from avo_core.config import load_config
-from avo_core.eval.methods import STATE_COLUMNS, avo_method, select_members, single_vf_method
+from avo_core.methods import STATE_COLUMNS, avo_method, select_members, single_vf_method
 from avo_core.planner import SubtaskPlanner
 from avo_core.task import planner_state, task_from_config
 from avo_core.value import CheckpointError, ValueEnsemble, save_checkpoint, trajectory_value_cost

@@ -131,6 +131,13 @@ def test_the_evaluation_hash_covers_what_decides_a_trial(cfg):
     other = copy.deepcopy(cfg)
     other["scene"]["hand"]["links"]["distal_length"] = 0.02
     assert config_hash(evaluation_config(other)) != base
+    # the diffusion section decides the diffusion methods' trials only
+    other = copy.deepcopy(cfg)
+    other["diffusion"]["contact_cost"]["weight"] = 123.0
+    for method in ("to", "avo", "single_vf"):
+        assert config_hash(evaluation_config(other, method)) == config_hash(evaluation_config(cfg, method))
+    for method in ("diffusion_to", "diffusion_to_contact", "hybrid"):
+        assert config_hash(evaluation_config(other, method)) != config_hash(evaluation_config(cfg, method))
 
 
 def test_planner_and_simulator_read_one_mass_and_one_friction(cfg):
