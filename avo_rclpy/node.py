@@ -24,6 +24,7 @@ from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from avo_core.config import ConfigError, load_config
 from avo_core.network import NetworkError, apply_network_defaults
@@ -105,7 +106,7 @@ def run_node(
                 return 2
             raise
         try:
-            executor = SingleThreadedExecutor(context=context)
+            executor = make_executor(cfg, context)
             executor.add_node(node)
         except Exception:
             if not context.ok() or stop.is_set():  # Ctrl-C / SIGTERM while the node was built
@@ -120,6 +121,13 @@ def run_node(
             if poll:
                 while not stop.is_set() and context.ok() and not orphaned():
                     executor.spin_once(timeout_sec=wake)
+            elif not isinstance(executor, SingleThreadedExecutor):
+                # The EventsExecutor runs every callback for up to ros.node.spin_timeout_s, then
+                # this loop looks at the stop and the launcher. (A steady-clock timer, as below,
+                # never fires under it in a node on sim time, and then nothing else did either.)
+                never = Future()
+                while not stop.is_set() and context.ok() and not orphaned():
+                    executor.spin_until_future_complete(never, timeout_sec=wake)
             else:
                 # A steady-clock timer wakes the executor at least every ros.node.spin_timeout_s,
                 # so that spin() looks at its context again even when nothing else arrives (and
@@ -142,6 +150,18 @@ def run_node(
         for s, h in previous.items():
             signal.signal(s, h)
     return 0
+
+
+def make_executor(cfg: dict[str, Any], context: Context) -> Any:
+    """The executor ``ros.node.executor`` names for ``context``: rclpy's C++ EventsExecutor
+    (events) or its Python SingleThreadedExecutor (single_threaded). bench/executor_cost.py: a
+    node taking 333 JointState messages a second under /clock used 0.54 cores with the Python
+    one, 0.15 with the events one (2-core machine)."""
+    if cfg["ros"]["node"]["executor"] == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)
 
 
 def _orphan_check(node: Node, context: Context, stop: threading.Event) -> Callable[[], bool]:

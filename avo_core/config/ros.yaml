@@ -133,6 +133,9 @@ node:
   # traffic (the CAN driver with no commands, the value server with no queries) would never
   # notice the stop (seen: allegro_can still waiting 10 s after SIGINT).
   spin_timeout_s: 0.25
+  # The executor of every node process: events (rclpy's C++ EventsExecutor) or single_threaded
+  # (rclpy's Python SingleThreadedExecutor). bench/graph_cpu.py measures what the choice costs.
+  executor: events
 
 demo:
   # `avo demo`: longest wait for the graph to come up with a valid state (s), and for the

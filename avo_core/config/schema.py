@@ -304,6 +304,7 @@ class ValueServer(Section):
 
 class RosNode(Section):
     spin_timeout_s: Positive
+    executor: Annotated[str, choice("events", "single_threaded")]
 
 
 class Demo(Section):

@@ -19,9 +19,14 @@ NODES = ["avo_ros.state_estimator", "avo_ros.sequencer", "avo_ros.value_server"]
 
 
 class Launch:
-    def __init__(self, tmp_path: Path, nodes=NODES, target: str = "sim", cli: bool = True) -> None:
+    def __init__(
+        self, tmp_path: Path, nodes=NODES, target: str = "sim", cli: bool = True, executor: str | None = None
+    ) -> None:
         params = tmp_path / "params.yaml"
-        params.write_text(yaml.safe_dump({"ros": {"launcher": {"targets": {target: {"nodes": nodes}}}}}))
+        ros: dict = {"launcher": {"targets": {target: {"nodes": nodes}}}}
+        if executor is not None:
+            ros["node"] = {"executor": executor}
+        params.write_text(yaml.safe_dump({"ros": ros}))
         self.proc = subprocess.Popen(
             [
                 sys.executable,
@@ -74,8 +79,9 @@ def alive(pid: int) -> bool:
         return False
 
 
-def test_launch_prefixes_output_and_stops_all_nodes_on_sigint_within_5s(tmp_path: Path) -> None:
-    la = Launch(tmp_path)
+@pytest.mark.parametrize("executor", ["events", "single_threaded"])  # ros.node.executor
+def test_launch_prefixes_output_and_stops_all_nodes_on_sigint_within_5s(tmp_path: Path, executor) -> None:
+    la = Launch(tmp_path, executor=executor)
     pids = la.pids()
     for m in NODES:  # each node's own log line, prefixed with its module
         la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
@@ -240,9 +246,10 @@ def test_the_hardware_graph_refuses_discovery_beyond_this_machine_unless_allowed
         assert "discovery reaches other machines" in sim.network
 
 
-def test_nodes_stop_by_themselves_when_the_launcher_is_killed(tmp_path: Path) -> None:
+@pytest.mark.parametrize("executor", ["events", "single_threaded"])
+def test_nodes_stop_by_themselves_when_the_launcher_is_killed(tmp_path: Path, executor: str) -> None:
     light = NODES[:2]
-    la = Launch(tmp_path, nodes=light, cli=False)
+    la = Launch(tmp_path, nodes=light, cli=False, executor=executor)
     pids = la.pids(light)
     for m in light:
         la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
