@@ -67,9 +67,14 @@ def build_method(name: str, cfg: Mapping[str, Any], task: TaskSpec) -> Method:
     return _build_method(name, cfg, task)
 
 
+def actions_per_subtask(task: TaskSpec) -> list[int]:
+    """Executed actions of each sub-task: 1 for a pregrasp (all fingers regrasping), T otherwise."""
+    return [1 if not any(sub.mode.bits) else int(sub.horizon) for sub in task.sequence]
+
+
 def actions_per_trial(task: TaskSpec) -> int:
-    """Executed actions of one trial: 1 for a pregrasp (all fingers regrasping), T otherwise."""
-    return sum(1 if not any(sub.mode.bits) else int(sub.horizon) for sub in task.sequence)
+    """Executed actions of one trial (:func:`actions_per_subtask` summed)."""
+    return sum(actions_per_subtask(task))
 
 
 def trial_seeds(seed: int, trials: int) -> list[int]:
