@@ -154,9 +154,9 @@ def run_node(
 
 def make_executor(cfg: dict[str, Any], context: Context) -> Any:
     """The executor ``ros.node.executor`` names for ``context``: rclpy's C++ EventsExecutor
-    (events) or its Python SingleThreadedExecutor (single_threaded). bench/executor_cost.py: a
-    node taking 333 JointState messages a second under /clock used 0.54 cores with the Python
-    one, 0.15 with the events one (2-core machine)."""
+    (events) or its Python SingleThreadedExecutor (single_threaded). bench/executor_cost_2cores.json:
+    a node taking 333 JointState messages a second under /clock used 0.57 cores with the Python
+    one, 0.13 with the events one."""
     if cfg["ros"]["node"]["executor"] == "events":
         from rclpy.experimental import EventsExecutor
 
