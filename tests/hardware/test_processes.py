@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -141,4 +142,7 @@ def test_sigusr1_prints_every_thread_of_a_node_and_leaves_it_running(tmp_path):
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, out
-    assert "Current thread" in out and "in run_node" in out, out
+    # faulthandler heads the thread that took the signal "Current thread", the others "Thread";
+    # under the EventsExecutor the main thread waits in C++ and may be either
+    assert re.search(r"(Current thread|Thread) 0x[0-9a-f]+ \(most recent call first\)", out), out
+    assert "in run_node" in out, out
