@@ -8,8 +8,8 @@ server and this observer; what they use is what the planner cannot. Per process,
 /proc/<pid>/stat (user + system time): cores used (CPU seconds per wall second) over ``--idle``
 seconds of the graph at rest (ready, no task) and over ``--tasks`` tasks (world seeds from
 ``--seed``, method and budget as --params or the shipped defaults), and the sim's real-time
-factor over each window (sim seconds of the /avo/state stamps per wall second). One graph per ``--executors`` entry
-(ros.node.executor), one after the other. Linux only (/proc).
+factor over each window (sim seconds of the /avo/state stamps per wall second). One graph per
+``--executors`` entry (ros.node.executor), one after the other. Linux only (/proc).
 """
 
 from __future__ import annotations
