@@ -189,19 +189,20 @@ class _Lines:
                 return t, line
         return None
 
+    def started(self) -> dict[str, int]:
+        """Module -> pid of its newest start (the launcher's "started M (pid N)" lines)."""
+        return dict(s for _, line in list(self.items) if (s := _started(line)) is not None)
+
     def pid(self, module: str) -> int | None:
-        pid = None
-        for _, line in list(self.items):
-            if line.startswith(f"[launcher] started {module} (pid "):
-                pid = int(line.rsplit("pid ", 1)[1].rstrip(")"))
-        return pid
+        return self.started().get(module)
 
     def pids(self) -> list[int]:
         """Every pid the launcher started, and every CAN loop process its driver nodes started."""
         out = []
         for _, line in list(self.items):
-            if line.startswith("[launcher] started ") and "(pid " in line:
-                out.append(int(line.rsplit("pid ", 1)[1].rstrip(")")))
+            start = _started(line)
+            if start is not None:
+                out.append(start[1])
             loop = _loop_pid(line)
             if loop is not None:
                 out.append(loop)
@@ -219,6 +220,14 @@ class _Lines:
 
     def join(self, timeout: float) -> None:
         self._thread.join(timeout)
+
+
+def _started(line: str) -> tuple[str, int] | None:
+    """(module, pid) of a launcher's "[launcher] started M (pid N)" line, else None."""
+    if not line.startswith("[launcher] started ") or " (pid " not in line:
+        return None
+    module, pid = line[len("[launcher] started ") :].rsplit(" (pid ", 1)
+    return module, int(pid.rstrip(")"))
 
 
 def _loop_pid(line: str) -> int | None:

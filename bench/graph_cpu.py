@@ -41,11 +41,7 @@ def cpu_seconds(pid: int) -> float:
 
 
 def _modules(rig: Any) -> dict[str, int]:
-    out = {}
-    for _, line in list(rig.lines.items):
-        if line.startswith("[launcher] started ") and "(pid " in line:
-            module = line[len("[launcher] started ") :].split(" (pid ", 1)[0]
-            out[module] = int(line.rsplit("pid ", 1)[1].rstrip(")"))
+    out = rig.lines.started()
     out["launcher"] = rig.proc.pid
     out["observer (this bench)"] = os.getpid()
     return out
