@@ -91,7 +91,19 @@ def _can_check(args: argparse.Namespace) -> int:
             return 2
     try:
         print(f"checking the Allegro V4 on {where} for {args.duration} s (read-only: no servo, no torque)")
+        stalls = emulator.position_stalls if emulator is not None else 0
         report = check_bus(bus, cfg, args.duration, channel=channel, link=link)
+        if emulator is not None and emulator.position_stalls > stalls:
+            # the emulator is a thread of this process: when this machine does not schedule it,
+            # its position stream re-anchors and the rate measured is the machine's, not a hand's
+            n = emulator.position_stalls - stalls
+            report.problems = [
+                p + f" (the in-process emulator was not scheduled for over 5 periods {n} time(s): "
+                "this machine is busy; run the check again when it is quieter)"
+                if p.startswith("position reports at")
+                else p
+                for p in report.problems
+            ]
     finally:
         bus.shutdown()
         if emulator is not None:

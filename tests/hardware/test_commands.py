@@ -16,9 +16,44 @@ from tests.hardware.conftest import wait_for
 
 
 def test_can_check_on_the_emulator_passes(capsys):
-    assert avo(["can-check", "--emulate", "--duration", "0.5"]) == 0
-    out = capsys.readouterr().out
+    # The default 2 s window: a 0.5 s one failed in a loaded CI run when one 25 ms scheduling stall
+    # of the emulator's thread took the measured rate 6 % below the period's. A window in which the
+    # emulator itself stalled measures this machine, and the check says so: only then run it again.
+    for _ in range(3):
+        rc = avo(["can-check", "--emulate"])
+        out = capsys.readouterr().out
+        if rc == 0 or "in-process emulator was not scheduled" not in out:
+            break
+    assert rc == 0, out
     assert "serial: AH4R0001" in out and "hand: right" in out and out.strip().endswith("OK")
+
+
+def test_can_check_names_a_stall_of_the_emulator_as_this_machines(capsys, monkeypatch):
+    # A real stall: a thread holds the emulator's lock for 150 ms of a 0.6 s window, as a machine
+    # that does not schedule the emulator's thread would.
+    import threading
+    import time
+
+    from hardware_bridge.emulator import HandEmulator
+
+    start = HandEmulator.start
+
+    def start_then_stall(self):
+        start(self)
+
+        def hold() -> None:
+            time.sleep(0.25)  # into the measuring window, after the set-period request
+            with self._lock:
+                time.sleep(0.15)
+
+        threading.Thread(target=hold, daemon=True).start()
+        return self
+
+    monkeypatch.setattr(HandEmulator, "start", start_then_stall)
+    assert avo(["can-check", "--emulate", "--duration", "0.6"]) == 1
+    out = capsys.readouterr().out
+    assert "PROBLEM: position reports at" in out
+    assert "in-process emulator was not scheduled for over 5 periods" in out and "time(s)" in out
 
 
 def test_can_check_on_an_empty_bus_fails_and_says_why(capsys):
