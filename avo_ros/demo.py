@@ -98,6 +98,34 @@ def demo_params(
         ) from None
 
 
+def demo_config(
+    user_params: str | Path | None, out_dir: Path, method: str, budget: str | None, seed: int
+) -> tuple[Path, dict[str, Any], str]:
+    """The parameter file of one demo task (written to ``out_dir``), its config and budget.
+
+    ``method`` of the registry, ``budget`` of solver.budgets (None: commands.budget's rule), the
+    start-state and planner ``seed``; a bad one raises ConfigError or ValueError naming it."""
+    from avo_core.runtime import default_budget
+    from avo_core.task import task_from_config
+    from avo_ros.planner_io import resolve_method
+
+    user_cfg = load_config(user_params)
+    budget = budget or default_budget(user_cfg, user_cfg["ros"]["planner"]["budget"])
+    if budget not in user_cfg["solver"]["budgets"]:
+        raise ConfigError(
+            f"--budget: unknown budget '{budget}'; available: " + ", ".join(user_cfg["solver"]["budgets"])
+        )
+    if seed < 0:
+        raise ConfigError(f"--seed: the seed must be >= 0, got {seed}")
+    overrides = {
+        "ros": {"planner": {"method": method, "budget": budget, "seed": seed}},
+        "sim": {"node": {"seed": seed}},
+    }
+    params, cfg = demo_params(user_params, out_dir, overrides)
+    resolve_method(cfg, task_from_config(cfg))
+    return params, cfg, budget
+
+
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> None:
     for k, v in extra.items():
         if isinstance(v, dict) and isinstance(base.get(k), dict):
@@ -397,26 +425,10 @@ def demo(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory(prefix="avo_demo_") as tmp:
             from avo_core.cli import METHOD_NAMES
             from avo_core.eval.paper import method_label
-            from avo_core.runtime import default_budget, torch_threads
-            from avo_core.task import task_from_config
-            from avo_ros.planner_io import resolve_method
+            from avo_core.runtime import torch_threads
 
             try:
-                user_cfg = load_config(args.params)
-                budget = args.budget or default_budget(user_cfg, user_cfg["ros"]["planner"]["budget"])
-                if budget not in user_cfg["solver"]["budgets"]:
-                    raise ConfigError(
-                        f"--budget: unknown budget '{budget}'; available: "
-                        + ", ".join(user_cfg["solver"]["budgets"])
-                    )
-                if args.seed < 0:
-                    raise ConfigError(f"--seed: the seed must be >= 0, got {args.seed}")
-                overrides = {
-                    "ros": {"planner": {"method": args.method, "budget": budget, "seed": args.seed}},
-                    "sim": {"node": {"seed": args.seed}},
-                }
-                params, cfg = demo_params(args.params, Path(tmp), overrides)
-                resolve_method(cfg, task_from_config(cfg))
+                params, cfg, budget = demo_config(args.params, Path(tmp), args.method, args.budget, args.seed)
                 own = cfg["ros"]["planner"]["torch_threads"]
                 threads = torch_threads(cfg, own, "ros.planner.torch_threads")
                 rule = "ros.planner.torch_threads" if own is not None else "commands.torch_threads"
@@ -444,7 +456,7 @@ def demo(args: argparse.Namespace) -> int:
                 return 1
             print("avo demo: graph stopped")
             others = [m for m in METHOD_NAMES if m != args.method]
-            budgets = [b for b in user_cfg["solver"]["budgets"] if b != budget]
+            budgets = [b for b in cfg["solver"]["budgets"] if b != budget]
             print(
                 f"avo demo: that was {method_label(args.method)} at the {budget} budget; try "
                 + ", ".join(f"--method {m} ({method_label(m)})" for m in others)
