@@ -150,20 +150,14 @@ def main(argv: list[str] | None = None) -> int:
             f"--seeds: {sorted(s for s in args.seeds if s < FIRST_TUNING_SEED)} are final seeds (0-49 run "
             f"once per configuration, by avo evaluate); demos run on tuning seeds >= {FIRST_TUNING_SEED}"
         )
-    if args.readme:
-        from avo_core.eval.report import check_marked_section
+    from avo_core.eval.report import saved_run_for_readme
 
-        try:
-            check_marked_section(args.readme, *README_MARKERS, "demo methods table")
-        except ValueError as exc:
-            parser.error(str(exc))
-    if args.source:
-        if not args.readme:
-            parser.error("--from renders a saved run into --readme; give --readme README.md")
-        try:
-            result = json.loads(Path(args.source).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            parser.error(f"--from {args.source}: cannot read a saved run ({exc})")
+    try:
+        saved = saved_run_for_readme(args.readme, args.source, README_MARKERS, "demo methods table")
+    except ValueError as exc:
+        parser.error(str(exc))
+    if saved is not None:
+        result = saved
     else:
         from avo_core.config import ConfigError
 

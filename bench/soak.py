@@ -145,20 +145,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--readme", default=None, help="write the summary table between its soak markers")
     parser.add_argument("--from", dest="source", default=None, help="a saved --json run: only --readme")
     args = parser.parse_args(argv)
-    if args.readme:
-        from avo_core.eval.report import check_marked_section
+    from avo_core.eval.report import saved_run_for_readme
 
-        try:
-            check_marked_section(args.readme, *README_MARKERS, "soak table")
-        except ValueError as exc:
-            parser.error(str(exc))
-    if args.source:
-        if not args.readme:
-            parser.error("--from renders a saved run into --readme; give --readme README.md")
-        try:
-            saved = json.loads(Path(args.source).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            parser.error(f"--from {args.source}: cannot read a saved soak run ({exc})")
+    try:
+        saved = saved_run_for_readme(args.readme, args.source, README_MARKERS, "soak table")
+    except ValueError as exc:
+        parser.error(str(exc))
+    if saved is not None:
+        assert args.readme is not None
         write_readme(args.readme, saved, args.source)
         return 0
     signal.signal(signal.SIGTERM, _interrupt)  # a stop asked for: the summary, then the graph down

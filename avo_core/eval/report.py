@@ -568,6 +568,27 @@ def check_marked_section(
     _marked_text(Path(path), begin_marker, end_marker, what)
 
 
+def saved_run_for_readme(
+    readme: str | None, source: str | None, markers: tuple[str, str], what: str
+) -> dict[str, Any] | None:
+    """The ``--readme`` / ``--from`` pair of a bench script: the README checked for its markers
+    before anything runs, and the saved ``--json`` run that ``--from`` names (None without it).
+    Raises ValueError naming what is wrong, for the script's ``parser.error``."""
+    if readme:
+        check_marked_section(readme, *markers, what)
+    if not source:
+        return None
+    if not readme:
+        raise ValueError("--from renders a saved run into --readme; give --readme README.md")
+    try:
+        saved = json.loads(Path(source).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--from {source}: cannot read a saved run ({exc})") from None
+    if not isinstance(saved, dict):
+        raise ValueError(f"--from {source}: not a saved run (a JSON object), got {type(saved).__name__}")
+    return saved
+
+
 def replace_marked_section(
     path: str | Path,
     content: str,

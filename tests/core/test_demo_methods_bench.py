@@ -79,3 +79,21 @@ def test_final_seeds_and_a_readme_without_markers_are_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         dm.main(["--readme", str(readme)])
     assert "demo_methods:begin" in capsys.readouterr().err
+
+
+def test_from_needs_a_readme_and_a_readable_run(tmp_path, capsys):
+    dm = _module()
+    with pytest.raises(SystemExit):
+        dm.main(["--from", str(tmp_path / "runs.json")])
+    assert "give --readme README.md" in capsys.readouterr().err
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- demo_methods:begin -->\n<!-- demo_methods:end -->\n")
+    broken = tmp_path / "broken.json"
+    broken.write_text("[1, 2")
+    with pytest.raises(SystemExit):
+        dm.main(["--from", str(broken), "--readme", str(readme)])
+    assert f"--from {broken}: cannot read a saved run" in capsys.readouterr().err
+    broken.write_text("[1, 2]")
+    with pytest.raises(SystemExit):
+        dm.main(["--from", str(broken), "--readme", str(readme)])
+    assert "not a saved run (a JSON object), got list" in capsys.readouterr().err

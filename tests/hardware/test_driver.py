@@ -220,16 +220,21 @@ def test_status_0x05_keeps_the_servos_on_for_60_s_with_the_torque_stream_uninter
     # for a status bit). The longest gap between torque frames is in the failure message.
     drv, em = rig.driver, rig.emulator
     wait_for(lambda: em.servo_on, what="servo on at the hand")
-    t0, c0, f0, n0 = time.monotonic(), drv.cycles, em.torque_frames, drv.info_replies
+    # The frames counted before the cycles: frames of cycles up to c0 still on the bus then arrive
+    # inside the window (a cycle's frames never reach the hand before the cycle is counted).
+    t0, f0, c0, n0 = time.monotonic(), em.torque_frames, drv.cycles, drv.info_replies
     time.sleep(60.0)
     took = time.monotonic() - t0
+    c1 = drv.cycles
     assert drv.mode == "enabled" and not rig.kinds("fault"), rig.kinds("fault")
     assert [on for _, on in em.servo_events] == [True] and em.servo_on
     assert drv.hand_info.status == 0x05 and drv.info_replies - n0 >= 55  # ~60 replies of 0x05
     t = np.array([x for x in em.torque_times if x >= t0])
     gaps = np.diff(t)
-    # a torque frame per finger and cycle, all the time
-    assert em.torque_frames - f0 >= 4 * (drv.cycles - c0) - 8
+    # a torque frame per finger and cycle, all the time: the frames of cycles c0..c1 all arrive
+    # (those of the last cycles may still be on the bus, or the emulator's reader not yet run)
+    sent = 4 * (c1 - c0)
+    wait_for(lambda: em.torque_frames - f0 >= sent - 8, timeout=2.0, what=f"{sent} torque frames")
     assert len(t) >= 0.9 * 333.3 * took, f"{len(t)} torque frames for finger 0 in {took:.1f} s"
     assert gaps.max() < 0.5, f"longest gap between torque frames {1000 * gaps.max():.1f} ms"
     print(f"60 s at 0x05: {len(t)} torque frames for finger 0, longest gap {1000 * gaps.max():.1f} ms")
