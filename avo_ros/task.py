@@ -161,7 +161,7 @@ class Watch:
         writers are matched (a sequencer always has them) and then ``settle_s`` passed with
         nothing new; at most 4x ``settle_s`` after the writers were matched, and at most
         ``service_timeout_s`` for the matching."""
-        events_sub, diag_sub, mode_sub, _ = self.subscriptions
+        events_sub, diag_sub, mode_sub, state_sub = self.subscriptions
 
         def matched() -> bool:
             return events_sub.get_publisher_count() > 0 and mode_sub.get_publisher_count() > 0
@@ -170,11 +170,17 @@ class Watch:
         # The planner's diagnostics writer, when the graph has one, can match later than the
         # sequencer's (seen in a full test run: the status printed "no diagnostics yet" after a
         # finished task); a graph without a planner costs this wait once.
-        t.spin_until(lambda: diag_sub.get_publisher_count() > 0, time.monotonic() + 4 * s.settle_s)
+        # The estimator's state writer likewise (a full test run under load printed "no /avo/state
+        # received" and no planner line for a running graph).
+        t.spin_until(
+            lambda: diag_sub.get_publisher_count() > 0 and state_sub.get_publisher_count() > 0,
+            time.monotonic() + 4 * s.settle_s,
+        )
         end = time.monotonic() + 4 * s.settle_s
         last, quiet_since = -1, time.monotonic()
         while time.monotonic() < end:
             seen = len(self.events) + len(self.diagnostics) + (self.mode is not None)
+            seen += self.state is not None
             if seen != last:
                 last, quiet_since = seen, time.monotonic()
             elif time.monotonic() - quiet_since >= s.settle_s:

@@ -168,6 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None, help="write the result here too")
     parser.add_argument("--readme", default=None, help="write the table between its graph_cpu markers")
     args = parser.parse_args(argv)
+    if args.readme:  # refused before minutes of measuring, not after
+        from avo_core.eval.report import saved_run_for_readme
+
+        try:
+            saved_run_for_readme(args.readme, None, README_MARKERS, "graph CPU table")
+        except ValueError as exc:
+            parser.error(str(exc))
 
     base: dict[str, Any] = {}
     if args.params:

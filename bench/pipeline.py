@@ -310,6 +310,15 @@ def main(argv: list[str] | None = None) -> int:
         "--readme", default=None, help="with --summarize: write the table between its markers"
     )
     args = parser.parse_args(argv)
+    if args.readme:
+        if not args.summarize:
+            parser.error("--readme writes the table of a finished run: give --summarize with it")
+        from avo_core.eval.report import saved_run_for_readme
+
+        try:
+            saved_run_for_readme(args.readme, None, README_MARKERS, "pipeline table")
+        except ValueError as exc:
+            parser.error(str(exc))
 
     from avo_ros.faults import FaultRig
 
