@@ -152,7 +152,11 @@ class AllegroCanNode(Node):
         msg.position = s.q.tolist()
         msg.velocity = s.v.tolist()
         msg.effort = s.effort.tolist()
-        self.js_pub.publish(msg)
+        try:
+            self.js_pub.publish(msg)
+        except Exception:  # rclpy's RCLError "context is invalid": the shutdown began after the check
+            if self.context.ok():
+                raise
 
     def _on_cmd(self, msg: JointState) -> None:
         try:

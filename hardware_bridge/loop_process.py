@@ -112,6 +112,7 @@ class LoopProcess:
         return self._proc.pid
 
     def _read(self) -> None:
+        failed = 0
         while True:
             try:
                 msg = self._conn.recv()
@@ -119,7 +120,12 @@ class LoopProcess:
                 break
             kind = msg[0]
             if kind == "state":
-                self._on_cycle(msg[1])
+                try:
+                    self._on_cycle(msg[1])
+                except Exception as exc:  # a failed publication must not end the driver's log and replies
+                    failed += 1
+                    if failed == 1:  # once: at 333 Hz a lasting fault would flood the log
+                        self._log(logging.ERROR, f"[loop] a driver state was not published: {exc!r}")
             elif kind == "log":
                 self._log(msg[1], msg[2])
             elif kind == "reply":

@@ -13,6 +13,12 @@ network:
   # LOCALHOST: discovery stays on this machine. SUBNET (rmw's own default) or ROS_STATIC_PEERS
   # reach other machines: `avo launch hardware` refuses them unless given --allow-network.
   discovery_range: LOCALHOST
+  # Fast DDS's shared-memory transport. Off: every avo process talks UDPv4 only (loopback within
+  # LOCALHOST). Fast DDS 2.14's shared memory is reported not to survive a participant SIGKILLed
+  # mid-operation (the others can stall for good), and the launcher restarts killed nodes by
+  # design; avo_core/network.py says what CI saw and how it is switched off. Loopback UDP's
+  # round trips are no slower here: bench/dds_transport.py.
+  shared_memory: false
 
 topics:
   joint_states: /allegroHand_0/joint_states

@@ -255,6 +255,7 @@ class Hardware(Section):
 class Network(Section):
     domain_id: Annotated[int, integer(ge=0, le=232)]
     discovery_range: Annotated[str, choice("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")]
+    shared_memory: Flag
 
 
 class Qos(Section):

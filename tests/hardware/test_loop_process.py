@@ -125,3 +125,26 @@ def test_a_bad_real_time_priority_is_refused_naming_the_key(bad) -> None:
 
     with pytest.raises(ValueError, match=r"hardware\.driver\.rt_priority must be an integer 0\.\.99"):
         real_time_priority(bad)
+
+
+def test_a_state_callback_that_raises_does_not_end_the_log_or_the_replies() -> None:
+    # the node's publish raises once its context is shut down (a race with the context check):
+    # the reader thread must go on delivering the driver's log (the servo-off at stop) and replies
+    cfg = _cfg()
+    logs: list[str] = []
+    calls = [0]
+
+    def publish(state) -> None:
+        calls[0] += 1
+        raise RuntimeError("Failed to publish: publisher's context is invalid")
+
+    loop = LoopProcess(cfg, True, publish, lambda lvl, msg: logs.append(msg), lambda c: None)
+    try:
+        wait_for(lambda: loop.status()["servos"] == "on", timeout=20.0, what="servos on")
+        wait_for(lambda: calls[0] >= 10, timeout=10.0, what="ten states")
+        assert loop.status()["cycles"] > 0  # replies still arrive
+    finally:
+        loop.stop()
+    failed = [m for m in logs if m.startswith("[loop] a driver state was not published")]
+    assert len(failed) == 1 and "publisher's context is invalid" in failed[0], logs[-5:]
+    assert any("servos off: driver stopped" in m for m in logs), logs[-5:]

@@ -157,6 +157,12 @@ def test_a_node_that_will_not_stop_shows_where_it_hangs_and_is_killed(tmp_path: 
     assert "stuck_node (-9)" in out and not alive(pid), out
 
 
+def fastdds_shared_memory(pid: int) -> list[str]:
+    """The Fast DDS shared-memory segments and ports process ``pid`` has mapped."""
+    with open(f"/proc/{pid}/maps", encoding="utf-8") as f:
+        return sorted({ln.split()[-1] for ln in f if "/dev/shm/fastrtps_" in ln})
+
+
 def test_a_restart_policy_node_is_started_again_and_the_launch_goes_on(tmp_path: Path) -> None:
     light = NODES[:2]  # the estimator restarts (ros.launcher.on_exit), the sequencer stops all
     la = Launch(tmp_path, nodes=light, cli=False)
@@ -164,6 +170,12 @@ def test_a_restart_policy_node_is_started_again_and_the_launch_goes_on(tmp_path:
     la.wait_for("[launcher] network: ROS domain ")
     for m in light:
         la.wait_for(f"[{m}] [INFO]", suffix="]: ready")
+    # ros.network.shared_memory false: the node killed below holds no shared-memory lock that the
+    # others would wait on (with rmw's LOCALHOST mode each maps a Fast DDS segment and a port)
+    (network,) = [ln for ln in la.lines if ln.startswith("[launcher] network:")]
+    assert "UDPv4 only, no shared memory" in network, network
+    for m in light:
+        assert fastdds_shared_memory(pids[m]) == [], m
     os.kill(pids["avo_ros.state_estimator"], signal.SIGKILL)
     la.wait_for(
         "[launcher] node avo_ros.state_estimator exited with code -9; restarting it (on_exit: restart, 1 of 3"
