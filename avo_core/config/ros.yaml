@@ -16,8 +16,9 @@ network:
   # Fast DDS's shared-memory transport. Off: every avo process talks UDPv4 only (loopback within
   # LOCALHOST). Fast DDS 2.14's shared memory is reported not to survive a participant SIGKILLed
   # mid-operation (the others can stall for good), and the launcher restarts killed nodes by
-  # design; avo_core/network.py says what CI saw and how it is switched off. Loopback UDP's
-  # round trips are no slower here: bench/dds_transport.py.
+  # design; avo_core/network.py says what CI saw and how it is switched off. Cost, measured by
+  # bench/dds_transport.py on 2 cores: a round trip of 0.6-25 kB (a TaskState to a Plan) takes
+  # 1.04-1.23x the shared-memory one, 0.05-0.24 ms more, against actions of 300 ms and more.
   shared_memory: false
 
 topics:
