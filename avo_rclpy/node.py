@@ -113,7 +113,7 @@ def run_node(
                 return 0
             raise
         if stop.is_set() or not context.ok():
-            executor.shutdown(timeout_sec=0.5)
+            shutdown_executor(executor, description)
             return 0
         node.get_logger().info("ready")  # (after the executor: a Ctrl-C on seeing it finds one)
         try:
@@ -142,7 +142,7 @@ def run_node(
             if context.ok() and not stop.is_set():
                 raise
         finally:
-            executor.shutdown(timeout_sec=0.5)
+            shutdown_executor(executor, description)
     finally:
         if node is not None:
             node.destroy_node()
@@ -150,6 +150,39 @@ def run_node(
         for s, h in previous.items():
             signal.signal(s, h)
     return 0
+
+
+# Executors whose shutdown failed: kept until the process ends (see shutdown_executor).
+_KEPT_EXECUTORS: list[Any] = []
+
+
+def shutdown_executor(executor: Any, description: str, timeout: float = 0.5) -> bool:
+    """Shut ``executor`` down; False, with a line on stderr, when it did not finish.
+
+    rclpy's C++ EventsExecutor stops with an exception when it cannot clear an entity's rcl
+    callback, or returns False when a spin is still running after ``timeout``, and then still holds
+    that callback; destroyed so, it aborts the process ("Destroying callback manager with callbacks
+    remaining", SIGABRT). Seen once in `make test` as the planner's exit code -6 after an otherwise
+    clean stop. Such an executor is kept alive here instead: its callbacks stay valid, and the
+    process ends through :func:`exit_process`, which runs no destructors."""
+    try:
+        done = executor.shutdown(timeout_sec=timeout)
+    except Exception as exc:  # the executor's own failure; the node's clean-up still runs
+        print(
+            f"{description}: the executor's shutdown failed ({exc}); it is kept until exit", file=sys.stderr
+        )
+        done = False
+    else:
+        if done is False:
+            print(
+                f"{description}: the executor was still spinning {timeout:g} s into its shutdown; "
+                "it is kept until exit",
+                file=sys.stderr,
+            )
+    if done is False:
+        _KEPT_EXECUTORS.append(executor)
+        return False
+    return True
 
 
 def make_executor(cfg: dict[str, Any], context: Context) -> Any:

@@ -109,3 +109,58 @@ def test_a_started_node_stops_on_sigint_with_exit_code_0() -> None:
 def test_start_without_a_module_says_how_to_use_it() -> None:
     proc = subprocess.run([sys.executable, "-m", "avo_ros.start"], capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2 and "usage: python -m avo_ros.start MODULE" in proc.stderr
+
+
+FAILING_SHUTDOWN_NODE = """
+import threading
+import time
+
+from rclpy.node import Node
+from std_msgs.msg import String
+
+import avo_rclpy.node as avo_node
+from avo_rclpy import exit_process, run_node
+
+real_make_executor = avo_node.make_executor
+
+
+class Unfinished:
+    # rclpy's EventsExecutor whose shutdown stops with an exception before it clears the callbacks
+    # (as it does when it cannot clear one): destroyed after the node, it would abort the process
+    def __init__(self, cfg, context):
+        self.executor = real_make_executor(cfg, context)
+
+    def __getattr__(self, name):
+        return getattr(self.executor, name)
+
+    def shutdown(self, timeout_sec=None):
+        raise RuntimeError("Failed to clear the on new message callback for subscription")
+
+
+avo_node.make_executor = Unfinished
+
+
+class Listener(Node):
+    def __init__(self, context):
+        super().__init__("listener", context=context)
+        self.create_subscription(String, "/run_node_test/chatter", lambda m: None, 1)
+        threading.Thread(target=self._stop, args=(context,), daemon=True).start()
+
+    def _stop(self, context):
+        time.sleep(1.0)
+        with context.handle:
+            context.handle.shutdown()
+
+
+if __name__ == "__main__":
+    exit_process(run_node(lambda cfg, args, ctx: Listener(ctx), None, "listener_node"))
+"""
+
+
+def test_an_executor_whose_shutdown_fails_is_kept_and_the_node_still_exits_0(tmp_path: Path) -> None:
+    script = tmp_path / "listener_node.py"
+    script.write_text(FAILING_SHUTDOWN_NODE)
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=30)
+    out = res.stdout + res.stderr
+    assert "callbacks remaining" not in out and res.returncode == 0, (res.returncode, out)
+    assert "listener_node: the executor's shutdown failed (Failed to clear the on new message" in out, out
