@@ -8,7 +8,7 @@ For each transport an echo process answers every ``/dds_transport/ping`` (std_ms
 reliable, depth 1) on ``/dds_transport/pong``; the measuring process sends one ping at a time and
 waits for its answer, ``--pings`` times per payload after ``--warmup`` unrecorded ones, in
 ``--rounds`` rounds of both transports whose order alternates. Payloads
-(bytes): a TaskState is ~0.6 kB, a Plan with every particle's joints ~25 kB at the high budget.
+(bytes): a TaskState serializes to 628 B, a Plan with every particle (8 x 12 knots) to 16.1 kB.
 Figures: median, p90 and p99 round trip (ms) per payload and transport, and the ratio of the UDP
 median to the shared-memory one.
 """

@@ -19,6 +19,10 @@ network:
   # design; avo_core/network.py says what CI saw and how it is switched off. Cost, measured by
   # bench/dds_transport.py on 2 cores: a round trip of 0.6-25 kB (a TaskState to a Plan) takes
   # 1.04-1.23x the shared-memory one, 0.05-0.24 ms more, against actions of 300 ms and more.
+  # CPU: the sim graph at rest used 1.13 and 1.21 cores on UDP, 1.07 and 1.10 with shared memory
+  # (bench/graph_cpu.py --params bench/shared_memory_{off,on}_params.yaml --idle 20 --tasks 0
+  # --executors events, alternating: bench/graph_cpu_idle_shared_memory_*.json): ~0.08 cores,
+  # half of it in the sim bridge (the publisher of the 333 Hz joint_states).
   shared_memory: false
 
 topics:
@@ -257,7 +261,9 @@ faults:
   rows:
     - {name: value_server_killed, fault: kill, target: avo_ros.value_server, duration_s: 0.0, expect: finished}
     - {name: planner_killed, fault: kill, target: avo_ros.planner_node, duration_s: 0.0, expect: aborted}
-    - {name: estimator_killed, fault: kill, target: avo_ros.state_estimator, duration_s: 0.0, expect: aborted}
+    # The estimator holds no state the task needs: its restart (~2 s) beats invalid_grace_s on a quiet
+    # machine, so the task goes on (on a loaded one the restart can take longer and the task aborts).
+    - {name: estimator_killed, fault: kill, target: avo_ros.state_estimator, duration_s: 0.0, expect: finished}
     - {name: mocap_silent_0.5s, fault: stream, target: mocap, duration_s: 0.5, expect: finished}
     - {name: mocap_silent_3s, fault: stream, target: mocap, duration_s: 3.0, expect: finished}
     - {name: mocap_silent_5s, fault: stream, target: mocap, duration_s: 5.0, expect: aborted}

@@ -18,6 +18,25 @@ pytestmark = pytest.mark.ros
 NODES = ["avo_ros.state_estimator", "avo_ros.sequencer", "avo_ros.value_server"]
 
 
+_STARTED: list[Launch] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_launch_outlives_its_test():
+    """A test that fails before it stops its launch must not leave the graph running (the launcher
+    has no supervisor here): Ctrl-C it, then SIGKILL."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop().proc
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
 class Launch:
     def __init__(
         self, tmp_path: Path, nodes=NODES, target: str = "sim", cli: bool = True, executor: str | None = None
@@ -40,6 +59,7 @@ class Launch:
             stderr=subprocess.STDOUT,
             text=True,
         )
+        _STARTED.append(self)
         self.lines: list[str] = []
         self._t = threading.Thread(target=self._read, daemon=True)
         self._t.start()

@@ -1,0 +1,3 @@
+ros:
+  network:
+    shared_memory: false
