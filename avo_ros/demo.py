@@ -39,7 +39,7 @@ import numpy as np
 import yaml
 
 from avo_core.config import ConfigError, load_config
-from avo_ros.launcher import start_supervised
+from avo_ros.launcher import start_supervised, stop_launch
 
 
 class DemoError(RuntimeError):
@@ -165,13 +165,7 @@ def _launched(params: Path, stream: TextIO | None) -> Iterator[tuple[subprocess.
     try:
         yield proc, out
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_launch(proc)
         out.join(1.0)
 
 

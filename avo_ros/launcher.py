@@ -73,6 +73,19 @@ def start_supervised(args: list[str]) -> subprocess.Popen:
     )
 
 
+def stop_launch(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """Stop a launcher process still running as Ctrl-C does (its nodes stop with it), SIGKILL
+    after ``timeout`` s; reaped either way."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 class NodeProcess:
     """One launched node: the process and the thread that copies its output, prefixed."""
 

@@ -3,7 +3,6 @@ live publisher of /avo/state and /avo/events for the command-line tools."""
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import threading
@@ -24,6 +23,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 
 from avo_rclpy import latched_qos, reliable_qos  # noqa: E402
+from avo_ros.launcher import stop_launch  # noqa: E402
 
 
 class Graph:
@@ -137,10 +137,4 @@ def launched_sim(params: Path) -> Iterator[tuple[subprocess.Popen, list[str]]]:
     try:
         yield proc, lines
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_launch(proc)

@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from avo_ros.launcher import stop_launch
+
 pytestmark = pytest.mark.ros
 
 NODES = ["avo_ros.state_estimator", "avo_ros.sequencer", "avo_ros.value_server"]
@@ -27,14 +29,7 @@ def _no_launch_outlives_its_test():
     has no supervisor here): Ctrl-C it, then SIGKILL."""
     yield
     while _STARTED:
-        proc = _STARTED.pop().proc
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_launch(_STARTED.pop().proc)
 
 
 class Launch:
