@@ -166,23 +166,14 @@ def shutdown_executor(executor: Any, description: str, timeout: float = 0.5) -> 
     clean stop. Such an executor is kept alive here instead: its callbacks stay valid, and the
     process ends through :func:`exit_process`, which runs no destructors."""
     try:
-        done = executor.shutdown(timeout_sec=timeout)
+        if executor.shutdown(timeout_sec=timeout) is not False:
+            return True
+        why = f"executor was still spinning {timeout:g} s into its shutdown"
     except Exception as exc:  # the executor's own failure; the node's clean-up still runs
-        print(
-            f"{description}: the executor's shutdown failed ({exc}); it is kept until exit", file=sys.stderr
-        )
-        done = False
-    else:
-        if done is False:
-            print(
-                f"{description}: the executor was still spinning {timeout:g} s into its shutdown; "
-                "it is kept until exit",
-                file=sys.stderr,
-            )
-    if done is False:
-        _KEPT_EXECUTORS.append(executor)
-        return False
-    return True
+        why = f"executor's shutdown failed ({exc})"
+    print(f"{description}: the {why}; it is kept until exit", file=sys.stderr)
+    _KEPT_EXECUTORS.append(executor)
+    return False
 
 
 def make_executor(cfg: dict[str, Any], context: Context) -> Any:
