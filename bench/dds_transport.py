@@ -21,6 +21,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,9 +105,29 @@ def percentile(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(round(q * (len(s) - 1))))]
 
 
+def stop_echo(echo: subprocess.Popen, grace: float) -> float | None:
+    """SIGTERM, then SIGKILL after ``grace`` s: the seconds it took to exit, or None if killed.
+
+    Once in CI (stop 32) the shared-memory echo outlived its SIGTERM by more than 10 s, after every
+    ping had been answered; not seen in 33 shared-memory runs here (25 of them beside two busy
+    loops). A stop that hangs is recorded, not
+    fatal: the round trips are already measured, and the figure says which transport hung."""
+    t0 = time.monotonic()
+    echo.terminate()
+    try:
+        echo.wait(grace)
+        return round(time.monotonic() - t0, 3)
+    except subprocess.TimeoutExpired:
+        echo.kill()
+        echo.wait()
+        print(f"the echo process did not stop within {grace:g} s of SIGTERM: killed it", flush=True)
+        return None
+
+
 def measure(
     shared_memory: bool, sizes: list[int], pings: int, warmup: int, timeout: float
-) -> dict[str, dict]:
+) -> tuple[dict[str, list], float | None]:
+    """Round trips (s) per payload, and the echo's stop time (s; None: it needed SIGKILL)."""
     env = transport_env(shared_memory)
     echo = subprocess.Popen([sys.executable, "-c", ECHO], env=env)
     try:
@@ -118,8 +139,7 @@ def measure(
             timeout=timeout + len(sizes) * (pings + warmup) * timeout,
         )
     finally:
-        echo.terminate()
-        echo.wait(10)
+        stopped = stop_echo(echo, timeout)
     if res.returncode != 0:
         raise SystemExit(f"the pinger failed ({res.returncode}): {res.stderr.strip()[-400:]}")
     reply = json.loads(res.stdout.strip().splitlines()[-1])
@@ -128,7 +148,7 @@ def measure(
             f"asked for shared memory {'on' if shared_memory else 'off'}, but the pinger mapped "
             f"{reply['shared_memory'] or 'no Fast DDS segment'}: the environment's Fast DDS settings win"
         )
-    return reply["rtt"]
+    return reply["rtt"], stopped
 
 
 def summary(rtts: dict[str, list]) -> dict[str, dict]:
@@ -159,14 +179,17 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("ROS_DOMAIN_ID", "171")  # not the shipped 42, where a graph may run
     variants = [("udp_only", False), ("rmw_localhost_shared_memory", True)]
     raw: dict[str, dict[str, list]] = {name: {} for name, _ in variants}
+    echo_stop_s: dict[str, list[float | None]] = {name: [] for name, _ in variants}
     for k in range(args.rounds):  # alternate which goes first: the machine's state drifts
         for name, shm in variants if k % 2 == 0 else variants[::-1]:
             print(
                 f"round {k + 1}/{args.rounds}, {name}: {len(args.sizes)} payloads x {args.pings} ...",
                 flush=True,
             )
-            for size, r in measure(shm, args.sizes, args.pings, args.warmup, args.timeout).items():
+            rtts, stopped = measure(shm, args.sizes, args.pings, args.warmup, args.timeout)
+            for size, r in rtts.items():
                 raw[name].setdefault(size, []).extend(r)
+            echo_stop_s[name].append(stopped)
     results = {name: summary(r) for name, r in raw.items()}
     ratios = {
         size: round(
@@ -184,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": args.rounds,
         "round_trip": results,
         "udp_over_shared_memory_median": ratios,
+        "echo_stop_s": echo_stop_s,  # SIGTERM to exit, per round; null: killed after --timeout
     }
     print(f"{'payload (B)':>12} {'UDP median':>11} {'p99':>8} {'SHM median':>11} {'p99':>8} {'UDP/SHM':>8}")
     for size, ratio in ratios.items():
