@@ -20,7 +20,9 @@ process's UDP socket only drops datagrams. How it is switched off:
 - discovery LOCALHOST: rmw_fastrtps's LOCALHOST mode always adds the shared-memory transport, so
   the processes get ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT`` and the Fast DDS profile
   :data:`LOCALHOST_UDP_PROFILE` (``FASTRTPS_DEFAULT_PROFILES_FILE``), which does what that mode
-  does on UDPv4 alone (no multicast, 127.0.0.1 the one initial peer). Such an environment counts
+  does on UDPv4 alone (no multicast, 127.0.0.1 the one initial peer), and announces each
+  participant every 0.5 s instead of 3 s, so a restarted node is heard within about that
+  (bench/dds_restart.py; the profile's comment has the figures). Such an environment counts
   as LOCALHOST here, so a child process resolves it again to the same;
 - SUBNET or OFF: ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``;
 - an environment that sets either Fast DDS variable itself, or SYSTEM_DEFAULT, is left as it is,

@@ -261,8 +261,10 @@ faults:
   rows:
     - {name: value_server_killed, fault: kill, target: avo_ros.value_server, duration_s: 0.0, expect: finished}
     - {name: planner_killed, fault: kill, target: avo_ros.planner_node, duration_s: 0.0, expect: aborted}
-    # The estimator holds no state the task needs: its restart (~2 s) beats invalid_grace_s on a quiet
-    # machine, so the task goes on (on a loaded one the restart can take longer and the task aborts).
+    # The estimator holds no state the task needs: its restart (~1.4-2 s, then up to one 0.5 s
+    # participant announcement before the others hear it: fastdds_localhost_udp.xml) beats
+    # invalid_grace_s on a quiet machine, so the task goes on (on a loaded one the restart can take
+    # longer and the task aborts).
     - {name: estimator_killed, fault: kill, target: avo_ros.state_estimator, duration_s: 0.0, expect: finished}
     - {name: mocap_silent_0.5s, fault: stream, target: mocap, duration_s: 0.5, expect: finished}
     - {name: mocap_silent_3s, fault: stream, target: mocap, duration_s: 3.0, expect: finished}

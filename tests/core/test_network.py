@@ -59,6 +59,9 @@ def test_the_profile_is_rmws_localhost_mode_on_udp_alone() -> None:
     assert builtin.find("f:metatrafficMulticastLocatorList", ns) is None
     peers = [a.text for a in builtin.findall("f:initialPeersList/f:locator/f:udpv4/f:address", ns)]
     assert peers == ["127.0.0.1"]
+    period = builtin.find("f:discovery_config/f:leaseAnnouncement", ns)  # bench/dds_restart.py
+    sec, nanosec = (int(period.findtext(f"f:{k}", namespaces=ns)) for k in ("sec", "nanosec"))
+    assert sec + 1e-9 * nanosec == 0.5
 
 
 @pytest.mark.parametrize(
