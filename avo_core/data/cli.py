@@ -56,6 +56,8 @@ def _train(args: argparse.Namespace) -> int:
     for flag, value in (("--epochs", args.epochs), ("--members", args.members), ("--params", args.params)):
         if value is not None:
             parts += [flag, str(value)]
+    if args.allow_config_mismatch:
+        parts.append("--allow-config-mismatch")
     command = shlex.join(parts)
     try:
         result = train_from_dataset(
@@ -67,6 +69,7 @@ def _train(args: argparse.Namespace) -> int:
             seed=args.seed,
             num_members=args.members,
             progress=not args.no_progress,
+            allow_config_mismatch=args.allow_config_mismatch,
             command=command,
         )
     except TrainingError as exc:
@@ -107,4 +110,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--members", type=int, default=None, help="ensemble size M (default value.num_members)")
     p.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--allow-config-mismatch",
+        action="store_true",
+        help="train on a dataset collected under other trial settings (its config hash differs; "
+        "without this it is refused, naming both hashes)",
+    )
     p.set_defaults(func=_train)

@@ -127,6 +127,51 @@ def collection_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
+def _differing_keys(then: Any, now: Any, prefix: str = "") -> list[str]:
+    """Dotted paths where two settings trees differ ("(only then)" / "(only now)" for a key one lacks)."""
+    if not (isinstance(then, Mapping) and isinstance(now, Mapping)):
+        return [] if then == now else [prefix.rstrip(".") or "(the whole configuration)"]
+    out: list[str] = []
+    for key in sorted(set(then) | set(now), key=str):
+        if key not in now or key not in then:
+            out.append(f"{prefix}{key} ({'only then' if key not in now else 'only now'})")
+        else:
+            out += _differing_keys(then[key], now[key], f"{prefix}{key}.")
+    return out
+
+
+def check_dataset_config(
+    cfg: Mapping[str, Any], manifest: Mapping[str, Any], data_dir: str | Path, allow_mismatch: bool = False
+) -> dict[str, Any]:
+    """Refuse a dataset collected under other trial settings than ``cfg``'s, naming both config
+    hashes and where they differ, unless ``allow_mismatch``; return what a training record keeps.
+
+    The hash is :func:`collection_config`'s, the one ``avo collect`` writes into the manifest; a
+    model trained on trials another configuration decided learns that configuration's outcomes."""
+    from avo_core.eval.experiment import config_hash
+
+    ours, theirs = config_hash(collection_config(cfg)), manifest.get("config_hash")
+    if theirs != ours and not allow_mismatch:
+        then = manifest.get("config")
+        if isinstance(then, Mapping):
+            try:
+                then = collection_config(then)
+            except CollectError:
+                pass  # an older layout: compare what it holds
+            keys = _differing_keys(then, collection_config(cfg))
+            where = f"; they differ in {', '.join(keys[:6])}" + (
+                f" and {len(keys) - 6} more" if len(keys) > 6 else ""
+            )
+        else:
+            where = "; its manifest holds no 'config' to compare"
+        raise DatasetError(
+            f"{data_dir}: collected with config {theirs}, but these settings hash to {ours}{where}. "
+            "Train with the parameter file it was collected with, collect again with `avo collect`, "
+            "or pass --allow-config-mismatch to train on it anyway (the record keeps both hashes)"
+        )
+    return {"dataset_config_hash": theirs, "config_hash": ours, "config_mismatch_allowed": theirs != ours}
+
+
 def actions_per_trial(task: TaskSpec) -> int:
     return sum(1 if not any(sub.mode.bits) else int(sub.horizon) for sub in task.sequence)
 

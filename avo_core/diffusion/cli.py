@@ -34,6 +34,8 @@ def _train(args: argparse.Namespace) -> int:
     for flag, value in (("--epochs", args.epochs), ("--params", args.params)):
         if value is not None:
             parts += [flag, str(value)]
+    if args.allow_config_mismatch:
+        parts.append("--allow-config-mismatch")
     try:
         result = train_from_dataset(
             cfg,
@@ -43,6 +45,7 @@ def _train(args: argparse.Namespace) -> int:
             epochs=args.epochs,
             seed=args.seed,
             progress=not args.no_progress,
+            allow_config_mismatch=args.allow_config_mismatch,
             command=shlex.join(parts),
         )
     except DiffusionTrainingError as exc:
@@ -82,4 +85,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation, noise and batches")
     p.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--allow-config-mismatch",
+        action="store_true",
+        help="train on a dataset collected under other trial settings (its config hash differs; "
+        "without this it is refused, naming both hashes)",
+    )
     p.set_defaults(func=_train)

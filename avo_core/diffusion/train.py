@@ -1,6 +1,9 @@
 """Training a trajectory diffusion model (``avo train-diffusion``).
 
-    result = train_from_dataset(cfg, "data/screwdriver", "turn", "avo_core/models/diffusion_turn.pt")
+    result = train_from_dataset(cfg, "data/screwdriver", "turn", "runs/diffusion_turn.pt")
+
+A dataset collected under other trial settings is refused as by ``avo train`` (pass
+``allow_config_mismatch=True``, ``--allow-config-mismatch``, to train on it anyway).
 
 Samples: :func:`avo_core.diffusion.data.load_trajectories` (the successful trials). The split
 is by trial (``diffusion.train.val_fraction`` held out). Loss: the DDPM epsilon MSE on z-scored
@@ -214,25 +217,33 @@ def train_from_dataset(
     seed: int = 0,
     progress: bool = False,
     command: str = "",
+    allow_config_mismatch: bool = False,
 ) -> DiffusionTrainResult:
-    """Load ``mode``'s successful trajectories, train, write ``out`` and its ``.json`` record."""
+    """Load ``mode``'s successful trajectories, train, write ``out`` and its ``.json`` record.
+
+    A dataset collected under other trial settings is refused
+    (:func:`avo_core.data.collect.check_dataset_config`) unless ``allow_config_mismatch``."""
+    from avo_core.data.collect import check_dataset_config
+    from avo_core.data.dataset import read_manifest
+
     if mode not in cfg["diffusion"]["modes"]:
         raise DiffusionTrainingError(
             f"unknown mode '{mode}'; configured: {', '.join(cfg['diffusion']['modes'])}", "mode"
         )
     rec_path = check_output(out)
+    manifest = read_manifest(data_dir)
+    hashes = check_dataset_config(cfg, manifest, data_dir, allow_config_mismatch)
     data = load_trajectories(cfg, data_dir, mode)
     result = train_diffusion(cfg, data, mode, epochs=epochs, seed=seed, progress=progress)
-    from avo_core.data.dataset import read_manifest
-
-    manifest = read_manifest(data_dir)
     record = {
         "mode": mode,
         "command": command,
         "seed": int(seed),
         "data": {
             "dir": str(data_dir),
-            "config_hash": manifest.get("config_hash"),
+            "config_hash": hashes["dataset_config_hash"],
+            "training_config_hash": hashes["config_hash"],
+            "config_mismatch_allowed": hashes["config_mismatch_allowed"],
             "trials": int(len(data.seeds)),
             "kept_trials": int(data.kept.sum()),
             "rho_successful": float(cfg["diffusion"]["rho_successful"]),

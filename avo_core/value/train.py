@@ -2,6 +2,10 @@
 
     result = train_from_dataset(cfg, "data/screwdriver", "turn", "runs/turn.pt", seed=0)
 
+A dataset whose manifest's config hash is not ``cfg``'s (another configuration decided its trials)
+is refused, naming both hashes and where they differ, unless ``allow_config_mismatch=True``
+(``avo train --allow-config-mismatch``); the committed ``data/screwdriver`` is such a dataset.
+
 Samples are every (state, t) of every executed trajectory of the mode's sub-task (the knot
 convention of :mod:`avo_core.data.dataset`), plus zeta for modes with ``zeta_dim`` 1; the
 target of each is the trial's rho = min(|o_T - o_g|^2, value.rho_max) from the final state of
@@ -316,15 +320,20 @@ def train_from_dataset(
     num_members: int | None = None,
     progress: bool = False,
     command: str | None = None,
+    allow_config_mismatch: bool = False,
 ) -> TrainResult:
     """Train ``mode``'s ensemble on the dataset in ``data_dir``; write the checkpoint, PNG and JSON.
 
     The three files are written aside and replace any earlier ones only once all three are
     complete (three renames in a row): a run that fails or is interrupted while training or
-    writing leaves the old set as it was."""
+    writing leaves the old set as it was. A dataset collected under other trial settings is
+    refused (:func:`avo_core.data.collect.check_dataset_config`) unless ``allow_config_mismatch``."""
+    from avo_core.data.collect import check_dataset_config
+
     out = Path(out)
     png, record = check_output(out)
     manifest = read_manifest(data_dir)
+    hashes = check_dataset_config(cfg, manifest, data_dir, allow_config_mismatch)
     if mode not in manifest.get("subtasks", []):
         raise TrainingError(
             f"{data_dir}: the dataset has sub-tasks {', '.join(manifest.get('subtasks', []))}, not '{mode}'",
@@ -336,7 +345,7 @@ def train_from_dataset(
     )
     metadata = {
         "dataset": str(data_dir),
-        "dataset_config_hash": manifest.get("config_hash"),
+        **hashes,
         "dataset_git_commit": manifest.get("git_commit"),
         "dataset_trials": int(len(traj)),
         "dataset_seed": manifest.get("seed"),

@@ -10,6 +10,7 @@ import torch
 
 from avo_core.cli import main
 from avo_core.config import load_config
+from avo_core.data.collect import collection_config
 from avo_core.data.dataset import (
     FORMAT,
     VERSION,
@@ -18,6 +19,7 @@ from avo_core.data.dataset import (
     write_manifest,
     write_shard,
 )
+from avo_core.eval.experiment import config_hash
 from avo_core.value import load_checkpoint
 from avo_core.value.train import split_by_trajectory, train_ensemble
 
@@ -93,8 +95,10 @@ def test_training_learns_a_learnable_target_and_is_deterministic():
     assert not torch.equal(other.ensemble.w1, ens.w1)
 
 
-def _write_dataset(path, traj: SubtaskTrajectories, per_shard: int = 20) -> None:
-    """A dataset directory in the collection's format holding ``traj`` as the turn (and regrasp)."""
+def _write_dataset(path, traj: SubtaskTrajectories, per_shard: int = 20, config=None) -> None:
+    """A dataset directory in the collection's format holding ``traj`` as the turn (and regrasp),
+    collected (says its manifest) under ``config``'s trial settings, the shipped ones by default."""
+    trial = collection_config(config or load_config())
     shards = []
     for i, start in enumerate(range(0, len(traj), per_shard)):
         sl = slice(start, start + per_shard)
@@ -122,7 +126,8 @@ def _write_dataset(path, traj: SubtaskTrajectories, per_shard: int = 20) -> None
             "format": FORMAT,
             "version": VERSION,
             "subtasks": ["pregrasp", "regrasp", "turn"],
-            "config_hash": "test",
+            "config_hash": config_hash(trial),
+            "config": trial,
             "seed": 100,
             "shards": shards,
         },
@@ -235,3 +240,84 @@ def test_a_write_that_fails_partway_leaves_the_old_set(tmp_path, capsys, monkeyp
     assert "No space left on device" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in old} == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "turn.curve.png", "turn.json", "turn.pt"]
+
+
+def test_a_dataset_collected_under_other_settings_is_refused_naming_both_hashes(tmp_path, capsys):
+    then = load_config(overrides={"task": {"constraints": {"max_object_step": 0.3}}})
+    data = tmp_path / "data"
+    data.mkdir()
+    _write_dataset(data, learnable(30, seed=6), config=then)
+    theirs, ours = config_hash(collection_config(then)), config_hash(collection_config(load_config()))
+    assert theirs != ours
+    out = tmp_path / "turn.pt"
+    for cmd in ("train", "train-diffusion"):
+        argv = [
+            cmd,
+            "--data",
+            str(data),
+            "--mode",
+            "turn",
+            "--out",
+            str(out),
+            "--epochs",
+            "1",
+            "--no-progress",
+        ]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"collected with config {theirs}, but these settings hash to {ours}" in err, err
+        assert "they differ in task.constraints.max_object_step" in err and "--allow-config-mismatch" in err
+        assert not out.exists()
+    # the parameter file it was collected with makes the hashes agree
+    params = tmp_path / "then.yaml"
+    params.write_text("task:\n  constraints:\n    max_object_step: 0.3\n", encoding="utf-8")
+    base = [
+        "train",
+        "--data",
+        str(data),
+        "--mode",
+        "turn",
+        "--out",
+        str(out),
+        "--epochs",
+        "1",
+        "--no-progress",
+    ]
+    assert main([*base, "--params", str(params)]) == 0
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert (record["dataset_config_hash"], record["config_hash"]) == (theirs, theirs)
+    assert record["config_mismatch_allowed"] is False
+    # or the explicit flag, which the record and its command keep
+    assert main([*base, "--allow-config-mismatch"]) == 0
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert (record["dataset_config_hash"], record["config_hash"]) == (theirs, ours)
+    assert record["config_mismatch_allowed"] is True and record["command"].endswith("--allow-config-mismatch")
+
+
+def test_a_manifest_without_its_settings_is_refused_saying_so(tmp_path, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    _write_dataset(data, learnable(30, seed=7))
+    manifest = json.loads((data / "manifest.json").read_text())
+    manifest["config_hash"] = "0123456789ab"
+    del manifest["config"]
+    (data / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
+    argv = ["train", "--data", str(data), "--mode", "turn", "--out", str(tmp_path / "t.pt"), "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "collected with config 0123456789ab" in err and "its manifest holds no 'config' to compare" in err
+
+
+def test_the_committed_dataset_is_refused_by_todays_settings_as_the_readme_says() -> None:
+    from pathlib import Path
+
+    from avo_core.data.collect import check_dataset_config
+    from avo_core.data.dataset import DatasetError, read_manifest
+
+    data = Path(__file__).resolve().parents[2] / "data" / "screwdriver"
+    manifest = read_manifest(data)
+    assert manifest["config_hash"] == "81449612d9ca"  # README "Value functions", models/README.md
+    with pytest.raises(DatasetError, match="collected with config 81449612d9ca, but these settings hash to"):
+        check_dataset_config(load_config(), manifest, data)
+    kept = check_dataset_config(load_config(), manifest, data, allow_mismatch=True)
+    assert kept["config_mismatch_allowed"] and kept["dataset_config_hash"] == "81449612d9ca"
