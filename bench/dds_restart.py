@@ -17,7 +17,6 @@ than ``--timeout`` (counted, not waited for), and start-to-ready (the process's 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
@@ -32,6 +31,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from avo_core.network import LOCALHOST_UDP_PROFILE, PROFILE_VAR, RANGE_VAR  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "bench"))
+from dds_transport import percentile, write_figures  # noqa: E402  (its sibling bench)
 
 NS = "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"
 
@@ -87,11 +89,6 @@ def default_period_profile(out: Path) -> Path:
             builtin.remove(d)
     tree.write(out, encoding="UTF-8", xml_declaration=True)
     return out
-
-
-def percentile(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(round(q * (len(s) - 1))))]
 
 
 def measure(profile: Path, trials: int, gap: float, timeout: float) -> list[dict]:
@@ -197,10 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:>24} {r['ready_to_first_median_s']!s:>8} {r['ready_to_first_p90_s']!s:>8} "
             f"{r['ready_to_first_max_s']!s:>8} {late:>5} {r['n']:>4}"
         )
-    if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
-        print(f"wrote {args.json}")
-    return 0
+    return write_figures(args.json, out)
 
 
 if __name__ == "__main__":

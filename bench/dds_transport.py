@@ -105,6 +105,14 @@ def percentile(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(round(q * (len(s) - 1))))]
 
 
+def write_figures(path: Path | None, figures: dict) -> int:
+    """Write the bench's figures to ``path`` (when given) and say so; the bench's exit code."""
+    if path is not None:
+        path.write_text(json.dumps(figures, indent=1) + "\n", encoding="utf-8")
+        print(f"wrote {path}")
+    return 0
+
+
 def stop_echo(echo: subprocess.Popen, grace: float) -> float | None:
     """SIGTERM, then SIGKILL after ``grace`` s: the seconds it took to exit, or None if killed.
 
@@ -216,10 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{size:>12} {u['median_ms']:>9.3f}ms {u['p99_ms']:>6.3f}ms "
             f"{s['median_ms']:>9.3f}ms {s['p99_ms']:>6.3f}ms {ratio:>8.2f}"
         )
-    if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
-        print(f"wrote {args.json}")
-    return 0
+    return write_figures(args.json, out)
 
 
 if __name__ == "__main__":

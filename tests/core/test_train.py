@@ -250,8 +250,9 @@ def test_a_dataset_collected_under_other_settings_is_refused_naming_both_hashes(
     theirs, ours = config_hash(collection_config(then)), config_hash(collection_config(load_config()))
     assert theirs != ours
     out = tmp_path / "turn.pt"
-    for cmd in ("train", "train-diffusion"):
-        argv = [
+
+    def argv(cmd: str) -> list[str]:
+        return [
             cmd,
             "--data",
             str(data),
@@ -263,7 +264,9 @@ def test_a_dataset_collected_under_other_settings_is_refused_naming_both_hashes(
             "1",
             "--no-progress",
         ]
-        assert main(argv) == 2
+
+    for cmd in ("train", "train-diffusion"):
+        assert main(argv(cmd)) == 2
         err = capsys.readouterr().err
         assert f"collected with config {theirs}, but these settings hash to {ours}" in err, err
         assert "they differ in task.constraints.max_object_step" in err and "--allow-config-mismatch" in err
@@ -271,18 +274,7 @@ def test_a_dataset_collected_under_other_settings_is_refused_naming_both_hashes(
     # the parameter file it was collected with makes the hashes agree
     params = tmp_path / "then.yaml"
     params.write_text("task:\n  constraints:\n    max_object_step: 0.3\n", encoding="utf-8")
-    base = [
-        "train",
-        "--data",
-        str(data),
-        "--mode",
-        "turn",
-        "--out",
-        str(out),
-        "--epochs",
-        "1",
-        "--no-progress",
-    ]
+    base = argv("train")
     assert main([*base, "--params", str(params)]) == 0
     record = json.loads(out.with_suffix(".json").read_text())
     assert (record["dataset_config_hash"], record["config_hash"]) == (theirs, theirs)
