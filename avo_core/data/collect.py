@@ -150,7 +150,8 @@ def check_dataset_config(
     model trained on trials another configuration decided learns that configuration's outcomes."""
     from avo_core.eval.experiment import config_hash
 
-    ours, theirs = config_hash(collection_config(cfg)), manifest.get("config_hash")
+    now = collection_config(cfg)
+    ours, theirs = config_hash(now), manifest.get("config_hash")
     if theirs != ours and not allow_mismatch:
         then = manifest.get("config")
         if isinstance(then, Mapping):
@@ -158,7 +159,7 @@ def check_dataset_config(
                 then = collection_config(then)
             except CollectError:
                 pass  # an older layout: compare what it holds
-            keys = _differing_keys(then, collection_config(cfg))
+            keys = _differing_keys(then, now)
             where = f"; they differ in {', '.join(keys[:6])}" + (
                 f" and {len(keys) - 6} more" if len(keys) > 6 else ""
             )
