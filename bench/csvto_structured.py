@@ -8,8 +8,9 @@ timed in thread CPU time (``time.thread_time``), not wall time: on a machine sha
 other jobs the CPU time of the solve's own thread is what the code costs, the wall time is
 mostly waiting for a core. Parts: evaluate (the problem and the checks), jacobian (the
 knot-major copy), factor (all of forming and factorising A, with its parts gram, the
-Cholesky knot loop and, structured only, reduce: the elimination of the joint-limit rows),
-solve (the applications of A^{-1}), jvp / vjp (the products with dC), and total. Prints JSON:
+Cholesky knot loop: dense, the block Cholesky of A; structured, the compiled factorisation of
+K = I + J^T D^-1 J, its blocks included), solve (the applications of A^{-1}, structured: of K^{-1}),
+jvp / vjp (the products with dC), and total. Prints JSON:
 ms per problem-iteration, best of the repeats, for each batch size and path, and the
 dense / structured ratio of the totals.
 """
@@ -37,11 +38,13 @@ _PARTS = (
     (CSVTO, "_factor", "factor"),
     (banded.KnotJacobian, "gram", "gram"),
     (banded, "_factor_once", "cholesky_loop"),
-    (structured, "_reduce", "reduce"),
+    (structured, "_factor_numba", "cholesky_loop"),
     (banded.BlockCholesky, "solve", "solve"),
-    (structured.StructuredFactor, "solve", "solve"),
+    (structured.StructuredFactor, "ksolve", "solve"),
     (banded.KnotJacobian, "jvp", "jvp"),
     (banded.KnotJacobian, "vjp", "vjp"),
+    (structured.StructuredFactor, "_jvp", "jvp"),
+    (structured.StructuredFactor, "_vjp", "vjp"),
 )
 
 

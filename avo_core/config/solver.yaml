@@ -36,12 +36,13 @@ slack_clamp: 1.0e3
 regularisation: 1.0e-6
 linalg_dtype: float64
 # Ours (issue 19): how A = dC dC^T + reg I is factorised and solved. dense: block Cholesky of
-# the full per-knot blocks (the reference). structured: from the problem's declared sparsity
-# (``sparsity``), the rows whose part of A is diagonal (joint_limits) are eliminated first
-# (Schur complement), the rest is factorised by the same block Cholesky (on a GPU the solves
-# run the knot-to-knot recursion on the low-rank coupling only: fewer launches). Both give the
-# same step (tests: relative 1e-8 in float64). Without a declared sparsity nothing is eliminated.
-linalg: dense  # structured measured no faster on the CPU yet (bench/csvto_structured_2cores.json)
+# the full per-knot blocks (78 x 78 on the turn problem; the reference). structured: every row is
+# eliminated at once through the diagonal D = slacks^2 + reg, leaving K = I + J^T D^-1 J on the
+# variables (39 x 39 blocks, coupled across knots through the 15 prev_columns), summed from the
+# problem's declared sparsity (``sparsity``); on the CPU by compiled kernels (numba,
+# avo_core/solver/kernels.py). Both give the same step (tests: relative 1e-8 in float64);
+# avo_core/solver/structured.py has the mathematics, bench/csvto_structured.py the time per part.
+linalg: dense
 # Debug check (on in the tests): every evaluated Jacobian entry outside the declared sparsity
 # is an error naming the family, knot and column. Costs a pass over the Jacobian per iteration.
 check_sparsity: false

@@ -320,6 +320,23 @@ class BlockCholesky:
         _run_split(part, r.shape[1], self.workers)
         return y
 
+    def project(self, jac: KnotJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
+        """P v = v - dC^T A^{-1} dC v (see ``project``)."""
+        w = self.solve(jac.jvp(vx, vz))
+        gx, gz = jac.vjp(w)
+        px = vx - gx
+        pz = -gz if vz is None else vz - gz
+        return px, pz
+
+    def project_solve(
+        self, jac: KnotJacobian, vx: Tensor, r: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """P (vx, 0) and dC^T A^{-1} r with one pair of sweeps (see ``project_solve``)."""
+        K = vx.shape[-1]
+        w = self.solve(torch.cat([jac.jvp(vx), r], dim=-1))
+        gx, gz = jac.vjp(w)
+        return vx - gx[..., :K], -gz[..., :K], gx[..., K:], gz[..., K:]
+
 
 def _solve_into(G: Tensor, WT: Tensor, U: Tensor | None, r: Tensor, y: Tensor) -> None:
     """The forward and backward block sweeps of BlockCholesky.solve, written into y."""
@@ -437,9 +454,15 @@ def factor_gram(
 
 
 class Factor(Protocol):
-    """What the projections need of a factor of A: BlockCholesky, or structured.StructuredFactor."""
+    """What the solver needs of a factor of A: BlockCholesky, or structured.StructuredFactor."""
 
-    def solve(self, r: Tensor) -> Tensor: ...
+    reg: Tensor
+
+    def project(self, jac: KnotJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]: ...
+
+    def project_solve(
+        self, jac: KnotJacobian, vx: Tensor, r: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]: ...
 
 
 def project(jac: KnotJacobian, chol: Factor, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
@@ -447,11 +470,17 @@ def project(jac: KnotJacobian, chol: Factor, vx: Tensor, vz: Tensor | None) -> t
 
     vx (T, M, nv, K), vz (T, M, ni, K) or None (= 0) -> (Pv_x, Pv_z) of the same shapes.
     """
-    w = chol.solve(jac.jvp(vx, vz))
-    gx, gz = jac.vjp(w)
-    px = vx - gx
-    pz = -gz if vz is None else vz - gz
-    return px, pz
+    return chol.project(jac, vx, vz)
+
+
+def project_solve(
+    jac: KnotJacobian, chol: Factor, vx: Tensor, r: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """P (vx, 0) and dC^T A^{-1} r together (one pass of solves): (Pv_x, Pv_z, g_x, g_z).
+
+    vx (T, M, nv, K), r (T, M, m, K') -> (T, M, nv, K), (T, M, ni, K), (T, M, nv, K'), (T, M, ni, K').
+    """
+    return chol.project_solve(jac, vx, r)
 
 
 def dense_jacobian(jac: KnotJacobian) -> Tensor:

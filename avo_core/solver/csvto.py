@@ -29,14 +29,21 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
-from avo_core.solver.banded import BlockCholesky, KnotJacobian, Workspace, factor_gram, project
+from avo_core.solver.banded import (
+    BlockCholesky,
+    KnotJacobian,
+    Workspace,
+    factor_gram,
+    project,
+    project_solve,
+)
 from avo_core.solver.problem import Evaluation, ExtraCost, Initializer, TrajectoryProblem
 from avo_core.solver.structured import (
-    Elimination,
+    Pattern,
     StructuredFactor,
     check_sparsity,
     factor_structured,
-    plan_elimination,
+    plan_pattern,
 )
 
 if TYPE_CHECKING:
@@ -201,9 +208,7 @@ class CSVTO:
         B, T = int(problem.batch_size), int(problem.horizon)
         nv, ne = int(problem.knot_dim), int(problem.num_eq)
         self._sparsity = getattr(problem, "sparsity", None)
-        self._elim: Elimination | None = None
-        if self.linalg == "structured" and self._sparsity is not None:
-            self._elim = plan_elimination(self._sparsity, self._prev_columns, ne, self.device)
+        self._pattern: tuple[tuple[int, ...] | None, Pattern] | None = None  # by coupled columns
         if iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if generators is None:
@@ -400,22 +405,22 @@ class CSVTO:
             return 1
         return self.threads or torch.get_num_threads()
 
+    def _pattern_of(self, jac: KnotJacobian) -> Pattern:
+        """The structured path's Pattern for jac's coupled columns (declared, or detected per
+        iteration when the problem declares none), planned once per set of columns in a solve."""
+        key = None if jac.prev_cols is None else tuple(jac.prev_cols.tolist())
+        if self._pattern is None or self._pattern[0] != key:
+            nv = jac.cur.shape[-1]
+            self._pattern = (key, plan_pattern(self._sparsity, jac.prev_cols, nv, jac.rows))
+        return self._pattern[1]
+
     def _factor(self, jac: KnotJacobian, ws: Workspace) -> tuple[BlockCholesky | StructuredFactor, int]:
         t0 = time.perf_counter()
         workers = self.linalg_workers(jac.cur.shape[1])
         chol: BlockCholesky | StructuredFactor
         if self.linalg == "structured":
-            # The knot recursion is for devices where the count of launches is the cost: on the CPU
-            # (bench/csvto_structured.py) its preparation cost more than its solves saved.
             chol = factor_structured(
-                jac,
-                self._elim,
-                self.reg,
-                self.fallback_factor,
-                self.fallback_tries,
-                workers,
-                ws,
-                recursion=self.device.type != "cpu",
+                jac, self._pattern_of(jac), self.reg, self.fallback_factor, self.fallback_tries, workers, ws
             )
         else:
             chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, ws)
@@ -462,15 +467,12 @@ class CSVTO:
         xc = x - x.mean(dim=1, keepdim=True)  # (B, N, T, nv)
         cols_x = xc.permute(2, 0, 3, 1).unsqueeze(2).expand(T, B, N, nv, N).reshape(T, M, nv, N)
         g = -ev.cost_grad.permute(2, 0, 1, 3).reshape(T, M, nv, 1)
-        rhs = torch.cat(
-            [jac.jvp(torch.cat([cols_x, g], dim=-1)), C.permute(2, 0, 1, 3).reshape(T, M, -1, 1)], dim=-1
-        )  # (T, M, m, N + 2)
-        w = chol.solve(rhs)
-        gx, gz = jac.vjp(w)  # (T, M, nv, N + 2), (T, M, ni, N + 2)
+        Cr = C.permute(2, 0, 1, 3).reshape(T, M, -1, 1)
+        ppx, ppz, gxi, gzi = project_solve(jac, chol, torch.cat([cols_x, g], dim=-1), Cr)
         ny = nv + ni
-        xi = torch.cat([gx[..., N + 1], gz[..., N + 1]], dim=-1).view(T, B, N, ny)
-        pg = torch.cat([g[..., 0] - gx[..., N], -gz[..., N]], dim=-1).view(T, B, N, ny)  # P_j (-grad J_j)
-        px = torch.cat([cols_x - gx[..., :N], -gz[..., :N]], dim=-2).view(T, B, N, ny, N)  # P_j (x_i - xbar)
+        xi = torch.cat([gxi[..., 0], gzi[..., 0]], dim=-1).view(T, B, N, ny)
+        pg = torch.cat([ppx[..., N], ppz[..., N]], dim=-1).view(T, B, N, ny)  # P_j (-grad J_j)
+        px = torch.cat([ppx[..., :N], ppz[..., :N]], dim=-2).view(T, B, N, ny, N)  # P_j (x_i - xbar)
         px_self = torch.diagonal(px, dim1=2, dim2=-1).permute(0, 1, 3, 2)  # P_j (x_j - xbar), (T, B, j, ny)
 
         # S_i = sum_j k_ji [gamma P_j(-grad J_j) + (2/h) P_j (x_i - x_j)]

@@ -1,173 +1,70 @@
-"""Structured factorisation of A = dC dC^T + reg I from the problem's declared sparsity.
+"""Structured factorisation of A = dC dC^T + reg I: the column-space system, from the declared sparsity.
 
-Same matrix as ``banded`` (read its docstring for the layout), solved in two stages:
+Same matrix as ``banded`` (read its docstring for the layout). A knot has more constraint rows
+than variables (the turn problem: m = 78 rows, nv = 39 variables), every slack enters one row
+only, and a row reads few columns (about 8 of the 54 of [x_t | x_{t-1}[prev_cols]]). With
 
-1. Elimination of a diagonal block. Rows that touch exactly one column of their own knot,
-   x_t[c], and one of the previous knot, x_{t-1}[p] (the joint limits on q_{t-1} + dq_{t-1}),
-   with c never read by the next knot and no two such rows sharing a column at any knot,
-   have a diagonal block A_LL = diag(d), d = a^2 + b^2 + z^2 + reg (a, b their two
-   Jacobian entries). They are eliminated first: the Schur complement
+    J = d C / d x   (block bidiagonal, the x columns only)
+    D = diag(0 (equality rows), z^2 (inequality rows)) + reg I     (positive, diagonal)
 
-       S = A_RR - A_RL A_LL^{-1} A_LR = J_R (I - J_L^T A_LL^{-1} J_L) J_R^T + D_R
+A = J J^T + D, so all the rows are eliminated at once (the Schur complement of the diagonal
+block D in the augmented system): the matrix to factorise is the x-space one
 
-   has I - J_L^T A_LL^{-1} J_L = F F^T block diagonal with one 2 x 2 block per eliminated row
-   (on the column pair x_{t-1}[p], x_t[c]), so S = J' J'^T + D_R with J' = J_R F: the same
-   block-bidiagonal shape with fewer rows (66 of 78 on the turn problem), factorised by the
-   block Cholesky of ``banded``. A solve is then w_R = S^{-1} (r_R - A_RL r_L / d),
-   w_L = (r_L - A_LR w_R) / d, with A_RL and A_LR applied through J_R's entries in the
-   eliminated columns (no m x m products).
-2. The knot recursion on the coupling only. With L[t, t-1] = U_t V_{t-1}^T (rank p, the
-   previous-knot columns the rows read), the forward sweep
-   y_t = G_t^{-1} (r_t - U_t V_{t-1}^T y_{t-1}) is carried as h_t = V_t^T y_t (p values):
-   h_t = V_t^T G_t^{-1} r_t - M_t h_{t-1}, M_t = V_t^T G_t^{-1} U_t, and the backward sweep
-   likewise, so each of the T sequential steps is one p x p product; the triangular solves
-   with G_t run once for all knots together. Its preparation (G_t^{-1} U_t, G_t^{-T} V_t) costs
-   more on the CPU than its fewer operations save (bench/csvto_structured.py), so the solver
-   uses it on a GPU only, where the count of kernel launches is the cost.
+    K = I + J^T D^{-1} J      (T x T blocks of nv x nv, block tridiagonal, K >= I)
 
-The result equals the dense path's up to rounding (the tests hold both to a relative 1e-8
-in float64 on every mode of the real problem). The eliminated rows keep the configured
-regularisation; a fallback (more regularisation after a failed Cholesky) applies to the
-rest of the rows.
+with everything the solver needs read from it (push-through identity
+J^T (J J^T + D)^{-1} = K^{-1} J^T D^{-1}, Z = diag(z) on the inequality rows):
+
+    projection  P (vx, vz):  px = K^{-1} (vx - J^T Z D^{-1} vz)
+                             pz = reg D^{-1} vz - Z D^{-1} J px
+    return step dC^T A^{-1} r:  gx = K^{-1} J^T D^{-1} r,   gz = Z D^{-1} (r - J gx)
+
+No step subtracts two large terms (px is K^{-1} applied to the direction itself, not v minus
+its row-space part), and Z D^{-1} = z / (z^2 + reg) is bounded. K >= I is positive definite
+whatever the rows; only rounding in badly scaled rows can break its factorisation, which
+then falls back to more regularisation as the dense path does.
+
+The knot coupling has rank p (the prev_columns): K[t, t-1] = Kp_t E^T with Kp_t = cur_t^T D_t^{-1}
+prev_t (nv x p) and E the coupled columns. Each knot's columns are put in an order with the
+coupled ones last, so that L[t, t-1] = [0 | Y_t], Y_t = Kp_t G22_{t-1}^{-T} (G22: the trailing
+p x p block of the previous factor) and the Schur complement is K_tt - Y_t Y_t^T. Per knot that is
+a 39 x 39 Cholesky and a rank-15 update, against the dense path's 78 x 78 Gram product,
+Cholesky and 78-row coupling; K's blocks are summed from the declared nonzeros of each row
+(``Sparsity``), and the products with J read only those.
+
+On the CPU the factorisation, the solves with K and the products with J are compiled kernels
+(``avo_core.solver.kernels``, numba), one particle at a time, the particles split over
+``solver.linalg_threads``; elsewhere (a GPU) the same K is factorised by ``banded``'s batched
+block Cholesky (``kernel="torch"``, also usable on the CPU, for the tests). The result equals the
+dense path's up to rounding (the tests hold both to a relative 1e-8 in float64 on every mode
+of the real problem, the toys, and batched against single solves).
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from avo_core.solver.banded import (
     BlockCholesky,
+    FactorizationError,
     KnotJacobian,
     Workspace,
+    _factor_once,
     _run_split,
-    factor_gram,
 )
 from avo_core.solver.problem import Sparsity
+
+log = logging.getLogger(__name__)
 
 
 class SparsityError(ValueError):
     """A problem's Jacobian has an entry its declared sparsity leaves out."""
-
-
-class _Index:
-    """Indices along one dimension, applied as slices where they form a few contiguous runs."""
-
-    def __init__(self, idx: list[int], device: torch.device) -> None:
-        self.tensor = torch.tensor(idx, dtype=torch.long, device=device)
-        runs: list[tuple[int, int]] = []
-        for i in idx:
-            if runs and runs[-1][0] + runs[-1][1] == i:
-                runs[-1] = (runs[-1][0], runs[-1][1] + 1)
-            else:
-                runs.append((i, 1))
-        self.runs = runs if len(runs) <= 3 else None
-
-    def numel(self) -> int:
-        return int(self.tensor.numel())
-
-    def take(self, t: Tensor, dim: int) -> Tensor:
-        """t's entries at the indices along dim (a new tensor)."""
-        if self.runs is None:
-            return t.index_select(dim, self.tensor)
-        if len(self.runs) == 1:
-            return t.narrow(dim, *self.runs[0]).clone()
-        return torch.cat([t.narrow(dim, a, n) for a, n in self.runs], dim)
-
-    def take_into(self, dst: Tensor, dim: int, src: Tensor) -> None:
-        """dst = src's entries at the indices along dim, written into dst."""
-        if self.runs is None:
-            dst.copy_(src.index_select(dim, self.tensor))
-            return
-        off = 0
-        for a, n in self.runs:
-            dst.narrow(dim, off, n).copy_(src.narrow(dim, a, n))
-            off += n
-
-    def put(self, dst: Tensor, dim: int, src: Tensor) -> None:
-        """dst[..., idx, ...] = src along dim, in place."""
-        if self.runs is None:
-            dst.index_copy_(dim, self.tensor, src)
-            return
-        off = 0
-        for a, n in self.runs:
-            dst.narrow(dim, a, n).copy_(src.narrow(dim, off, n))
-            off += n
-
-
-@dataclass(frozen=True)
-class Elimination:
-    """The rows eliminated first (see the module docstring), from a problem's sparsity.
-
-    rows_l (nL,), rows_r (nR,): row numbers (of the m per knot) eliminated / kept, increasing
-    cur_col (nL,): c, the column of x_t each eliminated row reads
-    prev_col (nL,): p, the column of x_{t-1} it reads; prev_pos: p's place among prev_cols
-    z_l (nL,), z_r: their slack numbers (of the ni); ne_r: equality rows kept (all of them)
-    """
-
-    rows_l: _Index
-    rows_r: _Index
-    cur_col: _Index
-    prev_col: _Index
-    prev_pos: _Index
-    z_l: _Index
-    z_r: _Index
-    ne_r: int
-
-
-def plan_elimination(
-    sparsity: Sparsity, prev_cols: Tensor | None, ne: int, device: torch.device
-) -> Elimination | None:
-    """The eliminable rows of a problem (None when there are none).
-
-    A row qualifies when it is an inequality, its declared sparsity has one column c of its
-    knot and one column p of the previous knot, p is one of the prev_cols and c is not (so
-    x_t[c] is read by knot t only), and no row taken before reads c or p.
-    """
-    if prev_cols is None:
-        return None
-    prev_list = [int(c) for c in prev_cols.tolist()]
-    prev_set = set(prev_list)
-    cur_m, prev_m = sparsity.cur.cpu(), sparsity.prev.cpu()
-    m = cur_m.shape[0]
-    taken_c: set[int] = set()
-    taken_p: set[int] = set()
-    rows_l: list[int] = []
-    cur_col: list[int] = []
-    prev_col: list[int] = []
-    for r in range(ne, m):
-        cs = cur_m[r].nonzero().flatten().tolist()
-        ps = prev_m[r].nonzero().flatten().tolist()
-        if len(cs) != 1 or len(ps) != 1:
-            continue
-        c, p = cs[0], ps[0]
-        if p not in prev_set or c in prev_set or c in taken_c or p in taken_p:
-            continue
-        taken_c.add(c)
-        taken_p.add(p)
-        rows_l.append(r)
-        cur_col.append(c)
-        prev_col.append(p)
-    if not rows_l:
-        return None
-    rows_r = [r for r in range(m) if r not in set(rows_l)]
-
-    def t(v: list[int]) -> _Index:
-        return _Index(v, device)
-
-    return Elimination(
-        rows_l=t(rows_l),
-        rows_r=t(rows_r),
-        cur_col=t(cur_col),
-        prev_col=t(prev_col),
-        prev_pos=t([prev_list.index(p) for p in prev_col]),
-        z_l=t([r - ne for r in rows_l]),
-        z_r=t([r - ne for r in rows_r if r >= ne]),
-        ne_r=ne,
-    )
 
 
 def check_sparsity(
@@ -203,193 +100,322 @@ def check_sparsity(
             )
 
 
-@dataclass
-class _Recursion:
-    """A BlockCholesky with low-rank coupling, prepared for the p-dimensional knot recursion.
+@dataclass(frozen=True)
+class Pattern:
+    """Where the rows of a knot write in [cur | prev] (``KnotJacobian.joint``), and the factor
+    order of a knot's columns; fixed for a solve (the problem's declared sparsity).
 
-    kf (T-1, M, m, p): G_t^{-1} U_t for t >= 1;  kb (T-1, M, m, p): G_t^{-T} V_t for t <= T-2;
-    mf (T-2, M, p, p): V_t^T G_t^{-1} U_t for 1 <= t <= T-2.
+    idx (m, w), cnt (m,): row r may write the joint columns idx[r, :cnt[r]] (ascending)
+    cols (p,):  the columns of x_{t-1} that the prev block holds (its column b is x_{t-1}[cols[b]])
+    pos (nv,):  position of each column in the factor order (the coupled columns last, from q)
     """
 
-    chol: BlockCholesky
-    kf: Tensor
-    kb: Tensor
-    mf: Tensor
+    idx: np.ndarray
+    cnt: np.ndarray
+    cols: np.ndarray
+    pos: np.ndarray
+    q: int
 
-    @classmethod
-    def of(cls, chol: BlockCholesky) -> _Recursion:
-        G, V, U = chol.G, chol.WT, chol.U
-        assert U is not None
-        T = G.shape[0]
-        if T == 1:
-            e = G.new_zeros(0, *G.shape[1:3], U.shape[-1])
-            return cls(chol, e, e, G.new_zeros(0, G.shape[1], U.shape[-1], U.shape[-1]))
-        kf = torch.empty(T - 1, *U.shape[1:], dtype=G.dtype, device=G.device)
-        kb = torch.empty_like(kf)
-        mf = torch.empty(T - 2, G.shape[1], U.shape[-1], U.shape[-1], dtype=G.dtype, device=G.device)
+    @property
+    def nnz(self) -> int:
+        return int(self.cnt.sum())
 
-        def part(s: slice) -> None:
-            g = G[:, s]
-            kf[:, s] = torch.linalg.solve_triangular(g[1:], U[1:, s], upper=False)
-            kb[:, s] = torch.linalg.solve_triangular(g[:-1].transpose(-1, -2), V[:, s], upper=True)
-            if T > 2:
-                mf[:, s] = kb[1:, s].transpose(-1, -2) @ U[1:-1, s]
 
-        _run_split(part, G.shape[1], chol.workers)
-        return cls(chol, kf, kb, mf)
+def plan_pattern(sparsity: Sparsity | None, prev_cols: Tensor | None, nv: int, m: int) -> Pattern:
+    """The Pattern of a problem: from its ``sparsity`` (None: every row may write every column)
+    and the coupled columns ``prev_cols`` (None: all nv)."""
+    cols = np.arange(nv) if prev_cols is None else prev_cols.cpu().numpy().astype(np.int64)
+    p = len(cols)
+    if sparsity is None:
+        mask = np.ones((m, nv + p), dtype=bool)
+    else:
+        if tuple(sparsity.cur.shape) != (m, nv):
+            raise ValueError(
+                f"the problem's declared sparsity is {tuple(sparsity.cur.shape)}, but its Jacobian has "
+                f"{m} rows of {nv} variables per knot: declare one entry per row and variable"
+            )
+        cur = sparsity.cur.cpu().numpy()
+        prev = sparsity.prev.cpu().numpy()
+        outside = np.setdiff1d(np.flatnonzero(prev.any(axis=0)), cols)
+        if outside.size:
+            raise ValueError(
+                f"the declared sparsity has rows that read x_(t-1)[{int(outside[0])}], which is not one of "
+                "the problem's prev_columns: add it to prev_columns or fix the declaration"
+            )
+        mask = np.concatenate([cur, prev[:, cols]], axis=1)
+    cnt = mask.sum(axis=1).astype(np.int64)
+    idx = np.zeros((m, max(int(cnt.max(initial=0)), 1)), dtype=np.int64)
+    for r in range(m):
+        nz = np.flatnonzero(mask[r])
+        idx[r, : nz.size] = nz
+    coupled = np.zeros(nv, dtype=bool)
+    coupled[cols] = True
+    order = np.concatenate([np.flatnonzero(~coupled), cols])  # factor position -> column
+    pos = np.empty(nv, dtype=np.int64)
+    pos[order] = np.arange(nv)
+    return Pattern(idx=idx, cnt=cnt, cols=cols, pos=pos, q=nv - p)
 
-    def solve_part(self, s: slice, r: Tensor) -> Tensor:
-        """A^{-1} r for the particles s, r (T, |s|, m, K)."""
-        G, U = self.chol.G[:, s], self.chol.U
-        assert U is not None
-        U = U[:, s]
-        kf, kb, mf = self.kf[:, s], self.kb[:, s], self.mf[:, s]
-        T = G.shape[0]
-        y = torch.linalg.solve_triangular(G, r, upper=False)  # G_t^{-1} r_t, all knots at once
-        if T > 1:
-            h = kb.transpose(-1, -2) @ r[:-1]  # V_t^T G_t^{-1} r_t, t <= T-2, (T-1, M, p, K)
-            for t in range(1, T - 1):
-                h[t] = torch.baddbmm(h[t], mf[t - 1], h[t - 1], alpha=-1.0)
-            y[1:] -= kf @ h
-        u = torch.linalg.solve_triangular(G.transpose(-1, -2), y, upper=True)  # G_t^{-T} y_t
-        if T > 1:
-            g = U[1:].transpose(-1, -2) @ u[1:]  # g_t = U_{t+1}^T (G^{-T} y)_{t+1}, t <= T-2
-            for t in range(T - 3, -1, -1):
-                g[t] = torch.baddbmm(g[t], mf[t].transpose(-1, -2), g[t + 1], alpha=-1.0)
-            u[:-1] -= kb @ g
-        return u
+
+def _np(t: Tensor) -> np.ndarray:
+    return t.detach().numpy()
 
 
 @dataclass
 class StructuredFactor:
-    """The structured factor of A: the eliminated rows' data and the factor of the rest.
+    """K = I + J^T D^{-1} J factorised (module docstring), with what the projections need.
 
-    Quacks like ``BlockCholesky`` where the solver needs it: ``solve`` and ``reg``.
+    dinv (T, M, m): D^{-1};  reg (M,): the regularisation each particle was factorised with.
+    Numba kernels: G (T, M, nv, nv) and Y (T, M, p, nv) (``kernels``); torch: ``chol``, the
+    block Cholesky of K with low-rank coupling.
     """
 
-    rec: _Recursion | None  # the rest's factor with the knot recursion (low-rank coupling)
-    dense: BlockCholesky | None  # or without it (coupling of full rank)
-    elim: Elimination | None
-    a: Tensor | None = None  # (T, M, nL) the eliminated rows' entries in x_t[c]
-    b: Tensor | None = None  # (T, M, nL) in x_{t-1}[p] (0 at knot 0)
-    d: Tensor | None = None  # (T, M, nL) their diagonal of A
-    jc: Tensor | None = None  # (T, M, nR, nL) the kept rows' entries in x_t[c]
-    jpp: Tensor | None = None  # in x_{t-1}[p]
-    jcp: Tensor | None = None  # in x_t[p] (read by the eliminated rows of knot t+1)
+    jac: KnotJacobian
+    pattern: Pattern
+    dinv: Tensor
+    reg: Tensor
     workers: int = 1
+    G: Tensor | None = None
+    Y: Tensor | None = None
+    chol: BlockCholesky | None = None
 
     @property
-    def reg(self) -> Tensor:
-        return self.rec.chol.reg if self.rec is not None else self._dense().reg
+    def _ne(self) -> int:
+        return self.jac.ne
 
-    def _dense(self) -> BlockCholesky:
-        assert self.dense is not None
-        return self.dense
+    def _zd(self) -> Tensor:
+        """Z D^{-1} on the inequality rows, (T, M, ni, 1)."""
+        return (self.jac.z * self.dinv[..., self._ne :]).unsqueeze(-1)
 
-    def _solve_rest(self, s: slice, r: Tensor) -> Tensor:
-        if self.rec is not None:
-            return self.rec.solve_part(s, r)
-        d = self._dense()
-        return BlockCholesky(d.G[:, s], d.WT[:, s], d.reg[s], None if d.U is None else d.U[:, s]).solve(r)
-
-    def solve(self, r: Tensor) -> Tensor:
-        """A^{-1} r for r (T, M, m, K) -> (T, M, m, K)."""
-        out = torch.empty_like(r)
+    def ksolve(self, b: Tensor) -> Tensor:
+        """K^{-1} b for b (T, M, nv, K)."""
+        if self.chol is not None:
+            return self.chol.solve(b.contiguous())
+        assert self.G is not None and self.Y is not None
+        b = b.contiguous()
+        out = torch.empty_like(b)
+        pt = self.pattern
+        G, Y, bn, on = _np(self.G), _np(self.Y), _np(b), _np(out)
+        kernels = _kernels()
 
         def part(s: slice) -> None:
-            rs = r[:, s]
-            if self.elim is None:
-                out[:, s] = self._solve_rest(s, rs)
-                return
-            e = self.elim
-            assert self.a is not None and self.b is not None and self.d is not None
-            assert self.jc is not None and self.jpp is not None and self.jcp is not None
-            a, b, d = self.a[:, s, :, None], self.b[:, s, :, None], self.d[:, s, :, None]
-            jc, jpp, jcp = self.jc[:, s], self.jpp[:, s], self.jcp[:, s]
-            sl = e.rows_l.take(rs, 2) / d  # A_LL^{-1} r_L, (T, M, nL, K)
-            bs = b * sl
-            rhs = e.rows_r.take(rs, 2)
-            rhs -= jc @ (a * sl)
-            rhs -= jpp @ bs
-            rhs[:-1] -= jcp[:-1] @ bs[1:]
-            wr = self._solve_rest(s, rhs)
-            back = jpp.transpose(-1, -2) @ wr
-            back[1:] += jcp[:-1].transpose(-1, -2) @ wr[:-1]
-            wl = sl - (a * (jc.transpose(-1, -2) @ wr) + b * back) / d
-            o = out[:, s]
-            e.rows_r.put(o, 2, wr)
-            e.rows_l.put(o, 2, wl)
+            kernels.ksolve(G, Y, pt.pos, pt.q, bn, on, s.start, s.stop)
 
-        _run_split(part, r.shape[1], self.workers)
+        _run_split(part, b.shape[1], self.workers)
         return out
+
+    def _jvp(self, x: Tensor) -> Tensor:
+        """J x (the x columns only), x (T, M, nv, K) -> (T, M, m, K)."""
+        if self.chol is not None:
+            return self.jac.jvp(x)
+        x = x.contiguous()
+        joint = _joint(self.jac)
+        T, M, m = joint.shape[0], joint.shape[1], joint.shape[2]
+        out = x.new_empty(T, M, m, x.shape[-1])
+        pt = self.pattern
+        jn, xn, on = _np(joint), _np(x), _np(out)
+        kernels = _kernels()
+
+        def part(s: slice) -> None:
+            kernels.jvp(jn, pt.idx, pt.cnt, pt.cols, xn, on, s.start, s.stop)
+
+        _run_split(part, M, self.workers)
+        return out
+
+    def _vjp(self, w: Tensor) -> Tensor:
+        """J^T w (the x columns only), w (T, M, m, K) -> (T, M, nv, K)."""
+        if self.chol is not None:
+            return self.jac.vjp(w)[0]
+        w = w.contiguous()
+        joint = _joint(self.jac)
+        T, M, nv = joint.shape[0], joint.shape[1], self.jac.cur.shape[-1]
+        out = w.new_empty(T, M, nv, w.shape[-1])
+        pt = self.pattern
+        jn, wn, on = _np(joint), _np(w), _np(out)
+        kernels = _kernels()
+
+        def part(s: slice) -> None:
+            kernels.vjp(jn, pt.idx, pt.cnt, pt.cols, wn, on, s.start, s.stop)
+
+        _run_split(part, M, self.workers)
+        return out
+
+    def _rows(self, v_ineq: Tensor) -> Tensor:
+        """(T, M, m, K) with zeros on the equality rows and v_ineq on the inequality rows."""
+        T, M, _, K = v_ineq.shape
+        w = v_ineq.new_zeros(T, M, self.jac.rows, K)
+        w[:, :, self._ne :] = v_ineq
+        return w
+
+    def project(self, jac: KnotJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
+        """P v = v - dC^T A^{-1} dC v for v = (vx (T, M, nv, K), vz (T, M, ni, K) or None = 0)."""
+        zd = self._zd()
+        bx = vx if vz is None else vx - self._vjp(self._rows(zd * vz))
+        px = self.ksolve(bx)
+        pz = -zd * self._jvp(px)[:, :, self._ne :]
+        if vz is not None:
+            pz += (self.reg[None, :, None, None] * self.dinv[..., self._ne :, None]) * vz
+        return px, pz
+
+    def project_solve(
+        self, jac: KnotJacobian, vx: Tensor, r: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """P (vx, 0) and dC^T A^{-1} r, with one solve with K: (px, pz, gx, gz)."""
+        K = vx.shape[-1]
+        zd = self._zd()
+        sol = self.ksolve(torch.cat([vx, self._vjp(self.dinv.unsqueeze(-1) * r)], dim=-1))
+        jr = self._jvp(sol)[:, :, self._ne :]
+        px, gx = sol[..., :K], sol[..., K:]
+        pz = -zd * jr[..., :K]
+        gz = zd * (r[:, :, self._ne :] - jr[..., K:])
+        return px, pz, gx, gz
+
+    def solve(self, r: Tensor) -> Tensor:
+        """A^{-1} r for r (T, M, m, K) (diagnostics and tests: the solver never needs it)."""
+        s = self.ksolve(self._vjp(self.dinv.unsqueeze(-1) * r))
+        return self.dinv.unsqueeze(-1) * (r - self._jvp(s))
+
+
+_KERNELS = None
+
+
+def _kernels():  # type: ignore[no-untyped-def]
+    """The compiled kernels, imported (and, the first time on a machine, compiled) on first use."""
+    global _KERNELS
+    if _KERNELS is None:
+        from avo_core.solver import kernels
+
+        _KERNELS = kernels
+    return _KERNELS
+
+
+def _joint(jac: KnotJacobian) -> Tensor:
+    """[cur | prev] of jac as one contiguous (T, M, m, nv + p) tensor, prev[0] = 0."""
+    if jac.joint is not None and jac.joint.is_contiguous():
+        return jac.joint
+    joint = torch.cat([jac.cur, jac.prev], dim=-1)
+    joint[0, ..., jac.cur.shape[-1] :] = 0.0
+    jac.joint = joint
+    return joint
+
+
+def _dinv(jac: KnotJacobian, regs: Tensor) -> Tensor:
+    """D^{-1} (T, M, m): 1 / reg on the equality rows, 1 / (z^2 + reg) on the inequality rows."""
+    T, M, m = jac.horizon, jac.cur.shape[1], jac.rows
+    d = regs[None, :, None].expand(T, M, m).clone()
+    d[..., jac.ne :] += jac.z.square()
+    return d.reciprocal_()
+
+
+def _factor_numba(
+    jac: KnotJacobian,
+    pattern: Pattern,
+    dinv: Tensor,
+    G: Tensor,
+    Y: Tensor,
+    workers: int,
+    index: Sequence[int] | None = None,
+) -> Tensor:
+    """Factorise K into G, Y for every particle (index None, split over workers) or for the
+    particles ``index``; returns ok (M,) bool."""
+    joint = _joint(jac)
+    M = jac.cur.shape[1]
+    ok = torch.ones(M, dtype=torch.bool)
+    jn, dn, Gn, Yn, okn = _np(joint), _np(dinv.contiguous()), _np(G), _np(Y), _np(ok)
+    pt = pattern
+    kernels = _kernels()
+
+    def part(s: slice) -> None:
+        kernels.factor(jn, dn, pt.idx, pt.cnt, pt.pos, pt.q, Gn, Yn, okn, s.start, s.stop)
+
+    if index is None:
+        _run_split(part, M, workers)
+    else:
+        for j in index:
+            part(slice(j, j + 1))
+    return ok
+
+
+def _factor_torch(jac: KnotJacobian, dinv: Tensor, workers: int) -> tuple[BlockCholesky, Tensor]:
+    """K factorised by banded's block Cholesky, its coupling blocks K[t, t-1] = Kp_t E^T dense:
+    the kernels' product Y_t Y_t^T of the Schur update, not the low-rank Kp (V^T V) Kp^T, which
+    lost five digits more to rounding here (K's condition grows as 1 / reg)."""
+    joint = _joint(jac)
+    T, M, nv = jac.horizon, jac.cur.shape[1], jac.cur.shape[-1]
+    cols = torch.arange(nv, device=joint.device) if jac.prev_cols is None else jac.prev_cols
+    gram = joint.transpose(-1, -2) @ (joint * dinv.unsqueeze(-1))  # (T, M, nv + p, nv + p)
+    diag = gram[..., :nv, :nv].clone()
+    diag.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    sub = joint.new_zeros(max(T - 1, 0), M, nv, nv)
+    if T > 1:
+        diag[:-1, :, cols.unsqueeze(-1), cols] += gram[1:, :, nv:, nv:]
+        sub[..., cols] = gram[1:, :, :nv, nv:]
+    G, WT, ok = _factor_once(diag, sub, None, workers)
+    return BlockCholesky(G=G, WT=WT, reg=dinv.new_zeros(M), workers=workers), ok
 
 
 def factor_structured(
     jac: KnotJacobian,
-    elim: Elimination | None,
+    pattern: Pattern,
     reg: float,
     fallback_factor: float = 100.0,
     max_tries: int = 6,
     workers: int = 1,
     ws: Workspace | None = None,
-    recursion: bool = True,
+    kernel: str = "auto",
 ) -> StructuredFactor:
-    """Factorise A = dC dC^T + reg I of jac with the eliminated rows ``elim`` taken out first.
+    """Factorise K = I + J^T D^{-1} J of jac (module docstring).
 
-    recursion: solve with the p-dimensional knot recursion (fewer, larger tensor operations: for
-    small batches, where their count is the cost); else with the block sweeps of ``banded``
-    (no preparation: for large batches, where the flops are).
+    kernel: "numba" (the compiled kernels, CPU only), "torch" (batched tensor operations, any
+    device) or "auto" (numba on the CPU, torch elsewhere).
+
+    Where a factorisation fails (rounding only: K >= I), that particle is refactorised with the
+    regularisation multiplied by ``fallback_factor``, up to ``max_tries`` times; each fallback is
+    logged. Raises FactorizationError when that is not enough.
     """
-    if elim is None:
-        rest = jac
-        parts: dict[str, Tensor] = {}
+    dev = jac.cur.device
+    use = ("numba" if dev.type == "cpu" else "torch") if kernel == "auto" else kernel
+    if use not in ("numba", "torch"):
+        raise ValueError(f"kernel must be 'auto', 'numba' or 'torch', got {kernel!r}")
+    if use == "numba" and dev.type != "cpu":
+        raise ValueError(f"the numba kernels run on the CPU only; the Jacobian is on {dev}")
+    M = jac.cur.shape[1]
+    regs = torch.full((M,), float(reg), dtype=jac.cur.dtype, device=dev)
+    dinv = _dinv(jac, regs)
+    if use == "torch":
+        chol, ok = _factor_torch(jac, dinv, workers)
+        fac = StructuredFactor(jac, pattern, dinv, regs, workers, chol=chol)
     else:
-        rest, parts = _reduce(jac, elim, reg, ws)
-    chol = factor_gram(rest, reg, fallback_factor, max_tries, workers, ws)
-    chol.workers = workers
-    if recursion and rest.low_rank and chol.U is not None:
-        return StructuredFactor(_Recursion.of(chol), None, elim, workers=workers, **parts)
-    return StructuredFactor(None, chol, elim, workers=workers, **parts)
-
-
-def _reduce(
-    jac: KnotJacobian, e: Elimination, reg: float, ws: Workspace | None
-) -> tuple[KnotJacobian, dict[str, Tensor]]:
-    """J' = J_R F (module docstring) as a KnotJacobian of the kept rows, and the eliminated rows' data."""
-    assert jac.prev_cols is not None
-    cur, prev = jac.cur, jac.prev
-    T, M, _, nv = cur.shape
-    p = prev.shape[-1]
-    nr = int(e.rows_r.numel())
-    a = cur[:, :, e.rows_l.tensor, e.cur_col.tensor]  # (T, M, nL)
-    b = prev[:, :, e.rows_l.tensor, e.prev_pos.tensor]
-    zl = e.z_l.take(jac.z, -1)
-    a2, b2 = a.square(), b.square()
-    d = a2 + b2 + zl.square() + reg
-    db = d - b2
-    f11 = (db / d).sqrt()
-    f21 = -(a * b) / (d * db).sqrt()
-    f22 = ((d - a2 - b2) / db).sqrt()
-    joint = (ws if ws is not None else Workspace()).get("jacobian_rest", (T, M, nr, nv + p), cur)
-    cur_r, prev_r = joint[..., :nv], joint[..., nv:]
-    if jac.joint is not None:
-        e.rows_r.take_into(joint, 2, jac.joint)
-    else:
-        e.rows_r.take_into(cur_r, 2, cur)
-        e.rows_r.take_into(prev_r, 2, prev)
-    jc = e.cur_col.take(cur_r, -1)  # (T, M, nR, nL), copies of the original entries
-    jpp = e.prev_pos.take(prev_r, -1)
-    jcp = e.prev_col.take(cur_r, -1)
-    e.prev_pos.put(prev_r, -1, jpp * f11[:, :, None] + jc * f21[:, :, None])
-    e.cur_col.put(cur_r, -1, jc * f22[:, :, None])
-    if T > 1:
-        e.prev_col.put(cur_r[:-1], -1, jcp[:-1] * f11[1:, :, None])
-    rest = KnotJacobian(
-        cur=cur_r,
-        prev=prev_r,
-        z=e.z_r.take(jac.z, -1),
-        ne=e.ne_r,
-        prev_cols=jac.prev_cols,
-        joint=joint,
-    )
-    return rest, {"a": a, "b": b, "d": d, "jc": jc, "jpp": jpp, "jcp": jcp}
+        T, nv, p = jac.horizon, jac.cur.shape[-1], len(pattern.cols)
+        wsp = ws if ws is not None else Workspace()
+        G = wsp.get("kfactor", (T, M, nv, nv), jac.cur)
+        Y = wsp.get("kcoupling", (T, M, p, nv), jac.cur)
+        ok = _factor_numba(jac, pattern, dinv, G, Y, workers)
+        fac = StructuredFactor(jac, pattern, dinv, regs, workers, G=G, Y=Y)
+    tries = 0
+    while not bool(ok.all()):
+        bad = (~ok).nonzero().squeeze(-1)
+        if tries >= max_tries:
+            raise FactorizationError(
+                f"CSVTO: I + dC^T D^-1 dC could not be factorised for particle {int(bad[0])} even with "
+                f"regularisation {float(regs[bad[0]]):.3g}; the constraint Jacobian is probably "
+                "badly scaled (rows many orders of magnitude apart) or not finite: rescale the constraints"
+            )
+        tries += 1
+        regs[bad] *= fallback_factor
+        dinv[:, bad] = _dinv(jac.select(bad), regs[bad])
+        if use == "torch":
+            chol, ok = _factor_torch(jac, dinv, workers)
+            fac.chol = chol
+        else:
+            assert fac.G is not None and fac.Y is not None
+            ok[bad] = _factor_numba(jac, pattern, dinv, fac.G, fac.Y, workers, bad.tolist())[bad]
+        log.warning(
+            "CSVTO: factorisation of I + dC^T D^-1 dC failed for %d particle(s); retried with "
+            "regularisation x%g (try %d of %d)",
+            int(bad.numel()),
+            fallback_factor,
+            tries,
+            max_tries,
+        )
+    fac.reg = regs
+    return fac

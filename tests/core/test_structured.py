@@ -1,10 +1,12 @@
 """The structured linear algebra (solver.linalg: structured) against the dense reference path,
-and the sparsity declarations it reads (solver.check_sparsity)."""
+and the sparsity declarations it reads (solver.check_sparsity). Both of its kernels (numba,
+the CPU's; torch, a GPU's) are held to the dense path on the CPU."""
 
 from __future__ import annotations
 
 import copy
 import itertools
+import logging
 import math
 
 import pytest
@@ -12,10 +14,17 @@ import torch
 import yaml
 
 from avo_core.config import CONFIG_DIR, load_config
-from avo_core.solver.banded import KnotJacobian, Workspace, factor_gram, project
+from avo_core.solver.banded import (
+    KnotJacobian,
+    Workspace,
+    dense_jacobian,
+    factor_gram,
+    project,
+    project_solve,
+)
 from avo_core.solver.csvto import CSVTO, make_generators
 from avo_core.solver.problem import Sparsity
-from avo_core.solver.structured import SparsityError, factor_structured, plan_elimination
+from avo_core.solver.structured import SparsityError, factor_structured, plan_pattern
 from avo_core.solver.toys import ChainQP, CircleProblem
 from avo_core.task import make_problem, planner_state, task_from_dict
 
@@ -24,6 +33,7 @@ CFG = load_config()
 ALL_MODES = list(itertools.product((0, 1), repeat=3))
 NOMINAL = torch.tensor(CFG["scene"]["hand"]["nominal_grasp"], dtype=F64)
 RTOL = 1e-8
+KERNELS = ("numba", "torch")
 
 
 @pytest.fixture(autouse=True)
@@ -89,6 +99,26 @@ def _close(a: torch.Tensor, b: torch.Tensor, what: str) -> None:
     assert err <= RTOL, f"{what}: relative difference {err:.2e} > {RTOL:g}"
 
 
+def _pattern(problem, jac: KnotJacobian):
+    return plan_pattern(problem.sparsity, jac.prev_cols, problem.knot_dim, jac.rows)
+
+
+def _same_products(jac: KnotJacobian, dense, struct, what: str) -> None:
+    """solve, both projections and the combined projection and solve of struct equal dense's."""
+    g = torch.Generator().manual_seed(2)
+    T, M, m, nv = jac.cur.shape
+    ni = jac.z.shape[-1]
+    r = torch.randn(T, M, m, 5, generator=g, dtype=F64)
+    _close(struct.solve(r), dense.solve(r), f"solve, {what}")
+    vx = torch.randn(T, M, nv, 3, generator=g, dtype=F64)
+    vz = torch.randn(T, M, ni, 3, generator=g, dtype=F64)
+    for v in (vz, None):
+        for got, want in zip(project(jac, struct, vx, v), project(jac, dense, vx, v), strict=True):
+            _close(got, want, f"projection, {what}, vz {'given' if v is not None else 'zero'}")
+    for got, want in zip(project_solve(jac, struct, vx, r), project_solve(jac, dense, vx, r), strict=True):
+        _close(got, want, f"projection and solve, {what}")
+
+
 @pytest.mark.parametrize("bits", ALL_MODES, ids=lambda b: "".join(map(str, b)))
 def test_structured_solve_and_projection_equal_dense_in_every_mode(bits) -> None:
     problem = _problem(bits)
@@ -99,24 +129,13 @@ def test_structured_solve_and_projection_equal_dense_in_every_mode(bits) -> None
     held[:, 0, 1, 15:20] = True
     for h in (None, held):
         jac = _jacobian(s, problem, x, h)
-        elim = plan_elimination(problem.sparsity, s._prev_columns, problem.num_eq, s.device)
-        # the joint limits of the contact fingers' joints, 4 per finger (none in the pregrasp)
-        assert (
-            (elim is None)
-            if bits == (0, 0, 0)
-            else (elim is not None and elim.rows_l.numel() == 4 * sum(bits))
-        )
+        pattern = _pattern(problem, jac)
+        # rows read few of the columns: what the kernels skip
+        assert pattern.nnz < 0.3 * jac.rows * (jac.cur.shape[-1] + jac.prev.shape[-1])
         dense = factor_gram(jac, s.reg)
-        for recursion in (True, False):
-            struct = factor_structured(jac, elim, s.reg, recursion=recursion)
-            g = torch.Generator().manual_seed(2)
-            T, M, m = jac.horizon, jac.cur.shape[1], jac.rows
-            r = torch.randn(T, M, m, 5, generator=g, dtype=F64)
-            _close(struct.solve(r), dense.solve(r), f"solve, mode {bits}")
-            vx = torch.randn(T, M, problem.knot_dim, 3, generator=g, dtype=F64)
-            vz = torch.randn(T, M, problem.num_ineq, 3, generator=g, dtype=F64)
-            for got, want in zip(project(jac, struct, vx, vz), project(jac, dense, vx, vz), strict=True):
-                _close(got, want, f"projection, mode {bits}, recursion {recursion}")
+        for kernel in KERNELS:
+            struct = factor_structured(jac, pattern, s.reg, kernel=kernel)
+            _same_products(jac, dense, struct, f"mode {bits}, {kernel}, held {h is not None}")
 
 
 @pytest.mark.parametrize("horizon", [1, 2, 3])
@@ -124,11 +143,70 @@ def test_short_horizons_equal_dense(horizon: int) -> None:
     problem = _problem((1, 1, 1), horizon=horizon)
     s = _solver("structured")
     jac = _jacobian(s, problem, _particles(problem))
-    elim = plan_elimination(problem.sparsity, s._prev_columns, problem.num_eq, s.device)
-    r = torch.randn(
-        horizon, jac.cur.shape[1], jac.rows, 2, generator=torch.Generator().manual_seed(0), dtype=F64
-    )
-    _close(factor_structured(jac, elim, s.reg).solve(r), factor_gram(jac, s.reg).solve(r), f"T = {horizon}")
+    dense = factor_gram(jac, s.reg)
+    for kernel in KERNELS:
+        struct = factor_structured(jac, _pattern(problem, jac), s.reg, kernel=kernel)
+        _same_products(jac, dense, struct, f"T = {horizon}, {kernel}")
+
+
+def test_undeclared_problems_and_all_coupled_columns_equal_dense() -> None:
+    """No declared sparsity (every entry read) and no prev_columns (every column coupled)."""
+    g = torch.Generator().manual_seed(3)
+    T, M, ne, ni, nv = 4, 3, 3, 5, 6
+    cur = torch.randn(T, M, ne + ni, nv, generator=g, dtype=F64)
+    prev = torch.randn(T, M, ne + ni, nv, generator=g, dtype=F64)
+    prev[0] = 0
+    z = torch.randn(T, M, ni, generator=g, dtype=F64)
+    cols = torch.tensor([0, 4])
+    for jac in (
+        KnotJacobian(cur, prev, z, ne),
+        KnotJacobian(cur, prev[..., cols].contiguous(), z, ne, prev_cols=cols),
+    ):
+        dense = factor_gram(jac, 1e-6)
+        pattern = plan_pattern(None, jac.prev_cols, nv, ne + ni)
+        for kernel in KERNELS:
+            _same_products(jac, dense, factor_structured(jac, pattern, 1e-6, kernel=kernel), kernel)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_failed_factorisation_falls_back_to_more_regularisation(kernel, caplog) -> None:
+    # Two equality rows equal and ~1e8: with D^-1 = 1 / reg their part of K is ~1e22, where the
+    # identity vanishes in rounding and a pivot of particle 1 is not positive.
+    g = torch.Generator().manual_seed(4)
+    T, M, ne, ni, nv = 3, 2, 3, 2, 4
+    cur = torch.randn(T, M, ne + ni, nv, generator=g, dtype=F64)
+    prev = torch.randn(T, M, ne + ni, nv, generator=g, dtype=F64)
+    prev[0] = 0
+    for block in (cur, prev):
+        block[:, 1, 1] = block[:, 1, 0] * 1e8
+        block[:, 1, 2] = block[:, 1, 1]
+    jac = KnotJacobian(cur, prev, torch.randn(T, M, ni, generator=g, dtype=F64), ne)
+    with caplog.at_level(logging.WARNING, logger="avo_core.solver.structured"):
+        fac = factor_structured(jac, plan_pattern(None, None, nv, ne + ni), 1e-6, kernel=kernel)
+    assert float(fac.reg[0]) == 1e-6  # the healthy particle kept the nominal regularisation
+    assert float(fac.reg[1]) > 1e-6
+    assert "retried with regularisation" in caplog.text
+    D = dense_jacobian(jac)
+    A = D @ D.transpose(-1, -2) + fac.reg[:, None, None] * torch.eye(D.shape[-2], dtype=F64)
+    r = torch.randn(T, M, ne + ni, 1, generator=g, dtype=F64)
+    w = fac.solve(r).permute(1, 0, 2, 3).reshape(M, -1, 1)
+    rp = r.permute(1, 0, 2, 3).reshape(M, -1, 1)
+    assert torch.isfinite(w).all()
+    # each particle solves its own A (with the regularisation it was factorised with) to rounding:
+    # the healthy one to double precision, the one with rows of 1e8 to what they leave of it
+    for j, tol in ((0, 1e-12), (1, 1e-7)):
+        resid = (A[j] @ w[j] - rp[j]).abs().max()
+        scale = A[j].abs().max() * w[j].abs().max() + rp[j].abs().max()
+        assert float(resid / scale) < tol, j
+
+
+def test_a_declaration_of_the_wrong_size_is_refused() -> None:
+    problem = _problem((1, 1, 1), b=1)
+    m, nv = problem.num_eq + problem.num_ineq, problem.knot_dim
+    with pytest.raises(
+        ValueError, match=rf"declared sparsity is \({m}, {nv}\), but its Jacobian has {m - 1} rows"
+    ):
+        plan_pattern(problem.sparsity, torch.tensor(problem.prev_columns), nv, m - 1)
 
 
 @pytest.mark.parametrize("bits", [(1, 1, 1), (1, 0, 1), (0, 0, 0)], ids=lambda b: "".join(map(str, b)))

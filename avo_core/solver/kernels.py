@@ -1,0 +1,244 @@
+"""Compiled (numba) kernels of the structured linear algebra, one particle at a time.
+
+Called by ``avo_core.solver.structured`` on the CPU, on numpy views of its torch tensors.
+Every kernel takes the particle range [j0, j1) it works on and releases the GIL, so that
+``banded._run_split`` runs slices of the particles on separate threads. The layout is the
+solver's knot-major one: ``(T, M, ...)`` with M = all particles. Read ``structured`` for the
+mathematics; the names here follow it:
+
+    joint (T, M, m, w):  [cur | prev] Jacobian blocks, w = nv + p (prev: the p coupled columns)
+    idx (m, w), cnt (m,): the columns of joint each row may write (declared sparsity), ascending
+    pos (nv,):           a knot's columns in factor order, the p coupled ones last (from q = nv - p)
+    G (T, M, nv, nv):    lower Cholesky factors of the Schur complements of K (factor order)
+    Y (T, M, p, nv):     L[t, t-1]^T restricted to the coupled columns (Y[0] unused)
+
+Compiled on first use and cached beside the module (numba ``cache=True``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+# Reassociation lets the compiler vectorise the dot products (their order is then the
+# compiler's, fixed for a given build); no assumption about NaN or infinity is made, so a
+# non-finite entry still fails the factorisation.
+_FAST = {"reassoc", "contract", "nsz", "arcp"}
+_jit = nb.njit(cache=True, nogil=True, fastmath=_FAST)
+
+
+@_jit
+def _cholesky(S: np.ndarray) -> bool:
+    """Lower Cholesky factor of S in place (lower triangle read and written); False when a
+    pivot is not positive (or not finite)."""
+    n = S.shape[0]
+    for j in range(n):
+        Sj = S[j]
+        s = Sj[j]
+        for k in range(j):
+            s -= Sj[k] * Sj[k]
+        if not (s > 0.0) or not np.isfinite(s):
+            return False
+        d = math.sqrt(s)
+        Sj[j] = d
+        inv = 1.0 / d
+        for i in range(j + 1, n):
+            Si = S[i]
+            s = Si[j]
+            for k in range(j):
+                s -= Si[k] * Sj[k]
+            Si[j] = s * inv
+    return True
+
+
+@_jit
+def factor(joint, dinv, idx, cnt, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-untyped-def]
+    """Factorise K = I + J^T D^{-1} J (block tridiagonal over knots) for particles [j0, j1).
+
+    ok[j] is set False where a pivot is not positive; that particle's G and Y are then
+    unusable (the caller refactorises it with more regularisation).
+    """
+    T, _, m, _ = joint.shape
+    nv = G.shape[-1]
+    p = Y.shape[-2]
+    for j in range(j0, j1):
+        for t in range(T):
+            Gt = G[t, j]
+            for a in range(nv):
+                for b in range(a + 1):
+                    Gt[a, b] = 0.0
+                Gt[a, a] = 1.0
+            Yt = Y[t, j]
+            for a in range(p):
+                for b in range(nv):
+                    Yt[a, b] = 0.0
+        # K's blocks, row by row of J: x_t x_t (cur cur), x_{t-1} x_{t-1} (prev prev, into the
+        # previous knot's block) and x_t x_{t-1} (cur prev: the coupling Kp_t^T, kept in Y for now).
+        for t in range(T):
+            Gt = G[t, j]
+            Yt = Y[t, j]
+            for r in range(m):
+                wr = dinv[t, j, r]
+                n = cnt[r]
+                for ia in range(n):
+                    a = idx[r, ia]
+                    va = wr * joint[t, j, r, a]
+                    if va == 0.0:
+                        continue
+                    if a < nv:
+                        pa = pos[a]
+                        for ib in range(ia + 1):
+                            b = idx[r, ib]
+                            pb = pos[b]
+                            if pa >= pb:
+                                Gt[pa, pb] += va * joint[t, j, r, b]
+                            else:
+                                Gt[pb, pa] += va * joint[t, j, r, b]
+                    elif t > 0:
+                        pa = q + a - nv
+                        for ib in range(ia + 1):
+                            b = idx[r, ib]
+                            if b < nv:
+                                Yt[a - nv, pos[b]] += va * joint[t, j, r, b]
+                            else:
+                                G[t - 1, j, pa, q + b - nv] += va * joint[t, j, r, b]
+        good = True
+        for t in range(T):
+            Gt = G[t, j]
+            if t > 0:
+                # Y_t^T = G22^{-1} Kp_t^T, G22 = the previous factor's coupled (trailing) block,
+                # by forward substitution on whole rows; then K_tt - Y_t Y_t^T, row updates.
+                Gp = G[t - 1, j]
+                Yt = Y[t, j]
+                for b in range(p):
+                    yb = Yt[b]
+                    gb = Gp[q + b]
+                    for k in range(b):
+                        g = gb[q + k]
+                        yk = Yt[k]
+                        for i in range(nv):
+                            yb[i] -= g * yk[i]
+                    inv = 1.0 / gb[q + b]
+                    for i in range(nv):
+                        yb[i] *= inv
+                for k in range(p):
+                    yk = Yt[k]
+                    for a in range(nv):
+                        v = yk[a]
+                        Ga = Gt[a]
+                        for b in range(a + 1):
+                            Ga[b] -= v * yk[b]
+            if not _cholesky(Gt):
+                good = False
+                break
+        ok[j] = good
+
+
+@_jit
+def ksolve(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
+    """out = K^{-1} b for b (T, M, nv, K) (original column order), particles [j0, j1)."""
+    T, _, nv, K = b.shape
+    p = Y.shape[-2]
+    w = np.empty((T, K, nv), dtype=b.dtype)  # one right-hand side per row, factor order
+    for j in range(j0, j1):
+        for t in range(T):
+            for i in range(nv):
+                pi = pos[i]
+                for c in range(K):
+                    w[t, c, pi] = b[t, j, i, c]
+        for t in range(T):  # forward: y_t = G_t^{-1} (b_t - Y_t y_{t-1}[q:])
+            Gt = G[t, j]
+            for c in range(K):
+                y = w[t, c]
+                if t > 0:
+                    Yt = Y[t, j]
+                    yp = w[t - 1, c]
+                    for a in range(p):
+                        v = yp[q + a]
+                        ya = Yt[a]
+                        for i in range(nv):
+                            y[i] -= v * ya[i]
+                for i in range(nv):
+                    Gi = Gt[i]
+                    s = y[i]
+                    for k in range(i):
+                        s -= Gi[k] * y[k]
+                    y[i] = s / Gi[i]
+        for t in range(T - 1, -1, -1):  # backward: u_t = G_t^{-T} (y_t - [0; Y_{t+1}^T u_{t+1}])
+            Gt = G[t, j]
+            for c in range(K):
+                u = w[t, c]
+                if t < T - 1:
+                    Yn = Y[t + 1, j]
+                    un = w[t + 1, c]
+                    for a in range(p):
+                        ya = Yn[a]
+                        s = 0.0
+                        for i in range(nv):
+                            s += ya[i] * un[i]
+                        u[q + a] -= s
+                for i in range(nv - 1, -1, -1):
+                    Gi = Gt[i]
+                    ui = u[i] / Gi[i]
+                    u[i] = ui
+                    for k in range(i):
+                        u[k] -= ui * Gi[k]
+        for t in range(T):
+            for i in range(nv):
+                pi = pos[i]
+                for c in range(K):
+                    out[t, j, i, c] = w[t, c, pi]
+
+
+@_jit
+def jvp(joint, idx, cnt, cols, x, out, j0, j1):  # type: ignore[no-untyped-def]
+    """out = J x: out[t, j, r] = cur_t[r] x_t + prev_t[r] x_{t-1}[cols], x (T, M, nv, K)."""
+    T, _, m, _ = joint.shape
+    nv = x.shape[2]
+    K = x.shape[3]
+    for j in range(j0, j1):
+        for t in range(T):
+            for r in range(m):
+                for c in range(K):
+                    out[t, j, r, c] = 0.0
+                for ia in range(cnt[r]):
+                    a = idx[r, ia]
+                    v = joint[t, j, r, a]
+                    if v == 0.0:
+                        continue
+                    if a < nv:
+                        for c in range(K):
+                            out[t, j, r, c] += v * x[t, j, a, c]
+                    elif t > 0:
+                        ca = cols[a - nv]
+                        for c in range(K):
+                            out[t, j, r, c] += v * x[t - 1, j, ca, c]
+
+
+@_jit
+def vjp(joint, idx, cnt, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
+    """out = J^T w (x part): w (T, M, m, K) -> out (T, M, nv, K)."""
+    T, _, m, _ = joint.shape
+    nv = out.shape[2]
+    K = out.shape[3]
+    for j in range(j0, j1):
+        for t in range(T):
+            for i in range(nv):
+                for c in range(K):
+                    out[t, j, i, c] = 0.0
+        for t in range(T):
+            for r in range(m):
+                for ia in range(cnt[r]):
+                    a = idx[r, ia]
+                    v = joint[t, j, r, a]
+                    if v == 0.0:
+                        continue
+                    if a < nv:
+                        for c in range(K):
+                            out[t, j, a, c] += v * wt[t, j, r, c]
+                    elif t > 0:
+                        ca = cols[a - nv]
+                        for c in range(K):
+                            out[t - 1, j, ca, c] += v * wt[t, j, r, c]
