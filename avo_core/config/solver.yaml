@@ -42,7 +42,10 @@ linalg_dtype: float64
 # problem's declared sparsity (``sparsity``); on the CPU by compiled kernels (numba,
 # avo_core/solver/kernels.py). Both give the same step (tests: relative 1e-8 in float64);
 # avo_core/solver/structured.py has the mathematics, bench/csvto_structured.py the time per part.
-linalg: dense
+# Ours: structured. T.O. at the high budget, seeds 2000-2009, in closed loop: the same drops (none),
+# angles 0.01 deg apart (median; at most 2.2), planning 1.04 -> 0.48 s per action
+# (bench/linalg_equivalence.py, bench/linalg_equivalence/report.json).
+linalg: structured
 # Debug check (on in the tests): every evaluated Jacobian entry outside the declared sparsity
 # is an error naming the family, knot and column. Costs a pass over the Jacobian per iteration.
 check_sparsity: false

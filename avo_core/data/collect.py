@@ -111,18 +111,25 @@ def shard_seeds(trials: int, seed: int, batch: int) -> list[list[int]]:
 TRIAL_SECTIONS = ("runner", "scene", "sim", "solver", "task")
 # value.collect settings that change neither the trials nor the labels.
 OUTPUT_SETTINGS = ("execution", "store_plans")
+# Solver settings that choose how the same step is computed, not the step: the linear algebra
+# (dense or structured: equal to rounding, tests/core/test_structured.py), its threads and a
+# debug check. A collection may be resumed or extended with them changed.
+COMPUTE_SETTINGS = ("linalg", "linalg_threads", "check_sparsity")
 
 
 def collection_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     """The part of the configuration the dataset's config hash covers: the sections that decide
     a trial, value.rho_max and value.collect without the settings of how shards are run and
-    what they keep (``OUTPUT_SETTINGS``), which may change on resume."""
+    what they keep (``OUTPUT_SETTINGS``) and of how the solver computes its step
+    (``COMPUTE_SETTINGS``), which may change on resume."""
     missing = [s for s in (*TRIAL_SECTIONS, "value") if s not in cfg]
     if missing:
         raise CollectError(f"the configuration lacks section(s) {', '.join(missing)}", "params")
     collect = {k: v for k, v in cfg["value"]["collect"].items() if k not in OUTPUT_SETTINGS}
+    solver = {k: v for k, v in cfg["solver"].items() if k not in COMPUTE_SETTINGS}
     return {
         **{s: cfg[s] for s in TRIAL_SECTIONS},
+        "solver": solver,
         "value": {"rho_max": cfg["value"]["rho_max"], "collect": collect},
     }
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -222,3 +223,12 @@ def test_shard_seeds_and_config_hash_scope():
     part = collection_config(cfg)
     assert "ros" not in part and "execution" not in part["value"]["collect"]
     assert set(part["value"]) == {"rho_max", "collect"}
+    # how the solver computes its step is not part of it; what the step is, is
+    other = copy.deepcopy(cfg)
+    linalg = "dense" if cfg["solver"]["linalg"] == "structured" else "structured"
+    other["solver"].update(
+        linalg=linalg, check_sparsity=True, linalg_threads={"count": 1, "min_particles": 8}
+    )
+    assert config_hash(collection_config(other)) == config_hash(part)
+    other["solver"]["regularisation"] = 1e-5
+    assert config_hash(collection_config(other)) != config_hash(part)

@@ -176,24 +176,28 @@ def test_one_solver_instance_can_solve_from_two_threads_at_once() -> None:
     assert all(torch.equal(together[i], alone[i]) for i in range(2))
 
 
-def test_linalg_threads_zero_follows_torchs_thread_count(monkeypatch) -> None:
+@pytest.mark.parametrize("linalg", ["dense", "structured"])
+def test_linalg_threads_zero_follows_torchs_thread_count(monkeypatch, linalg: str) -> None:
     seen: list[int] = []
-    real = csvto_mod.factor_gram
+    name = "factor_gram" if linalg == "dense" else "factor_structured"
+    real = getattr(csvto_mod, name)
 
-    def spy(jac, reg, fallback_factor, max_tries, workers=1, ws=None):
-        seen.append(workers)
-        return real(jac, reg, fallback_factor, max_tries, workers, ws)
+    def spy(*args, **kwargs):
+        seen.append(args[4 if linalg == "dense" else 5])  # workers
+        return real(*args, **kwargs)
 
-    monkeypatch.setattr(csvto_mod, "factor_gram", spy)
+    monkeypatch.setattr(csvto_mod, name, spy)
     prob = SyntheticProblem(batch_size=2, horizon=3, knot_dim=6, num_eq=2, num_ineq=3, seed=1, dtype=F64)
-    follow = solver(linalg_threads={"count": 0, "min_particles": 16})  # 2 problems x 8 particles
+    follow = solver(
+        linalg=linalg, linalg_threads={"count": 0, "min_particles": 16}
+    )  # 2 problems x 8 particles
     for n in (1, 2):
         torch.set_num_threads(n)  # the fixture puts 1 back afterwards
         seen.clear()
         follow.solve(prob, 2)
         assert set(seen) == {n}
     seen.clear()
-    solver(linalg_threads={"count": 0, "min_particles": 17}).solve(prob, 2)  # too few particles to split
+    solver(linalg=linalg, linalg_threads={"count": 0, "min_particles": 17}).solve(prob, 2)  # too few to split
     assert set(seen) == {1}
 
 
@@ -271,10 +275,12 @@ def test_time_in_extra_costs_is_accounted_apart() -> None:
     assert solver().solve(p, 5, num_particles=4).timing["extra"] == 0.0
 
 
-def test_time_in_the_factorisation_is_accounted_apart(monkeypatch) -> None:
+@pytest.mark.parametrize("linalg", ["dense", "structured"])
+def test_time_in_the_factorisation_is_accounted_apart(monkeypatch, linalg: str) -> None:
     """timing["factor"] holds the seconds spent forming and factorising dC dC^T: at least the
     time those calls took, inside the solver's own time."""
-    real = csvto_mod.factor_gram
+    name = "factor_gram" if linalg == "dense" else "factor_structured"
+    real = getattr(csvto_mod, name)
     calls = []
 
     def slow(*args, **kwargs):
@@ -284,8 +290,10 @@ def test_time_in_the_factorisation_is_accounted_apart(monkeypatch) -> None:
         calls.append(1)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(csvto_mod, "factor_gram", slow)
-    res = solver().solve(CircleProblem(torch.tensor([[1.0, 0.0]], dtype=F64)), 5, num_particles=4)
+    monkeypatch.setattr(csvto_mod, name, slow)
+    res = solver(linalg=linalg).solve(
+        CircleProblem(torch.tensor([[1.0, 0.0]], dtype=F64)), 5, num_particles=4
+    )
     assert len(calls) >= 5
     assert len(calls) * 2e-3 <= res.timing["factor"] <= res.timing["solver"] <= res.timing["total"]
 
