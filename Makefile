@@ -45,6 +45,8 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) $(MSGS)
 	@# (here it is the package); the filter matches that one message only
 	PYTHONWARNINGS="ignore:Editable installation" \
 	    $(BIN)/python -m pip install --quiet --disable-pip-version-check -c $(CONSTRAINTS) -e ".[dev,ray]"
+	@# the structured solver's numba kernels, compiled once here (into numba's cache) rather than in a first solve
+	$(BIN)/python -m avo_core.solver.kernels
 	@touch $(STAMP)
 
 clean-env:

@@ -5,7 +5,9 @@ trajectory ``x (T, nv)`` plus one squared slack per inequality row, ``z (T, ni)`
 stacked constraints are ``C = [eq; ineq + z^2 / 2]``. Per iteration, for every particle i
 (docs/FORMULATION.md section 5):
 
-    A_i   = dC_i dC_i^T + reg I                      (float64, block Cholesky over knots)
+    A_i   = dC_i dC_i^T + reg I                      (float64; solver.linalg: structured
+                                                      factorises I + J^T D^-1 J instead, dense
+                                                      A by block Cholesky over knots)
     P_i v = v - dC_i^T A_i^{-1} dC_i v               (applied matrix-free)
     xi_i  = dC_i^T A_i^{-1} C_i                      (Gauss-Newton return to the constraints)
     phi_i = 1/N sum_j P_i P_j [gamma k_ji (-grad J_j) + grad_{x_j} k_ji]

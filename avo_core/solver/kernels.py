@@ -242,3 +242,36 @@ def vjp(joint, idx, cnt, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
                         ca = cols[a - nv]
                         for c in range(K):
                             out[t - 1, j, ca, c] += v * wt[t, j, r, c]
+
+
+def compile_all() -> float:
+    """Compile every kernel for the solver's float64 layout (or load it from numba's cache) on
+    a tiny problem; returns the seconds it took. ``make env`` runs it once (``python -m
+    avo_core.solver.kernels``), so that no solve waits for the compiler."""
+    import time
+
+    t0 = time.perf_counter()
+    T, M, m, nv, p = 2, 1, 3, 2, 1
+    joint = np.ones((T, M, m, nv + p))
+    joint[0, :, :, nv:] = 0.0
+    dinv = np.ones((T, M, m))
+    idx = np.tile(np.arange(nv + p, dtype=np.int64), (m, 1))
+    cnt = np.full(m, nv + p, dtype=np.int64)
+    cols = np.array([1], dtype=np.int64)
+    pos = np.array([0, 1], dtype=np.int64)
+    G, Y = np.empty((T, M, nv, nv)), np.empty((T, M, p, nv))
+    ok = np.ones(M, dtype=np.bool_)
+    factor(joint, dinv, idx, cnt, pos, nv - p, G, Y, ok, 0, M)
+    b = np.ones((T, M, nv, 2))
+    out = np.empty_like(b)
+    ksolve(G, Y, pos, nv - p, b, out, 0, M)
+    r = np.empty((T, M, m, 2))
+    jvp(joint, idx, cnt, cols, b, r, 0, M)
+    vjp(joint, idx, cnt, cols, r, out, 0, M)
+    if not ok.all():
+        raise RuntimeError("the structured solver's kernels failed on their warm-up problem")
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    print(f"avo_core.solver.kernels: compiled (or loaded from numba's cache) in {compile_all():.1f} s")
