@@ -158,6 +158,14 @@ def best_ms(fn: Callable[[], object], repeats: int, inner: int = 5) -> float:
     return best * 1e3
 
 
+def print_report(report: Mapping[str, Any], path: str | Path | None = None) -> None:
+    """A bench script's report: printed as indented JSON, and also written to ``path`` if given."""
+    text = json.dumps(report, indent=2)
+    print(text)
+    if path:
+        Path(path).write_text(text + "\n", encoding="utf-8")
+
+
 def _log(message: str) -> None:
     print(f"avo bench: {message}", file=sys.stderr, flush=True)
 

@@ -25,6 +25,8 @@ from typing import Any
 
 import yaml
 
+from avo_core.bench import print_report
+
 SETTINGS = ("dense", "structured")
 
 
@@ -72,10 +74,7 @@ def main() -> None:
             print(json.dumps({linalg: report[linalg]}), flush=True)
     report["speedup"] = round(report["dense"]["seconds"] / report["structured"]["seconds"], 3)
     report["same_config_hash"] = report["dense"]["config_hash"] == report["structured"]["config_hash"]
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        args.json.write_text(text + "\n", encoding="utf-8")
+    print_report(report, args.json)
 
 
 if __name__ == "__main__":

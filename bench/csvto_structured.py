@@ -21,11 +21,11 @@ import argparse
 import json
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import torch
 
+from avo_core.bench import print_report
 from avo_core.config import load_config
 from avo_core.solver import banded, structured
 from avo_core.solver.bench import N, T, _turn_problem
@@ -107,10 +107,7 @@ def main() -> None:
             "speedup_total": round(best["dense"]["total"] / best["structured"]["total"], 3),
         }
         print(json.dumps({f"B{B}": report[f"B{B}"]}), flush=True)
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n", encoding="utf-8")
+    print_report(report, args.json)
 
 
 if __name__ == "__main__":

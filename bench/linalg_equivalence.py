@@ -26,6 +26,8 @@ from typing import Any
 
 import yaml
 
+from avo_core.bench import print_report
+
 SETTINGS = ("dense", "structured")
 
 
@@ -85,10 +87,7 @@ def main() -> None:
     report["median_angle_difference_deg"] = round(
         report["structured"]["median_angle_deg"] - report["dense"]["median_angle_deg"], 3
     )
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        args.json.write_text(text + "\n", encoding="utf-8")
+    print_report(report, args.json)
 
 
 if __name__ == "__main__":

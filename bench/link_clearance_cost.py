@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from avo_core.bench import best_ms
+from avo_core.bench import best_ms, print_report
 from avo_core.config import load_config
 from avo_core.solver.bench import ITERS, N, T, _turn_problem
 from avo_core.solver.csvto import CSVTO, make_generators
@@ -72,10 +71,7 @@ def main() -> None:
             "evaluate_ratio": round(best["on"]["evaluate"] / best["off"]["evaluate"], 3),
             "iteration_ratio": round(best["on"]["iteration"] / best["off"]["iteration"], 3),
         }
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.json:
-        args.json.write_text(text + "\n", encoding="utf-8")
+    print_report(report, args.json)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ of the real problem, the toys, and batched against single solves).
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -160,6 +160,11 @@ def _np(t: Tensor) -> np.ndarray:
     return t.detach().numpy()
 
 
+def _split(kernel: Callable[[int, int], None], like: Tensor, workers: int) -> None:
+    """kernel(j0, j1) over the particles (dimension 1 of like), split over ``workers`` threads."""
+    _run_split(lambda s: kernel(s.start, s.stop), like.shape[1], workers)
+
+
 @dataclass
 class StructuredFactor:
     """K = I + J^T D^{-1} J factorised (module docstring), with what the projections need.
@@ -193,50 +198,30 @@ class StructuredFactor:
         assert self.G is not None and self.Y is not None
         b = b.contiguous()
         out = torch.empty_like(b)
-        pt = self.pattern
-        G, Y, bn, on = _np(self.G), _np(self.Y), _np(b), _np(out)
-        kernels = _kernels()
-
-        def part(s: slice) -> None:
-            kernels.ksolve(G, Y, pt.pos, pt.q, bn, on, s.start, s.stop)
-
-        _run_split(part, b.shape[1], self.workers)
+        pt, G, Y = self.pattern, _np(self.G), _np(self.Y)
+        _split(
+            lambda j0, j1: _kernels().ksolve(G, Y, pt.pos, pt.q, _np(b), _np(out), j0, j1), b, self.workers
+        )
         return out
 
     def _jvp(self, x: Tensor) -> Tensor:
         """J x (the x columns only), x (T, M, nv, K) -> (T, M, m, K)."""
         if self.chol is not None:
             return self.jac.jvp(x)
-        x = x.contiguous()
-        joint = _joint(self.jac)
-        T, M, m = joint.shape[0], joint.shape[1], joint.shape[2]
-        out = x.new_empty(T, M, m, x.shape[-1])
-        pt = self.pattern
-        jn, xn, on = _np(joint), _np(x), _np(out)
-        kernels = _kernels()
-
-        def part(s: slice) -> None:
-            kernels.jvp(jn, pt.idx, pt.cnt, pt.cols, xn, on, s.start, s.stop)
-
-        _run_split(part, M, self.workers)
-        return out
+        return self._product("jvp", x.contiguous(), self.jac.rows)
 
     def _vjp(self, w: Tensor) -> Tensor:
         """J^T w (the x columns only), w (T, M, m, K) -> (T, M, nv, K)."""
         if self.chol is not None:
             return self.jac.vjp(w)[0]
-        w = w.contiguous()
-        joint = _joint(self.jac)
-        T, M, nv = joint.shape[0], joint.shape[1], self.jac.cur.shape[-1]
-        out = w.new_empty(T, M, nv, w.shape[-1])
-        pt = self.pattern
-        jn, wn, on = _np(joint), _np(w), _np(out)
-        kernels = _kernels()
+        return self._product("vjp", w.contiguous(), self.jac.cur.shape[-1])
 
-        def part(s: slice) -> None:
-            kernels.vjp(jn, pt.idx, pt.cnt, pt.cols, wn, on, s.start, s.stop)
-
-        _run_split(part, M, self.workers)
+    def _product(self, kernel: str, v: Tensor, rows: int) -> Tensor:
+        """The kernel ``jvp`` or ``vjp`` applied to v (T, M, ., K), into (T, M, rows, K)."""
+        joint, pt = _np(_joint(self.jac)), self.pattern
+        out = v.new_empty(v.shape[0], v.shape[1], rows, v.shape[-1])
+        fn = getattr(_kernels(), kernel)
+        _split(lambda j0, j1: fn(joint, pt.idx, pt.cnt, pt.cols, _np(v), _np(out), j0, j1), v, self.workers)
         return out
 
     def _rows(self, v_ineq: Tensor) -> Tensor:
@@ -318,20 +303,18 @@ def _factor_numba(
     """Factorise K into G, Y for every particle (index None, split over workers) or for the
     particles ``index``; returns ok (M,) bool."""
     joint = _joint(jac)
-    M = jac.cur.shape[1]
-    ok = torch.ones(M, dtype=torch.bool)
+    ok = torch.ones(jac.cur.shape[1], dtype=torch.bool)
     jn, dn, Gn, Yn, okn = _np(joint), _np(dinv.contiguous()), _np(G), _np(Y), _np(ok)
     pt = pattern
-    kernels = _kernels()
 
-    def part(s: slice) -> None:
-        kernels.factor(jn, dn, pt.idx, pt.cnt, pt.pos, pt.q, Gn, Yn, okn, s.start, s.stop)
+    def part(j0: int, j1: int) -> None:
+        _kernels().factor(jn, dn, pt.idx, pt.cnt, pt.pos, pt.q, Gn, Yn, okn, j0, j1)
 
     if index is None:
-        _run_split(part, M, workers)
+        _split(part, joint, workers)
     else:
         for j in index:
-            part(slice(j, j + 1))
+            part(j, j + 1)
     return ok
 
 
