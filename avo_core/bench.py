@@ -29,10 +29,12 @@ README_END = "<!-- performance:end -->"
 
 @dataclass(frozen=True)
 class Target:
-    """A performance target of the design (docs/ARCHITECTURE.md section 5): ``figure`` <= ``limit``.
+    """A performance target of the design (docs/ARCHITECTURE.md section 5): ``figure`` <= ``limit``
+    (or >= with ``at_least``).
 
-    unit: "s" or "ms" (shown as they are) or "ratio" (a ratio to a reference, shown as the
-    overhead in per cent: 1.046 -> +4.6 %). paper: the paper's figure, as text ("" if none).
+    unit: "s" or "ms" (shown as they are), "ratio" (a ratio to a reference, shown as the
+    overhead in per cent: 1.046 -> +4.6 %) or "x" (a speedup: 2.31 -> 2.31x). paper: the paper's
+    figure, as text ("" if none).
     """
 
     figure: str
@@ -40,12 +42,21 @@ class Target:
     limit: float
     unit: str
     paper: str = ""
+    at_least: bool = False
 
     def show(self, value: float) -> str:
         if self.unit == "ratio":
             return f"{100 * (value - 1):+.1f} %"
+        if self.unit == "x":
+            return f"{value:.2f}x"
         digits = 3 if self.unit == "s" else 1
         return f"{value:.{digits}f} {self.unit}"
+
+    def met(self, value: float) -> bool:
+        return value >= self.limit if self.at_least else value <= self.limit
+
+    def bound(self) -> str:
+        return f"{'>=' if self.at_least else '<='} {self.show(self.limit)}"
 
 
 TARGETS = (
@@ -67,6 +78,21 @@ TARGETS = (
         "batched: 32 problems x 8 particles, per problem-iteration",
         2.0,
         "ms",
+    ),
+    # Issue 19: the structured linear algebra against the dense one, the same solves alternating.
+    Target(
+        "csvto_structured_speedup",
+        "CSVTO iteration, dense over structured linear algebra, one problem",
+        2.0,
+        "x",
+        at_least=True,
+    ),
+    Target(
+        "csvto_structured_speedup_batched",
+        "CSVTO iteration, dense over structured linear algebra, 32 problems",
+        3.0,
+        "x",
+        at_least=True,
     ),
     Target("ros_overhead_ratio", "ROS overhead, whole stack vs in-process, per action", 1.10, "ratio"),
 )
@@ -105,10 +131,10 @@ def render_markdown(report: Mapping[str, Any], command: str) -> str:
     for t in TARGETS:
         value = figures.get(t.figure)
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            measured, met = f"{t.show(float(value))} (`{t.figure}`)", "yes" if value <= t.limit else "no"
+            measured, met = f"{t.show(float(value))} (`{t.figure}`)", "yes" if t.met(float(value)) else "no"
         else:
             measured, met = f"not measured (`{t.figure}`)", "-"
-        lines.append(f"| {t.label} | {measured} | <= {t.show(t.limit)} | {met} | {t.paper or '-'} |")
+        lines.append(f"| {t.label} | {measured} | {t.bound()} | {met} | {t.paper or '-'} |")
     failed = report.get("errors") or {}
     if failed:
         lines += [

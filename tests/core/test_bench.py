@@ -31,6 +31,8 @@ def test_each_target_is_shown_met_or_not():
         plan_s_per_action_high_avo=0.8,  # on the limit: met
         value_overhead_ratio=1.046,
         csvto_iter_ms=42.04,
+        csvto_structured_speedup=1.781,
+        csvto_structured_speedup_batched=3.0,  # on the limit of an at-least target: met
         ros_overhead_ratio=1.172,
         sim_step_us=382.9,
     )
@@ -45,6 +47,12 @@ def test_each_target_is_shown_met_or_not():
     assert _row(text, "value_overhead_ratio")[1:4] == ["+4.6 % (`value_overhead_ratio`)", "<= +5.0 %", "yes"]
     assert _row(text, "csvto_iter_ms")[1:4] == ["42.0 ms (`csvto_iter_ms`)", "<= 15.0 ms", "no"]
     assert _row(text, "ros_overhead_ratio")[1:4] == ["+17.2 % (`ros_overhead_ratio`)", "<= +10.0 %", "no"]
+    assert _row(text, "csvto_structured_speedup")[1:4] == [
+        "1.78x (`csvto_structured_speedup`)",
+        ">= 2.00x",
+        "no",
+    ]
+    assert _row(text, "csvto_structured_speedup_batched")[2:4] == [">= 3.00x", "yes"]
     # a figure the run did not measure (avo bench --only ...) is said to be missing, not met
     assert _row(text, "csvto_problem_iter_ms_batched")[1:4] == [
         "not measured (`csvto_problem_iter_ms_batched`)",
