@@ -152,12 +152,13 @@ def run_node(
     return 0
 
 
-# Executors whose shutdown failed: kept until the process ends (see shutdown_executor).
+# Executors shut down by shutdown_executor: kept until the process ends (see there).
 _KEPT_EXECUTORS: list[Any] = []
 
 
 def shutdown_executor(executor: Any, description: str, timeout: float = 0.5) -> bool:
-    """Shut ``executor`` down; False, with a line on stderr, when it did not finish.
+    """Shut ``executor`` down and keep it until the process ends; False, with a line on stderr,
+    when the shutdown did not finish.
 
     rclpy's C++ EventsExecutor stops with an exception when it cannot clear an entity's rcl
     callback, or returns False when a spin is still running after ``timeout``, and then still holds
@@ -165,6 +166,11 @@ def shutdown_executor(executor: Any, description: str, timeout: float = 0.5) -> 
     remaining", SIGABRT). Seen once in `make test` as the planner's exit code -6 after an otherwise
     clean stop. Such an executor is kept alive here instead: its callbacks stay valid, and the
     process ends through :func:`exit_process`, which runs no destructors."""
+    # Kept in every case: an EventsExecutor whose shutdown returned True still aborted the process
+    # as it was destroyed at run_node's return (the value server after SIGINT, about 1 run in 8 of
+    # tests/ros/test_run_node.py on 2 cores). A node process ends through exit_process, which runs
+    # no destructors, so a kept executor is never destroyed.
+    _KEPT_EXECUTORS.append(executor)
     try:
         if executor.shutdown(timeout_sec=timeout) is not False:
             return True
@@ -172,7 +178,6 @@ def shutdown_executor(executor: Any, description: str, timeout: float = 0.5) -> 
     except Exception as exc:  # the executor's own failure; the node's clean-up still runs
         why = f"executor's shutdown failed ({exc})"
     print(f"{description}: the {why}; it is kept until exit", file=sys.stderr)
-    _KEPT_EXECUTORS.append(executor)
     return False
 
 
