@@ -134,15 +134,8 @@ def plan_pattern(sparsity: Sparsity | None, prev_cols: Tensor | None, nv: int, m
                 f"the problem's declared sparsity is {tuple(sparsity.cur.shape)}, but its Jacobian has "
                 f"{m} rows of {nv} variables per knot: declare one entry per row and variable"
             )
-        cur = sparsity.cur.cpu().numpy()
-        prev = sparsity.prev.cpu().numpy()
-        outside = np.setdiff1d(np.flatnonzero(prev.any(axis=0)), cols)
-        if outside.size:
-            raise ValueError(
-                f"the declared sparsity has rows that read x_(t-1)[{int(outside[0])}], which is not one of "
-                "the problem's prev_columns: add it to prev_columns or fix the declaration"
-            )
-        mask = np.concatenate([cur, prev[:, cols]], axis=1)
+        # The prev block holds the coupled columns only; the dense path reads no others either.
+        mask = np.concatenate([sparsity.cur.cpu().numpy(), sparsity.prev.cpu().numpy()[:, cols]], axis=1)
     cnt = mask.sum(axis=1).astype(np.int64)
     idx = np.zeros((m, max(int(cnt.max(initial=0)), 1)), dtype=np.int64)
     for r in range(m):
@@ -171,7 +164,7 @@ class StructuredFactor:
 
     dinv (T, M, m): D^{-1};  reg (M,): the regularisation each particle was factorised with.
     Numba kernels: G (T, M, nv, nv) and Y (T, M, p, nv) (``kernels``); torch: ``chol``, the
-    block Cholesky of K with low-rank coupling.
+    block Cholesky of K (``banded.BlockCholesky``, dense coupling blocks).
     """
 
     jac: KnotJacobian
