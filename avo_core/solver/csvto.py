@@ -409,12 +409,15 @@ class CSVTO:
 
     def _pattern_of(self, jac: KnotJacobian) -> Pattern:
         """The structured path's Pattern for jac's coupled columns (declared, or detected per
-        iteration when the problem declares none), planned once per set of columns in a solve."""
+        iteration when the problem declares none), planned once per set of columns in a solve.
+        Read once into a local: a concurrent solve on this solver may replace the cached one."""
         key = None if jac.prev_cols is None else tuple(jac.prev_cols.tolist())
-        if self._pattern is None or self._pattern[0] != key:
+        cached = self._pattern
+        if cached is None or cached[0] != key:
             nv = jac.cur.shape[-1]
-            self._pattern = (key, plan_pattern(self._sparsity, jac.prev_cols, nv, jac.rows))
-        return self._pattern[1]
+            cached = (key, plan_pattern(self._sparsity, jac.prev_cols, nv, jac.rows))
+            self._pattern = cached
+        return cached[1]
 
     def _factor(self, jac: KnotJacobian, ws: Workspace) -> tuple[BlockCholesky | StructuredFactor, int]:
         t0 = time.perf_counter()
