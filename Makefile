@@ -5,6 +5,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.avo-installed
+KERNELS := $(VENV)/.avo-kernels
+KERNEL_SOURCES := avo_core/solver/kernels.py avo_core/task/compiled.py
 # pytest-xdist workers for `make test` (tests/conftest.py: the graph tests are one unit, run in order
 # on one worker; the other modules share the rest). 0 runs everything in this process.
 TEST_WORKERS ?= 2
@@ -15,7 +17,7 @@ MSGS   := $(wildcard msgs_schemas/msg/*.msg msgs_schemas/srv/*.srv) msgs_schemas
 
 .PHONY: test lint demo env clean-env
 
-test: $(STAMP)
+test: $(STAMP) $(KERNELS)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
@@ -23,7 +25,7 @@ test: $(STAMP)
 	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadgroup
 
 # The main job: the whole node graph against the pybullet sim, one full task, the result printed.
-demo: $(STAMP)
+demo: $(STAMP) $(KERNELS)
 	$(BIN)/avo demo
 
 lint: $(STAMP)
@@ -31,7 +33,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/lint-imports
 
-env: $(STAMP)
+env: $(STAMP) $(KERNELS)
 
 # torch is pinned by the constraints file (a CPU build that installs from local disk here;
 # an unpinned torch would pull a multi-GB CUDA build). Users may drop the -c for other versions.
@@ -45,9 +47,14 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) $(MSGS)
 	@# (here it is the package); the filter matches that one message only
 	PYTHONWARNINGS="ignore:Editable installation" \
 	    $(BIN)/python -m pip install --quiet --disable-pip-version-check -c $(CONSTRAINTS) -e ".[dev,ray]"
-	@# the structured solver's numba kernels, compiled once here (into numba's cache) rather than in a first solve
-	$(BIN)/python -m avo_core.solver.kernels
 	@touch $(STAMP)
+
+# The numba kernels (the structured solver's and the compiled constraint rows), compiled into
+# numba's cache here, again whenever their sources change, rather than in a first solve.
+$(KERNELS): $(STAMP) $(KERNEL_SOURCES)
+	$(BIN)/python -m avo_core.solver.kernels
+	$(BIN)/python -m avo_core.task.compiled
+	@touch $(KERNELS)
 
 clean-env:
 	rm -rf $(VENV) msgs_schemas/_build

@@ -635,6 +635,7 @@ class Solver(Section):
     regularisation: NonNegative
     linalg_dtype: Annotated[str, choice("float32", "float64")]
     linalg: Annotated[str, choice("dense", "structured")]
+    evaluation: Annotated[str, choice("torch", "compiled")]
     check_sparsity: Flag
     linalg_threads: LinalgThreads
     fallback: Fallback

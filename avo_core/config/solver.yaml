@@ -46,6 +46,12 @@ linalg_dtype: float64
 # angles 0.01 deg apart (median; at most 2.2), planning 1.04 -> 0.48 s per action
 # (bench/linalg_equivalence.py, bench/linalg_equivalence/report.json).
 linalg: structured
+# Ours (issue 19): how the trajectory problem's constraint rows and Jacobians are evaluated.
+# torch: batched tensor operations (the reference, and the path on a GPU). compiled: the same
+# rows knot by knot in compiled code (numba, avo_core/task/compiled.py; CPU only, a GPU problem
+# keeps torch), equal to rounding (tests/core/test_compiled_constraints.py). At one problem the
+# torch evaluation is some 1,800 small tensor operations, whose dispatch is what it costs.
+evaluation: compiled
 # Debug check (on in the tests): every evaluated Jacobian entry outside the declared sparsity
 # is an error naming the family, knot and column. Costs a pass over the Jacobian per iteration.
 check_sparsity: false

@@ -113,8 +113,9 @@ TRIAL_SECTIONS = ("runner", "scene", "sim", "solver", "task")
 OUTPUT_SETTINGS = ("execution", "store_plans")
 # Solver settings that choose how the same step is computed, not the step: the linear algebra
 # (dense or structured: equal to rounding, tests/core/test_structured.py), its threads and a
-# debug check. A collection may be resumed or extended with them changed.
-COMPUTE_SETTINGS = ("linalg", "linalg_threads", "check_sparsity")
+# debug check, and the problem's evaluation (torch or compiled: equal to rounding,
+# tests/core/test_compiled_constraints.py). A collection may be resumed or extended with them changed.
+COMPUTE_SETTINGS = ("linalg", "linalg_threads", "check_sparsity", "evaluation")
 
 
 def collection_config(cfg: Mapping[str, Any]) -> dict[str, Any]:

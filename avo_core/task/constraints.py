@@ -193,6 +193,7 @@ class ModeConstraints:
         hand: HandModel,
         screwdriver: Screwdriver,
         kp: float,
+        compiled: bool = False,
     ) -> None:
         if hand.dtype != screwdriver.dtype or hand.device != screwdriver.device:
             raise ValueError("hand and screwdriver models must share dtype and device")
@@ -274,6 +275,9 @@ class ModeConstraints:
             ] * self.links.num_pair
         self.eq_names = tuple(eq_names)
         self.ineq_names = tuple(ineq_names)
+        # solver.evaluation: compiled -- the same rows from avo_core.task.compiled (CPU only).
+        self.compiled = bool(compiled) and self.device.type == "cpu"
+        self._tables: Any = None
 
     @property
     def num_eq(self) -> int:
@@ -366,6 +370,8 @@ class ModeConstraints:
 
         ``last`` (M,) bool marks knots t = T (re-contact instead of avoid-contact).
         """
+        if self.compiled:
+            return self._evaluate_compiled(prev, cur, last, jacobians)
         lay = self.layout
         nv = lay.dim
         m = cur.shape[0]
@@ -659,6 +665,46 @@ class ModeConstraints:
         assert row == self.num_eq and irow == self.num_ineq, (row, irow)
         if not jacobians:
             return KnotConstraints(eq, ineq, None, None, None, None)
+        return KnotConstraints(eq, ineq, ejp, ejc, ijp, ijc)
+
+    def _evaluate_compiled(self, prev: Tensor, cur: Tensor, last: Tensor, jacobians: bool) -> KnotConstraints:
+        """``evaluate`` by ``avo_core.task.compiled``: float64 arithmetic into zeroed float64
+        tensors (one compiled signature), cast to the model's dtype."""
+        from avo_core.task import compiled
+
+        if self._tables is None:
+            self._tables = compiled.tables_of(self)
+        m, nv = cur.shape[0], self.layout.dim
+        ne, ni = self.num_eq, self.num_ineq
+
+        def f64(t: Tensor) -> Any:
+            return t.detach().to(torch.float64).contiguous().numpy()
+
+        def zeros(*shape: int) -> Tensor:
+            return torch.zeros(*shape, dtype=torch.float64)
+
+        eq, ineq = zeros(m, ne), zeros(m, ni)
+        blocks = [zeros(m, r, nv) if jacobians else zeros(m, 0, 0) for r in (ne, ne, ni, ni)]
+        kernel: Any = compiled.evaluate  # a numba dispatcher
+        rows = kernel(
+            f64(prev),
+            f64(cur),
+            last.detach().to(torch.bool).contiguous().numpy(),
+            self._tables,
+            jacobians,
+            eq.numpy(),
+            ineq.numpy(),
+            *(b.numpy() for b in blocks),
+            0,
+            m,
+        )
+        assert m == 0 or tuple(rows) == (ne, ni), (rows, ne, ni)
+        if self.dtype != torch.float64:
+            eq, ineq = eq.to(self.dtype), ineq.to(self.dtype)
+            blocks = [b.to(self.dtype) for b in blocks]
+        if not jacobians:
+            return KnotConstraints(eq, ineq, None, None, None, None)
+        ejc, ejp, ijc, ijp = blocks
         return KnotConstraints(eq, ineq, ejp, ejc, ijp, ijc)
 
 

@@ -138,7 +138,12 @@ class ContactTrajectoryProblem:
         self.hand = HandModel(cfg, device=device, dtype=dtype)
         self.screwdriver = Screwdriver(cfg, device=device, dtype=dtype)
         self.constraints = ModeConstraints(
-            subtask.mode, task.constraints, self.hand, self.screwdriver, kp=float(scene["hand"]["kp"])
+            subtask.mode,
+            task.constraints,
+            self.hand,
+            self.screwdriver,
+            kp=float(scene["hand"]["kp"]),
+            compiled=cfg["solver"]["evaluation"] == "compiled",
         )
         self.layout: KnotLayout = self.constraints.layout
         self.knot_dim = self.layout.dim
