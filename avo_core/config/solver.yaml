@@ -44,7 +44,7 @@ linalg_dtype: float64
 # avo_core/solver/structured.py has the mathematics, bench/csvto_structured.py the time per part.
 # Ours: structured. T.O. at the high budget, seeds 2000-2009, in closed loop: the same drops (none),
 # angles 0.01 deg apart (median; at most 2.2), planning 1.04 -> 0.48 s per action
-# (bench/linalg_equivalence.py, bench/linalg_equivalence/report.json).
+# (bench/solver_equivalence.py, bench/linalg_equivalence/report.json).
 linalg: structured
 # Ours (issue 19): how the trajectory problem's constraint rows and Jacobians are evaluated.
 # torch: batched tensor operations (the reference, and the path on a GPU). compiled: the same

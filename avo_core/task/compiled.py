@@ -204,7 +204,6 @@ def _fk(q, p0, axis0, axes, mat, vec, base_rot, base_pos, ring, tip, jpos, jax, 
     step = tmp[6:9]
     v = tmp[9, :]
     pp = tmp[10, :]
-    ax = tmp[11, :]
     for f in range(4):
         for k in range(4):
             if f < 2:
@@ -237,7 +236,9 @@ def _fk(q, p0, axis0, axes, mat, vec, base_rot, base_pos, ring, tip, jpos, jax, 
                 for i in range(3):
                     for j in range(3):
                         r2[i, j] = r[i, 0] * step[0, j] + r[i, 1] * step[1, j] + r[i, 2] * step[2, j]
-                r[:, :] = r2
+                for i in range(3):
+                    for j in range(3):
+                        r[i, j] = r2[i, j]
         for i in range(3):
             tip[f, i] = pp[i]
         # columns a_k x (tip - o_k) in the palm, then everything to the world
@@ -246,25 +247,20 @@ def _fk(q, p0, axis0, axes, mat, vec, base_rot, base_pos, ring, tip, jpos, jax, 
                 v[i] = pp[i] - jpos[f, k, i]
             _cross(jax[f, k], v, col[f, k])
         br, bp = base_rot, base_pos
-        for k in range(5):
-            if k < 4:
-                for i in range(3):
-                    ax[i] = jpos[f, k, i]
-            else:
-                for i in range(3):
-                    ax[i] = tip[f, i]
+        for k in range(5):  # joint origins and the tip to the world
+            pt = jpos[f, k] if k < 4 else tip[f]
+            x0, x1, x2 = pt[0], pt[1], pt[2]
             for i in range(3):
-                v[i] = br[i, 0] * ax[0] + br[i, 1] * ax[1] + br[i, 2] * ax[2] + bp[i]
-            if k < 4:
-                jpos[f, k, :] = v
-            else:
-                tip[f, :] = v
-        for k in range(4):
-            for arr in (jax, col):
-                for i in range(3):
-                    ax[i] = arr[f, k, i]
-                for i in range(3):
-                    arr[f, k, i] = br[i, 0] * ax[0] + br[i, 1] * ax[1] + br[i, 2] * ax[2]
+                pt[i] = br[i, 0] * x0 + br[i, 1] * x1 + br[i, 2] * x2 + bp[i]
+        for k in range(4):  # axes and columns: rotated
+            a = jax[f, k]
+            x0, x1, x2 = a[0], a[1], a[2]
+            for i in range(3):
+                a[i] = br[i, 0] * x0 + br[i, 1] * x1 + br[i, 2] * x2
+            a = col[f, k]
+            x0, x1, x2 = a[0], a[1], a[2]
+            for i in range(3):
+                a[i] = br[i, 0] * x0 + br[i, 1] * x1 + br[i, 2] * x2
 
 
 @_jit
@@ -290,44 +286,34 @@ def _euler(o, R, W, dR):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def _sphere(p, R, W, pivot, parts, tie, radius, n, dndp, dde, dnde, derivs, tmp):  # type: ignore[no-untyped-def]
+def _sphere(p, R, W, pivot, parts, tie, radius, n, dndp, dde, dnde, derivs):  # type: ignore[no-untyped-def]
     """``Screwdriver.sphere_contact_world`` of a sphere at p (world): returns dist; writes the
-    normal n, and with ``derivs`` d n / d p, d dist / d e and d n / d e (always d dist / d e)."""
-    rel = tmp[0]
-    po = tmp[1]
-    er = tmp[2]
-    erw = tmp[3]
-    xk = tmp[4]
-    wk = tmp[5]
-    tn = tmp[6]
-    for i in range(3):
-        rel[i] = p[i] - pivot[i]
-    for j in range(3):
-        po[j] = rel[0] * R[0, j] + rel[1] * R[1, j] + rel[2] * R[2, j]
-    rho = math.hypot(po[0], po[1])
+    normal n and d dist / d e, and with ``derivs`` d n / d p and d n / d e. Scalars, not
+    arrays, for the small vectors: each view of an array costs more than its arithmetic."""
+    r0, r1, r2 = p[0] - pivot[0], p[1] - pivot[1], p[2] - pivot[2]
+    p0 = r0 * R[0, 0] + r1 * R[1, 0] + r2 * R[2, 0]
+    p1 = r0 * R[0, 1] + r1 * R[1, 1] + r2 * R[2, 1]
+    p2 = r0 * R[0, 2] + r1 * R[1, 2] + r2 * R[2, 2]
+    rho = math.hypot(p0, p1)
     best = -1
     bval = 0.0
     dist = 0.0
     for k in range(3):
         u = rho - parts[k, 0]
-        v = abs(po[2] - parts[k, 1]) - parts[k, 2]
+        v = abs(p2 - parts[k, 1]) - parts[k, 2]
         d = min(max(u, v), 0.0) + math.hypot(max(u, 0.0), max(v, 0.0))
         if best < 0 or d - tie[k] < bval:
             best = k
             bval = d - tie[k]
             dist = d
     rad, zmid, half = parts[best, 0], parts[best, 1], parts[best, 2]
-    dz = po[2] - zmid
+    dz = p2 - zmid
     u = rho - rad
     v = abs(dz) - half
-    on_axis = rho < _AXIS_EPS
-    rho_c = max(rho, _AXIS_EPS)
-    if on_axis:
-        er[0], er[1], er[2] = 1.0, 0.0, 0.0
-        inv_rho = 0.0
+    if rho < _AXIS_EPS:  # the radial direction is taken as +x on the axis
+        e0, e1, inv_rho = 1.0, 0.0, 0.0
     else:
-        er[0], er[1], er[2] = po[0] / rho_c, po[1] / rho_c, 0.0
-        inv_rho = 1.0 / rho_c
+        e0, e1, inv_rho = p0 / rho, p1 / rho, 1.0 / rho
     outside = dist > 0.0
     d_safe = dist if outside else 1.0
     if outside:
@@ -339,35 +325,41 @@ def _sphere(p, R, W, pivot, parts, tie, radius, n, dndp, dde, dnde, derivs, tmp)
     if not dz >= 0.0:
         w_z = -w_z
     rim = outside and u > 0.0 and v > 0.0
-    for i in range(3):
-        erw[i] = R[i, 0] * er[0] + R[i, 1] * er[1] + R[i, 2] * er[2]
-        n[i] = w_r * erw[i] + w_z * W[i, 2]
-    # x_k = -(w_k x rel): the sphere centre turning about joint axis k, seen from the object
+    # the radial direction in the world, and the normal
+    q0 = R[0, 0] * e0 + R[0, 1] * e1
+    q1 = R[1, 0] * e0 + R[1, 1] * e1
+    q2 = R[2, 0] * e0 + R[2, 1] * e1
+    z0, z1, z2 = W[0, 2], W[1, 2], W[2, 2]
+    n0, n1, n2 = w_r * q0 + w_z * z0, w_r * q1 + w_z * z1, w_r * q2 + w_z * z2
+    n[0], n[1], n[2] = n0, n1, n2
+    # x_k = w_k x rel: the sphere centre, seen from the object, turns by -x_k about joint axis k
     for k in range(3):
-        for i in range(3):
-            wk[i] = W[i, k]
-        _cross(wk, rel, xk)
-        dde[k] = -(n[0] * xk[0] + n[1] * xk[1] + n[2] * xk[2])
+        w0, w1, w2 = W[0, k], W[1, k], W[2, k]
+        x0, x1, x2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
+        dde[k] = -(n0 * x0 + n1 * x1 + n2 * x2)
     if not derivs:
         return dist - radius
+    qv = (q0, q1, q2)
+    zv = (z0, z1, z2)
+    nv = (n0, n1, n2)
     for i in range(3):
         for j in range(3):
-            e = (1.0 if i == j else 0.0) - W[i, 2] * W[j, 2] - erw[i] * erw[j]
-            d_er = e * inv_rho
+            eye = 1.0 if i == j else 0.0
+            d_er = (eye - zv[i] * zv[j] - qv[i] * qv[j]) * inv_rho
             if rim:
-                dndp[i, j] = ((1.0 if i == j else 0.0) - n[i] * n[j] - rad * d_er) / d_safe
+                dndp[i, j] = (eye - nv[i] * nv[j] - rad * d_er) / d_safe
             elif w_r > 0.5:
                 dndp[i, j] = d_er
             else:
                 dndp[i, j] = 0.0
-    # d n / d e_k = w_k x n + dn/dp x_k
+    # d n / d e_k = w_k x n - dn/dp x_k
     for k in range(3):
-        for i in range(3):
-            wk[i] = W[i, k]
-        _cross(wk, rel, xk)
-        _cross(wk, n, tn)
-        for i in range(3):
-            dnde[i, k] = tn[i] - (dndp[i, 0] * xk[0] + dndp[i, 1] * xk[1] + dndp[i, 2] * xk[2])
+        w0, w1, w2 = W[0, k], W[1, k], W[2, k]
+        x0, x1, x2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
+        t0, t1, t2 = w1 * n2 - w2 * n1, w2 * n0 - w0 * n2, w0 * n1 - w1 * n0
+        dnde[0, k] = t0 - (dndp[0, 0] * x0 + dndp[0, 1] * x1 + dndp[0, 2] * x2)
+        dnde[1, k] = t1 - (dndp[1, 0] * x0 + dndp[1, 1] * x1 + dndp[1, 2] * x2)
+        dnde[2, k] = t2 - (dndp[2, 0] * x0 + dndp[2, 1] * x1 + dndp[2, 2] * x2)
     return dist - radius
 
 
@@ -512,9 +504,7 @@ def _knot(prev, x, last, c, jac, eq, ineq, ejc, ejp, ijc, ijp, s):  # type: igno
     sd = s.sd
     for f in range(3):
         f4 = c.planned4[f]
-        sd[f] = _sphere(
-            tip[f4], R, W, c.pivot, c.parts, c.tie, r, n_all[f], dndp[f], dde[f], dnde[f], jac, s.v3
-        )
+        sd[f] = _sphere(tip[f4], R, W, c.pivot, c.parts, c.tie, r, n_all[f], dndp[f], dde[f], dnde[f], jac)
     # d n / d q_k = dn/dp c_k and d sd / d q_k = n . c_k, per planned finger (3, 3, 4) and (3, 4)
     dn_dq, dsd_dq = s.dn_dq, s.dsd_dq
     if jac:
@@ -997,10 +987,10 @@ def _links(c, jac, ineq, ijc, irow, tip, jpos, jax, col, R, W, s):  # type: igno
                 else:
                     pj[i, jj, :] = 0.0
     no = c.obj_points.shape[0]
-    n, dde, dndp, dnde, v3 = s.ln, s.lde, s.dndp[0], s.dnde[0], s.v3
+    n, dde, dndp, dnde = s.ln, s.lde, s.dndp[0], s.dnde[0]
     for a in range(no):
         i = c.obj_points[a]
-        dist = _sphere(pts[i], R, W, c.pivot, c.parts, c.tie, c.link_radius, n, dndp, dde, dnde, False, v3)
+        dist = _sphere(pts[i], R, W, c.pivot, c.parts, c.tie, c.link_radius, n, dndp, dde, dnde, False)
         ineq[irow + a] = c.link_distance - dist
         if jac:
             fi = a // ns
@@ -1134,6 +1124,61 @@ def evaluate(prev, cur, last, c, jac, eq, ineq, ejc, ejp, ijc, ijp, m0, m1):  # 
                 prev[m], cur[m], last[m], c, False, eq[m], ineq[m], ejc[0], ejp[0], ijc[0], ijp[0], s
             )
     return rows
+
+
+@_jit
+def trajectory_cost(x, start, goal, w, forces0, cost, grad):  # type: ignore[no-untyped-def]
+    """``costs.trajectory_cost`` per particle: x (B, N, T, nv), start (B, 15), goal (B, 3), the
+    weights w = (goal_final, goal_running, upright, force, env_force, object_delta, tilt_delta,
+    dq, state_to_final, scale); forces (contact and pivot) are columns forces0 .. nv. Writes
+    cost (B, N) and grad (B, N, T, nv) (overwritten)."""
+    B, N, T, nv = x.shape
+    gf, gr, up, wf, we, od, td, wdq, sf, scale = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7], w[8], w[9]
+    ne = nv - 3 if forces0 < nv else nv  # the pivot force's first column (none without forces)
+    for b in range(B):
+        for n in range(N):
+            g = grad[b, n]
+            g[:, :] = 0.0
+            xs = x[b, n]
+            c = 0.0
+            for t in range(T):
+                for i in range(3):
+                    e = xs[t, 12 + i] - goal[b, i]
+                    wt = gf if t == T - 1 else gr
+                    c += wt * e * e
+                    g[t, 12 + i] += 2.0 * wt * e
+                for i in range(2):
+                    c += up * xs[t, 12 + i] * xs[t, 12 + i]
+                    g[t, 12 + i] += 2.0 * up * xs[t, 12 + i]
+                for k in range(forces0, nv):
+                    wt = wf if k < ne else we
+                    c += wt * xs[t, k] * xs[t, k]
+                    g[t, k] += 2.0 * wt * xs[t, k]
+                for i in range(3):
+                    prev = start[b, 12 + i] if t == 0 else xs[t - 1, 12 + i]
+                    d = xs[t, 12 + i] - prev
+                    c += od * d * d
+                    g[t, 12 + i] += 2.0 * od * d
+                    if t > 0:
+                        g[t - 1, 12 + i] -= 2.0 * od * d
+                    if i < 2 and td != 0.0:
+                        c += td * d * d
+                        g[t, 12 + i] += 2.0 * td * d
+                        if t > 0:
+                            g[t - 1, 12 + i] -= 2.0 * td * d
+                for k in range(15, 27):
+                    c += wdq * xs[t, k] * xs[t, k]
+                    g[t, k] += 2.0 * wdq * xs[t, k]
+                if t < T - 1:
+                    for k in range(15):
+                        e = xs[t, k] - xs[T - 1, k]
+                        c += sf * e * e
+                        g[t, k] += 2.0 * sf * e
+                        g[T - 1, k] -= 2.0 * sf * e
+            cost[b, n] = scale * c
+            for t in range(T):
+                for k in range(nv):
+                    g[t, k] *= scale
 
 
 def compile_all() -> float:

@@ -16,6 +16,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -161,6 +162,7 @@ class ContactTrajectoryProblem:
         self.prev_columns = tuple(range(STATE_DIM))
         # The Jacobian entries each row family writes (solver.linalg: structured).
         self.sparsity = self.constraints.sparsity()
+        self._cost_weights: np.ndarray | None = None  # the compiled cost's weights
 
     # ---------------------------------------------------------------- protocol
 
@@ -187,7 +189,10 @@ class ContactTrajectoryProblem:
             u = v.view(t, b, n, *v.shape[1:])
             return u.permute(1, 2, 0, *range(3, u.dim()))
 
-        cost, grad = trajectory_cost(x, self.start_state, self.goal, self.weights, self.layout)
+        if self.constraints.compiled:
+            cost, grad = self._compiled_cost(x)
+        else:
+            cost, grad = trajectory_cost(x, self.start_state, self.goal, self.weights, self.layout)
         if not jacobians:
             return Evaluation(
                 cost=cost,
@@ -215,6 +220,31 @@ class ContactTrajectoryProblem:
             ineq_jac_prev=ijp,
             ineq_jac_cur=bnt(kc.ineq_jac_cur),
         )
+
+    def _compiled_cost(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``trajectory_cost`` by ``avo_core.task.compiled`` (float64 inside)."""
+        from avo_core.task import compiled
+
+        w = self.weights
+        if self._cost_weights is None:
+            self._cost_weights = np.array(
+                [w.goal_final, w.goal_running, w.upright, w.force, w.env_force, w.object_delta]
+                + [w.tilt_delta, w.dq, w.state_to_final, w.scale],
+                dtype=np.float64,
+            )
+
+        def f64(t: Tensor) -> Any:
+            return t.detach().to(torch.float64).contiguous().numpy()
+
+        b, n = x.shape[:2]
+        cost = torch.empty(b, n, dtype=torch.float64)
+        grad = torch.empty(x.shape, dtype=torch.float64)
+        kernel: Any = compiled.trajectory_cost  # a numba dispatcher
+        kernel(
+            f64(x), f64(self.start_state), f64(self.goal), self._cost_weights, self.layout.forces.start,
+            cost.numpy(), grad.numpy(),
+        )  # fmt: skip
+        return cost.to(self.dtype), grad.to(self.dtype)
 
     def bounds(self) -> tuple[Tensor, Tensor]:
         """Lower and upper bounds (B, T, nv): joints inside their limits by the margin, roll and

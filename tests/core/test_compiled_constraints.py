@@ -25,6 +25,7 @@ def _task(max_object_step: float | None, links: bool):
     data = yaml.safe_load((CONFIG_DIR / "task.yaml").read_text(encoding="utf-8"))
     data["constraints"]["max_object_step"] = max_object_step
     data["constraints"]["link_clearance"]["enabled"] = links
+    data["costs"]["tilt_delta"] = 0.3  # every cost term on (the shipped task has it 0)
     data["sequence"] = [
         {
             "name": "m" + "".join(map(str, bits)),
