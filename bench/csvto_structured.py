@@ -3,7 +3,7 @@
     .venv/bin/python bench/csvto_structured.py [--batch 1 32] [--iterations 10] [--repeats 2] [--json FILE]
 
 The turn problem of ``avo bench``'s ``csvto`` figure (B problems x N = 8 particles, T = 12,
-float32 problem, float64 linear algebra), solved on one thread. Each part of an iteration is
+the planner's float64 problem and linear algebra), solved on one thread. Each part of an iteration is
 timed in thread CPU time (``time.thread_time``), not wall time: on a machine shared with
 other jobs the CPU time of the solve's own thread is what the code costs, the wall time is
 mostly waiting for a core. Parts: evaluate (the problem and the checks), jacobian (the
@@ -28,7 +28,7 @@ import torch
 from avo_core.bench import print_report
 from avo_core.config import load_config
 from avo_core.solver import banded, structured
-from avo_core.solver.bench import N, T, _turn_problem
+from avo_core.solver.bench import PROBLEM_DTYPE, N, T, _turn_problem
 from avo_core.solver.csvto import CSVTO, make_generators
 from avo_core.task.spec import task_from_config
 
@@ -85,7 +85,7 @@ def main() -> None:
     _instrument(acc)
     report: dict[str, Any] = {"particles": N, "horizon": T, "iterations": args.iterations, "threads": 1}
     for B in args.batch:
-        problem = _turn_problem(cfg, task, B, "cpu", torch.float32)
+        problem = _turn_problem(cfg, task, B, "cpu", PROBLEM_DTYPE)
         solvers = {k: CSVTO(dict(cfg["solver"], linalg=k)) for k in ("dense", "structured")}
         for s in solvers.values():
             s.solve(problem, 2, generators=make_generators(range(B)))

@@ -5,7 +5,7 @@
   (T = 12, nv = 40, 28 equality + 32 inequality rows per knot), N = 8 particles, for one
   problem and for B = 32 problems batched.
 - ``csvto``: whole iterations (solver + screwdriver problem evaluation) on the turn problem
-  of ``avo_core.task`` (float32 problem, float64 linear algebra), N = 8, T = 12: one problem
+  of ``avo_core.task`` (in the planner's dtype, ``PROBLEM_DTYPE``), N = 8, T = 12: one problem
   (``csvto_iter_ms``) and 32 problems batched (``csvto_problem_iter_ms_batched``), each with
   the share of the solver's time spent forming and factorising dC dC^T
   (``csvto_factor_iter_ms``, ``csvto_factor_problem_iter_ms_batched``): the block Cholesky
@@ -76,6 +76,12 @@ def solver_synthetic(args: argparse.Namespace) -> dict[str, float]:
     return out
 
 
+# The turn problem's dtype in the csvto figures: the planner's (``SubtaskPlanner``'s default, float64).
+# Until issue 19's compiled evaluation these figures used float32, the cheaper dtype of the torch
+# evaluation; the compiled rows are float64 inside, and a float32 problem only adds casts.
+PROBLEM_DTYPE = torch.float64
+
+
 def _turn_problem(cfg: Any, task: Any, batch: int, device: str, dtype: torch.dtype) -> Any:
     """The turn problem (T knots) from B random grasps near the nominal one, seeded."""
     from avo_core.task.problem import make_problem, perturbed_start_states
@@ -93,7 +99,7 @@ def csvto(args: argparse.Namespace) -> dict[str, float]:
     solver = CSVTO(cfg["solver"], device=device)
     out: dict[str, float] = {}
     for B in (1, 32):
-        problem = _turn_problem(cfg, task, B, device, torch.float32)
+        problem = _turn_problem(cfg, task, B, device, PROBLEM_DTYPE)
         t = _time_solves(solver, problem)
         if B == 1:
             out["csvto_iter_ms"] = round(t["total"], 2)

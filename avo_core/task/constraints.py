@@ -50,6 +50,7 @@ from avo_core.objects.rotations import euler_to_matrix_and_axes, matrix_jacobian
 from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots.allegro import FINGERS as HAND_FINGERS
 from avo_core.robots.allegro import PLANNED_JOINTS, HandModel
+from avo_core.solver.banded import _run_split
 from avo_core.solver.problem import Sparsity
 from avo_core.task.geometry import angular_displacement, cross, skew, tangent_frame
 from avo_core.task.kinematics import FingerFrames, planned_frames
@@ -365,13 +366,16 @@ class ModeConstraints:
                 prev[r, sorted(prev_cols)] = True
         return Sparsity(cur=cur.to(self.device), prev=prev.to(self.device))
 
-    def evaluate(self, prev: Tensor, cur: Tensor, last: Tensor, jacobians: bool = True) -> KnotConstraints:
+    def evaluate(
+        self, prev: Tensor, cur: Tensor, last: Tensor, jacobians: bool = True, workers: int = 1
+    ) -> KnotConstraints:
         """Rows of knots with previous state ``prev`` (M, 15) and knot vector ``cur`` (M, nv).
 
-        ``last`` (M,) bool marks knots t = T (re-contact instead of avoid-contact).
+        ``last`` (M,) bool marks knots t = T (re-contact instead of avoid-contact). ``workers``:
+        threads the compiled rows split the knots over (the torch path ignores it).
         """
         if self.compiled:
-            return self._evaluate_compiled(prev, cur, last, jacobians)
+            return self._evaluate_compiled(prev, cur, last, jacobians, workers)
         lay = self.layout
         nv = lay.dim
         m = cur.shape[0]
@@ -667,7 +671,9 @@ class ModeConstraints:
             return KnotConstraints(eq, ineq, None, None, None, None)
         return KnotConstraints(eq, ineq, ejp, ejc, ijp, ijc)
 
-    def _evaluate_compiled(self, prev: Tensor, cur: Tensor, last: Tensor, jacobians: bool) -> KnotConstraints:
+    def _evaluate_compiled(
+        self, prev: Tensor, cur: Tensor, last: Tensor, jacobians: bool, workers: int
+    ) -> KnotConstraints:
         """``evaluate`` by ``avo_core.task.compiled``: float64 arithmetic into zeroed float64
         tensors (one compiled signature), cast to the model's dtype."""
         from avo_core.task import compiled
@@ -686,19 +692,17 @@ class ModeConstraints:
         eq, ineq = zeros(m, ne), zeros(m, ni)
         blocks = [zeros(m, r, nv) if jacobians else zeros(m, 0, 0) for r in (ne, ne, ni, ni)]
         kernel: Any = compiled.evaluate  # a numba dispatcher
-        rows = kernel(
-            f64(prev),
-            f64(cur),
-            last.detach().to(torch.bool).contiguous().numpy(),
-            self._tables,
-            jacobians,
-            eq.numpy(),
-            ineq.numpy(),
-            *(b.numpy() for b in blocks),
-            0,
-            m,
-        )
-        assert m == 0 or tuple(rows) == (ne, ni), (rows, ne, ni)
+        flags = last.detach().to(torch.bool).contiguous().numpy()
+        args = (f64(prev), f64(cur), flags, self._tables, jacobians)
+        outs = (eq.numpy(), ineq.numpy(), *(b.numpy() for b in blocks))
+        counts: list[tuple[int, int]] = []
+
+        def run(sl: slice) -> None:  # slices of the knots, on threads (the kernel releases the GIL)
+            counts.append(kernel(*args, *outs, sl.start, sl.stop))
+
+        _run_split(run, m, max(1, int(workers)))
+        rows = max(counts) if m else (ne, ni)
+        assert tuple(rows) == (ne, ni), (rows, ne, ni)
         if self.dtype != torch.float64:
             eq, ineq = eq.to(self.dtype), ineq.to(self.dtype)
             blocks = [b.to(self.dtype) for b in blocks]

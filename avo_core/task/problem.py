@@ -146,6 +146,9 @@ class ContactTrajectoryProblem:
             kp=float(scene["hand"]["kp"]),
             compiled=cfg["solver"]["evaluation"] == "compiled",
         )
+        # The compiled rows split the knots over the linear algebra's threads, by its rule.
+        threads = cfg["solver"]["linalg_threads"]
+        self._threads, self._split_min = int(threads["count"]), int(threads["min_particles"])
         self.layout: KnotLayout = self.constraints.layout
         self.knot_dim = self.layout.dim
         self.num_eq = self.constraints.num_eq
@@ -182,6 +185,7 @@ class ContactTrajectoryProblem:
             x.permute(2, 0, 1, 3).reshape(-1, nv),
             last.permute(2, 0, 1).reshape(-1),
             jacobians=jacobians,
+            workers=(self._threads or torch.get_num_threads()) if b * n >= self._split_min else 1,
         )
 
         def bnt(v: Tensor) -> Tensor:

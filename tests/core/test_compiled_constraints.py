@@ -148,3 +148,17 @@ def test_a_single_knot_and_an_empty_batch() -> None:
         torch.zeros(0, 15, dtype=torch.float64), empty, torch.zeros(0, dtype=torch.bool)
     )
     assert kc.eq.shape == (0, fast.num_eq) and kc.ineq_jac_cur is not None and kc.ineq_jac_cur.shape[0] == 0
+
+
+def test_knots_split_over_threads_give_the_same_bits() -> None:
+    task = _task(0.05, True)
+    gen = torch.Generator().manual_seed(13)
+    _, fast = _pair(task, "m101", _start(4, gen, 0.05))
+    x = _particles(fast, 5, gen, 0.05).reshape(-1, fast.layout.dim)  # 60 knots
+    prev = x[:, :15].roll(1, 0)
+    last = torch.arange(x.shape[0]) % 3 == 2
+    one = fast.constraints.evaluate(prev, x, last, workers=1)
+    for workers in (2, 3, 7):
+        split = fast.constraints.evaluate(prev, x, last, workers=workers)
+        for field in ("eq", "ineq", "eq_jac_prev", "eq_jac_cur", "ineq_jac_prev", "ineq_jac_cur"):
+            assert torch.equal(getattr(one, field), getattr(split, field)), (workers, field)
