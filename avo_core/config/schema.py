@@ -754,6 +754,7 @@ class Collect(Section):
     budget: Name  # one of solver.budgets (checked by Settings)
     batch: Count
     store_plans: Flag
+    plan_resolution: Positive
     torch_threads: Threads
     pregrasp_check: PregraspCheck
     execution: Execution

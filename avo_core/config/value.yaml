@@ -41,11 +41,12 @@ collect:
   # Trials per shard (one batch of worlds planned in one tensor pass). Default for --batch.
   # Measured: results/tuning/README.md#collection-batch.
   batch: 16
-  # Also store each planner step's best plan (<s>/plan_knots, and <s>/planned: the executed
-  # prefix + the planned states) in the shards. Diagnostics only (training reads the executed
-  # states), but 85 % of a shard's bytes: ~50 kB per trial with, ~7 kB without, which is what
-  # lets a 2,000-trial dataset live in the repository. Not part of the config hash.
-  store_plans: false
+  # Also store each planner step's best plan (<s>/plan, avo_core/data/plans.py) of the regrasp
+  # and the turn: the diffusion baseline's augmentation (at every step the executed prefix plus
+  # the planned remainder). Fixed-point int16 at plan_resolution rad (every value within half of
+  # it), MEASURED_SIZE. Neither is part of the config hash.
+  store_plans: true
+  plan_resolution: 2.44140625e-4  # 2^-12 rad
   # Torch threads per shard, in-process and in every Ray task alike (the same seeds then give
   # the same shards either way). Use --ray to run one shard per core.
   torch_threads: 1

@@ -50,8 +50,6 @@ from avo_core.data.dataset import (
     MANIFEST,
     VERSION,
     DatasetError,
-    padded_plans,
-    planned_trajectories,
     read_manifest,
     read_shard,
     rho_labels,
@@ -59,6 +57,7 @@ from avo_core.data.dataset import (
     write_manifest,
     write_shard,
 )
+from avo_core.data.plans import encode_plans, plan_key, plan_meta
 from avo_core.eval.runner import BatchedEnvironment, BatchOutcome, Method, run_batch
 from avo_core.objects.rotations_np import tilt_from_euler
 from avo_core.robots.names import FINGER_INDEX
@@ -110,7 +109,7 @@ def shard_seeds(trials: int, seed: int, batch: int) -> list[list[int]]:
 # weights) may change between the runs of one collection.
 TRIAL_SECTIONS = ("runner", "scene", "sim", "solver", "task")
 # value.collect settings that change neither the trials nor the labels.
-OUTPUT_SETTINGS = ("execution", "store_plans")
+OUTPUT_SETTINGS = ("execution", "store_plans", "plan_resolution")
 # Solver settings that choose how the same step is computed, not the step: the linear algebra
 # (dense or structured: equal to rounding, tests/core/test_structured.py), its threads and a
 # debug check. A collection may be resumed or extended with them changed.
@@ -243,13 +242,12 @@ def shard_arrays(
         tilt[:, : after + 1].max(-1) <= float(check["max_tilt"])
     )
     for sub, rec in zip(task.sequence, outcome.records, strict=True):
-        h = int(sub.horizon)
         s = sub.name
         arrays[f"{s}/states"] = rec.states.astype(np.float64)
         arrays[f"{s}/targets"] = rec.targets.astype(np.float64)
-        if vcfg["collect"]["store_plans"]:
-            arrays[f"{s}/planned"] = planned_trajectories(rec.states, rec.plans, h)
-            arrays[f"{s}/plan_knots"] = padded_plans(rec.plans, h)
+        if vcfg["collect"]["store_plans"] and len(rec.plans) > 1:  # avo_core/data/plans.py
+            resolution = float(vcfg["collect"]["plan_resolution"])
+            arrays[plan_key(s)] = encode_plans(rec.states, rec.plans, resolution)
         arrays[f"{s}/zeta"] = np.asarray(rec.zeta, dtype=np.float64)
         arrays[f"{s}/violation"] = np.asarray(rec.violation, dtype=np.float64)
         arrays[f"{s}/iterations"] = np.asarray(rec.iterations, dtype=np.int64)
@@ -311,6 +309,11 @@ def run_shard(
         "budget": budget,
         "rho_max": float(cfg["value"]["rho_max"]),
         "subtasks": _subtask_meta(task, outcome),
+        **(
+            {"plans": plan_meta(float(cfg["value"]["collect"]["plan_resolution"]))}
+            if cfg["value"]["collect"]["store_plans"]
+            else {}
+        ),
         "wall_s": time.perf_counter() - t0,
         "worker": {
             "host": platform.node(),

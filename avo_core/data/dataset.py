@@ -90,35 +90,6 @@ def rho_labels(final_euler: np.ndarray, goal_euler: np.ndarray, rho_max: float) 
     return np.minimum(((final - goal) ** 2).sum(-1), float(rho_max))
 
 
-def planned_trajectories(states: np.ndarray, plans: Sequence[np.ndarray], horizon: int) -> np.ndarray:
-    """Executed prefix + planned suffix at every planner step.
-
-    states (B, A + 1, 15) executed, plans[k] (B, L_k, nv) best plan of step k (its first 15
-    columns are knot states) -> (B, A, horizon + 1, 15) where row k is states[:, :k + 1]
-    followed by plans[k]'s states; k + 1 + L_k must equal horizon + 1.
-    """
-    b, a1, s = states.shape
-    out = np.empty((b, len(plans), horizon + 1, s), dtype=np.float64)
-    for k, plan in enumerate(plans):
-        if k + 1 + plan.shape[1] != horizon + 1:
-            raise ValueError(
-                f"planned_trajectories: step {k} has {plan.shape[1]} planned knots after {k + 1} executed "
-                f"states; expected a total of {horizon + 1}"
-            )
-        out[:, k, : k + 1] = states[:, : k + 1]
-        out[:, k, k + 1 :] = plan[:, :, :s]
-    return out
-
-
-def padded_plans(plans: Sequence[np.ndarray], horizon: int) -> np.ndarray:
-    """plans[k] (B, L_k, nv) -> (B, A, horizon, nv) float32, NaN after each plan's L_k knots."""
-    b, _, nv = plans[0].shape
-    out = np.full((b, len(plans), horizon, nv), np.nan, dtype=np.float32)
-    for k, plan in enumerate(plans):
-        out[:, k, : plan.shape[1]] = plan
-    return out
-
-
 # ---------------------------------------------------------------------- shards
 def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
     """Write a shard atomically: a temporary file in the same directory, fsync, rename."""
@@ -162,8 +133,10 @@ def read_shard(
     keys: Sequence[str] | None = None,
     expect_seeds: Sequence[int] | None = None,
     expect_config_hash: str | None = None,
+    optional: Sequence[str] = (),
 ) -> Shard:
-    """Read (and CRC-check) a shard; ``keys`` limits the arrays loaded (None: all).
+    """Read (and CRC-check) a shard; ``keys`` limits the arrays loaded (None: all), each required;
+    ``optional`` names more to load where the file has them.
 
     Raises DatasetError naming the file when it is unreadable, of another format or version,
     or holds other seeds / another configuration than expected.
@@ -172,7 +145,8 @@ def read_shard(
     try:
         with np.load(path, allow_pickle=False) as npz:
             meta = json.loads(str(npz["meta"].item()))
-            wanted = npz.files if keys is None else [k for k in npz.files if k in set(keys) or k == "seeds"]
+            names = set(keys or ()) | set(optional) | {"seeds"}
+            wanted = npz.files if keys is None else [k for k in npz.files if k in names]
             arrays = {k: npz[k] for k in wanted if k != "meta"}
     except FileNotFoundError:
         raise DatasetError(f"{path}: shard not found") from None

@@ -2,10 +2,13 @@
 
 One trajectory per trial and sub-task: the executed knot states ``<s>/states[:, 1:]`` (H, 15)
 and the executed joint steps dq_t = planned(target_t) - q_t (H, 12), conditioned on the start
-state ``<s>/states[:, 0]`` and zeta. The paper's augmentation (at every step, the executed
+state ``<s>/states[:, 0]`` and zeta. The paper's augmentation (at every step k, the executed
 prefix plus the planned remainder) needs the plans, which a dataset has only when collected
-with ``value.collect.store_plans``; when present (``<s>/planned``), each step's trajectory is
-added as one more sample (its joint steps from the stored plan's knots).
+with ``value.collect.store_plans`` (``<s>/plan``, avo_core/data/plans.py; older shards'
+``<s>/planned`` and ``<s>/plan_knots`` are read too); when every shard has them, each step's
+trajectory is one more sample: the executed states 1..k and joint steps 0..k-1, then step k's
+plan (its H - k knot states and joint steps, within ``value.collect.plan_resolution`` / 2 of
+the planner's). A step whose plan was stored as invalid (non-finite) gives no sample.
 
 Trials kept: rho <= ``diffusion.rho_successful`` (the paper's 1.0), not dropped, pregrasp ok,
 and seeds outside ``value.train.holdout_seeds`` (the evaluation's seeds).
@@ -21,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from avo_core.data.dataset import DatasetError, complete_shards, read_manifest, read_shard
+from avo_core.data.plans import plan_arrays, read_plans
 from avo_core.robots.allegro import PLANNED_JOINTS
 
 
@@ -62,24 +66,21 @@ def load_trajectories(cfg: Mapping[str, Any], data_dir: str | Path, subtask: str
     if not files:
         raise DatasetError(f"{data_dir}: the dataset has no complete shard yet")
     keys = [f"{subtask}/states", f"{subtask}/targets", f"{subtask}/zeta", "rho", "dropped", "pregrasp_ok"]
-    parts: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("states", "targets", "zeta", "rho", "dropped", "ok", "seeds")
-    }
-    planned: list[np.ndarray] = []
-    knots: list[np.ndarray] = []
+    names = ("states", "targets", "zeta", "rho", "seeds", "kept")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in names}
+    plans: list[np.ndarray] = []  # of the kept trials only
     for f in files:
-        sh = read_shard(f, keys=keys)
-        parts["states"].append(sh.arrays[f"{subtask}/states"])
-        parts["targets"].append(sh.arrays[f"{subtask}/targets"])
-        parts["zeta"].append(sh.arrays[f"{subtask}/zeta"])
-        parts["rho"].append(sh.arrays["rho"])
-        parts["dropped"].append(sh.arrays["dropped"])
-        parts["ok"].append(sh.arrays["pregrasp_ok"])
-        parts["seeds"].append(sh.arrays["seeds"])
-        if f"{subtask}/planned" in _array_names(f):
-            full = read_shard(f, keys=[f"{subtask}/planned", f"{subtask}/plan_knots"])
-            planned.append(full.arrays[f"{subtask}/planned"])
-            knots.append(full.arrays[f"{subtask}/plan_knots"])
+        sh = read_shard(f, keys=keys, optional=plan_arrays(subtask))
+        a = sh.arrays
+        kept = _kept(cfg, a["rho"], a["dropped"], a["pregrasp_ok"], a["seeds"])
+        for name in ("states", "targets", "zeta"):
+            parts[name].append(a[f"{subtask}/{name}"])
+        parts["rho"].append(a["rho"])
+        parts["seeds"].append(a["seeds"])
+        parts["kept"].append(kept)
+        plan = read_plans(sh, subtask)  # (B, A, H, 27) or None
+        if plan is not None:
+            plans.append(plan[kept])
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     states = cat["states"].astype(np.float64)  # (n, H + 1, S)
     if states.shape[1] < 3:
@@ -88,16 +89,7 @@ def load_trajectories(cfg: Mapping[str, Any], data_dir: str | Path, subtask: str
             f"the diffusion "
             f"model needs a receding-horizon sub-task (regrasp, turn)"
         )
-    dcfg = cfg["diffusion"]
-    hold = cfg["value"]["train"]["holdout_seeds"]
-    first, count = int(hold["first"]), int(hold["count"])
-    seeds = cat["seeds"]
-    kept = (
-        (cat["rho"] <= float(dcfg["rho_successful"]))
-        & ~cat["dropped"].astype(bool)
-        & cat["ok"].astype(bool)
-        & ~((seeds >= first) & (seeds < first + count))
-    )
+    seeds, kept = cat["seeds"], cat["kept"]
     rows = np.flatnonzero(kept)
     q_targets = cat["targets"][:, :, list(PLANNED_JOINTS)].astype(np.float64)
     dq = q_targets - states[:, :-1, :12]
@@ -106,19 +98,20 @@ def load_trajectories(cfg: Mapping[str, Any], data_dir: str | Path, subtask: str
     dqs = [dq[rows]]
     zeta = [cat["zeta"][rows]]
     trial = [rows]
-    augmented = len(planned) == len(files) and bool(planned)
+    augmented = len(plans) == len(files) and bool(plans)
     if augmented:
-        pl = np.concatenate(planned)[rows]  # (n, A, H + 1, S): executed prefix + planned remainder
-        pk = np.concatenate(knots)[rows]  # (n, A, H, nv): step k's plan in its first H - k rows
-        horizon = pl.shape[2] - 1
-        for k in range(pl.shape[1]):
+        pk = np.concatenate(plans)  # (len(rows), A, H, 27): step k's plan in its first H - k rows
+        horizon = pk.shape[2]
+        for k in range(pk.shape[1]):
+            plan = pk[:, k, : horizon - k]
+            ok = np.isfinite(plan).all(axis=(1, 2))
             step_dq = dq[rows].copy()
-            step_dq[:, k:] = pk[:, k, : horizon - k, 15:27]
-            start.append(pl[:, k, 0])
-            st.append(pl[:, k, 1:])
-            dqs.append(step_dq)
-            zeta.append(cat["zeta"][rows])
-            trial.append(rows)
+            step_dq[:, k:] = plan[..., 15:]
+            start.append(states[rows, 0][ok])
+            st.append(np.concatenate([states[rows, 1 : k + 1], plan[..., :15]], axis=1)[ok])
+            dqs.append(step_dq[ok])
+            zeta.append(cat["zeta"][rows][ok])
+            trial.append(rows[ok])
     return DiffusionTrajectories(
         subtask=subtask,
         start=np.concatenate(start),
@@ -133,6 +126,15 @@ def load_trajectories(cfg: Mapping[str, Any], data_dir: str | Path, subtask: str
     )
 
 
-def _array_names(path: Path) -> set[str]:
-    with np.load(path, allow_pickle=False) as npz:
-        return set(npz.files)
+def _kept(
+    cfg: Mapping[str, Any], rho: np.ndarray, dropped: np.ndarray, pregrasp_ok: np.ndarray, seeds: np.ndarray
+) -> np.ndarray:
+    """The training filter of the module docstring, per trial: (n,) arrays -> (n,) bool."""
+    hold = cfg["value"]["train"]["holdout_seeds"]
+    first, count = int(hold["first"]), int(hold["count"])
+    return np.asarray(
+        (rho <= float(cfg["diffusion"]["rho_successful"]))
+        & ~dropped.astype(bool)
+        & pregrasp_ok.astype(bool)
+        & ~((seeds >= first) & (seeds < first + count))
+    )

@@ -16,13 +16,13 @@ from avo_core.data.dataset import (
     DatasetError,
     SubtaskTrajectories,
     load_subtask,
-    planned_trajectories,
     read_shard,
     rho_labels,
     shard_name,
     write_manifest,
     write_shard,
 )
+from avo_core.data.plans import PLAN_COLUMNS, decode_plans, encode_plans, plan_meta, plan_rows, read_plans
 from avo_core.eval.experiment import config_hash
 from avo_core.eval.runner import BatchOutcome, SubtaskRecord
 from avo_core.task import task_from_config
@@ -101,20 +101,6 @@ def test_rho_is_the_capped_squared_distance():
         rho_labels(final[:, :2], goal, 5.0)
 
 
-def test_planned_trajectories_are_executed_prefix_then_planned_suffix():
-    rng = np.random.default_rng(2)
-    b, h, nv = 2, 3, 20
-    states = rng.normal(size=(b, h + 1, 15))
-    plans = [rng.normal(size=(b, h - k, nv)) for k in range(h)]
-    out = planned_trajectories(states, plans, h)
-    assert out.shape == (b, h, h + 1, 15)
-    for k in range(h):
-        np.testing.assert_array_equal(out[:, k, : k + 1], states[:, : k + 1])
-        np.testing.assert_array_equal(out[:, k, k + 1 :], plans[k][:, :, :15])
-    with pytest.raises(ValueError, match="step 1 has 3 planned knots"):
-        planned_trajectories(states, [plans[0], plans[0]], h)
-
-
 def _record(name, b, actions, horizon, nv, rng, zeta):
     states = rng.normal(size=(b, actions + 1, 15))
     plans = [rng.normal(size=(b, horizon - k if actions > 1 else horizon, nv)) for k in range(actions)]
@@ -165,18 +151,13 @@ def test_shard_labels_every_subtask_with_the_whole_tasks_final_state(tmp_path):
     np.testing.assert_allclose(arrays["rho"], expected_rho)
     assert expected_rho[2] == 5.0 and expected_rho[0] < 1.0  # capped / not capped
     np.testing.assert_array_equal(arrays["pregrasp_ok"], [True, False, True])
-    assert arrays["regrasp/planned"].shape == (b, 12, 13, 15)
-    assert arrays["pregrasp/planned"].shape == (b, 1, 5, 15)
-    assert arrays["turn/plan_knots"].shape == (b, 12, 12, 39)
-    assert np.isnan(arrays["turn/plan_knots"][:, 5, 7:]).all()
-    assert not np.isnan(arrays["turn/plan_knots"][:, 5, :7]).any()
+    # The plans of the receding-horizon sub-tasks (avo_core/data/plans.py), 78 packed knots each.
+    assert arrays["regrasp/plan"].shape == arrays["turn/plan"].shape == (b, 78, 27)
+    assert arrays["turn/plan"].dtype == np.int16 and "pregrasp/plan" not in arrays
     np.testing.assert_array_equal(arrays["turn/zeta"], [0.5, 1.0, 2.0])
-    # The shipped setting keeps the executed trajectories and labels only, with the same hash.
-    lean = shard_arrays(outcome, rec, load_config(), task)
-    assert not any(k.endswith(("/planned", "/plan_knots")) for k in lean)
-    assert set(arrays) - set(lean) == {
-        f"{s}/{k}" for s in ("pregrasp", "regrasp", "turn") for k in ("planned", "plan_knots")
-    }
+    # Without store_plans the shard keeps the executed trajectories and labels only, with the same hash.
+    lean = shard_arrays(outcome, rec, load_config(None, {"value": {"collect": {"store_plans": False}}}), task)
+    assert set(arrays) - set(lean) == {"regrasp/plan", "turn/plan"}
     for k, v in lean.items():
         np.testing.assert_array_equal(v, arrays[k])
     assert config_hash(collection_config(load_config())) == config_hash(collection_config(cfg))
@@ -232,3 +213,130 @@ def test_shard_seeds_and_config_hash_scope():
     assert config_hash(collection_config(other)) == config_hash(part)
     other["solver"]["regularisation"] = 1e-5
     assert config_hash(collection_config(other)) != config_hash(part)
+    # What the shards keep is not part of it either: the plans, their resolution, or a
+    # configuration from before plan_resolution existed (so such a dataset resumes).
+    kept = copy.deepcopy(cfg)
+    kept["value"]["collect"].update(
+        store_plans=not cfg["value"]["collect"]["store_plans"], plan_resolution=1e-3
+    )
+    assert config_hash(collection_config(kept)) == config_hash(part)
+    del kept["value"]["collect"]["plan_resolution"]
+    assert config_hash(collection_config(kept)) == config_hash(part)
+
+
+def _smooth_plans(rng, states, horizon, scale=0.05):
+    """Plans like the planner's: each step's knots wander from the state it planned from."""
+    b = states.shape[0]
+    plans = []
+    for k in range(states.shape[1] - 1):
+        n = horizon - k
+        dq = rng.normal(scale=scale, size=(b, n, 12))
+        x = states[:, k, None] + np.cumsum(rng.normal(scale=scale, size=(b, n, 15)), axis=1)
+        x[..., :12] += np.cumsum(dq, axis=1)
+        forces = rng.normal(scale=3.0, size=(b, n, 12))  # not stored
+        plans.append(np.concatenate([x, dq, forces], axis=-1))
+    return plans
+
+
+def test_plan_encoding_round_trips_within_half_the_resolution():
+    rng = np.random.default_rng(5)
+    b, h, r = 4, 6, 2.0**-12
+    states = rng.normal(size=(b, h + 1, 15)) * 2.0
+    states[..., 14] += 7.0  # an unwrapped yaw several turns out: the fixed point error does not grow with it
+    plans = _smooth_plans(rng, states, h)
+    plans[2][1, 3, 20] = np.nan  # a diverged plan
+    plans[4][2, 0, 3] = states[2, 4, 3] + 9.0  # a 9 rad jump: beyond int16 at this resolution
+    packed = encode_plans(states, plans, r)
+    assert packed.dtype == np.int16 and packed.shape == (b, plan_rows(h, h), PLAN_COLUMNS) == (b, 21, 27)
+    out = decode_plans(states, packed, h, r)
+    assert out.shape == (b, h, h, 27)
+    for k, plan in enumerate(plans):
+        n = h - k
+        assert np.isnan(out[:, k, n:]).all()
+        bad = np.zeros(b, bool)
+        bad[1 if k == 2 else 2 if k == 4 else []] = True
+        assert np.isnan(out[bad, k, :n]).all() and not np.isnan(out[~bad, k, :n]).any()
+        err = np.abs(out[~bad, k, :n] - plan[~bad, :, :27])
+        assert err.max() <= r / 2 * (1 + 1e-9)
+    # Rounding, not truncation: the error is spread over (-r/2, r/2], not one-sided.
+    good = out[0, 0, :h] - plans[0][0, :, :27]
+    assert good.min() < -r / 4 and good.max() > r / 4
+    # The same counts for float32 plans (as the solver may make them) up to float32's rounding.
+    again = decode_plans(states, encode_plans(states, [p.astype(np.float32) for p in plans], r), h, r)
+    np.testing.assert_allclose(again, out, atol=r * 1.01, equal_nan=True)
+    with pytest.raises(ValueError, match="positive number"):
+        encode_plans(states, plans, 0.0)
+    with pytest.raises(ValueError, match=r"step 1's plan is \(4, 6, 39\)"):
+        encode_plans(states[:, :3], [plans[0], plans[0]], r)
+    with pytest.raises(ValueError, match=r"packed plans are \(4, 20, 27\); expected \(B=4, 21, 27\)"):
+        decode_plans(states, packed[:, 1:], h, r)
+
+
+def test_shard_plans_are_refused_naming_the_shard_and_the_array(tmp_path):
+    rng = np.random.default_rng(6)
+    b, h, r = 2, 4, 2.0**-12
+    states = rng.normal(size=(b, h + 1, 15))
+    good = {
+        "seeds": np.array([1, 2]),
+        "turn/states": states,
+        "turn/plan": encode_plans(states, _smooth_plans(rng, states, h), r),
+    }
+    meta = {
+        **_meta([1, 2]),
+        "subtasks": [{"name": "turn", "horizon": h, "actions": h}],
+        "plans": plan_meta(r),
+    }
+
+    def read(name, arrays=good, meta=meta):
+        path = write_shard(tmp_path / name, arrays, meta)
+        return read_plans(read_shard(path), "turn")
+
+    assert read("ok.npz").shape == (b, h, h, 27)
+    none = {k: v for k, v in good.items() if k != "turn/plan"}
+    assert read("none.npz", none, {k: v for k, v in meta.items() if k != "plans"}) is None
+    cases = [
+        ("missing.npz", none, meta, "its metadata says plans were stored, but it has no 'turn/plan'"),
+        (
+            "short.npz",
+            {**good, "turn/plan": good["turn/plan"][:, :-1]},
+            meta,
+            r"'turn/plan': the packed plans are \(2, 9, 27\)",
+        ),
+        (
+            "float.npz",
+            {**good, "turn/plan": good["turn/plan"].astype(np.float32)},
+            meta,
+            "'turn/plan' is float32; expected int16",
+        ),
+        (
+            "nometa.npz",
+            good,
+            {k: v for k, v in meta.items() if k != "plans"},
+            "has 'turn/plan' but its metadata has no 'plans'",
+        ),
+        (
+            "v2.npz",
+            good,
+            {**meta, "plans": {**plan_meta(r), "version": 2}},
+            "plan encoding 'fixed-point-int16' version 2; this code reads",
+        ),
+        ("res.npz", good, {**meta, "plans": {**plan_meta(r), "resolution": "fine"}}, "resolution is 'fine'"),
+        ("nohorizon.npz", good, {**meta, "subtasks": []}, "no horizon for sub-task 'turn'"),
+    ]
+    for name, arrays, m, words in cases:
+        with pytest.raises(DatasetError, match=words) as err:
+            read(name, arrays, m)
+        assert f"{name}: " in str(err.value) and "rerun the same `avo collect`" in str(err.value)
+    # The older pair: both or neither.
+    legacy = {k: v for k, v in good.items() if k != "turn/plan"}
+    with pytest.raises(DatasetError, match=r"half.npz: has 'turn/plan_knots' but not 'turn/planned'"):
+        read("half.npz", {**legacy, "turn/plan_knots": np.zeros((b, h, h, 39), np.float32)})
+    with pytest.raises(DatasetError, match=r"legacy.npz: 'turn/plan_knots' is \(2, 4, 3, 39\); expected"):
+        read(
+            "legacy.npz",
+            {
+                **legacy,
+                "turn/planned": np.zeros((b, h, h + 1, 15)),
+                "turn/plan_knots": np.zeros((b, h, 3, 39), np.float32),
+            },
+        )

@@ -15,6 +15,8 @@ import pytest
 import torch
 
 from avo_core.config import load_config
+from avo_core.data.dataset import FORMAT, VERSION, shard_name, write_manifest, write_shard
+from avo_core.data.plans import encode_plans, plan_meta
 from avo_core.diffusion.data import DiffusionTrajectories, load_trajectories
 from avo_core.diffusion.model import (
     DenoiserShape,
@@ -26,6 +28,7 @@ from avo_core.diffusion.model import (
 )
 from avo_core.diffusion.planning import ContactCost, DiffusionInitializer
 from avo_core.diffusion.train import train_diffusion
+from avo_core.robots.allegro import PLANNED_JOINTS
 from avo_core.task import make_problem, task_from_config
 from avo_core.task.problem import perturbed_start_states
 
@@ -167,6 +170,80 @@ def test_training_trajectories_are_the_successful_held_in_trials():
     assert len(data) == int(data.kept.sum()) and not data.augmented
     # The first joint step moves the start joints to the first command's planned joints.
     assert np.abs(data.dq).max() <= cfg["task"]["constraints"]["dq_bound"] + 1e-6
+
+
+def _plans_dataset(path, states, targets, plans, compact, resolution=2.0**-12):
+    """A one-shard dataset of the turn with its plans, compact (avo_core/data/plans.py) or in the
+    float32 arrays shards had before it (<s>/planned, <s>/plan_knots)."""
+    b, a1, _ = states.shape
+    h = a1 - 1
+    arrays = {
+        "seeds": np.arange(100, 100 + b),
+        "rho": np.array([0.2, 0.5, 3.0, 0.1])[:b],  # trial 2 failed: not a training trial
+        "dropped": np.zeros(b, bool),
+        "pregrasp_ok": np.ones(b, bool),
+        "turn/states": states,
+        "turn/targets": targets,
+        "turn/zeta": np.linspace(0.1, 0.4, b),
+    }
+    meta = {"format": FORMAT, "version": VERSION, "index": 0, "seeds": arrays["seeds"].tolist()}
+    meta["subtasks"] = [{"name": "turn", "horizon": h, "actions": h, "knot_dim": plans[0].shape[-1]}]
+    if compact:
+        arrays["turn/plan"] = encode_plans(states, plans, resolution)
+        meta["plans"] = plan_meta(resolution)
+    else:
+        planned = np.stack(
+            [np.concatenate([states[:, : k + 1], p[..., :15]], 1) for k, p in enumerate(plans)], 1
+        )
+        knots = np.full((b, h, h, plans[0].shape[-1]), np.nan, np.float32)
+        for k, p in enumerate(plans):
+            knots[:, k, : h - k] = p
+        arrays.update({"turn/planned": planned, "turn/plan_knots": knots})
+    path.mkdir()
+    write_shard(path / shard_name(0), arrays, meta)
+    write_manifest(path, {"format": FORMAT, "version": VERSION, "subtasks": ["turn"],
+                          "shards": [{"index": 0, "file": shard_name(0)}]})  # fmt: skip
+    return path
+
+
+def test_the_compact_plans_give_the_float32_plans_training_samples(tmp_path):
+    """The augmentation: at every step k the executed states 1..k and joint steps 0..k-1, then step
+    k's plan; from the compact encoding within half its resolution of the float32 arrays'."""
+    rng = np.random.default_rng(7)
+    b, h, r = 4, 5, 2.0**-12
+    states = rng.normal(size=(b, h + 1, 15))
+    targets = rng.normal(size=(b, h, 16))
+    plans = [  # knot states wandering from the step's state, joint steps, forces (39 columns: the turn)
+        np.concatenate([states[:, k, None] + np.cumsum(rng.normal(0, 0.05, (b, h - k, 15)), 1),
+                        rng.normal(0, 0.05, (b, h - k, 12)), rng.normal(size=(b, h - k, 12))], -1)
+        for k in range(h)
+    ]  # fmt: skip
+    cfg = load_config()
+    old = load_trajectories(cfg, _plans_dataset(tmp_path / "f32", states, targets, plans, False), "turn")
+    new = load_trajectories(
+        cfg, _plans_dataset(tmp_path / "compact", states, targets, plans, True, r), "turn"
+    )
+    kept = np.array([0, 1, 3])
+    assert old.augmented and new.augmented and len(old) == len(new) == 3 * (1 + h)
+    for name in ("start", "zeta", "trial"):
+        np.testing.assert_array_equal(getattr(new, name), getattr(old, name), err_msg=name)
+    np.testing.assert_array_equal(old.trial, np.tile(kept, 1 + h))
+    dq = targets[:, :, list(PLANNED_JOINTS)] - states[:, :-1, :12]
+    for k in range(h):
+        rows = slice(3 * (1 + k), 3 * (2 + k))
+        np.testing.assert_array_equal(old.start[rows], states[kept, 0])
+        np.testing.assert_array_equal(old.states[rows, :k], states[kept, 1 : k + 1])
+        np.testing.assert_array_equal(old.states[rows, k:], plans[k][kept, :, :15])
+        np.testing.assert_array_equal(old.dq[rows, :k], dq[kept, :k])
+        np.testing.assert_allclose(old.dq[rows, k:], plans[k][kept, :, 15:27], rtol=1e-6)  # float32 knots
+        np.testing.assert_array_equal(new.states[rows, :k], states[kept, 1 : k + 1])  # executed: exact
+        np.testing.assert_array_equal(new.dq[rows, :k], dq[kept, :k])
+    assert np.abs(new.states - old.states).max() <= r / 2 * (1 + 1e-9)
+    assert np.abs(new.dq - old.dq).max() <= r / 2 + 1e-6  # + the float32 knots' rounding
+    # A step whose plan was not representable gives no sample; the others stay.
+    plans[2][1, 0, 0] = np.nan
+    gap = load_trajectories(cfg, _plans_dataset(tmp_path / "gap", states, targets, plans, True, r), "turn")
+    assert len(gap) == len(new) - 1 and np.isfinite(gap.states).all() and np.isfinite(gap.dq).all()
 
 
 def test_contact_cost_gradient_matches_finite_differences(setup):

@@ -16,7 +16,15 @@ import pytest
 from avo_core.cli import main
 from avo_core.config import load_config
 from avo_core.data.collect import collect, collection_config
-from avo_core.data.dataset import load_subtask, read_manifest, read_shard, rho_labels
+from avo_core.data.dataset import (
+    load_subtask,
+    read_manifest,
+    read_shard,
+    rho_labels,
+    write_manifest,
+    write_shard,
+)
+from avo_core.data.plans import read_plans
 from avo_core.eval.experiment import config_hash
 from sim_bridge.collect_cli import make_env
 from tests.params import tiny
@@ -77,7 +85,19 @@ def test_collected_dataset_holds_whole_task_labels(collected, params):
     sh = read_shard(out / "shard_00001.npz")
     assert sh.seeds == [22, 23]
     a = sh.arrays
-    assert a["turn/states"].shape == (2, 4, 15) and "regrasp/planned" not in a  # value.collect.store_plans
+    assert a["turn/states"].shape == (2, 4, 15)
+    # value.collect.store_plans: the compact plans of the receding-horizon sub-tasks
+    # (2 + 1 and 3 + 2 + 1 knots)
+    assert (
+        a["regrasp/plan"].shape == (2, 3, 27)
+        and a["turn/plan"].shape == (2, 6, 27)
+        and "pregrasp/plan" not in a
+    )
+    assert sh.meta["plans"]["resolution"] == cfg["value"]["collect"]["plan_resolution"]
+    turn = read_plans(sh, "turn")
+    np.testing.assert_allclose(
+        turn[:, 0, 0, :15], a["turn/states"][:, 1], atol=0.2
+    )  # plans start near the state
     # The task's final orientation is the last measured state of the turn; rho is measured from it
     # against the turn's goal (start yaw of the turn - pi/2).
     np.testing.assert_allclose(a["final_euler"], a["turn/states"][:, -1, 12:15])
@@ -114,6 +134,32 @@ def test_resume_skips_complete_shards_and_redoes_a_torn_one(collected, tmp_path,
     # Another seed in the same directory is refused before any work.
     assert main([*argv[:5], "--seed", "21", *argv[7:], "--no-progress"]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_a_dataset_collected_before_the_compact_plans_resumes(collected, tmp_path, capsys):
+    """Shards and a manifest as made before value.collect.plan_resolution existed (store_plans false,
+    no plans): the same configuration hash, so a longer run keeps them and adds shards with plans."""
+    out, argv = collected
+    before = tmp_path / "before"
+    before.mkdir()
+    for name in ("shard_00000.npz", "shard_00001.npz"):
+        sh = read_shard(out / name)
+        arrays = {k: v for k, v in sh.arrays.items() if not k.endswith("/plan")}
+        write_shard(before / name, arrays, {k: v for k, v in sh.meta.items() if k != "plans"})
+    manifest = read_manifest(out)
+    manifest["config"]["value"]["collect"]["store_plans"] = False
+    del manifest["config"]["value"]["collect"]["plan_resolution"]
+    write_manifest(before, manifest)
+    kept = (before / "shard_00000.npz").read_bytes()
+    i = argv.index("--out")
+    capsys.readouterr()
+    assert (
+        main([argv[0], "--trials", "6", *argv[3:i], "--out", str(before), *argv[i + 2 :], "--no-progress"])
+        == 0
+    )
+    assert "2 of 3 shards already" in capsys.readouterr().out
+    assert (before / "shard_00000.npz").read_bytes() == kept
+    assert "turn/plan" in read_shard(before / "shard_00002.npz").arrays
 
 
 def test_collect_killed_with_sigkill_mid_shard_resumes_to_the_uninterrupted_shards(collected, tmp_path):
