@@ -43,8 +43,11 @@ collect:
   batch: 16
   # Also store each planner step's best plan (<s>/plan, avo_core/data/plans.py) of the regrasp
   # and the turn: the diffusion baseline's augmentation (at every step the executed prefix plus
-  # the planned remainder). Fixed-point int16 at plan_resolution rad (every value within half of
-  # it), MEASURED_SIZE. Neither is part of the config hash.
+  # the planned remainder). Int16 fixed point at plan_resolution rad (every value within half of
+  # it, 1.2e-4 rad; the smallest spread of a planned dimension is ~9e-3 rad): 5.4 kB per trial,
+  # a shard 12.6 kB per trial with them and 7.2 kB without, 126 MB for 10,000 trials (the float32
+  # arrays before were 43 kB per trial; bench/plan_storage_2cores.json). Neither setting is part
+  # of the config hash: a collection may be resumed with them changed.
   store_plans: true
   plan_resolution: 2.44140625e-4  # 2^-12 rad
   # Torch threads per shard, in-process and in every Ray task alike (the same seeds then give

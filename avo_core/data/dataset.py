@@ -16,7 +16,8 @@ Shard format (``FORMAT`` / ``VERSION``): a NumPy ``.npz`` archive, readable with
 ``nv_s`` knot-vector size of sub-task ``s`` (``avo_core.task.KnotLayout``):
 
     meta                     0-d str: JSON {format, version, index, seeds, config_hash, subtasks:
-                             [{name, horizon, actions, knot_dim, mode}], rho_max, wall_s, worker}
+                             [{name, horizon, actions, knot_dim, mode}], rho_max, wall_s, worker,
+                             plans (only with value.collect.store_plans)}
     seeds                    (B,) int64
     final_euler, goal_euler  (B, 3) object XYZ Euler angles at the end of the WHOLE task and the
                              last sub-task's goal (yaw unwrapped)
@@ -32,12 +33,12 @@ Shard format (``FORMAT`` / ``VERSION``): a NumPy ``.npz`` archive, readable with
                              after every executed action
     <s>/states               (B, A_s + 1, 15) measured planner states, the sub-task's start first
     <s>/targets              (B, A_s, 16) joint targets sent
-    <s>/planned              only with value.collect.store_plans (the next two arrays):
-                             (B, A_s, H_s + 1, 15) at each planner step k: the executed prefix
-                             (states 0..k) followed by the planned remainder (the best plan's
-                             states), i.e. the whole trajectory as believed at step k
-    <s>/plan_knots           (B, A_s, H_s, nv_s) float32: the best plan of step k in its first
-                             H_s - k rows (the pregrasp: all H_s), NaN after
+    <s>/plan                 only with value.collect.store_plans, for a sub-task of A_s > 1 (regrasp, turn):
+                             int16 (B, sum_k (H_s - k), 27), every planner step's best plan (knot
+                             states and joint steps) in fixed point; meta ``plans`` gives its
+                             encoding, version and resolution. Layout, error bound and reader:
+                             avo_core/data/plans.py (shards before it held <s>/planned and
+                             <s>/plan_knots in float32, ~43 kB per trial; these ~5.4 kB)
     <s>/zeta                 (B,) the yaw at the sub-task's start (the turn's zeta; a value
                              function of a mode with value.modes.<mode>.zeta_dim = 0 ignores it)
     <s>/violation            (B, A_s) constraint violation of the executed best particle
