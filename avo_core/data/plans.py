@@ -107,6 +107,8 @@ def decode_plans(states: np.ndarray, packed: np.ndarray, horizon: int, resolutio
     r = plan_meta(resolution)["resolution"]
     b, a1, _ = states.shape
     actions = a1 - 1
+    if not 0 < actions <= int(horizon):
+        raise ValueError(f"{actions} executed steps do not fit a horizon of {horizon} knots")
     rows = plan_rows(actions, horizon)
     if packed.shape != (b, rows, PLAN_COLUMNS):
         raise ValueError(

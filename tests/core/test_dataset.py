@@ -270,6 +270,8 @@ def test_plan_encoding_round_trips_within_half_the_resolution():
         encode_plans(states[:, :3], [plans[0], plans[0]], r)
     with pytest.raises(ValueError, match=r"packed plans are \(4, 20, 27\); expected \(B=4, 21, 27\)"):
         decode_plans(states, packed[:, 1:], h, r)
+    with pytest.raises(ValueError, match="6 executed steps do not fit a horizon of 5"):
+        decode_plans(states, packed, h - 1, r)
 
 
 def test_shard_plans_are_refused_naming_the_shard_and_the_array(tmp_path):
