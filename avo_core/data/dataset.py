@@ -16,7 +16,8 @@ Shard format (``FORMAT`` / ``VERSION``): a NumPy ``.npz`` archive, readable with
 ``nv_s`` knot-vector size of sub-task ``s`` (``avo_core.task.KnotLayout``):
 
     meta                     0-d str: JSON {format, version, index, seeds, config_hash, subtasks:
-                             [{name, horizon, actions, knot_dim, mode}], rho_max, wall_s, worker}
+                             [{name, horizon, actions, knot_dim, mode}], rho_max, wall_s, worker,
+                             plans (only with value.collect.store_plans)}
     seeds                    (B,) int64
     final_euler, goal_euler  (B, 3) object XYZ Euler angles at the end of the WHOLE task and the
                              last sub-task's goal (yaw unwrapped)
@@ -32,12 +33,12 @@ Shard format (``FORMAT`` / ``VERSION``): a NumPy ``.npz`` archive, readable with
                              after every executed action
     <s>/states               (B, A_s + 1, 15) measured planner states, the sub-task's start first
     <s>/targets              (B, A_s, 16) joint targets sent
-    <s>/planned              only with value.collect.store_plans (the next two arrays):
-                             (B, A_s, H_s + 1, 15) at each planner step k: the executed prefix
-                             (states 0..k) followed by the planned remainder (the best plan's
-                             states), i.e. the whole trajectory as believed at step k
-    <s>/plan_knots           (B, A_s, H_s, nv_s) float32: the best plan of step k in its first
-                             H_s - k rows (the pregrasp: all H_s), NaN after
+    <s>/plan                 only with value.collect.store_plans, for a sub-task of A_s > 1 (regrasp, turn):
+                             int16 (B, sum_k (H_s - k), 27), every planner step's best plan (knot
+                             states and joint steps) in fixed point; meta ``plans`` gives its
+                             encoding, version and resolution. Layout, error bound and reader:
+                             avo_core/data/plans.py (shards before it held <s>/planned and
+                             <s>/plan_knots in float32, ~43 kB per trial; these ~5.4 kB)
     <s>/zeta                 (B,) the yaw at the sub-task's start (the turn's zeta; a value
                              function of a mode with value.modes.<mode>.zeta_dim = 0 ignores it)
     <s>/violation            (B, A_s) constraint violation of the executed best particle
@@ -90,35 +91,6 @@ def rho_labels(final_euler: np.ndarray, goal_euler: np.ndarray, rho_max: float) 
     return np.minimum(((final - goal) ** 2).sum(-1), float(rho_max))
 
 
-def planned_trajectories(states: np.ndarray, plans: Sequence[np.ndarray], horizon: int) -> np.ndarray:
-    """Executed prefix + planned suffix at every planner step.
-
-    states (B, A + 1, 15) executed, plans[k] (B, L_k, nv) best plan of step k (its first 15
-    columns are knot states) -> (B, A, horizon + 1, 15) where row k is states[:, :k + 1]
-    followed by plans[k]'s states; k + 1 + L_k must equal horizon + 1.
-    """
-    b, a1, s = states.shape
-    out = np.empty((b, len(plans), horizon + 1, s), dtype=np.float64)
-    for k, plan in enumerate(plans):
-        if k + 1 + plan.shape[1] != horizon + 1:
-            raise ValueError(
-                f"planned_trajectories: step {k} has {plan.shape[1]} planned knots after {k + 1} executed "
-                f"states; expected a total of {horizon + 1}"
-            )
-        out[:, k, : k + 1] = states[:, : k + 1]
-        out[:, k, k + 1 :] = plan[:, :, :s]
-    return out
-
-
-def padded_plans(plans: Sequence[np.ndarray], horizon: int) -> np.ndarray:
-    """plans[k] (B, L_k, nv) -> (B, A, horizon, nv) float32, NaN after each plan's L_k knots."""
-    b, _, nv = plans[0].shape
-    out = np.full((b, len(plans), horizon, nv), np.nan, dtype=np.float32)
-    for k, plan in enumerate(plans):
-        out[:, k, : plan.shape[1]] = plan
-    return out
-
-
 # ---------------------------------------------------------------------- shards
 def write_shard(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
     """Write a shard atomically: a temporary file in the same directory, fsync, rename."""
@@ -162,8 +134,10 @@ def read_shard(
     keys: Sequence[str] | None = None,
     expect_seeds: Sequence[int] | None = None,
     expect_config_hash: str | None = None,
+    optional: Sequence[str] = (),
 ) -> Shard:
-    """Read (and CRC-check) a shard; ``keys`` limits the arrays loaded (None: all).
+    """Read (and CRC-check) a shard; ``keys`` limits the arrays loaded (None: all), each required;
+    ``optional`` names more to load where the file has them.
 
     Raises DatasetError naming the file when it is unreadable, of another format or version,
     or holds other seeds / another configuration than expected.
@@ -172,7 +146,8 @@ def read_shard(
     try:
         with np.load(path, allow_pickle=False) as npz:
             meta = json.loads(str(npz["meta"].item()))
-            wanted = npz.files if keys is None else [k for k in npz.files if k in set(keys) or k == "seeds"]
+            names = set(keys or ()) | set(optional) | {"seeds"}
+            wanted = npz.files if keys is None else [k for k in npz.files if k in names]
             arrays = {k: npz[k] for k in wanted if k != "meta"}
     except FileNotFoundError:
         raise DatasetError(f"{path}: shard not found") from None
