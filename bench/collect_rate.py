@@ -1,14 +1,16 @@
-"""Data collection throughput, ``solver.linalg: dense`` against ``structured``, back to back.
+"""Data collection throughput under two values of a solver setting, back to back.
 
-    .venv/bin/python bench/collect_rate.py [--trials 112] [--seed 2000] [--ray] [--json FILE]
+    .venv/bin/python bench/collect_rate.py [--setting linalg|evaluation] [--trials 112]
+        [--seed 2000] [--ray] [--json FILE]
 
+Settings: ``solver.linalg`` dense against structured (``bench/collect_rate_2cores.json``) and
+``solver.evaluation`` torch against compiled (``bench/collect_rate_evaluation_2cores.json``).
 Runs ``avo collect`` of the same trials (seeds S .. S + N - 1, shipped settings otherwise) once
-with each linear algebra, one after the other on the same machine, each into its own temporary
-dataset directory, and times each command from start to exit (Ray's start-up included with
-``--ray``). Prints JSON: per setting the wall seconds, trials per hour, the dataset's config
-hash (the same for both: ``COMPUTE_SETTINGS`` of ``avo_core.data.collect`` are not part of
-it) and each shard's own wall time; and ``speedup`` = dense seconds / structured seconds.
-The trials are not kept.
+with each value, one after the other on the same machine, each into its own temporary dataset
+directory, and times each command from start to exit (Ray's start-up included with ``--ray``).
+Prints JSON: per value the wall seconds, trials per hour, the dataset's config hash (the same
+for both: ``COMPUTE_SETTINGS`` of ``avo_core.data.collect`` are not part of it) and each shard's
+own wall time; and ``speedup`` = the first value's seconds / the second's. The trials are not kept.
 """
 
 from __future__ import annotations
@@ -27,13 +29,14 @@ import yaml
 
 from avo_core.bench import print_report
 
-SETTINGS = ("dense", "structured")
+# The settings this compares and their two values, the reference first.
+SETTINGS = {"linalg": ("dense", "structured"), "evaluation": ("torch", "compiled")}
 
 
-def _run(linalg: str, trials: int, seed: int, ray: bool, workdir: Path) -> dict[str, Any]:
-    params = workdir / f"{linalg}.yaml"
-    params.write_text(yaml.safe_dump({"solver": {"linalg": linalg}}), encoding="utf-8")
-    out = workdir / linalg
+def _run(setting: str, value: str, trials: int, seed: int, ray: bool, workdir: Path) -> dict[str, Any]:
+    params = workdir / f"{value}.yaml"
+    params.write_text(yaml.safe_dump({"solver": {setting: value}}), encoding="utf-8")
+    out = workdir / value
     avo = Path(sys.executable).with_name("avo")
     cmd = [str(avo), "collect", "--trials", str(trials), "--seed", str(seed), "--out", str(out)]
     cmd += ["--params", str(params), "--no-progress"] + (["--ray"] if ray else [])
@@ -55,6 +58,7 @@ def _run(linalg: str, trials: int, seed: int, ray: bool, workdir: Path) -> dict[
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--setting", choices=sorted(SETTINGS), default="linalg", help="solver.<setting>")
     parser.add_argument("--trials", type=int, default=112, help="trials per setting (default 112: 7 shards)")
     parser.add_argument("--seed", type=int, default=2000, help="first seed (default 2000, a tuning seed)")
     parser.add_argument("--ray", action="store_true", help="collect with --ray (one shard per core)")
@@ -62,18 +66,22 @@ def main() -> None:
     args = parser.parse_args()
     if args.trials < 1:
         parser.error("--trials must be >= 1")
+    values = SETTINGS[args.setting]
     report: dict[str, Any] = {
+        "setting": f"solver.{args.setting}",
+        "values": list(values),
         "trials": args.trials,
         "seed": args.seed,
         "ray": args.ray,
         "cores": os.cpu_count(),
     }
     with tempfile.TemporaryDirectory(prefix="avo-collect-rate-") as tmp:
-        for linalg in SETTINGS:
-            report[linalg] = _run(linalg, args.trials, args.seed, args.ray, Path(tmp))
-            print(json.dumps({linalg: report[linalg]}), flush=True)
-    report["speedup"] = round(report["dense"]["seconds"] / report["structured"]["seconds"], 3)
-    report["same_config_hash"] = report["dense"]["config_hash"] == report["structured"]["config_hash"]
+        for value in values:
+            report[value] = _run(args.setting, value, args.trials, args.seed, args.ray, Path(tmp))
+            print(json.dumps({value: report[value]}), flush=True)
+    ref, new = (report[v] for v in values)
+    report["speedup"] = round(ref["seconds"] / new["seconds"], 3)
+    report["same_config_hash"] = ref["config_hash"] == new["config_hash"]
     print_report(report, args.json)
 
 
