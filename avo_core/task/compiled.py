@@ -476,6 +476,18 @@ def _tangent(n, P, t1, t2, dt1, dt2, tmp):  # type: ignore[no-untyped-def]
 
 
 @_jit
+def _tangent_pair(t1, t2, gn1, gn2, du, dn):  # type: ignore[no-untyped-def]
+    """A rolling row pair's derivative in one variable: t_b . du + gn_b . dn for b = 1, 2, with
+    du = d u / d(variable), dn = d n / d(variable) and gn_b = u^T dt_b / dn."""
+    a1 = _dot3(t1, du)
+    a2 = _dot3(t2, du)
+    for i in range(3):
+        a1 += gn1[i] * dn[i]
+        a2 += gn2[i] * dn[i]
+    return a1, a2
+
+
+@_jit
 def _knot(prev, x, last, c, jac, eq, ineq, ejc, ejp, ijc, ijp, s):  # type: ignore[no-untyped-def]
     """The rows of one knot (``ModeConstraints.evaluate``): prev (15,), x (nv,), last flag;
     eq (ne,), ineq (ni,) and, with ``jac``, the zeroed blocks (ne | ni, nv) are written.
@@ -638,11 +650,7 @@ def _knot(prev, x, last, c, jac, eq, ineq, ejc, ejp, ijc, ijp, s):  # type: igno
                     _cross(om, dpc, v)
                     for i in range(3):
                         du[i] -= v[i]
-                    a1 = _dot3(t1[j], du)
-                    a2 = _dot3(t2[j], du)
-                    for i in range(3):
-                        a1 += gn1[i] * dn_dq[f, i, kk]
-                        a2 += gn2[i] * dn_dq[f, i, kk]
+                    a1, a2 = _tangent_pair(t1[j], t2[j], gn1, gn2, du, dn_dq[f, :, kk])
                     ejc[row + 2 * j, 4 * f + kk] = a1
                     ejc[row + 2 * j + 1, 4 * f + kk] = a2
                     # d u / d q_prev,k = -(c_k + r n x a_k)
@@ -667,11 +675,7 @@ def _knot(prev, x, last, c, jac, eq, ineq, ejc, ejp, ijc, ijp, s):  # type: igno
                     _cross(om, dpc, v)
                     for i in range(3):
                         du[i] -= v[i]
-                    a1 = _dot3(t1[j], du)
-                    a2 = _dot3(t2[j], du)
-                    for i in range(3):
-                        a1 += gn1[i] * dnde[f, i, l]
-                        a2 += gn2[i] * dnde[f, i, l]
+                    a1, a2 = _tangent_pair(t1[j], t2[j], gn1, gn2, du, dnde[f, :, l])
                     ejc[row + 2 * j, O + l] = a1
                     ejc[row + 2 * j + 1, O + l] = a2
                     # d u / d o_prev,l = -dom_p_l x rel

@@ -8,10 +8,10 @@ import math
 
 import pytest
 import torch
-import yaml
 
-from avo_core.config import CONFIG_DIR, load_config
-from avo_core.task import make_problem, planner_state, task_from_dict
+from avo_core.config import load_config
+from avo_core.task import make_problem, planner_state
+from tests.core.test_task_problem import _all_modes_task
 
 TORCH = load_config(None, {"solver": {"evaluation": "torch"}})
 COMPILED = load_config(None, {"solver": {"evaluation": "compiled"}})
@@ -21,21 +21,9 @@ FIELDS = ("cost", "cost_grad", "eq", "ineq", "eq_jac_prev", "eq_jac_cur", "ineq_
 
 
 def _task(max_object_step: float | None, links: bool):
-    """The shipped task with one sub-task per contact mode (all 8), horizon 3."""
-    data = yaml.safe_load((CONFIG_DIR / "task.yaml").read_text(encoding="utf-8"))
-    data["constraints"]["max_object_step"] = max_object_step
-    data["constraints"]["link_clearance"]["enabled"] = links
-    data["costs"]["tilt_delta"] = 0.3  # every cost term on (the shipped task has it 0)
-    data["sequence"] = [
-        {
-            "name": "m" + "".join(map(str, bits)),
-            "mode": list(bits),
-            "horizon": 3,
-            "goal": {"yaw_offset": -0.3},
-        }
-        for bits in ALL_MODES
-    ]
-    return task_from_dict(data, "all-modes test task")
+    """One sub-task per contact mode (all 8), horizon 3, every cost term on (tilt_delta is 0 in
+    the shipped task)."""
+    return _all_modes_task(max_object_step, tilt_delta=0.3, links=links)
 
 
 def _start(b: int, gen: torch.Generator, spread: float) -> torch.Tensor:

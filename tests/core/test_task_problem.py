@@ -32,10 +32,11 @@ RING = CFG["scene"]["hand"]["ring_hold"]
 ALL_MODES = list(itertools.product((0, 1), repeat=3))
 
 
-def _all_modes_task(max_object_step: float | None = None, tilt_delta: float = 0.0):
+def _all_modes_task(max_object_step: float | None = None, tilt_delta: float = 0.0, links: bool = True):
     """The shipped task with one sub-task per contact mode (all 8), horizon 3."""
     data = yaml.safe_load((CONFIG_DIR / "task.yaml").read_text(encoding="utf-8"))
     data["constraints"]["max_object_step"] = max_object_step
+    data["constraints"]["link_clearance"]["enabled"] = links
     data["costs"]["tilt_delta"] = tilt_delta
     data["sequence"] = [
         {
