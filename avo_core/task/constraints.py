@@ -112,6 +112,12 @@ def finger_q(f: int) -> slice:
     return slice(4 * f, 4 * f + 4)
 
 
+def kernel_array(t: Tensor) -> Any:
+    """A tensor as the compiled kernels (``avo_core.task.compiled``) take it: a contiguous
+    float64 numpy array, detached (a view when it is one already)."""
+    return t.detach().to(torch.float64).contiguous().numpy()
+
+
 def _dot(a: Tensor, b: Tensor) -> Tensor:
     return (a * b).sum(-1)
 
@@ -683,9 +689,6 @@ class ModeConstraints:
         m, nv = cur.shape[0], self.layout.dim
         ne, ni = self.num_eq, self.num_ineq
 
-        def f64(t: Tensor) -> Any:
-            return t.detach().to(torch.float64).contiguous().numpy()
-
         def zeros(*shape: int) -> Tensor:
             return torch.zeros(*shape, dtype=torch.float64)
 
@@ -693,7 +696,7 @@ class ModeConstraints:
         blocks = [zeros(m, r, nv) if jacobians else zeros(m, 0, 0) for r in (ne, ne, ni, ni)]
         kernel: Any = compiled.evaluate  # a numba dispatcher
         flags = last.detach().to(torch.bool).contiguous().numpy()
-        args = (f64(prev), f64(cur), flags, self._tables, jacobians)
+        args = (kernel_array(prev), kernel_array(cur), flags, self._tables, jacobians)
         outs = (eq.numpy(), ineq.numpy(), *(b.numpy() for b in blocks))
         counts: list[tuple[int, int]] = []
 

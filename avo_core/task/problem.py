@@ -24,7 +24,7 @@ from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots import allegro
 from avo_core.robots.allegro import PLANNED_JOINTS, HandModel
 from avo_core.solver.problem import Evaluation
-from avo_core.task.constraints import STATE_DIM, KnotLayout, ModeConstraints, finger_q
+from avo_core.task.constraints import STATE_DIM, KnotLayout, ModeConstraints, finger_q, kernel_array
 from avo_core.task.costs import trajectory_cost
 from avo_core.task.spec import SubTask, TaskSpec
 
@@ -237,15 +237,13 @@ class ContactTrajectoryProblem:
                 dtype=np.float64,
             )
 
-        def f64(t: Tensor) -> Any:
-            return t.detach().to(torch.float64).contiguous().numpy()
-
         b, n = x.shape[:2]
         cost = torch.empty(b, n, dtype=torch.float64)
         grad = torch.empty(x.shape, dtype=torch.float64)
         kernel: Any = compiled.trajectory_cost  # a numba dispatcher
         kernel(
-            f64(x), f64(self.start_state), f64(self.goal), self._cost_weights, self.layout.forces.start,
+            kernel_array(x), kernel_array(self.start_state), kernel_array(self.goal), self._cost_weights,
+            self.layout.forces.start,
             cost.numpy(), grad.numpy(),
         )  # fmt: skip
         return cost.to(self.dtype), grad.to(self.dtype)
