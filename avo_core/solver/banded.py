@@ -35,10 +35,13 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol, Union
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from avo_core.solver.structured import CompactJacobian
 
 log = logging.getLogger(__name__)
 
@@ -220,6 +223,14 @@ class KnotJacobian:
         return self.cur.shape[0]
 
     @property
+    def particles(self) -> int:
+        return self.cur.shape[1]
+
+    @property
+    def nv(self) -> int:
+        return self.cur.shape[-1]
+
+    @property
     def rows(self) -> int:
         return self.cur.shape[-2]
 
@@ -320,18 +331,18 @@ class BlockCholesky:
         _run_split(part, r.shape[1], self.workers)
         return y
 
-    def project(self, jac: KnotJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
+    def project(self, jac: AnyJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
         """P v = v - dC^T A^{-1} dC v (see ``project``)."""
+        assert isinstance(jac, KnotJacobian), "the dense factor works on the dense blocks"
         w = self.solve(jac.jvp(vx, vz))
         gx, gz = jac.vjp(w)
         px = vx - gx
         pz = -gz if vz is None else vz - gz
         return px, pz
 
-    def project_solve(
-        self, jac: KnotJacobian, vx: Tensor, r: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def project_solve(self, jac: AnyJacobian, vx: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """P (vx, 0) and dC^T A^{-1} r with one pair of sweeps (see ``project_solve``)."""
+        assert isinstance(jac, KnotJacobian), "the dense factor works on the dense blocks"
         K = vx.shape[-1]
         w = self.solve(torch.cat([jac.jvp(vx), r], dim=-1))
         gx, gz = jac.vjp(w)
@@ -453,19 +464,23 @@ def factor_gram(
     return BlockCholesky(G=G, WT=WT, reg=regs, U=U, workers=workers)
 
 
+# The dense blocks, or (the structured path on the CPU) the declared entries only.
+AnyJacobian = Union[KnotJacobian, "CompactJacobian"]
+
+
 class Factor(Protocol):
     """What the solver needs of a factor of A: BlockCholesky, or structured.StructuredFactor."""
 
     reg: Tensor
 
-    def project(self, jac: KnotJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]: ...
+    def project(self, jac: AnyJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]: ...
 
     def project_solve(
-        self, jac: KnotJacobian, vx: Tensor, r: Tensor
+        self, jac: AnyJacobian, vx: Tensor, r: Tensor
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]: ...
 
 
-def project(jac: KnotJacobian, chol: Factor, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
+def project(jac: AnyJacobian, chol: Factor, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
     """Tangent projection P v = v - dC^T A^{-1} dC v, matrix-free.
 
     vx (T, M, nv, K), vz (T, M, ni, K) or None (= 0) -> (Pv_x, Pv_z) of the same shapes.
@@ -474,7 +489,7 @@ def project(jac: KnotJacobian, chol: Factor, vx: Tensor, vz: Tensor | None) -> t
 
 
 def project_solve(
-    jac: KnotJacobian, chol: Factor, vx: Tensor, r: Tensor
+    jac: AnyJacobian, chol: Factor, vx: Tensor, r: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """P (vx, 0) and dC^T A^{-1} r together (one pass of solves): (Pv_x, Pv_z, g_x, g_z).
 

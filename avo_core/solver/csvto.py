@@ -41,6 +41,7 @@ from avo_core.solver.banded import (
 )
 from avo_core.solver.problem import Evaluation, ExtraCost, Initializer, TrajectoryProblem
 from avo_core.solver.structured import (
+    CompactJacobian,
     Pattern,
     StructuredFactor,
     check_sparsity,
@@ -173,6 +174,7 @@ class CSVTO:
         self.ldtype = _DTYPES[settings.linalg_dtype]
         self.linalg = settings.linalg
         self.check_sparsity = settings.check_sparsity
+        self._compact: Pattern | None = None  # set per solve (solve)
 
     # ------------------------------------------------------------------ public API
     def solve(
@@ -211,6 +213,18 @@ class CSVTO:
         nv, ne = int(problem.knot_dim), int(problem.num_eq)
         self._sparsity = getattr(problem, "sparsity", None)
         self._pattern: tuple[tuple[int, ...] | None, Pattern] | None = None  # by coupled columns
+        # The structured path on the CPU reads the Jacobian's declared entries only: a problem
+        # that can write just those (compact_jacobians) is asked for them (solver.problem).
+        self._compact: Pattern | None = None
+        if (
+            self.linalg == "structured"
+            and self.device.type == "cpu"
+            and getattr(problem, "compact_jacobians", False)
+            and self._sparsity is not None
+            and self._prev_columns is not None
+        ):
+            m = int(problem.num_eq) + int(problem.num_ineq)
+            self._compact = self._pattern_for(self._prev_columns, nv, m)
         if iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         if generators is None:
@@ -233,7 +247,7 @@ class CSVTO:
         hi = hi.to(self.device, self.dtype).unsqueeze(1)
         x = torch.clamp(x.to(self.device, self.dtype), lo, hi)
 
-        ev = self._evaluate(problem, x, jacobians=resample, extra_costs=extra_costs)
+        ev = self._evaluate(problem, x, jacobians=resample, extra_costs=extra_costs, ws=ws)
         z = torch.sqrt(2.0 * ev.ineq.abs()).clamp_(max=self.slack_clamp).to(self.dtype)
         if resample:
             xr, zr = self._resample(ev, x.to(self.ldtype), z.to(self.ldtype), generators, ne, ws)
@@ -250,7 +264,7 @@ class CSVTO:
         for k in range(iterations):
             if stop is not None and stop():
                 break
-            ev = self._evaluate(problem, x, jacobians=True, extra_costs=extra_costs)
+            ev = self._evaluate(problem, x, jacobians=True, extra_costs=extra_costs, ws=ws)
             _record(hist, ev)
             gamma = (k / (iterations - 1)) if anneal else 1.0
             dl, nfb = self._direction(ev, x.to(self.ldtype), z.to(self.ldtype), gamma, ne, ws, held)
@@ -264,7 +278,7 @@ class CSVTO:
             x = torch.clamp(x_new, lo, hi)
             z = (z - self.step_size * d[..., nv:]).clamp_(-self.slack_clamp, self.slack_clamp)
 
-        ev = self._evaluate(problem, x, jacobians=False, extra_costs=extra_costs)
+        ev = self._evaluate(problem, x, jacobians=False, extra_costs=extra_costs, ws=ws)
         _record(hist, ev)
         viol = _violation(ev)
         penalties = ev.cost + self.penalty_weight * viol
@@ -293,13 +307,25 @@ class CSVTO:
 
     # ------------------------------------------------------------------ internals
     def _evaluate(
-        self, problem: TrajectoryProblem, x: Tensor, jacobians: bool, extra_costs: Sequence[ExtraCost]
+        self,
+        problem: TrajectoryProblem,
+        x: Tensor,
+        jacobians: bool,
+        extra_costs: Sequence[ExtraCost],
+        ws: Workspace,
     ) -> Evaluation:
         """Evaluate the problem (+ extra costs); values and the cost gradient in the linalg dtype,
-        the constraint Jacobians in the problem's dtype."""
+        the constraint Jacobians in the problem's dtype (the compact ones in the linalg dtype,
+        in ws's buffer "jacobian_values")."""
         t0 = time.perf_counter()
         xp = x.to(problem.dtype)
-        ev = problem.evaluate(xp, jacobians=jacobians)
+        pattern = self._compact if jacobians else None
+        if pattern is not None:
+            B, N, T = x.shape[:3]
+            buf = ws.get("jacobian_values", (T, B * N, pattern.nnz), x, dtype=torch.float64)
+            ev = problem.evaluate_compact(xp, pattern.layout, buf, check=self.check_sparsity)  # type: ignore[attr-defined]
+        else:
+            ev = problem.evaluate(xp, jacobians=jacobians)
         ld = self.ldtype
 
         cost = ev.cost.to(ld)
@@ -324,9 +350,10 @@ class CSVTO:
             ineq=ev.ineq.to(ld),
             ineq_jac_prev=ev.ineq_jac_prev if jacobians else None,
             ineq_jac_cur=ev.ineq_jac_cur if jacobians else None,
+            jac_values=ev.jac_values if jacobians else None,
         )
-        _check_finite(out, problem, jacobians)
-        if jacobians and self.check_sparsity and self._sparsity is not None:
+        _check_finite(out, problem, jacobians, pattern)
+        if jacobians and pattern is None and self.check_sparsity and self._sparsity is not None:
             assert ev.eq_jac_cur is not None and ev.eq_jac_prev is not None
             assert ev.ineq_jac_cur is not None and ev.ineq_jac_prev is not None
             check_sparsity(
@@ -339,12 +366,23 @@ class CSVTO:
 
     def _jacobian(
         self, ev: Evaluation, z: Tensor, ne: int, ws: Workspace, held: Tensor | None = None
-    ) -> KnotJacobian:
-        """Knot-major float64 Jacobian blocks (T, B*N, m, nv) of the evaluation, slacks z (B, N, T, ni).
+    ) -> KnotJacobian | CompactJacobian:
+        """Knot-major float64 Jacobian blocks (T, B*N, m, nv) of the evaluation, slacks z (B, N, T, ni);
+        the compact form when the evaluation is compact.
 
         held (B, N, T, nv): variables held at a bound; their Jacobian columns are dropped so
-        that the return step uses the free variables instead of being clamped away.
+        that the return step uses the free variables instead of being clamped away (in place,
+        for a compact evaluation: its values are not read again).
         """
+        if ev.jac_values is not None:
+            assert self._compact is not None
+            B, N, T, ni = z.shape
+            zt = z.permute(2, 0, 1, 3).reshape(T, B * N, ni)
+            cj = CompactJacobian(ev.jac_values, zt, ne, self._compact.nv, self._compact)
+            if held is not None:
+                keep = (~held).permute(2, 0, 1, 3).reshape(T, B * N, -1)
+                cj.drop_columns(keep, self.linalg_workers(B * N))
+            return cj
         assert ev.eq_jac_cur is not None and ev.ineq_jac_cur is not None
         assert ev.eq_jac_prev is not None and ev.ineq_jac_prev is not None
         B, N, T, _, nv = ev.eq_jac_cur.shape
@@ -407,27 +445,34 @@ class CSVTO:
             return 1
         return self.threads or torch.get_num_threads()
 
-    def _pattern_of(self, jac: KnotJacobian) -> Pattern:
-        """The structured path's Pattern for jac's coupled columns (declared, or detected per
+    def _pattern_for(self, cols: Tensor | None, nv: int, m: int) -> Pattern:
+        """The structured path's Pattern for the coupled columns cols (declared, or detected per
         iteration when the problem declares none), planned once per set of columns in a solve.
         Read once into a local: a concurrent solve on this solver may replace the cached one."""
-        key = None if jac.prev_cols is None else tuple(jac.prev_cols.tolist())
+        key = None if cols is None else tuple(cols.tolist())
         cached = self._pattern
         if cached is None or cached[0] != key:
-            nv = jac.cur.shape[-1]
-            cached = (key, plan_pattern(self._sparsity, jac.prev_cols, nv, jac.rows))
+            cached = (key, plan_pattern(self._sparsity, cols, nv, m))
             self._pattern = cached
         return cached[1]
 
-    def _factor(self, jac: KnotJacobian, ws: Workspace) -> tuple[BlockCholesky | StructuredFactor, int]:
+    def _factor(
+        self, jac: KnotJacobian | CompactJacobian, ws: Workspace
+    ) -> tuple[BlockCholesky | StructuredFactor, int]:
         t0 = time.perf_counter()
-        workers = self.linalg_workers(jac.cur.shape[1])
+        workers = self.linalg_workers(jac.particles)
         chol: BlockCholesky | StructuredFactor
         if self.linalg == "structured":
+            pattern = (
+                jac.pattern
+                if isinstance(jac, CompactJacobian)
+                else self._pattern_for(jac.prev_cols, jac.nv, jac.rows)
+            )
             chol = factor_structured(
-                jac, self._pattern_of(jac), self.reg, self.fallback_factor, self.fallback_tries, workers, ws
+                jac, pattern, self.reg, self.fallback_factor, self.fallback_tries, workers, ws
             )
         else:
+            assert isinstance(jac, KnotJacobian)
             chol = factor_gram(jac, self.reg, self.fallback_factor, self.fallback_tries, workers, ws)
         self._factor_s += time.perf_counter() - t0
         return chol, int((chol.reg > self.reg).sum())
@@ -585,7 +630,9 @@ def _first_bad(t: Tensor) -> list[int]:
     return (~torch.isfinite(t)).nonzero()[0].tolist()
 
 
-def _check_finite(ev: Evaluation, problem: TrajectoryProblem, jacobians: bool) -> None:
+def _check_finite(
+    ev: Evaluation, problem: TrajectoryProblem, jacobians: bool, pattern: Pattern | None = None
+) -> None:
     hint = "the solve was stopped so that no NaN reaches the plan; check the start state and the model"
     if not _all_finite(ev.cost):
         b, n = _first_bad(ev.cost)
@@ -608,6 +655,22 @@ def _check_finite(ev: Evaluation, problem: TrajectoryProblem, jacobians: bool) -
         raise NonFiniteError(
             f"CSVTO: non-finite cost gradient at knot {t}, variable {v} (problem {b}, particle {n}); {hint}"
         )
+    if ev.jac_values is not None:
+        assert pattern is not None
+        if not _all_finite(ev.jac_values):
+            t, j, e = _first_bad(ev.jac_values)
+            r, of_prev, v = pattern.entry(e, pattern.nv)
+            ne, n = int(problem.num_eq), ev.cost.shape[1]
+            if r < ne:
+                kind, name, row = "equality", problem.eq_names[r], r
+            else:
+                kind, name, row = "inequality", problem.ineq_names[r - ne], r - ne
+            wrt = "the previous knot" if of_prev else "its own knot"
+            raise NonFiniteError(
+                f"CSVTO: non-finite Jacobian of {kind} constraint '{name}' at knot {t} with respect to "
+                f"{wrt} (variable {v}; problem {j // n}, particle {j % n}, row {row}); {hint}"
+            )
+        return
     for kind, jac, names, wrt in (
         ("equality", ev.eq_jac_cur, problem.eq_names, "its own knot"),
         ("equality", ev.eq_jac_prev, problem.eq_names, "the previous knot"),

@@ -6,8 +6,10 @@ Every kernel takes the particle range [j0, j1) it works on and releases the GIL,
 solver's knot-major one: ``(T, M, ...)`` with M = all particles. Read ``structured`` for the
 mathematics; the names here follow it:
 
-    joint (T, M, m, w):  [cur | prev] Jacobian blocks, w = nv + p (prev: the p coupled columns)
-    idx (m, w), cnt (m,): the columns of joint each row may write (declared sparsity), ascending
+    vals (T, M, nnz):    the declared nonzeros of the Jacobian [cur | prev] of every knot, row
+                         by row (compressed rows): row r's entries are vals[..., ptr[r]:ptr[r+1]]
+    ptr (m + 1,), col (nnz,): where each row's entries start, and the column of each entry in
+                         [x_t (nv) | x_{t-1}[cols] (p)] (the coupled columns of the previous knot)
     pos (nv,):           a knot's columns in factor order, the p coupled ones last (from q = nv - p)
     G (T, M, nv, nv):    lower Cholesky factors of the Schur complements of K (factor order)
     Y (T, M, p, nv):     L[t, t-1]^T restricted to the coupled columns (Y[0] unused)
@@ -54,13 +56,14 @@ def _cholesky(S: np.ndarray) -> bool:
 
 
 @_jit
-def factor(joint, dinv, idx, cnt, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-untyped-def]
+def factor(vals, dinv, ptr, col, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-untyped-def]
     """Factorise K = I + J^T D^{-1} J (block tridiagonal over knots) for particles [j0, j1).
 
     ok[j] is set False where a pivot is not positive; that particle's G and Y are then
     unusable (the caller refactorises it with more regularisation).
     """
-    T, _, m, _ = joint.shape
+    T = vals.shape[0]
+    m = ptr.shape[0] - 1
     nv = G.shape[-1]
     p = Y.shape[-2]
     for j in range(j0, j1):
@@ -79,31 +82,31 @@ def factor(joint, dinv, idx, cnt, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-
         for t in range(T):
             Gt = G[t, j]
             Yt = Y[t, j]
+            v = vals[t, j]
             for r in range(m):
                 wr = dinv[t, j, r]
-                n = cnt[r]
-                for ia in range(n):
-                    a = idx[r, ia]
-                    va = wr * joint[t, j, r, a]
+                e0 = ptr[r]
+                for ea in range(e0, ptr[r + 1]):
+                    a = col[ea]
+                    va = wr * v[ea]
                     if va == 0.0:
                         continue
                     if a < nv:
                         pa = pos[a]
-                        for ib in range(ia + 1):
-                            b = idx[r, ib]
-                            pb = pos[b]
+                        for eb in range(e0, ea + 1):
+                            pb = pos[col[eb]]
                             if pa >= pb:
-                                Gt[pa, pb] += va * joint[t, j, r, b]
+                                Gt[pa, pb] += va * v[eb]
                             else:
-                                Gt[pb, pa] += va * joint[t, j, r, b]
+                                Gt[pb, pa] += va * v[eb]
                     elif t > 0:
                         pa = q + a - nv
-                        for ib in range(ia + 1):
-                            b = idx[r, ib]
+                        for eb in range(e0, ea + 1):
+                            b = col[eb]
                             if b < nv:
-                                Yt[a - nv, pos[b]] += va * joint[t, j, r, b]
+                                Yt[a - nv, pos[b]] += va * v[eb]
                             else:
-                                G[t - 1, j, pa, q + b - nv] += va * joint[t, j, r, b]
+                                G[t - 1, j, pa, q + b - nv] += va * v[eb]
         good = True
         for t in range(T):
             Gt = G[t, j]
@@ -193,34 +196,39 @@ def ksolve(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def jvp(joint, idx, cnt, cols, x, out, j0, j1):  # type: ignore[no-untyped-def]
+def jvp(vals, ptr, col, cols, x, out, j0, j1):  # type: ignore[no-untyped-def]
     """out = J x: out[t, j, r] = cur_t[r] x_t + prev_t[r] x_{t-1}[cols], x (T, M, nv, K)."""
-    T, _, m, _ = joint.shape
+    T = vals.shape[0]
+    m = ptr.shape[0] - 1
     nv = x.shape[2]
     K = x.shape[3]
     for j in range(j0, j1):
         for t in range(T):
+            v = vals[t, j]
             for r in range(m):
+                o = out[t, j, r]
                 for c in range(K):
-                    out[t, j, r, c] = 0.0
-                for ia in range(cnt[r]):
-                    a = idx[r, ia]
-                    v = joint[t, j, r, a]
-                    if v == 0.0:
+                    o[c] = 0.0
+                for e in range(ptr[r], ptr[r + 1]):
+                    ve = v[e]
+                    if ve == 0.0:
                         continue
+                    a = col[e]
                     if a < nv:
+                        xa = x[t, j, a]
                         for c in range(K):
-                            out[t, j, r, c] += v * x[t, j, a, c]
+                            o[c] += ve * xa[c]
                     elif t > 0:
-                        ca = cols[a - nv]
+                        xa = x[t - 1, j, cols[a - nv]]
                         for c in range(K):
-                            out[t, j, r, c] += v * x[t - 1, j, ca, c]
+                            o[c] += ve * xa[c]
 
 
 @_jit
-def vjp(joint, idx, cnt, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
+def vjp(vals, ptr, col, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
     """out = J^T w (x part): w (T, M, m, K) -> out (T, M, nv, K)."""
-    T, _, m, _ = joint.shape
+    T = vals.shape[0]
+    m = ptr.shape[0] - 1
     nv = out.shape[2]
     K = out.shape[3]
     for j in range(j0, j1):
@@ -229,19 +237,55 @@ def vjp(joint, idx, cnt, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
                 for c in range(K):
                     out[t, j, i, c] = 0.0
         for t in range(T):
+            v = vals[t, j]
             for r in range(m):
-                for ia in range(cnt[r]):
-                    a = idx[r, ia]
-                    v = joint[t, j, r, a]
-                    if v == 0.0:
+                w = wt[t, j, r]
+                for e in range(ptr[r], ptr[r + 1]):
+                    ve = v[e]
+                    if ve == 0.0:
                         continue
+                    a = col[e]
                     if a < nv:
+                        o = out[t, j, a]
                         for c in range(K):
-                            out[t, j, a, c] += v * wt[t, j, r, c]
+                            o[c] += ve * w[c]
                     elif t > 0:
-                        ca = cols[a - nv]
+                        o = out[t - 1, j, cols[a - nv]]
                         for c in range(K):
-                            out[t - 1, j, ca, c] += v * wt[t, j, r, c]
+                            o[c] += ve * w[c]
+
+
+@_jit
+def gather(joint, ptr, col, vals, j0, j1):  # type: ignore[no-untyped-def]
+    """vals = the declared entries of dense [cur | prev] blocks joint (T, M, m, nv + p)."""
+    T = joint.shape[0]
+    m = ptr.shape[0] - 1
+    for j in range(j0, j1):
+        for t in range(T):
+            v = vals[t, j]
+            for r in range(m):
+                row = joint[t, j, r]
+                for e in range(ptr[r], ptr[r + 1]):
+                    v[e] = row[col[e]]
+
+
+@_jit
+def drop_columns(vals, col, cols, free, j0, j1):  # type: ignore[no-untyped-def]
+    """Multiply every entry by free (T, M, nv) (1 kept, 0 dropped) of its variable: x_t[a] for
+    the cur columns, x_{t-1}[cols[a - nv]] for the coupled ones (knot 0 has none)."""
+    T = vals.shape[0]
+    nv = free.shape[2]
+    nnz = col.shape[0]
+    for j in range(j0, j1):
+        for t in range(T):
+            v = vals[t, j]
+            f = free[t, j]
+            for e in range(nnz):
+                a = col[e]
+                if a < nv:
+                    v[e] *= f[a]
+                elif t > 0:
+                    v[e] *= free[t - 1, j, cols[a - nv]]
 
 
 def compile_all() -> float:
@@ -255,19 +299,22 @@ def compile_all() -> float:
     joint = np.ones((T, M, m, nv + p))
     joint[0, :, :, nv:] = 0.0
     dinv = np.ones((T, M, m))
-    idx = np.tile(np.arange(nv + p, dtype=np.int64), (m, 1))
-    cnt = np.full(m, nv + p, dtype=np.int64)
+    ptr = np.arange(0, m * (nv + p) + 1, nv + p, dtype=np.int64)
+    col = np.tile(np.arange(nv + p, dtype=np.int64), m)
+    vals = np.empty((T, M, col.size))
+    gather(joint, ptr, col, vals, 0, M)
     cols = np.array([1], dtype=np.int64)
+    drop_columns(vals, col, cols, np.ones((T, M, nv)), 0, M)
     pos = np.array([0, 1], dtype=np.int64)
     G, Y = np.empty((T, M, nv, nv)), np.empty((T, M, p, nv))
     ok = np.ones(M, dtype=np.bool_)
-    factor(joint, dinv, idx, cnt, pos, nv - p, G, Y, ok, 0, M)
+    factor(vals, dinv, ptr, col, pos, nv - p, G, Y, ok, 0, M)
     b = np.ones((T, M, nv, 2))
     out = np.empty_like(b)
     ksolve(G, Y, pos, nv - p, b, out, 0, M)
     r = np.empty((T, M, m, 2))
-    jvp(joint, idx, cnt, cols, b, r, 0, M)
-    vjp(joint, idx, cnt, cols, r, out, 0, M)
+    jvp(vals, ptr, col, cols, b, r, 0, M)
+    vjp(vals, ptr, col, cols, r, out, 0, M)
     if not ok.all():
         raise RuntimeError("the structured solver's kernels failed on their warm-up problem")
     return time.perf_counter() - t0

@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -34,6 +35,8 @@ class Evaluation:
     ineq_jac_prev: (B, N, T, ni, nv)
     ineq_jac_cur:  (B, N, T, ni, nv)
     The Jacobian fields may be None when the caller asked for values only.
+    jac_values:    (T, B*N, nnz)   instead of the four blocks (which are then None), from
+                   ``evaluate_compact``: the Jacobian's declared entries (``CompactLayout``)
     """
 
     cost: Tensor
@@ -44,6 +47,23 @@ class Evaluation:
     ineq: Tensor
     ineq_jac_prev: Tensor | None
     ineq_jac_cur: Tensor | None
+    jac_values: Tensor | None = None
+
+
+@dataclass(frozen=True)
+class CompactLayout:
+    """The order in which ``evaluate_compact`` writes a knot's Jacobian entries: compressed rows.
+
+    Row r (equality rows first) has the entries ptr[r] .. ptr[r + 1] - 1; entry e is the
+    derivative with respect to column col[e] of [x_t (nv) | x_{t-1}[cols] (p)], ascending within
+    a row. These are the entries the problem's ``sparsity`` declares (restricted to the previous
+    knot's columns ``prev_columns``); the solver builds the layout from them.
+    ptr (m + 1,), col (nnz,), cols (p,): int64 numpy arrays.
+    """
+
+    ptr: np.ndarray
+    col: np.ndarray
+    cols: np.ndarray
 
 
 class TrajectoryProblem(Protocol):
@@ -113,6 +133,14 @@ class Sparsity:
 # solver then reads only those columns of eq_jac_prev / ineq_jac_prev and keeps the
 # knot-coupling blocks of dC dC^T as low-rank factors; without it, it detects the columns
 # that are exactly zero in every evaluation.
+
+# Optional attribute and method of a problem: ``compact_jacobians: bool`` True when it has
+# ``evaluate_compact(x, layout, out, check) -> Evaluation``, which writes the Jacobian's declared
+# entries only, knot-major, into out (T, B*N, nnz) (float64, the solver's buffer) and returns
+# the Evaluation with jac_values = out and the four blocks None. With check, an entry outside
+# the layout raises ``structured.SparsityError`` naming its family, knot and column. The
+# structured path on the CPU (``solver.linalg: structured``) asks for it when a problem declares
+# ``sparsity`` and ``prev_columns``: no dense blocks are filled, zeroed or copied.
 
 # An extra cost term (value function, contact cost): x (B, N, T, nv) -> (cost (B, N),
 # grad (B, N, T, nv)). Used through the solver's hook, never by editing the problem.

@@ -51,6 +51,7 @@ import torch
 from torch import Tensor
 
 from avo_core.solver.banded import (
+    AnyJacobian,
     BlockCholesky,
     FactorizationError,
     KnotJacobian,
@@ -58,7 +59,7 @@ from avo_core.solver.banded import (
     _factor_once,
     _run_split,
 )
-from avo_core.solver.problem import Sparsity
+from avo_core.solver.problem import CompactLayout, Sparsity
 
 log = logging.getLogger(__name__)
 
@@ -92,12 +93,22 @@ def check_sparsity(
             if wrt == "x_{t-1}":
                 t += 1
             row = r + (rows.start or 0)
-            family = (names[0] if row < ne else names[1])[r]
-            raise SparsityError(
-                f"CSVTO: constraint family '{family}' (row {row}) at knot {t} writes d/d {wrt}[{c}] "
-                f"(column {c}; problem {b}, particle {n}), which its declared sparsity leaves out: "
-                "add the column to the family's declaration (ModeConstraints.sparsity) or fix its Jacobian"
-            )
+            raise sparsity_error(names, ne, row, t, wrt == "x_{t-1}", c, b, n)
+
+
+def sparsity_error(
+    names: tuple[Sequence[str], Sequence[str]], ne: int, row: int, t: int, prev: bool, c: int, b: int, n: int
+) -> SparsityError:
+    """The error for a Jacobian entry outside the declared sparsity: row ``row`` of knot t (the
+    equality rows first, ne of them) writes d / d x_{t-1}[c] (prev) or d / d x_t[c]; problem b,
+    particle n. names: the equality and the inequality rows' family names."""
+    family = names[0][row] if row < ne else names[1][row - ne]
+    wrt = "x_{t-1}" if prev else "x_t"
+    return SparsityError(
+        f"CSVTO: constraint family '{family}' (row {row}) at knot {t} writes d/d {wrt}[{c}] "
+        f"(column {c}; problem {b}, particle {n}), which its declared sparsity leaves out: "
+        "add the column to the family's declaration (ModeConstraints.sparsity) or fix its Jacobian"
+    )
 
 
 @dataclass(frozen=True)
@@ -105,20 +116,42 @@ class Pattern:
     """Where the rows of a knot write in [cur | prev] (``KnotJacobian.joint``), and the factor
     order of a knot's columns; fixed for a solve (the problem's declared sparsity).
 
-    idx (m, w), cnt (m,): row r may write the joint columns idx[r, :cnt[r]] (ascending)
+    ptr (m + 1,), col (nnz,): row r may write the joint columns col[ptr[r]:ptr[r+1]] (ascending);
+        a ``CompactJacobian`` holds exactly these entries, in this order (compressed rows)
     cols (p,):  the columns of x_{t-1} that the prev block holds (its column b is x_{t-1}[cols[b]])
     pos (nv,):  position of each column in the factor order (the coupled columns last, from q)
+    flat (nnz,): each entry's index in a knot's flattened dense (m, nv + p) [cur | prev] block
     """
 
-    idx: np.ndarray
-    cnt: np.ndarray
+    ptr: np.ndarray
+    col: np.ndarray
     cols: np.ndarray
     pos: np.ndarray
     q: int
+    flat: np.ndarray
 
     @property
     def nnz(self) -> int:
-        return int(self.cnt.sum())
+        return int(self.col.size)
+
+    @property
+    def layout(self) -> CompactLayout:
+        """The order of the entries, as a problem's ``evaluate_compact`` is told it."""
+        return CompactLayout(ptr=self.ptr, col=self.col, cols=self.cols)
+
+    @property
+    def rows(self) -> int:
+        return int(self.ptr.size - 1)
+
+    @property
+    def nv(self) -> int:
+        return int(self.pos.size)
+
+    def entry(self, e: int, nv: int) -> tuple[int, bool, int]:
+        """Entry e as (row, of the previous knot, variable of that knot)."""
+        r = int(np.searchsorted(self.ptr, e, side="right")) - 1
+        a = int(self.col[e])
+        return (r, False, a) if a < nv else (r, True, int(self.cols[a - nv]))
 
 
 def plan_pattern(sparsity: Sparsity | None, prev_cols: Tensor | None, nv: int, m: int) -> Pattern:
@@ -136,17 +169,74 @@ def plan_pattern(sparsity: Sparsity | None, prev_cols: Tensor | None, nv: int, m
             )
         # The prev block holds the coupled columns only; the dense path reads no others either.
         mask = np.concatenate([sparsity.cur.cpu().numpy(), sparsity.prev.cpu().numpy()[:, cols]], axis=1)
-    cnt = mask.sum(axis=1).astype(np.int64)
-    idx = np.zeros((m, max(int(cnt.max(initial=0)), 1)), dtype=np.int64)
-    for r in range(m):
-        nz = np.flatnonzero(mask[r])
-        idx[r, : nz.size] = nz
+    rows, col = np.nonzero(mask)  # row-major: rows ascending, columns ascending within a row
+    ptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=m), out=ptr[1:])
     coupled = np.zeros(nv, dtype=bool)
     coupled[cols] = True
     order = np.concatenate([np.flatnonzero(~coupled), cols])  # factor position -> column
     pos = np.empty(nv, dtype=np.int64)
     pos[order] = np.arange(nv)
-    return Pattern(idx=idx, cnt=cnt, cols=cols, pos=pos, q=nv - p)
+    flat = (rows * (nv + p) + col).astype(np.int64)
+    return Pattern(ptr=ptr, col=col.astype(np.int64), cols=cols, pos=pos, q=nv - p, flat=flat)
+
+
+@dataclass
+class CompactJacobian:
+    """The Jacobian of the slack-augmented constraints as its declared nonzeros only, knot-major:
+    what the numba kernels read (``banded.KnotJacobian`` is the dense form).
+
+    values (T, M, nnz): entry e of knot t is d c_t[r] / d [x_t | x_{t-1}[cols]][col[e]] for the
+        row r with ptr[r] <= e < ptr[r + 1] (``pattern``); the previous-knot entries of knot 0
+        are zero (the start state is data)
+    z (T, M, ni): slack variables; ne: equality rows per knot (the first ne); nv: variables per knot
+    """
+
+    values: Tensor
+    z: Tensor
+    ne: int
+    nv: int
+    pattern: Pattern
+
+    @property
+    def horizon(self) -> int:
+        return self.values.shape[0]
+
+    @property
+    def particles(self) -> int:
+        return self.values.shape[1]
+
+    @property
+    def rows(self) -> int:
+        return self.pattern.rows
+
+    @property
+    def prev_cols(self) -> Tensor:
+        return torch.from_numpy(self.pattern.cols)
+
+    def select(self, index: Tensor) -> CompactJacobian:
+        """The particles ``index`` (M',) of the batch."""
+        return CompactJacobian(self.values[:, index], self.z[:, index], self.ne, self.nv, self.pattern)
+
+    def drop_columns(self, free: Tensor, workers: int = 1) -> None:
+        """Drop (zero, in place) the entries of the variables free (T, M, nv) marks 0 (1: kept)."""
+        vals, pt = _np(self.values), self.pattern
+        fn = _np(free.to(self.values.dtype).contiguous())
+        _split(
+            lambda j0, j1: _kernels().drop_columns(vals, pt.col, pt.cols, fn, j0, j1), self.values, workers
+        )
+
+
+def compact_of(jac: KnotJacobian | CompactJacobian, pattern: Pattern, workers: int = 1) -> CompactJacobian:
+    """jac as a CompactJacobian of ``pattern`` (the dense blocks' declared entries, gathered)."""
+    if isinstance(jac, CompactJacobian):
+        return jac
+    joint = _joint(jac)
+    T, M = jac.horizon, jac.particles
+    vals = joint.new_empty(T, M, pattern.nnz)
+    jn, vn, pt = _np(joint), _np(vals), pattern
+    _split(lambda j0, j1: _kernels().gather(jn, pt.ptr, pt.col, vn, j0, j1), vals, workers)
+    return CompactJacobian(vals, jac.z, jac.ne, jac.cur.shape[-1], pattern)
 
 
 def _np(t: Tensor) -> np.ndarray:
@@ -167,7 +257,7 @@ class StructuredFactor:
     block Cholesky of K (``banded.BlockCholesky``, dense coupling blocks).
     """
 
-    jac: KnotJacobian
+    jac: KnotJacobian | CompactJacobian
     pattern: Pattern
     dinv: Tensor
     reg: Tensor
@@ -199,22 +289,23 @@ class StructuredFactor:
 
     def _jvp(self, x: Tensor) -> Tensor:
         """J x (the x columns only), x (T, M, nv, K) -> (T, M, m, K)."""
-        if self.chol is not None:
+        if isinstance(self.jac, KnotJacobian):
             return self.jac.jvp(x)
         return self._product("jvp", x.contiguous(), self.jac.rows)
 
     def _vjp(self, w: Tensor) -> Tensor:
         """J^T w (the x columns only), w (T, M, m, K) -> (T, M, nv, K)."""
-        if self.chol is not None:
+        if isinstance(self.jac, KnotJacobian):
             return self.jac.vjp(w)[0]
-        return self._product("vjp", w.contiguous(), self.jac.cur.shape[-1])
+        return self._product("vjp", w.contiguous(), self.jac.nv)
 
     def _product(self, kernel: str, v: Tensor, rows: int) -> Tensor:
         """The kernel ``jvp`` or ``vjp`` applied to v (T, M, ., K), into (T, M, rows, K)."""
-        joint, pt = _np(_joint(self.jac)), self.pattern
+        assert isinstance(self.jac, CompactJacobian)
+        vals, pt = _np(self.jac.values), self.pattern
         out = v.new_empty(v.shape[0], v.shape[1], rows, v.shape[-1])
         fn = getattr(_kernels(), kernel)
-        _split(lambda j0, j1: fn(joint, pt.idx, pt.cnt, pt.cols, _np(v), _np(out), j0, j1), v, self.workers)
+        _split(lambda j0, j1: fn(vals, pt.ptr, pt.col, pt.cols, _np(v), _np(out), j0, j1), v, self.workers)
         return out
 
     def _rows(self, v_ineq: Tensor) -> Tensor:
@@ -224,7 +315,7 @@ class StructuredFactor:
         w[:, :, self._ne :] = v_ineq
         return w
 
-    def project(self, jac: KnotJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
+    def project(self, jac: AnyJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
         """P v = v - dC^T A^{-1} dC v for v = (vx (T, M, nv, K), vz (T, M, ni, K) or None = 0)."""
         zd = self._zd()
         bx = vx if vz is None else vx - self._vjp(self._rows(zd * vz))
@@ -234,9 +325,7 @@ class StructuredFactor:
             pz += (self.reg[None, :, None, None] * self.dinv[..., self._ne :, None]) * vz
         return px, pz
 
-    def project_solve(
-        self, jac: KnotJacobian, vx: Tensor, r: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def project_solve(self, jac: AnyJacobian, vx: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """P (vx, 0) and dC^T A^{-1} r, with one solve with K: (px, pz, gx, gz)."""
         K = vx.shape[-1]
         zd = self._zd()
@@ -276,17 +365,16 @@ def _joint(jac: KnotJacobian) -> Tensor:
     return joint
 
 
-def _dinv(jac: KnotJacobian, regs: Tensor) -> Tensor:
+def _dinv(jac: KnotJacobian | CompactJacobian, regs: Tensor) -> Tensor:
     """D^{-1} (T, M, m): 1 / reg on the equality rows, 1 / (z^2 + reg) on the inequality rows."""
-    T, M, m = jac.horizon, jac.cur.shape[1], jac.rows
+    T, M, m = jac.horizon, jac.particles, jac.rows
     d = regs[None, :, None].expand(T, M, m).clone()
     d[..., jac.ne :] += jac.z.square()
     return d.reciprocal_()
 
 
 def _factor_numba(
-    jac: KnotJacobian,
-    pattern: Pattern,
+    jac: CompactJacobian,
     dinv: Tensor,
     G: Tensor,
     Y: Tensor,
@@ -295,16 +383,15 @@ def _factor_numba(
 ) -> Tensor:
     """Factorise K into G, Y for every particle (index None, split over workers) or for the
     particles ``index``; returns ok (M,) bool."""
-    joint = _joint(jac)
-    ok = torch.ones(jac.cur.shape[1], dtype=torch.bool)
-    jn, dn, Gn, Yn, okn = _np(joint), _np(dinv.contiguous()), _np(G), _np(Y), _np(ok)
-    pt = pattern
+    ok = torch.ones(jac.particles, dtype=torch.bool)
+    vn, dn, Gn, Yn, okn = _np(jac.values), _np(dinv.contiguous()), _np(G), _np(Y), _np(ok)
+    pt = jac.pattern
 
     def part(j0: int, j1: int) -> None:
-        _kernels().factor(jn, dn, pt.idx, pt.cnt, pt.pos, pt.q, Gn, Yn, okn, j0, j1)
+        _kernels().factor(vn, dn, pt.ptr, pt.col, pt.pos, pt.q, Gn, Yn, okn, j0, j1)
 
     if index is None:
-        _split(part, joint, workers)
+        _split(part, jac.values, workers)
     else:
         for j in index:
             part(j, j + 1)
@@ -330,7 +417,7 @@ def _factor_torch(jac: KnotJacobian, dinv: Tensor, workers: int) -> tuple[BlockC
 
 
 def factor_structured(
-    jac: KnotJacobian,
+    jac: KnotJacobian | CompactJacobian,
     pattern: Pattern,
     reg: float,
     fallback_factor: float = 100.0,
@@ -342,30 +429,39 @@ def factor_structured(
     """Factorise K = I + J^T D^{-1} J of jac (module docstring).
 
     kernel: "numba" (the compiled kernels, CPU only), "torch" (batched tensor operations, any
-    device) or "auto" (numba on the CPU, torch elsewhere).
+    device) or "auto" (numba on the CPU, torch elsewhere). The numba kernels read the compact
+    form (a dense jac is gathered into it); the torch ones the dense blocks.
 
     Where a factorisation fails (rounding only: K >= I), that particle is refactorised with the
     regularisation multiplied by ``fallback_factor``, up to ``max_tries`` times; each fallback is
     logged. Raises FactorizationError when that is not enough.
     """
-    dev = jac.cur.device
+    like = jac.values if isinstance(jac, CompactJacobian) else jac.cur
+    dev = like.device
     use = ("numba" if dev.type == "cpu" else "torch") if kernel == "auto" else kernel
     if use not in ("numba", "torch"):
         raise ValueError(f"kernel must be 'auto', 'numba' or 'torch', got {kernel!r}")
     if use == "numba" and dev.type != "cpu":
         raise ValueError(f"the numba kernels run on the CPU only; the Jacobian is on {dev}")
-    M = jac.cur.shape[1]
-    regs = torch.full((M,), float(reg), dtype=jac.cur.dtype, device=dev)
-    dinv = _dinv(jac, regs)
+    if use == "torch" and isinstance(jac, CompactJacobian):
+        raise ValueError(
+            "the torch kernel reads the dense Jacobian blocks (KnotJacobian), not the compact form"
+        )
+    M = jac.particles
+    regs = torch.full((M,), float(reg), dtype=like.dtype, device=dev)
     if use == "torch":
+        assert isinstance(jac, KnotJacobian)
+        dinv = _dinv(jac, regs)
         chol, ok = _factor_torch(jac, dinv, workers)
         fac = StructuredFactor(jac, pattern, dinv, regs, workers, chol=chol)
     else:
-        T, nv, p = jac.horizon, jac.cur.shape[-1], len(pattern.cols)
+        jac = compact_of(jac, pattern, workers)
+        dinv = _dinv(jac, regs)
+        T, nv, p = jac.horizon, jac.nv, len(pattern.cols)
         wsp = ws if ws is not None else Workspace()
-        G = wsp.get("kfactor", (T, M, nv, nv), jac.cur)
-        Y = wsp.get("kcoupling", (T, M, p, nv), jac.cur)
-        ok = _factor_numba(jac, pattern, dinv, G, Y, workers)
+        G = wsp.get("kfactor", (T, M, nv, nv), like)
+        Y = wsp.get("kcoupling", (T, M, p, nv), like)
+        ok = _factor_numba(jac, dinv, G, Y, workers)
         fac = StructuredFactor(jac, pattern, dinv, regs, workers, G=G, Y=Y)
     tries = 0
     while not bool(ok.all()):
@@ -379,12 +475,12 @@ def factor_structured(
         tries += 1
         regs[bad] *= fallback_factor
         dinv[:, bad] = _dinv(jac.select(bad), regs[bad])
-        if use == "torch":
+        if isinstance(jac, KnotJacobian):
             chol, ok = _factor_torch(jac, dinv, workers)
             fac.chol = chol
         else:
             assert fac.G is not None and fac.Y is not None
-            ok[bad] = _factor_numba(jac, pattern, dinv, fac.G, fac.Y, workers, bad.tolist())[bad]
+            ok[bad] = _factor_numba(jac, dinv, fac.G, fac.Y, workers, bad.tolist())[bad]
         log.warning(
             "CSVTO: factorisation of I + dC^T D^-1 dC failed for %d particle(s); retried with "
             "regularisation x%g (try %d of %d)",

@@ -1113,13 +1113,58 @@ def _scratch(npts):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def evaluate(prev, cur, last, c, jac, eq, ineq, ejc, ejp, ijc, ijp, m0, m1):  # type: ignore[no-untyped-def]
+def evaluate(
+    prev, cur, last, c, jac, eq, ineq, ejc, ejp, ijc, ijp, m0, m1, vals, ptr, col, cols, first, check, outside
+):  # type: ignore[no-untyped-def]  # noqa: E501
     """The rows of knots [m0, m1): prev (M, 15), cur (M, nv), last (M,) bool; writes eq (M, ne),
-    ineq (M, ni) and, with ``jac``, the zeroed blocks ejc, ejp (M, ne, nv), ijc, ijp (M, ni, nv).
-    Returns the (equality, inequality) row counts the last knot wrote, for the caller's check;
-    without ``jac`` the blocks are never indexed (pass (M, 0, 0) arrays)."""
+    ineq (M, ni) and, with ``jac``, the derivatives. Returns the (equality, inequality) row counts
+    the last knot wrote, for the caller's check.
+
+    Dense (vals of shape (0, 0)): into the zeroed blocks ejc, ejp (M, ne, nv), ijc, ijp (M, ni, nv);
+    without ``jac`` the blocks are never indexed (pass (M, 0, 0) arrays).
+
+    Compact (vals (M, nnz), ``jac`` True; the blocks are not used): each knot's rows are written
+    into zeroed blocks of its own, of which the entries of the declared sparsity are moved into
+    vals[k] in compressed-row order (``solver.structured.Pattern``: row r's entries are
+    ptr[r]:ptr[r + 1], at the columns col of [x_t | x_{t-1}[cols]]), which leaves the blocks zero
+    again for the next knot; the previous-knot entries of the knots k < first are 0 (the start
+    state is data). With ``check``, anything left in the blocks is an entry outside the declared
+    sparsity: the first one is recorded in outside = (knot, row, variable, of the previous knot)
+    (outside[0] -1: none) and cleared.
+    """
     s = _scratch(c.s_finger4.shape[0])
     rows = (-1, -1)
+    if vals.shape[0] > 0:
+        ne, ni, nv = eq.shape[1], ineq.shape[1], cur.shape[1]
+        bc, bp = np.zeros((ne + ni, nv)), np.zeros((ne + ni, nv))
+        for m in range(m0, m1):
+            rows = _knot(
+                prev[m], cur[m], last[m], c, True, eq[m], ineq[m], bc[:ne], bp[:ne], bc[ne:], bp[ne:], s
+            )
+            v = vals[m]
+            start = m < first  # knot 0: its previous state is the start state
+            for r in range(ne + ni):
+                for e in range(ptr[r], ptr[r + 1]):
+                    a = col[e]
+                    if a < nv:
+                        v[e] = bc[r, a]
+                        bc[r, a] = 0.0
+                    else:
+                        ca = cols[a - nv]
+                        v[e] = 0.0 if start else bp[r, ca]
+                        bp[r, ca] = 0.0
+            if check:
+                for r in range(ne + ni):
+                    for a in range(nv):
+                        if bc[r, a] != 0.0:
+                            if outside[0] < 0:
+                                outside[0], outside[1], outside[2], outside[3] = m, r, a, 0
+                            bc[r, a] = 0.0
+                        if bp[r, a] != 0.0:
+                            if outside[0] < 0 and not start:
+                                outside[0], outside[1], outside[2], outside[3] = m, r, a, 1
+                            bp[r, a] = 0.0
+        return rows
     for m in range(m0, m1):
         if jac:
             rows = _knot(prev[m], cur[m], last[m], c, True, eq[m], ineq[m], ejc[m], ejp[m], ijc[m], ijp[m], s)

@@ -43,6 +43,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -51,7 +52,7 @@ from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots.allegro import FINGERS as HAND_FINGERS
 from avo_core.robots.allegro import PLANNED_JOINTS, HandModel
 from avo_core.solver.banded import _run_split
-from avo_core.solver.problem import Sparsity
+from avo_core.solver.problem import CompactLayout, Sparsity
 from avo_core.task.geometry import angular_displacement, cross, skew, tangent_frame
 from avo_core.task.kinematics import FingerFrames, planned_frames
 from avo_core.task.modes import ContactMode
@@ -694,18 +695,7 @@ class ModeConstraints:
 
         eq, ineq = zeros(m, ne), zeros(m, ni)
         blocks = [zeros(m, r, nv) if jacobians else zeros(m, 0, 0) for r in (ne, ne, ni, ni)]
-        kernel: Any = compiled.evaluate  # a numba dispatcher
-        flags = last.detach().to(torch.bool).contiguous().numpy()
-        args = (kernel_array(prev), kernel_array(cur), flags, self._tables, jacobians)
-        outs = (eq.numpy(), ineq.numpy(), *(b.numpy() for b in blocks))
-        counts: list[tuple[int, int]] = []
-
-        def run(sl: slice) -> None:  # slices of the knots, on threads (the kernel releases the GIL)
-            counts.append(kernel(*args, *outs, sl.start, sl.stop))
-
-        _run_split(run, m, max(1, int(workers)))
-        rows = max(counts) if m else (ne, ni)
-        assert tuple(rows) == (ne, ni), (rows, ne, ni)
+        self._run_compiled(prev, cur, last, jacobians, (eq, ineq, *blocks), _DENSE, workers)
         if self.dtype != torch.float64:
             eq, ineq = eq.to(self.dtype), ineq.to(self.dtype)
             blocks = [b.to(self.dtype) for b in blocks]
@@ -713,6 +703,96 @@ class ModeConstraints:
             return KnotConstraints(eq, ineq, None, None, None, None)
         ejc, ejp, ijc, ijp = blocks
         return KnotConstraints(eq, ineq, ejp, ejc, ijp, ijc)
+
+    def evaluate_compact(
+        self,
+        prev: Tensor,
+        cur: Tensor,
+        last: Tensor,
+        layout: CompactLayout,
+        out: Tensor,
+        first: int,
+        check: bool,
+        workers: int = 1,
+    ) -> tuple[Tensor, Tensor, tuple[int, int, int, bool] | None]:
+        """``evaluate`` with the Jacobian as the declared entries only (compiled rows only).
+
+        out (M, nnz) float64, contiguous: receives each knot's entries in ``layout``'s order
+        (``solver.problem.CompactLayout``); the previous-knot entries of the first ``first``
+        knots are 0 (their previous state is data). Returns eq (M, ne), ineq (M, ni) in the
+        model's dtype and, with ``check``, the first entry written outside the layout as
+        (knot, row, variable, of the previous knot), else None.
+        """
+        if not self.compiled:
+            raise ValueError("evaluate_compact needs the compiled rows (solver.evaluation: compiled)")
+        m = cur.shape[0]
+        if tuple(out.shape) != (m, layout.col.size) or out.dtype != torch.float64 or not out.is_contiguous():
+            raise ValueError(
+                f"evaluate_compact: out must be a contiguous float64 ({m}, {layout.col.size}) tensor, "
+                f"got {out.dtype} {tuple(out.shape)}"
+            )
+        eq = torch.zeros(m, self.num_eq, dtype=torch.float64)
+        ineq = torch.zeros(m, self.num_ineq, dtype=torch.float64)
+        outside = np.full(4, -1, dtype=np.int64)
+        compact = (out.numpy(), layout.ptr, layout.col, layout.cols, int(first), bool(check), outside)
+        self._run_compiled(prev, cur, last, True, (eq, ineq, *_NO_BLOCKS), compact, workers)
+        if self.dtype != torch.float64:
+            out.copy_(out.to(self.dtype))  # the values a model of this dtype gives
+            eq, ineq = eq.to(self.dtype), ineq.to(self.dtype)
+        bad = (
+            None if outside[0] < 0 else (int(outside[0]), int(outside[1]), int(outside[2]), bool(outside[3]))
+        )
+        return eq, ineq, bad
+
+    def _run_compiled(
+        self,
+        prev: Tensor,
+        cur: Tensor,
+        last: Tensor,
+        jacobians: bool,
+        outs: tuple[Tensor, ...],
+        compact: tuple[Any, ...],
+        workers: int,
+    ) -> None:
+        """``compiled.evaluate`` over the knots, split over ``workers`` threads (the kernel
+        releases the GIL); checks the row counts against the mode's."""
+        from avo_core.task import compiled
+
+        if self._tables is None:
+            self._tables = compiled.tables_of(self)
+        m = cur.shape[0]
+        kernel: Any = compiled.evaluate  # a numba dispatcher
+        flags = last.detach().to(torch.bool).contiguous().numpy()
+        args = (kernel_array(prev), kernel_array(cur), flags, self._tables, jacobians)
+        arrays = tuple(o.numpy() for o in outs)
+        # Each thread records into its own copy of the outside-the-layout marker; the first is kept.
+        marks = [] if compact is _DENSE else [compact[-1]]
+        counts: list[tuple[int, int]] = []
+
+        def run(sl: slice) -> None:
+            extra = compact
+            if marks:
+                own = np.full(4, -1, dtype=np.int64)
+                extra = (*compact[:-1], own)
+                marks.append(own)
+            counts.append(kernel(*args, *arrays, sl.start, sl.stop, *extra))
+
+        _run_split(run, m, max(1, int(workers)))
+        if marks:
+            hits = [mk for mk in marks[1:] if mk[0] >= 0]
+            if hits:
+                marks[0][:] = min(hits, key=lambda mk: int(mk[0]))
+        rows = max(counts) if m else (self.num_eq, self.num_ineq)
+        assert tuple(rows) == (self.num_eq, self.num_ineq), (rows, self.num_eq, self.num_ineq)
+
+
+# The compact arguments of ``compiled.evaluate`` for a dense call, and the dense blocks of a
+# compact one (never indexed).
+_DENSE: tuple[Any, ...] = (
+    np.zeros((0, 0)), np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+    0, False, np.full(4, -1, dtype=np.int64),
+)  # fmt: skip
+_NO_BLOCKS = tuple(torch.zeros(1, 0, 0, dtype=torch.float64) for _ in range(4))
 
 
 class _LinkSpheres:

@@ -23,7 +23,8 @@ from torch import Tensor
 from avo_core.objects.screwdriver import Screwdriver
 from avo_core.robots import allegro
 from avo_core.robots.allegro import PLANNED_JOINTS, HandModel
-from avo_core.solver.problem import Evaluation
+from avo_core.solver.problem import CompactLayout, Evaluation
+from avo_core.solver.structured import sparsity_error
 from avo_core.task.constraints import STATE_DIM, KnotLayout, ModeConstraints, finger_q, kernel_array
 from avo_core.task.costs import trajectory_cost
 from avo_core.task.spec import SubTask, TaskSpec
@@ -165,6 +166,8 @@ class ContactTrajectoryProblem:
         self.prev_columns = tuple(range(STATE_DIM))
         # The Jacobian entries each row family writes (solver.linalg: structured).
         self.sparsity = self.constraints.sparsity()
+        # The compiled rows can write the Jacobian's declared entries only (evaluate_compact).
+        self.compact_jacobians = self.constraints.compiled
         self._cost_weights: np.ndarray | None = None  # the compiled cost's weights
 
     # ---------------------------------------------------------------- protocol
@@ -174,24 +177,13 @@ class ContactTrajectoryProblem:
         b, t, nv = self.batch_size, self.horizon, self.knot_dim
         _check_tensor(x, (b, None, t, nv), "x (B, N, T, nv)", self.dtype)
         n = x.shape[1]
-        prev = torch.cat(
-            [self.start_state[:, None, None, :].expand(b, n, 1, STATE_DIM), x[:, :, :-1, :STATE_DIM]], dim=2
-        )
-        last = self._last.expand(b, n, t)
         # Knots are evaluated knot-major (rows ordered t, b, n): the solver wants the Jacobian
         # blocks as (T, B*N, ...), and copies these permuted views contiguously.
-        kc = self.constraints.evaluate(
-            prev.permute(2, 0, 1, 3).reshape(-1, STATE_DIM),
-            x.permute(2, 0, 1, 3).reshape(-1, nv),
-            last.permute(2, 0, 1).reshape(-1),
-            jacobians=jacobians,
-            workers=(self._threads or torch.get_num_threads()) if b * n >= self._split_min else 1,
-        )
+        prev, cur, last = self._knots(x)
+        kc = self.constraints.evaluate(prev, cur, last, jacobians=jacobians, workers=self._workers(b * n))
 
         def bnt(v: Tensor) -> Tensor:
-            """(T*B*N, ...) knot-major -> a (B, N, T, ...) view."""
-            u = v.view(t, b, n, *v.shape[1:])
-            return u.permute(1, 2, 0, *range(3, u.dim()))
+            return _bnt(v, t, b, n)
 
         if self.constraints.compiled:
             cost, grad = self._compiled_cost(x)
@@ -224,6 +216,65 @@ class ContactTrajectoryProblem:
             ineq_jac_prev=ijp,
             ineq_jac_cur=bnt(kc.ineq_jac_cur),
         )
+
+    def evaluate_compact(
+        self, x: Tensor, layout: CompactLayout, out: Tensor, check: bool = False
+    ) -> Evaluation:
+        """``evaluate`` with the Jacobian as its declared entries only (``solver.problem``'s
+        optional ``evaluate_compact``): out (T, B*N, nnz) float64 receives them, knot-major,
+        and is the Evaluation's jac_values. With check, an entry outside the layout raises
+        SparsityError naming its family, knot and column."""
+        b, t, nv = self.batch_size, self.horizon, self.knot_dim
+        _check_tensor(x, (b, None, t, nv), "x (B, N, T, nv)", self.dtype)
+        n = x.shape[1]
+        prev, cur, last = self._knots(x)
+        eq, ineq, bad = self.constraints.evaluate_compact(
+            prev,
+            cur,
+            last,
+            layout,
+            out.view(t * b * n, -1),
+            first=b * n,
+            check=check,
+            workers=self._workers(b * n),
+        )
+        if bad is not None:
+            k, row, var, of_prev = bad
+            j = k % (b * n)
+            raise sparsity_error(
+                (self.eq_names, self.ineq_names), self.num_eq, row, k // (b * n), of_prev, var, j // n, j % n
+            )
+        cost, grad = self._compiled_cost(x)
+        return Evaluation(
+            cost=cost,
+            cost_grad=grad,
+            eq=_bnt(eq, t, b, n),
+            eq_jac_prev=None,
+            eq_jac_cur=None,
+            ineq=_bnt(ineq, t, b, n),
+            ineq_jac_prev=None,
+            ineq_jac_cur=None,
+            jac_values=out,
+        )
+
+    def _knots(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The knots of x (B, N, T, nv), knot-major (rows ordered t, b, n): previous states
+        (T*B*N, 15), knot vectors (T*B*N, nv) and the last-knot flags (T*B*N,)."""
+        b, t, nv = self.batch_size, self.horizon, self.knot_dim
+        n = x.shape[1]
+        prev = torch.cat(
+            [self.start_state[:, None, None, :].expand(b, n, 1, STATE_DIM), x[:, :, :-1, :STATE_DIM]], dim=2
+        )
+        last = self._last.expand(b, n, t)
+        return (
+            prev.permute(2, 0, 1, 3).reshape(-1, STATE_DIM),
+            x.permute(2, 0, 1, 3).reshape(-1, nv),
+            last.permute(2, 0, 1).reshape(-1),
+        )
+
+    def _workers(self, particles: int) -> int:
+        """Threads the compiled rows split the knots over: the linear algebra's rule."""
+        return (self._threads or torch.get_num_threads()) if particles >= self._split_min else 1
 
     def _compiled_cost(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``trajectory_cost`` by ``avo_core.task.compiled`` (float64 inside)."""
@@ -334,6 +385,12 @@ class ContactTrajectoryProblem:
     def finger_joints(self, finger: str) -> slice:
         """Slice of a planned finger's joints in the 12 planned joints / the knot's q."""
         return finger_q(self.mode.fingers.index(finger))
+
+
+def _bnt(v: Tensor, t: int, b: int, n: int) -> Tensor:
+    """(T*B*N, ...) knot-major -> a (B, N, T, ...) view."""
+    u = v.view(t, b, n, *v.shape[1:])
+    return u.permute(1, 2, 0, *range(3, u.dim()))
 
 
 def make_problem(

@@ -22,9 +22,15 @@ from avo_core.solver.banded import (
     project,
     project_solve,
 )
-from avo_core.solver.csvto import CSVTO, make_generators
+from avo_core.solver.csvto import CSVTO, NonFiniteError, make_generators
 from avo_core.solver.problem import Sparsity
-from avo_core.solver.structured import SparsityError, factor_structured, plan_pattern
+from avo_core.solver.structured import (
+    CompactJacobian,
+    SparsityError,
+    compact_of,
+    factor_structured,
+    plan_pattern,
+)
 from avo_core.solver.toys import ChainQP, CircleProblem
 from avo_core.task import make_problem, planner_state, task_from_dict
 
@@ -89,7 +95,8 @@ def _jacobian(solver: CSVTO, problem, x: torch.Tensor, held: torch.Tensor | None
     solver._prev_columns = torch.tensor(problem.prev_columns)
     solver._sparsity = problem.sparsity
     solver._eval_s = solver._extra_s = 0.0
-    ev = solver._evaluate(problem, x, jacobians=True, extra_costs=())
+    solver._compact = None  # the dense blocks (the compact form: test_compact_*)
+    ev = solver._evaluate(problem, x, jacobians=True, extra_costs=(), ws=Workspace())
     z = torch.sqrt(2.0 * ev.ineq.abs()).clamp(max=solver.slack_clamp)
     return solver._jacobian(ev, z, problem.num_eq, Workspace(), held)
 
@@ -273,8 +280,97 @@ def test_a_missed_entry_names_family_knot_and_column() -> None:
     jl = problem.ineq_names.index("joint_limits") + problem.num_eq
     prev[jl] = False
     problem.sparsity = Sparsity(cur=cur, prev=prev)
-    with pytest.raises(SparsityError, match=r"family 'joint_limits' .* at knot 1 writes d/d x_\{t-1\}\[0\]"):
-        _solver("dense").solve(problem, 1, x0=_particles(problem, n=2))
+    for linalg in ("dense", "structured"):  # the dense blocks' check, and the compact evaluation's
+        with pytest.raises(
+            SparsityError, match=r"family 'joint_limits' .* at knot 1 writes d/d x_\{t-1\}\[0\]"
+        ):
+            _solver(linalg).solve(problem, 1, x0=_particles(problem, n=2))
+
+
+def _compact(problem, x: torch.Tensor, check: bool = True):
+    """problem.evaluate_compact of x in the layout the solver plans, and that Pattern."""
+    pattern = plan_pattern(
+        problem.sparsity,
+        torch.tensor(problem.prev_columns),
+        problem.knot_dim,
+        problem.num_eq + problem.num_ineq,
+    )
+    B, N, T = x.shape[:3]
+    out = torch.full((T, B * N, pattern.nnz), float("nan"), dtype=F64)
+    return problem.evaluate_compact(x, pattern.layout, out, check=check), pattern
+
+
+@pytest.mark.parametrize("bits", ALL_MODES, ids=lambda b: "".join(map(str, b)))
+def test_compact_evaluation_holds_the_dense_blocks_declared_entries(bits) -> None:
+    problem = _problem(bits)
+    assert problem.compact_jacobians
+    x = _particles(problem)
+    ev, pattern = _compact(problem, x)
+    dense = _jacobian(_solver("structured"), problem, x)
+    want = compact_of(dense, pattern)
+    assert torch.equal(ev.jac_values, want.values)  # the same bits, knot 0's previous entries 0
+    # ...and nothing else: every nonzero of the dense blocks is a declared entry
+    assert float(want.values.abs().sum()) == pytest.approx(float(dense.joint.abs().sum()), rel=1e-13)
+    ref = problem.evaluate(x)
+    for field in ("cost", "cost_grad", "eq", "ineq"):
+        assert torch.equal(getattr(ev, field), getattr(ref, field)), field
+    assert ev.eq_jac_cur is None and ev.ineq_jac_prev is None
+    # a float32 problem's entries are its dense blocks' float32 values
+    p32 = make_problem(TASK, problem.subtask.name, problem.start_state.float(), CFG, horizon=4)
+    e32, _ = _compact(p32, x.float())
+    assert torch.equal(
+        e32.jac_values, compact_of(_jacobian(_solver("structured"), p32, x.float()), pattern).values
+    )
+
+
+def test_compact_jacobians_give_the_dense_blocks_solve_bit_for_bit(monkeypatch) -> None:
+    """Resampling, held variables and the particles split over two threads, compact or not."""
+    problem = _problem((1, 1, 1), b=3)
+    s = _solver("structured", linalg_threads={"count": 2, "min_particles": 1}, step_size=1.0)
+    x0 = _particles(problem, n=3)
+    drops = []
+    real = CompactJacobian.drop_columns
+    monkeypatch.setattr(CompactJacobian, "drop_columns", lambda self, *a: drops.append(1) or real(self, *a))
+    a = s.solve(problem, 5, x0=x0, resample=True)
+    assert drops, "no variable was held at a bound: the test does not reach drop_columns"
+    problem.compact_jacobians = False
+    b = s.solve(problem, 5, x0=x0, resample=True)
+    assert torch.equal(a.particles, b.particles) and torch.equal(a.slacks, b.slacks)
+
+
+def test_a_non_finite_compact_entry_names_family_knot_and_variable(monkeypatch) -> None:
+    problem = _problem((1, 1, 1), b=1)
+    rolling = problem.eq_names.index("rolling")
+    real = problem.evaluate_compact
+
+    def poisoned(x, layout, out, check=False):
+        ev = real(x, layout, out, check)
+        out[2, 1, int(layout.ptr[rolling]) + 1] = float("nan")  # knot 2, particle 1
+        return ev
+
+    monkeypatch.setattr(problem, "evaluate_compact", poisoned)
+    with pytest.raises(
+        NonFiniteError,
+        match=rf"equality constraint 'rolling' at knot 2 with respect to its own knot \(variable \d+; "
+        rf"problem 0, particle 1, row {rolling}\)",
+    ):
+        _solver("structured").solve(problem, 1, x0=_particles(problem, n=2))
+
+
+def test_compact_evaluation_refuses_a_wrong_buffer_and_the_torch_rows() -> None:
+    problem = _problem((1, 1, 1), b=1)
+    x = _particles(problem, n=2)
+    _, pattern = _compact(problem, x)
+    with pytest.raises(
+        ValueError, match=r"out must be a contiguous float64 \(8, \d+\) tensor, got torch.float32"
+    ):
+        problem.evaluate_compact(x, pattern.layout, torch.empty(4, 2, pattern.nnz))
+    slow = make_problem(
+        TASK, "m111", problem.start_state, load_config(None, {"solver": {"evaluation": "torch"}})
+    )
+    assert not slow.compact_jacobians
+    with pytest.raises(ValueError, match="evaluate_compact needs the compiled rows"):
+        slow.evaluate_compact(x, pattern.layout, torch.empty(4, 2, pattern.nnz, dtype=F64))
 
 
 def test_bad_linalg_setting_is_refused() -> None:
