@@ -215,7 +215,7 @@ class CSVTO:
         self._pattern: tuple[tuple[int, ...] | None, Pattern] | None = None  # by coupled columns
         # The structured path on the CPU reads the Jacobian's declared entries only: a problem
         # that can write just those (compact_jacobians) is asked for them (solver.problem).
-        self._compact: Pattern | None = None
+        self._compact = None
         if (
             self.linalg == "structured"
             and self.device.type == "cpu"
