@@ -202,26 +202,24 @@ def jvp(vals, ptr, col, cols, x, out, j0, j1):  # type: ignore[no-untyped-def]
     m = ptr.shape[0] - 1
     nv = x.shape[2]
     K = x.shape[3]
+    # Plain indexing in the loops: a slice taken per entry costs more than the entry's product.
     for j in range(j0, j1):
         for t in range(T):
-            v = vals[t, j]
             for r in range(m):
-                o = out[t, j, r]
                 for c in range(K):
-                    o[c] = 0.0
+                    out[t, j, r, c] = 0.0
                 for e in range(ptr[r], ptr[r + 1]):
-                    ve = v[e]
-                    if ve == 0.0:
+                    v = vals[t, j, e]
+                    if v == 0.0:
                         continue
                     a = col[e]
                     if a < nv:
-                        xa = x[t, j, a]
                         for c in range(K):
-                            o[c] += ve * xa[c]
+                            out[t, j, r, c] += v * x[t, j, a, c]
                     elif t > 0:
-                        xa = x[t - 1, j, cols[a - nv]]
+                        ca = cols[a - nv]
                         for c in range(K):
-                            o[c] += ve * xa[c]
+                            out[t, j, r, c] += v * x[t - 1, j, ca, c]
 
 
 @_jit
@@ -237,22 +235,19 @@ def vjp(vals, ptr, col, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
                 for c in range(K):
                     out[t, j, i, c] = 0.0
         for t in range(T):
-            v = vals[t, j]
             for r in range(m):
-                w = wt[t, j, r]
                 for e in range(ptr[r], ptr[r + 1]):
-                    ve = v[e]
-                    if ve == 0.0:
+                    v = vals[t, j, e]
+                    if v == 0.0:
                         continue
                     a = col[e]
                     if a < nv:
-                        o = out[t, j, a]
                         for c in range(K):
-                            o[c] += ve * w[c]
+                            out[t, j, a, c] += v * wt[t, j, r, c]
                     elif t > 0:
-                        o = out[t - 1, j, cols[a - nv]]
+                        ca = cols[a - nv]
                         for c in range(K):
-                            o[c] += ve * w[c]
+                            out[t - 1, j, ca, c] += v * wt[t, j, r, c]
 
 
 @_jit
