@@ -7,7 +7,8 @@ the planner's float64 problem and linear algebra), solved on one thread. Each pa
 timed in thread CPU time (``time.thread_time``), not wall time: on a machine shared with
 other jobs the CPU time of the solve's own thread is what the code costs, the wall time is
 mostly waiting for a core. Parts: evaluate (the problem and the checks), jacobian (the
-knot-major copy), factor (all of forming and factorising A, with its parts gram, the
+knot-major copy of the dense blocks; structured: the compact Jacobian, with no copy, and the
+dropping of held columns), factor (all of forming and factorising A, with its parts gram, the
 Cholesky knot loop: dense, the block Cholesky of A; structured, the compiled factorisation of
 K = I + J^T D^-1 J, its blocks included), solve (the applications of A^{-1}, structured: of K^{-1}),
 jvp / vjp (the products with dC), and total. Prints JSON:

@@ -214,11 +214,12 @@ class CSVTO:
         self._sparsity = getattr(problem, "sparsity", None)
         self._pattern: tuple[tuple[int, ...] | None, Pattern] | None = None  # by coupled columns
         # The structured path on the CPU reads the Jacobian's declared entries only: a problem
-        # that can write just those (compact_jacobians) is asked for them (solver.problem).
+        # that can write just those (compact_jacobians, in float64) is asked for them (solver.problem).
         self._compact = None
         if (
             self.linalg == "structured"
             and self.device.type == "cpu"
+            and self.ldtype == torch.float64
             and getattr(problem, "compact_jacobians", False)
             and self._sparsity is not None
             and self._prev_columns is not None
