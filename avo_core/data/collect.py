@@ -34,7 +34,9 @@ import importlib.metadata
 import math
 import os
 import platform
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
@@ -610,11 +612,18 @@ def _run_ray(plan: CollectionPlan, make_env: EnvFactory, driver: _Driver, addres
         ) from None
     started = False
     if not ray.is_initialized():
+        # ray.init replaces the process's SIGTERM handler with one that exits at once (status
+        # 15, no message); the caller's (the CLI turns SIGTERM into an interrupt, which keeps the
+        # complete shards and says so) is put back.
+        main = threading.current_thread() is threading.main_thread()
+        handler = signal.getsignal(signal.SIGTERM) if main else None
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
             ray.init(include_dashboard=False, log_to_driver=False)
         started = True
+        if handler is not None and signal.getsignal(signal.SIGTERM) is not handler:
+            signal.signal(signal.SIGTERM, handler)
     try:
         ccfg = plan.cfg["value"]["collect"]["execution"]
         task = ray.remote(num_cpus=float(ccfg["ray_num_cpus"]), max_retries=int(ccfg["ray_max_retries"]))(
