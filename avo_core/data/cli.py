@@ -1,8 +1,11 @@
-"""``avo train``: fit a value-function ensemble to a collected dataset (no simulator needed).
+"""``avo train``: fit a value-function ensemble to a collected dataset (no simulator needed);
+``avo learning-curve``: how its validation error falls with the number of training trials.
 
 ``avo train --data DIR --mode turn --out runs/turn.pt --seed 0`` writes the checkpoint,
 ``runs/turn.curve.png`` (learning curves) and ``runs/turn.json`` (losses, dataset, command).
-Imports here stay light so ``avo --help`` does not load torch.
+``avo learning-curve --data DIR --mode regrasp --out runs/regrasp_curve.json`` writes the JSON
+and a PNG beside it (``avo_core.value.curve``). Imports here stay light so ``avo --help`` does
+not load torch.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ _FLAGS = {
     "params": "--params",
     "members": "--members",
     "out": "--out",
+    "sizes": "--sizes",
+    "val_trials": "--val-trials",
 }
 
 
@@ -93,8 +98,100 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _curve(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from avo_core.cli import fail
+    from avo_core.config import ConfigError, load_config
+    from avo_core.data.collect import check_dataset_config
+    from avo_core.data.dataset import DatasetError, load_subtask, read_manifest
+    from avo_core.value.curve import learning_curve, plot_curve
+    from avo_core.value.train import TrainingError
+
+    out = Path(args.out)
+    if out.suffix != ".json":
+        return fail(
+            "learning-curve", f"--out must name a .json file (the PNG goes beside it), got {args.out}"
+        )
+    if args.members is not None and args.members < 1:
+        return fail("learning-curve", f"--members must be >= 1, got {args.members}")
+    try:
+        cfg = load_config(args.params)
+    except ConfigError as exc:
+        return fail("learning-curve", f"--params: {exc}")
+    if args.mode not in cfg["value"]["modes"]:
+        return fail(
+            "learning-curve",
+            f"--mode: unknown mode '{args.mode}'; configured: {', '.join(cfg['value']['modes'])}",
+        )
+    try:
+        manifest = read_manifest(args.data)
+        hashes = check_dataset_config(cfg, manifest, args.data, args.allow_config_mismatch)
+        traj = load_subtask(args.data, args.mode, rho_max=float(cfg["value"]["rho_max"]))
+        record = learning_curve(
+            cfg,
+            args.mode,
+            traj,
+            args.sizes,
+            args.val_trials,
+            epochs=args.epochs,
+            seed=args.seed,
+            num_members=args.members,
+            progress=not args.no_progress,
+        )
+    except TrainingError as exc:
+        flag = _FLAGS.get(exc.field or "", "")
+        return fail("learning-curve", f"{flag + ': ' if flag else ''}{exc}")
+    except (DatasetError, ValueError, OSError) as exc:
+        return fail("learning-curve", str(exc))
+    except KeyboardInterrupt:
+        print("\navo learning-curve: interrupted; nothing written", file=sys.stderr)
+        return 130
+    record = {"dataset": str(args.data), **hashes, **record}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
+    png = plot_curve(record, out.with_suffix(".png"))
+    for p in record["points"]:
+        print(
+            f"avo learning-curve: {args.mode}: {p['trials']} trials ({p['train_samples']} states): "
+            f"validation R^2 {p['r2']:.3f}, MSE {p['mse']:.4g} (Var(rho) {record['val_rho_variance']:.4g})"
+        )
+    print(f"avo learning-curve: wrote {out}, {png}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``avo train``."""
+    """Add ``avo train`` and ``avo learning-curve``."""
+    c = sub.add_parser(
+        "learning-curve",
+        help="validation MSE and R^2 of a value-function mode against the number of training trials",
+        description="One validation set drawn once (seeded) from the dataset's usable trials; training sets "
+        "of the given sizes, the first trials of the rest in seed order; a fresh ensemble per size with the "
+        "value settings. Writes FILE (.json) and the PNG beside it. Format: avo_core/value/curve.py.",
+    )
+    c.add_argument("--data", required=True, metavar="DIR", help="dataset directory (avo collect --out)")
+    c.add_argument("--mode", required=True, help="sub-task mode of value.modes (regrasp, turn)")
+    c.add_argument(
+        "--out", required=True, metavar="FILE", help="the curve's JSON (.json); the PNG goes beside it"
+    )
+    c.add_argument(
+        "--sizes", type=int, nargs="+", default=[1000, 2000, 5000, 10000], help="training trials per point"
+    )
+    c.add_argument("--val-trials", type=int, default=500, help="validation trials (default 500)")
+    c.add_argument("--epochs", type=int, default=None, help="epochs (default value.train.epochs)")
+    c.add_argument(
+        "--seed", type=int, default=0, help="seed of the validation draw, initialisation and batches"
+    )
+    c.add_argument("--members", type=int, default=None, help="ensemble size M (default value.num_members)")
+    c.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.add_argument(
+        "--allow-config-mismatch",
+        action="store_true",
+        help="use a dataset collected under other trial settings (its config hash differs)",
+    )
+    c.set_defaults(func=_curve)
     p = sub.add_parser(
         "train",
         help="train a value-function ensemble (one sub-task mode) on a dataset made by `avo collect`",

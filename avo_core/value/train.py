@@ -137,11 +137,8 @@ def train_ensemble(
     epochs = int(tcfg["epochs"]) if epochs is None else int(epochs)
     if epochs < 1:
         raise TrainingError(f"the number of epochs must be >= 1, got {epochs}", "epochs")
-    if bool(tcfg["require_pregrasp_ok"]):
-        traj = traj.select(traj.pregrasp_ok)
+    traj, held_out = usable_trajectories(cfg, traj)
     first, count = int(tcfg["holdout_seeds"]["first"]), int(tcfg["holdout_seeds"]["count"])
-    held_out = (traj.seeds >= first) & (traj.seeds < first + count)
-    traj = traj.select(~held_out)
     gen = torch.Generator().manual_seed(int(seed))
     train_idx, val_idx = split_by_trajectory(len(traj), float(tcfg["val_fraction"]), gen)
 
@@ -154,8 +151,19 @@ def train_ensemble(
     finally:
         torch.set_num_threads(previous)
     result.extra["held_out_seeds"] = [first, first + count]
-    result.extra["held_out_trials"] = int(held_out.sum())
+    result.extra["held_out_trials"] = held_out
     return result
+
+
+def usable_trajectories(cfg: Mapping[str, Any], traj: SubtaskTrajectories) -> tuple[SubtaskTrajectories, int]:
+    """The trajectories training may use, and how many evaluation-seed trials were left out:
+    not a seed of ``value.train.holdout_seeds`` and, with ``require_pregrasp_ok``, a stable grasp."""
+    tcfg = cfg["value"]["train"]
+    if bool(tcfg["require_pregrasp_ok"]):
+        traj = traj.select(traj.pregrasp_ok)
+    first, count = int(tcfg["holdout_seeds"]["first"]), int(tcfg["holdout_seeds"]["count"])
+    held_out = (traj.seeds >= first) & (traj.seeds < first + count)
+    return traj.select(~held_out), int(held_out.sum())
 
 
 def _fit(
