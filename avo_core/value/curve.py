@@ -61,11 +61,11 @@ def learning_curve(
         raise TrainingError(f"unknown mode '{mode}'; configured modes: {', '.join(vcfg['modes'])}", "mode")
     sizes = [int(n) for n in sizes]
     if not sizes or any(n < 1 for n in sizes) or sizes != sorted(set(sizes)):
-        raise TrainingError(f"--sizes must be positive and ascending, got {sizes}", "sizes")
+        raise TrainingError(f"training sizes must be positive and ascending, got {sizes}", "sizes")
     usable, held_out = usable_trajectories(cfg, traj)
     if val_trials < 1 or val_trials >= len(usable):
         raise TrainingError(
-            f"--val-trials {val_trials}: the dataset has {len(usable)} usable trials of '{mode}' "
+            f"{val_trials} validation trials: the dataset has {len(usable)} usable trials of '{mode}' "
             "(outside the evaluation's seeds); the validation set needs at least 1 and must leave "
             "some to train on",
             "val_trials",
@@ -77,7 +77,7 @@ def learning_curve(
     rest = rest[np.argsort(usable.seeds[rest], kind="stable")]  # growing sets: in seed order
     if sizes[-1] > rest.size:
         raise TrainingError(
-            f"--sizes {sizes[-1]}: the dataset has {rest.size} usable trials of '{mode}' besides the "
+            f"training size {sizes[-1]}: the dataset has {rest.size} usable trials of '{mode}' besides the "
             f"{val_trials} of the validation set; collect more or give smaller sizes",
             "sizes",
         )

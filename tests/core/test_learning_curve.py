@@ -39,12 +39,12 @@ def test_more_trials_predict_better_on_the_same_validation_set():
 def test_sizes_beyond_the_data_and_bad_validation_sets_are_refused():
     traj = learnable(30)
     with pytest.raises(
-        TrainingError, match=r"--sizes 50: the dataset has 17 usable trials of 'turn' besides the 10"
+        TrainingError, match=r"training size 50: the dataset has 17 usable trials of 'turn' besides the 10"
     ):
         learning_curve(CFG, "turn", traj, [5, 50], val_trials=10, epochs=1)
-    with pytest.raises(TrainingError, match=r"--val-trials 27: the dataset has 27 usable trials"):
+    with pytest.raises(TrainingError, match=r"27 validation trials: the dataset has 27 usable trials"):
         learning_curve(CFG, "turn", traj, [5], val_trials=27, epochs=1)
-    with pytest.raises(TrainingError, match=r"--sizes must be positive and ascending, got \[10, 5\]"):
+    with pytest.raises(TrainingError, match=r"training sizes must be positive and ascending, got \[10, 5\]"):
         learning_curve(CFG, "turn", traj, [10, 5], val_trials=5, epochs=1)
 
 
@@ -67,4 +67,6 @@ def test_avo_learning_curve_writes_the_json_and_the_plot(tmp_path, capsys):
     assert main([*argv[:5], "--out", str(tmp_path / "c.png")]) == 2
     assert "--out must name a .json file" in capsys.readouterr().err
     assert main([*argv[:7], "--sizes", "100", "--val-trials", "15", "--epochs", "1"]) == 2
-    assert "--sizes: --sizes 100: the dataset has 42 usable trials of 'regrasp'" in capsys.readouterr().err
+    assert (
+        "--sizes: training size 100: the dataset has 42 usable trials of 'regrasp'" in capsys.readouterr().err
+    )
