@@ -19,26 +19,46 @@ def _launch(args: argparse.Namespace) -> int:
 
 def _guard(fn):  # noqa: ANN001, ANN202 - a small decorator for the tool commands
     def run(args: argparse.Namespace) -> int:
-        from avo_core.config import ConfigError
-        from avo_ros.tools import Interrupted, ToolError, UsageError
-
         name = f"avo {args.command} {getattr(args, f'{args.command}_command', '')}".rstrip()
-        try:
-            return fn(args)
-        except ConfigError as exc:
-            print(f"{name}: --params: {exc}", file=sys.stderr)
-            return 2
-        except UsageError as exc:
-            print(f"{name}: {exc}", file=sys.stderr)
-            return 2
-        except ToolError as exc:
-            print(f"{name}: {exc}", file=sys.stderr)
-            return 1
-        except Interrupted:
-            print(f"{name}: interrupted", file=sys.stderr)
-            return 130
+        code = _run_guarded(fn, args, name)
+        _exit_if_teardown_hung(code)
+        return code
 
     return run
+
+
+def _exit_if_teardown_hung(code: int) -> None:
+    """End the process now with ``code`` when a tool's ROS clean-up hung (``tools.teardown_hung``):
+    the interpreter's exit would wait on the stuck DDS thread again."""
+    import os
+
+    from avo_ros.tools import teardown_hung
+
+    if teardown_hung.is_set():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
+def _run_guarded(fn, args: argparse.Namespace, name: str) -> int:  # noqa: ANN001
+    """fn(args), its errors as one line and an exit status."""
+    from avo_core.config import ConfigError
+    from avo_ros.tools import Interrupted, ToolError, UsageError
+
+    try:
+        return int(fn(args))
+    except ConfigError as exc:
+        print(f"{name}: --params: {exc}", file=sys.stderr)
+        return 2
+    except UsageError as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 2
+    except ToolError as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 1
+    except Interrupted:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
 
 
 def _config(args: argparse.Namespace) -> dict:

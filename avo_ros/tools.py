@@ -109,13 +109,40 @@ def tool(name: str) -> Iterator[Tool]:
             raise
         raise Interrupted from None  # a failure caused by the stop
     finally:
+        _teardown(executor, node, context)
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+# How long a tool's ROS clean-up may take before the tool stops waiting for it. Once in a suite
+# run a stopped ``topic hz`` hung in the DDS participant's destruction (rclpy's destroy_node, in
+# Fast DDS) for over 30 s, its output already printed and nothing left to do.
+TEARDOWN_TIMEOUT_S = 5.0
+# Set when a clean-up did not finish in time: the command then ends the process at once with its
+# exit status (``avo_ros.commands``), because the interpreter's own exit would wait on it again.
+teardown_hung = threading.Event()
+
+
+def _teardown(executor: SingleThreadedExecutor | None, node: Node | None, context: Context) -> None:
+    """Shut the executor down, destroy the node and the context, on a thread of its own that the
+    caller waits for up to TEARDOWN_TIMEOUT_S; past that, say so and mark ``teardown_hung``."""
+
+    def work() -> None:
         if executor is not None:
             executor.shutdown(timeout_sec=0.5)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
-        for s, h in previous.items():
-            signal.signal(s, h)
+
+    worker = threading.Thread(target=work, name="avo-tool-teardown", daemon=True)
+    worker.start()
+    worker.join(TEARDOWN_TIMEOUT_S)
+    if worker.is_alive():
+        teardown_hung.set()
+        print(
+            f"(the ROS clean-up did not finish within {TEARDOWN_TIMEOUT_S:g} s; not waiting for it)",
+            file=sys.stderr,
+        )
 
 
 def import_message(type_name: str) -> type:
