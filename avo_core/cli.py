@@ -73,6 +73,13 @@ def fail(command: str, message: str, code: int = 2) -> int:
     return code
 
 
+def fail_naming_flag(command: str, exc: Exception, flags: dict[str, str]) -> int:
+    """``fail`` with exc's message, after the flag of the setting it names (``exc.field``, a key
+    of flags: setting -> flag) when it names one."""
+    flag = flags.get(getattr(exc, "field", None) or "", "")
+    return fail(command, f"{flag + ': ' if flag else ''}{exc}")
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0 (argparse names the flag when it is not)."""
     value = _number(text)

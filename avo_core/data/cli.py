@@ -27,7 +27,7 @@ _FLAGS = {
 
 
 def _train(args: argparse.Namespace) -> int:
-    from avo_core.cli import fail
+    from avo_core.cli import fail, fail_naming_flag
     from avo_core.config import ConfigError, load_config
     from avo_core.data.dataset import DatasetError
     from avo_core.value.train import TrainingError, companion_paths, train_from_dataset
@@ -78,8 +78,7 @@ def _train(args: argparse.Namespace) -> int:
             command=command,
         )
     except TrainingError as exc:
-        flag = _FLAGS.get(exc.field or "", "")
-        return fail("train", f"{flag + ': ' if flag else ''}{exc}")
+        return fail_naming_flag("train", exc, _FLAGS)
     except (DatasetError, ValueError, OSError) as exc:
         return fail("train", str(exc))
     except KeyboardInterrupt:
@@ -102,7 +101,7 @@ def _curve(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from avo_core.cli import fail
+    from avo_core.cli import fail, fail_naming_flag
     from avo_core.config import ConfigError, load_config
     from avo_core.data.collect import check_dataset_config
     from avo_core.data.dataset import DatasetError, load_subtask, read_manifest
@@ -141,8 +140,7 @@ def _curve(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
     except TrainingError as exc:
-        flag = _FLAGS.get(exc.field or "", "")
-        return fail("learning-curve", f"{flag + ': ' if flag else ''}{exc}")
+        return fail_naming_flag("learning-curve", exc, _FLAGS)
     except (DatasetError, ValueError, OSError) as exc:
         return fail("learning-curve", str(exc))
     except KeyboardInterrupt:

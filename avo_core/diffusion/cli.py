@@ -15,7 +15,7 @@ _FLAGS = {"mode": "--mode", "epochs": "--epochs", "data": "--data", "out": "--ou
 
 
 def _train(args: argparse.Namespace) -> int:
-    from avo_core.cli import fail
+    from avo_core.cli import fail, fail_naming_flag
     from avo_core.config import ConfigError, load_config
     from avo_core.data.dataset import DatasetError
     from avo_core.diffusion.train import DiffusionTrainingError, record_path, train_from_dataset
@@ -49,8 +49,7 @@ def _train(args: argparse.Namespace) -> int:
             command=shlex.join(parts),
         )
     except DiffusionTrainingError as exc:
-        flag = _FLAGS.get(exc.field or "", "")
-        return fail("train-diffusion", f"{flag + ': ' if flag else ''}{exc}")
+        return fail_naming_flag("train-diffusion", exc, _FLAGS)
     except (DatasetError, ValueError, OSError) as exc:
         return fail("train-diffusion", str(exc))
     except KeyboardInterrupt:
