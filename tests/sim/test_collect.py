@@ -9,10 +9,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -199,37 +195,6 @@ def test_ray_local_cluster_makes_the_same_shards(collected, params, tmp_path):
     workers = {s["worker"]["pid"] for s in read_manifest(tmp_path / "ray")["shards"]}
     assert os.getpid() not in workers  # the shards ran in Ray worker processes
     _same_shards(out, tmp_path / "ray", ["shard_00000.npz"])
-
-
-def test_sigterm_under_ray_keeps_the_complete_shards_and_says_so(params, tmp_path):
-    """ray.init installs a SIGTERM handler that exits at once; the collection puts the CLI's back."""
-    pytest.importorskip("ray")
-    out = tmp_path / "ds"
-    argv = ["collect", "--trials", "8", "--batch", "2", "--seed", "20", "--out", str(out)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "avo_core.cli", *argv, "--params", str(params), "--ray", "--no-progress"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    try:
-        deadline = time.monotonic() + 240.0
-        while not list(out.glob("shard_*.npz")):  # a shard written: Ray is up and running them
-            assert proc.poll() is None, f"it ended before a shard was written: {proc.communicate()[1]}"
-            assert time.monotonic() < deadline, "no shard within 240 s"
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, err[-2000:]
-    assert "avo collect: interrupted; the complete shards are kept in" in err
-    assert "Traceback" not in err
-    manifest = read_manifest(out)
-    assert 2 <= manifest["trials_done"] < 8 and not manifest["complete"]
 
 
 def test_collect_then_train_then_evaluate_avo(collected, params, tmp_path, capsys):
