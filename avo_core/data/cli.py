@@ -159,6 +159,22 @@ def _curve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_args(parser: argparse.ArgumentParser, out_help: str, seed_help: str, mismatch_help: str) -> None:
+    """The arguments ``avo train`` and ``avo learning-curve`` share: the dataset, the mode, the output,
+    the ensemble's sizes and training settings."""
+    parser.add_argument("--data", required=True, metavar="DIR", help="dataset directory (avo collect --out)")
+    parser.add_argument("--mode", required=True, help="sub-task mode of value.modes (regrasp, turn)")
+    parser.add_argument("--out", required=True, metavar="FILE", help=out_help)
+    parser.add_argument("--epochs", type=int, default=None, help="epochs (default value.train.epochs)")
+    parser.add_argument("--seed", type=int, default=0, help=seed_help)
+    parser.add_argument(
+        "--members", type=int, default=None, help="ensemble size M (default value.num_members)"
+    )
+    parser.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--allow-config-mismatch", action="store_true", help=mismatch_help)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``avo train`` and ``avo learning-curve``."""
     c = sub.add_parser(
@@ -168,27 +184,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         "of the given sizes, the first trials of the rest in seed order; a fresh ensemble per size with the "
         "value settings. Writes FILE (.json) and the PNG beside it. Format: avo_core/value/curve.py.",
     )
-    c.add_argument("--data", required=True, metavar="DIR", help="dataset directory (avo collect --out)")
-    c.add_argument("--mode", required=True, help="sub-task mode of value.modes (regrasp, turn)")
-    c.add_argument(
-        "--out", required=True, metavar="FILE", help="the curve's JSON (.json); the PNG goes beside it"
+    _dataset_args(
+        c,
+        out_help="the curve's JSON (.json); the PNG goes beside it",
+        seed_help="seed of the validation draw, initialisation and batches",
+        mismatch_help="use a dataset collected under other trial settings (its config hash differs)",
     )
     c.add_argument(
         "--sizes", type=int, nargs="+", default=[1000, 2000, 5000, 10000], help="training trials per point"
     )
     c.add_argument("--val-trials", type=int, default=500, help="validation trials (default 500)")
-    c.add_argument("--epochs", type=int, default=None, help="epochs (default value.train.epochs)")
-    c.add_argument(
-        "--seed", type=int, default=0, help="seed of the validation draw, initialisation and batches"
-    )
-    c.add_argument("--members", type=int, default=None, help="ensemble size M (default value.num_members)")
-    c.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
-    c.add_argument("--no-progress", action="store_true", help="no progress bar")
-    c.add_argument(
-        "--allow-config-mismatch",
-        action="store_true",
-        help="use a dataset collected under other trial settings (its config hash differs)",
-    )
     c.set_defaults(func=_curve)
     p = sub.add_parser(
         "train",
@@ -197,18 +202,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the turn); target: the trial's rho. Split train/validation by trajectory; each member keeps its "
         "best-validation epoch. Writes FILE, FILE's .curve.png and .json beside it.",
     )
-    p.add_argument("--data", required=True, metavar="DIR", help="dataset directory (avo collect --out)")
-    p.add_argument("--mode", required=True, help="sub-task mode of value.modes (regrasp, turn)")
-    p.add_argument("--out", required=True, metavar="FILE", help="checkpoint to write (.pt)")
-    p.add_argument("--epochs", type=int, default=None, help="epochs (default value.train.epochs)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the split, initialisation and batches")
-    p.add_argument("--members", type=int, default=None, help="ensemble size M (default value.num_members)")
-    p.add_argument("--params", metavar="FILE", help="YAML parameter file overriding the defaults")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--allow-config-mismatch",
-        action="store_true",
-        help="train on a dataset collected under other trial settings (its config hash differs; "
+    _dataset_args(
+        p,
+        out_help="checkpoint to write (.pt)",
+        seed_help="seed of the split, initialisation and batches",
+        mismatch_help="train on a dataset collected under other trial settings (its config hash differs; "
         "without this it is refused, naming both hashes)",
     )
     p.set_defaults(func=_train)
