@@ -11,6 +11,8 @@ mathematics; the names here follow it:
     ptr (m + 1,), col (nnz,): where each row's entries start, and the column of each entry in
                          [x_t (nv) | x_{t-1}[cols] (p)] (the coupled columns of the previous knot)
     pos (nv,):           a knot's columns in factor order, the p coupled ones last (from q = nv - p)
+    mid (m,), fpos (nnz,): a row's x_t entries come first, in factor order (ptr[r] to mid[r]), then
+                         its x_{t-1} ones; fpos is each entry's factor position (``Pattern``)
     G (T, M, nv, nv):    lower Cholesky factors of the Schur complements of K (factor order)
     Y (T, M, p, nv):     L[t, t-1]^T restricted to the coupled columns (Y[0] unused)
 
@@ -56,11 +58,12 @@ def _cholesky(S: np.ndarray) -> bool:
 
 
 @_jit
-def factor(vals, dinv, ptr, col, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-untyped-def]
+def factor(vals, dinv, ptr, mid, fpos, q, G, Y, ok, j0, j1):  # type: ignore[no-untyped-def]
     """Factorise K = I + J^T D^{-1} J (block tridiagonal over knots) for particles [j0, j1).
 
-    ok[j] is set False where a pivot is not positive; that particle's G and Y are then
-    unusable (the caller refactorises it with more regularisation).
+    mid, fpos: the Pattern's (a row's x_t entries first, in factor order, from ptr[r] to mid[r],
+    then its x_{t-1} entries). ok[j] is set False where a pivot is not positive; that
+    particle's G and Y are then unusable (the caller refactorises it with more regularisation).
     """
     T = vals.shape[0]
     m = ptr.shape[0] - 1
@@ -79,6 +82,7 @@ def factor(vals, dinv, ptr, col, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-u
                     Yt[a, b] = 0.0
         # K's blocks, row by row of J: x_t x_t (cur cur), x_{t-1} x_{t-1} (prev prev, into the
         # previous knot's block) and x_t x_{t-1} (cur prev: the coupling Kp_t^T, kept in Y for now).
+        # Entries in factor order, so an entry's pairs with those before it are all lower.
         for t in range(T):
             Gt = G[t, j]
             Yt = Y[t, j]
@@ -86,27 +90,28 @@ def factor(vals, dinv, ptr, col, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-u
             for r in range(m):
                 wr = dinv[t, j, r]
                 e0 = ptr[r]
-                for ea in range(e0, ptr[r + 1]):
-                    a = col[ea]
+                em = mid[r]
+                for ea in range(e0, em):
                     va = wr * v[ea]
                     if va == 0.0:
                         continue
-                    if a < nv:
-                        pa = pos[a]
-                        for eb in range(e0, ea + 1):
-                            pb = pos[col[eb]]
-                            if pa >= pb:
-                                Gt[pa, pb] += va * v[eb]
-                            else:
-                                Gt[pb, pa] += va * v[eb]
-                    elif t > 0:
-                        pa = q + a - nv
-                        for eb in range(e0, ea + 1):
-                            b = col[eb]
-                            if b < nv:
-                                Yt[a - nv, pos[b]] += va * v[eb]
-                            else:
-                                G[t - 1, j, pa, q + b - nv] += va * v[eb]
+                    Ga = Gt[fpos[ea]]
+                    for eb in range(e0, ea + 1):
+                        Ga[fpos[eb]] += va * v[eb]
+                if t == 0:
+                    continue
+                Gp = G[t - 1, j]
+                for ea in range(em, ptr[r + 1]):
+                    va = wr * v[ea]
+                    if va == 0.0:
+                        continue
+                    pa = fpos[ea]
+                    Ya = Yt[pa - q]
+                    for eb in range(e0, em):
+                        Ya[fpos[eb]] += va * v[eb]
+                    Ga = Gp[pa]
+                    for eb in range(em, ea + 1):
+                        Ga[fpos[eb]] += va * v[eb]
         good = True
         for t in range(T):
             Gt = G[t, j]
@@ -130,6 +135,8 @@ def factor(vals, dinv, ptr, col, pos, q, G, Y, ok, j0, j1):  # type: ignore[no-u
                     yk = Yt[k]
                     for a in range(nv):
                         v = yk[a]
+                        if v == 0.0:  # Y is sparse (about 60 % filled on the turn problem)
+                            continue
                         Ga = Gt[a]
                         for b in range(a + 1):
                             Ga[b] -= v * yk[b]
@@ -196,8 +203,9 @@ def ksolve(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def jvp(vals, ptr, col, cols, x, out, j0, j1):  # type: ignore[no-untyped-def]
-    """out = J x: out[t, j, r] = cur_t[r] x_t + prev_t[r] x_{t-1}[cols], x (T, M, nv, K)."""
+def jvp(vals, ptr, col, cols, x, r0, out, j0, j1):  # type: ignore[no-untyped-def]
+    """out = rows r0.. of J x: out[t, j, r - r0] = cur_t[r] x_t + prev_t[r] x_{t-1}[cols], x (T, M, nv, K),
+    out (T, M, m - r0, K) (the projections need the inequality rows only)."""
     T = vals.shape[0]
     m = ptr.shape[0] - 1
     nv = x.shape[2]
@@ -205,9 +213,10 @@ def jvp(vals, ptr, col, cols, x, out, j0, j1):  # type: ignore[no-untyped-def]
     # Plain indexing in the loops: a slice taken per entry costs more than the entry's product.
     for j in range(j0, j1):
         for t in range(T):
-            for r in range(m):
+            for r in range(r0, m):
+                o = r - r0
                 for c in range(K):
-                    out[t, j, r, c] = 0.0
+                    out[t, j, o, c] = 0.0
                 for e in range(ptr[r], ptr[r + 1]):
                     v = vals[t, j, e]
                     if v == 0.0:
@@ -215,16 +224,16 @@ def jvp(vals, ptr, col, cols, x, out, j0, j1):  # type: ignore[no-untyped-def]
                     a = col[e]
                     if a < nv:
                         for c in range(K):
-                            out[t, j, r, c] += v * x[t, j, a, c]
+                            out[t, j, o, c] += v * x[t, j, a, c]
                     elif t > 0:
                         ca = cols[a - nv]
                         for c in range(K):
-                            out[t, j, r, c] += v * x[t - 1, j, ca, c]
+                            out[t, j, o, c] += v * x[t - 1, j, ca, c]
 
 
 @_jit
-def vjp(vals, ptr, col, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
-    """out = J^T w (x part): w (T, M, m, K) -> out (T, M, nv, K)."""
+def vjp(vals, ptr, col, cols, wt, r0, out, j0, j1):  # type: ignore[no-untyped-def]
+    """out = J^T w (x part) for w on rows r0.. (the others zero): wt (T, M, m - r0, K) -> out (T, M, nv, K)."""
     T = vals.shape[0]
     m = ptr.shape[0] - 1
     nv = out.shape[2]
@@ -235,7 +244,8 @@ def vjp(vals, ptr, col, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
                 for c in range(K):
                     out[t, j, i, c] = 0.0
         for t in range(T):
-            for r in range(m):
+            for r in range(r0, m):
+                o = r - r0
                 for e in range(ptr[r], ptr[r + 1]):
                     v = vals[t, j, e]
                     if v == 0.0:
@@ -243,11 +253,11 @@ def vjp(vals, ptr, col, cols, wt, out, j0, j1):  # type: ignore[no-untyped-def]
                     a = col[e]
                     if a < nv:
                         for c in range(K):
-                            out[t, j, a, c] += v * wt[t, j, r, c]
+                            out[t, j, a, c] += v * wt[t, j, o, c]
                     elif t > 0:
                         ca = cols[a - nv]
                         for c in range(K):
-                            out[t - 1, j, ca, c] += v * wt[t, j, r, c]
+                            out[t - 1, j, ca, c] += v * wt[t, j, o, c]
 
 
 @_jit
@@ -303,13 +313,16 @@ def compile_all() -> float:
     pos = np.array([0, 1], dtype=np.int64)
     G, Y = np.empty((T, M, nv, nv)), np.empty((T, M, p, nv))
     ok = np.ones(M, dtype=np.bool_)
-    factor(vals, dinv, ptr, col, pos, nv - p, G, Y, ok, 0, M)
+    # The factor's entry order (a row's x_t entries by factor position, then x_{t-1}): 0, 1, prev.
+    mid = ptr[:-1] + nv
+    fpos = np.tile(np.array([0, 1, nv - p], dtype=np.int64), m)
+    factor(vals, dinv, ptr, mid, fpos, nv - p, G, Y, ok, 0, M)
     b = np.ones((T, M, nv, 2))
     out = np.empty_like(b)
     ksolve(G, Y, pos, nv - p, b, out, 0, M)
     r = np.empty((T, M, m, 2))
-    jvp(vals, ptr, col, cols, b, r, 0, M)
-    vjp(vals, ptr, col, cols, r, out, 0, M)
+    jvp(vals, ptr, col, cols, b, 0, r, 0, M)
+    vjp(vals, ptr, col, cols, r, 0, out, 0, M)
     if not ok.all():
         raise RuntimeError("the structured solver's kernels failed on their warm-up problem")
     return time.perf_counter() - t0

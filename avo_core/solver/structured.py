@@ -116,11 +116,16 @@ class Pattern:
     """Where the rows of a knot write in [cur | prev] (``KnotJacobian.joint``), and the factor
     order of a knot's columns; fixed for a solve (the problem's declared sparsity).
 
-    ptr (m + 1,), col (nnz,): row r may write the joint columns col[ptr[r]:ptr[r+1]] (ascending);
-        a ``CompactJacobian`` holds exactly these entries, in this order (compressed rows)
+    ptr (m + 1,), col (nnz,): row r may write the joint columns col[ptr[r]:ptr[r+1]]; a
+        ``CompactJacobian`` holds exactly these entries, in this order (compressed rows). Within
+        a row the x_t entries come first, in factor order, then the x_{t-1} ones, ascending
+        (mid[r] is the first of those), so that the factorisation's Gram sums need no test of
+        which of two entries comes first
     cols (p,):  the columns of x_{t-1} that the prev block holds (its column b is x_{t-1}[cols[b]])
     pos (nv,):  position of each column in the factor order (the coupled columns last, from q)
     flat (nnz,): each entry's index in a knot's flattened dense (m, nv + p) [cur | prev] block
+    fpos (nnz,): each entry's position in the factor order of its knot: pos[col] for an x_t
+        entry, q + (col - nv) for an x_{t-1} one (of the previous knot's factor)
     """
 
     ptr: np.ndarray
@@ -129,6 +134,8 @@ class Pattern:
     pos: np.ndarray
     q: int
     flat: np.ndarray
+    mid: np.ndarray
+    fpos: np.ndarray
 
     @property
     def nnz(self) -> int:
@@ -177,8 +184,23 @@ def plan_pattern(sparsity: Sparsity | None, prev_cols: Tensor | None, nv: int, m
     order = np.concatenate([np.flatnonzero(~coupled), cols])  # factor position -> column
     pos = np.empty(nv, dtype=np.int64)
     pos[order] = np.arange(nv)
+    q = nv - p
+    is_prev = col >= nv
+    fpos = np.where(is_prev, q + col - nv, pos[np.minimum(col, nv - 1)])
+    sort = np.lexsort((fpos, is_prev, rows))  # by row, x_t before x_{t-1}, factor order
+    rows, col, fpos, is_prev = rows[sort], col[sort], fpos[sort], is_prev[sort]
+    mid = ptr[:-1] + np.bincount(rows[~is_prev], minlength=m)
     flat = (rows * (nv + p) + col).astype(np.int64)
-    return Pattern(ptr=ptr, col=col.astype(np.int64), cols=cols, pos=pos, q=nv - p, flat=flat)
+    return Pattern(
+        ptr=ptr,
+        col=col.astype(np.int64),
+        cols=cols,
+        pos=pos,
+        q=q,
+        flat=flat,
+        mid=mid.astype(np.int64),
+        fpos=fpos.astype(np.int64),
+    )
 
 
 @dataclass
@@ -287,40 +309,41 @@ class StructuredFactor:
         )
         return out
 
-    def _jvp(self, x: Tensor) -> Tensor:
-        """J x (the x columns only), x (T, M, nv, K) -> (T, M, m, K)."""
+    def _jvp(self, x: Tensor, first: int = 0) -> Tensor:
+        """Rows first.. of J x (the x columns only), x (T, M, nv, K) -> (T, M, m - first, K)."""
         if isinstance(self.jac, KnotJacobian):
-            return self.jac.jvp(x)
-        return self._product("jvp", x.contiguous(), self.jac.rows)
+            return self.jac.jvp(x)[:, :, first:]
+        return self._product("jvp", x.contiguous(), self.jac.rows - first, first)
 
-    def _vjp(self, w: Tensor) -> Tensor:
-        """J^T w (the x columns only), w (T, M, m, K) -> (T, M, nv, K)."""
+    def _vjp(self, w: Tensor, first: int = 0) -> Tensor:
+        """J^T w (the x columns only) for w (T, M, m - first, K) on rows first.. (the others
+        zero) -> (T, M, nv, K)."""
         if isinstance(self.jac, KnotJacobian):
+            if first:
+                T, M, _, K = w.shape
+                full = w.new_zeros(T, M, self.jac.rows, K)
+                full[:, :, first:] = w
+                w = full
             return self.jac.vjp(w)[0]
-        return self._product("vjp", w.contiguous(), self.jac.nv)
+        return self._product("vjp", w.contiguous(), self.jac.nv, first)
 
-    def _product(self, kernel: str, v: Tensor, rows: int) -> Tensor:
-        """The kernel ``jvp`` or ``vjp`` applied to v (T, M, ., K), into (T, M, rows, K)."""
+    def _product(self, kernel: str, v: Tensor, rows: int, first: int) -> Tensor:
+        """The kernel ``jvp`` or ``vjp`` applied to v (T, M, ., K) from row first, into (T, M, rows, K)."""
         assert isinstance(self.jac, CompactJacobian)
         vals, pt = _np(self.jac.values), self.pattern
         out = v.new_empty(v.shape[0], v.shape[1], rows, v.shape[-1])
         fn = getattr(_kernels(), kernel)
-        _split(lambda j0, j1: fn(vals, pt.ptr, pt.col, pt.cols, _np(v), _np(out), j0, j1), v, self.workers)
+        _split(
+            lambda j0, j1: fn(vals, pt.ptr, pt.col, pt.cols, _np(v), first, _np(out), j0, j1), v, self.workers
+        )
         return out
-
-    def _rows(self, v_ineq: Tensor) -> Tensor:
-        """(T, M, m, K) with zeros on the equality rows and v_ineq on the inequality rows."""
-        T, M, _, K = v_ineq.shape
-        w = v_ineq.new_zeros(T, M, self.jac.rows, K)
-        w[:, :, self._ne :] = v_ineq
-        return w
 
     def project(self, jac: AnyJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
         """P v = v - dC^T A^{-1} dC v for v = (vx (T, M, nv, K), vz (T, M, ni, K) or None = 0)."""
         zd = self._zd()
-        bx = vx if vz is None else vx - self._vjp(self._rows(zd * vz))
+        bx = vx if vz is None else vx - self._vjp(zd * vz, self._ne)
         px = self.ksolve(bx)
-        pz = -zd * self._jvp(px)[:, :, self._ne :]
+        pz = -zd * self._jvp(px, self._ne)
         if vz is not None:
             pz += (self.reg[None, :, None, None] * self.dinv[..., self._ne :, None]) * vz
         return px, pz
@@ -330,7 +353,7 @@ class StructuredFactor:
         K = vx.shape[-1]
         zd = self._zd()
         sol = self.ksolve(torch.cat([vx, self._vjp(self.dinv.unsqueeze(-1) * r)], dim=-1))
-        jr = self._jvp(sol)[:, :, self._ne :]
+        jr = self._jvp(sol, self._ne)
         px, gx = sol[..., :K], sol[..., K:]
         pz = -zd * jr[..., :K]
         gz = zd * (r[:, :, self._ne :] - jr[..., K:])
@@ -388,7 +411,7 @@ def _factor_numba(
     pt = jac.pattern
 
     def part(j0: int, j1: int) -> None:
-        _kernels().factor(vn, dn, pt.ptr, pt.col, pt.pos, pt.q, Gn, Yn, okn, j0, j1)
+        _kernels().factor(vn, dn, pt.ptr, pt.mid, pt.fpos, pt.q, Gn, Yn, okn, j0, j1)
 
     if index is None:
         _split(part, jac.values, workers)
