@@ -233,7 +233,8 @@ def jvp(vals, ptr, col, cols, x, r0, out, j0, j1):  # type: ignore[no-untyped-de
 
 @_jit
 def vjp(vals, ptr, col, cols, wt, r0, out, j0, j1):  # type: ignore[no-untyped-def]
-    """out = J^T w (x part) for w on rows r0.. (the others zero): wt (T, M, m - r0, K) -> out (T, M, nv, K)."""
+    """out = J^T w (x part) for w on rows r0.. (the others zero): wt (T, M, m - r0, K) -> out
+    (T, M, nv, K)."""
     T = vals.shape[0]
     m = ptr.shape[0] - 1
     nv = out.shape[2]
