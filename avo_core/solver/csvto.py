@@ -35,6 +35,7 @@ from avo_core.solver.banded import (
     BlockCholesky,
     KnotJacobian,
     Workspace,
+    _run_split,
     factor_gram,
     project,
     project_solve,
@@ -44,6 +45,7 @@ from avo_core.solver.structured import (
     CompactJacobian,
     Pattern,
     StructuredFactor,
+    _kernels,
     check_sparsity,
     factor_structured,
     plan_pattern,
@@ -501,10 +503,20 @@ class CSVTO:
         chol, nfb = self._factor(jac, ws)
         C = torch.cat([ev.eq, ev.ineq + 0.5 * z.square()], dim=-1)  # (B, N, T, m)
 
+        # The compiled kernels (the structured path's) take the Stein sum from round one's
+        # solves directly; the tensor operations below it are the reference (every other path).
+        fused = isinstance(chol, StructuredFactor) and chol.compiled
+        workers = self.linalg_workers(M)
+
         # Kernel on the flattened trajectories.
         X = x.reshape(B, N, T * nv)
-        diff = X.unsqueeze(2) - X.unsqueeze(1)  # (B, j, i, D)
-        sq = diff.square().sum(-1)  # (B, j, i)
+        if fused:
+            sq = x.new_empty(B, N, N)
+            Xn, sqn = X.detach().contiguous().numpy(), sq.numpy()
+            _run_split(lambda sl: _kernels().sq_dists(Xn, sqn, sl.start, sl.stop), B, workers)
+        else:
+            diff = X.unsqueeze(2) - X.unsqueeze(1)  # (B, j, i, D)
+            sq = diff.square().sum(-1)  # (B, j, i)
         if N > 1:
             iu = torch.triu_indices(N, N, offset=1, device=x.device)
             med = sq[:, iu[0], iu[1]].median(dim=-1).values  # (B,)
@@ -516,22 +528,15 @@ class CSVTO:
         # Round 1: for every particle j, project its columns [x_i - xbar for all i, -grad_j]
         # and solve A_j^{-1} C_j, with one factorisation and one pair of sweeps. Knot-major.
         xc = x - x.mean(dim=1, keepdim=True)  # (B, N, T, nv)
-        cols_x = xc.permute(2, 0, 3, 1).unsqueeze(2).expand(T, B, N, nv, N).reshape(T, M, nv, N)
         g = -ev.cost_grad.permute(2, 0, 1, 3).reshape(T, M, nv, 1)
         Cr = C.permute(2, 0, 1, 3).reshape(T, M, -1, 1)
-        ppx, ppz, gxi, gzi = project_solve(jac, chol, torch.cat([cols_x, g], dim=-1), Cr)
+        coef = 2.0 / h
+        if fused:
+            assert isinstance(chol, StructuredFactor)
+            S, xi = stein_compiled(chol, xc, g, Cr, Kmat, coef, gamma, ws, workers)
+        else:
+            S, xi = stein_reference(jac, chol, xc, g, Cr, Kmat, coef, gamma)
         ny = nv + ni
-        xi = torch.cat([gxi[..., 0], gzi[..., 0]], dim=-1).view(T, B, N, ny)
-        pg = torch.cat([ppx[..., N], ppz[..., N]], dim=-1).view(T, B, N, ny)  # P_j (-grad J_j)
-        px = torch.cat([ppx[..., :N], ppz[..., :N]], dim=-2).view(T, B, N, ny, N)  # P_j (x_i - xbar)
-        px_self = torch.diagonal(px, dim1=2, dim2=-1).permute(0, 1, 3, 2)  # P_j (x_j - xbar), (T, B, j, ny)
-
-        # S_i = sum_j k_ji [gamma P_j(-grad J_j) + (2/h) P_j (x_i - x_j)]
-        coef = (2.0 / h)[:, None, None]
-        S = torch.einsum("bji,tbjy->tbiy", gamma * Kmat, pg)
-        S += torch.einsum("bji,tbjyi->tbiy", Kmat * coef, px)
-        S -= torch.einsum("bji,tbjy->tbiy", Kmat * coef, px_self)
-        S = S.reshape(T, M, ny, 1)
 
         # Round 2: phi_i = (1/N) P_i S_i.
         ppx, ppz = project(jac, chol, S[:, :, :nv], S[:, :, nv:])
@@ -581,6 +586,71 @@ class CSVTO:
         xs = _gather(x, idx) + proj[..., :nv]
         zs = _gather(z, idx) + proj[..., nv:]
         return xs, zs
+
+
+def stein_reference(
+    jac: KnotJacobian | CompactJacobian,
+    chol: BlockCholesky | StructuredFactor,
+    xc: Tensor,
+    g: Tensor,
+    Cr: Tensor,
+    Kmat: Tensor,
+    coef: Tensor,
+    gamma: float,
+) -> tuple[Tensor, Tensor]:
+    """Round one of an iteration and the Stein sum, by tensor operations (every path's reference).
+
+    For every particle j (of problem b): P_j (x_i - xbar) for every i, P_j (-grad J_j) and
+    xi_j = dC_j^T A_j^{-1} C_j, with one solve; then
+
+        S_i = sum_j k_ji [gamma P_j (-grad J_j) + coef_b P_j (x_i - x_j)].
+
+    xc (B, N, T, nv): x - xbar; g (T, M, nv, 1): -grad J; Cr (T, M, m, 1): C; Kmat (B, j, i);
+    coef (B,): 2 / h. Returns S (T, M, nv + ni, 1) and xi (T, B, N, nv + ni).
+    """
+    B, N, T, nv = xc.shape
+    M = B * N
+    cols_x = xc.permute(2, 0, 3, 1).unsqueeze(2).expand(T, B, N, nv, N).reshape(T, M, nv, N)
+    ppx, ppz, gxi, gzi = project_solve(jac, chol, torch.cat([cols_x, g], dim=-1), Cr)
+    ny = nv + ppz.shape[-2]
+    xi = torch.cat([gxi[..., 0], gzi[..., 0]], dim=-1).view(T, B, N, ny)
+    pg = torch.cat([ppx[..., N], ppz[..., N]], dim=-1).view(T, B, N, ny)  # P_j (-grad J_j)
+    px = torch.cat([ppx[..., :N], ppz[..., :N]], dim=-2).view(T, B, N, ny, N)  # P_j (x_i - xbar)
+    px_self = torch.diagonal(px, dim1=2, dim2=-1).permute(0, 1, 3, 2)  # P_j (x_j - xbar), (T, B, j, ny)
+    kc = Kmat * coef[:, None, None]
+    S = torch.einsum("bji,tbjy->tbiy", gamma * Kmat, pg)
+    S += torch.einsum("bji,tbjyi->tbiy", kc, px)
+    S -= torch.einsum("bji,tbjy->tbiy", kc, px_self)
+    return S.reshape(T, M, ny, 1), xi
+
+
+def stein_compiled(
+    chol: StructuredFactor,
+    xc: Tensor,
+    g: Tensor,
+    Cr: Tensor,
+    Kmat: Tensor,
+    coef: Tensor,
+    gamma: float,
+    ws: Workspace,
+    workers: int,
+) -> tuple[Tensor, Tensor]:
+    """``stein_reference`` on the compiled structured path: the columns x_i - xbar go into the
+    solve once per problem (``StructuredFactor.solve_shared``), and the kernel ``stein_sum`` reads
+    the solves where they are, split over the problems (equal to the reference up to rounding)."""
+    B, N, T, nv = xc.shape
+    M = B * N
+    ne = chol.jac.ne
+    sol, jr = chol.solve_shared(xc.permute(2, 0, 3, 1), g, Cr, ws)
+    zd = chol.zd()[..., 0]  # (T, M, ni)
+    ny = nv + zd.shape[-1]
+    S = xc.new_empty(T, M, ny)
+    args = [t.detach().contiguous().numpy() for t in (sol, jr, zd, Kmat, coef)]
+    Sn = S.numpy()
+    _run_split(lambda sl: _kernels().stein_sum(*args, float(gamma), Sn, sl.start, sl.stop), B, workers)
+    gz = zd * (Cr[:, :, ne:, 0] - jr[..., N + 1])
+    xi = torch.cat([sol[..., N + 1], gz], dim=-1).view(T, B, N, ny)
+    return S.unsqueeze(-1), xi
 
 
 def _span(cols: Tensor | None) -> slice | None:

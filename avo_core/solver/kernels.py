@@ -1,7 +1,8 @@
-"""Compiled (numba) kernels of the structured linear algebra, one particle at a time.
+"""Compiled (numba) kernels of the structured linear algebra, one particle at a time, and of
+the Stein sum of CSVTO's iteration on that path (``sq_dists``, ``stein_sum``: one problem at a time).
 
-Called by ``avo_core.solver.structured`` on the CPU, on numpy views of its torch tensors.
-Every kernel takes the particle range [j0, j1) it works on and releases the GIL, so that
+Called by ``avo_core.solver.structured`` and ``csvto`` on the CPU, on numpy views of torch tensors.
+Every kernel takes the particle (or problem) range [j0, j1) it works on and releases the GIL, so that
 ``banded._run_split`` runs slices of the particles on separate threads. The layout is the
 solver's knot-major one: ``(T, M, ...)`` with M = all particles. Read ``structured`` for the
 mathematics; the names here follow it:
@@ -294,6 +295,68 @@ def drop_columns(vals, col, cols, free, j0, j1):  # type: ignore[no-untyped-def]
                     v[e] *= free[t - 1, j, cols[a - nv]]
 
 
+@_jit
+def sq_dists(X, out, b0, b1):  # type: ignore[no-untyped-def]
+    """out[b, i, j] = |X[b, i] - X[b, j]|^2 for X (B, N, D), problems [b0, b1) (the Stein kernel's)."""
+    N = X.shape[1]
+    D = X.shape[2]
+    for b in range(b0, b1):
+        for i in range(N):
+            out[b, i, i] = 0.0
+            xi = X[b, i]
+            for j in range(i):
+                xj = X[b, j]
+                s = 0.0
+                for d in range(D):
+                    e = xi[d] - xj[d]
+                    s += e * e
+                out[b, i, j] = s
+                out[b, j, i] = s
+
+
+@_jit
+def stein_sum(sol, jr, zd, kmat, coef, gamma, S, b0, b1):  # type: ignore[no-untyped-def]
+    """The Stein sum of a CSVTO iteration from round one's solves, problems [b0, b1):
+
+        S_i = sum_j k_ji [gamma P_j (-grad_j) + coef (P_j (x_i - xbar) - P_j (x_j - xbar))]
+
+    with P_j c = (sol_j[:, c], -zd_j * jr_j[:, c]) for the column c of sol_j (T, M, nv, K): c < N
+    the column x_c - xbar, c = N the gradient's. jr (T, M, ni, K): the inequality rows of J sol;
+    zd (T, M, ni): Z D^{-1}; kmat (B, N, N): k_ji; coef (B,): 2 / h. S (T, M, nv + ni), particle
+    j of problem b at M index b N + j.
+    """
+    T = sol.shape[0]
+    nv = sol.shape[2]
+    ni = jr.shape[2]
+    N = kmat.shape[1]
+    ny = nv + ni
+    acc = np.empty((ny, N))
+    for b in range(b0, b1):
+        cb = coef[b]
+        for t in range(T):
+            for y in range(ny):
+                for i in range(N):
+                    acc[y, i] = 0.0
+            for j in range(N):
+                jj = b * N + j
+                kj = kmat[b, j]
+                for y in range(ny):
+                    if y < nv:
+                        col = sol[t, jj, y]
+                        scale = 1.0
+                    else:
+                        col = jr[t, jj, y - nv]
+                        scale = -zd[t, jj, y - nv]
+                    base = gamma * col[N] - cb * col[j]
+                    ay = acc[y]
+                    for i in range(N):
+                        ay[i] += scale * (kj[i] * (base + cb * col[i]))
+            for i in range(N):
+                Si = S[t, b * N + i]
+                for y in range(ny):
+                    Si[y] = acc[y, i]
+
+
 def compile_all() -> float:
     """Compile every kernel for the solver's float64 layout (or load it from numba's cache) on
     a tiny problem; returns the seconds it took. ``make env`` runs it once (``python -m
@@ -324,6 +387,11 @@ def compile_all() -> float:
     r = np.empty((T, M, m, 2))
     jvp(vals, ptr, col, cols, b, 0, r, 0, M)
     vjp(vals, ptr, col, cols, r, 0, out, 0, M)
+    X = np.ones((1, 2, 3))
+    kmat = np.empty((1, 2, 2))
+    sq_dists(X, kmat, 0, 1)
+    sol, jr, zd = np.ones((T, 2, nv, 4)), np.ones((T, 2, 1, 4)), np.ones((T, 2, 1))
+    stein_sum(sol, jr, zd, kmat, np.ones(1), 1.0, np.empty((T, 2, nv + 1)), 0, 1)
     if not ok.all():
         raise RuntimeError("the structured solver's kernels failed on their warm-up problem")
     return time.perf_counter() - t0

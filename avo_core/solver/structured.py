@@ -292,7 +292,7 @@ class StructuredFactor:
     def _ne(self) -> int:
         return self.jac.ne
 
-    def _zd(self) -> Tensor:
+    def zd(self) -> Tensor:
         """Z D^{-1} on the inequality rows, (T, M, ni, 1)."""
         return (self.jac.z * self.dinv[..., self._ne :]).unsqueeze(-1)
 
@@ -340,7 +340,7 @@ class StructuredFactor:
 
     def project(self, jac: AnyJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
         """P v = v - dC^T A^{-1} dC v for v = (vx (T, M, nv, K), vz (T, M, ni, K) or None = 0)."""
-        zd = self._zd()
+        zd = self.zd()
         bx = vx if vz is None else vx - self._vjp(zd * vz, self._ne)
         px = self.ksolve(bx)
         pz = -zd * self._jvp(px, self._ne)
@@ -351,13 +351,37 @@ class StructuredFactor:
     def project_solve(self, jac: AnyJacobian, vx: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """P (vx, 0) and dC^T A^{-1} r, with one solve with K: (px, pz, gx, gz)."""
         K = vx.shape[-1]
-        zd = self._zd()
+        zd = self.zd()
         sol = self.ksolve(torch.cat([vx, self._vjp(self.dinv.unsqueeze(-1) * r)], dim=-1))
         jr = self._jvp(sol, self._ne)
         px, gx = sol[..., :K], sol[..., K:]
         pz = -zd * jr[..., :K]
         gz = zd * (r[:, :, self._ne :] - jr[..., K:])
         return px, pz, gx, gz
+
+    @property
+    def compiled(self) -> bool:
+        """Factorised by the numba kernels (G, Y), not by banded's block Cholesky."""
+        return self.G is not None
+
+    def solve_shared(self, shared: Tensor, vx: Tensor, r: Tensor, ws: Workspace) -> tuple[Tensor, Tensor]:
+        """``project_solve``'s one solve with K for the columns [shared | vx | J^T D^{-1} r], where
+        shared (T, B, nv, S) is the same for the M / B particles of each problem (CSVTO's
+        x_i - xbar): no copy of it per particle is made before the solve's own.
+
+        vx (T, M, nv, K), r (T, M, m, 1) -> sol = K^{-1} [...] (T, M, nv, S + K + 1) and jr, the
+        inequality rows of J sol (T, M, ni, S + K + 1). Column by column, P (v, 0) =
+        (sol, -Z D^{-1} jr) for the first S + K, and dC^T A^{-1} r = (sol, Z D^{-1} (r_ineq - jr))
+        for the last.
+        """
+        T, B, nv, ns = shared.shape
+        M, K = vx.shape[1], vx.shape[-1]
+        rhs = ws.get("shared_rhs", (T, M, nv, ns + K + 1), vx)
+        rhs.view(T, B, M // B, nv, -1)[..., :ns] = shared.unsqueeze(2)
+        rhs[..., ns : ns + K] = vx
+        rhs[..., ns + K :] = self._vjp(self.dinv.unsqueeze(-1) * r)
+        sol = self.ksolve(rhs)
+        return sol, self._jvp(sol, self._ne)
 
     def solve(self, r: Tensor) -> Tensor:
         """A^{-1} r for r (T, M, m, K) (diagnostics and tests: the solver never needs it)."""

@@ -22,7 +22,7 @@ from avo_core.solver.banded import (
     project,
     project_solve,
 )
-from avo_core.solver.csvto import CSVTO, NonFiniteError, make_generators
+from avo_core.solver.csvto import CSVTO, NonFiniteError, make_generators, stein_compiled, stein_reference
 from avo_core.solver.problem import Sparsity
 from avo_core.solver.structured import (
     CompactJacobian,
@@ -237,6 +237,34 @@ def test_structured_batched_solve_equals_single_solves() -> None:
         one = make_problem(TASK, "m111", problem.start_state[i : i + 1], CFG, horizon=4)
         single = s.solve(one, 3, x0=x0[i : i + 1], generators=make_generators([5 + i]))
         _close(both.particles[i : i + 1], single.particles, f"problem {i}")
+
+
+@pytest.mark.parametrize("bits", [(1, 1, 1), (0, 1, 0)], ids=lambda b: "".join(map(str, b)))
+@pytest.mark.parametrize("workers", [1, 2])
+def test_compiled_stein_sum_equals_the_tensor_reference(bits, workers) -> None:
+    """Round one and the Stein sum from the compiled kernels (shared columns, ``stein_sum``)
+    against the tensor operations, on the same factorisation; problems split over threads."""
+    problem = _problem(bits, b=3)
+    s = _solver("structured")
+    x = _particles(problem, n=4)
+    jac = _jacobian(s, problem, x)
+    chol = factor_structured(compact_of(jac, _pattern(problem, jac)), _pattern(problem, jac), s.reg)
+    assert chol.compiled
+    B, N, T, nv = x.shape
+    M, m = B * N, jac.rows
+    g = torch.Generator().manual_seed(3)
+    xc = x - x.mean(dim=1, keepdim=True)
+    grad = torch.randn(T, M, nv, 1, generator=g, dtype=F64)
+    Cr = torch.randn(T, M, m, 1, generator=g, dtype=F64)
+    a = torch.rand(B, N, N, generator=g, dtype=F64)
+    Kmat = torch.exp(-(a + a.transpose(1, 2)))  # symmetric and positive, as a kernel matrix is
+    coef = torch.rand(B, generator=g, dtype=F64) + 0.5
+    want = stein_reference(chol.jac, chol, xc, grad, Cr, Kmat, coef, 0.7)
+    got = stein_compiled(chol, xc, grad, Cr, Kmat, coef, 0.7, Workspace(), workers)
+    for k, (gv, wv) in enumerate(zip(got, want, strict=True)):
+        assert gv.shape == wv.shape
+        err = float((gv - wv).abs().max() / wv.abs().max())
+        assert err <= 1e-12, f"{('S', 'xi')[k]}: relative difference {err:.2e}"
 
 
 def test_toys_solve_equal_dense() -> None:
