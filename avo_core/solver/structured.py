@@ -64,6 +64,12 @@ from avo_core.solver.problem import CompactLayout, Sparsity
 log = logging.getLogger(__name__)
 
 
+# From this many right-hand sides on, K^{-1} b takes four columns at a time (``kernels.ksolve4``):
+# measured on the turn problem (B = 32, /tmp A/B of the two kernels, thread CPU time), 1.14x at 4
+# columns and 1.16x at 10 (CSVTO's round one), 0.68x at 2 and 0.46x at 1.
+KSOLVE4_COLUMNS = 4
+
+
 class SparsityError(ValueError):
     """A problem's Jacobian has an entry its declared sparsity leaves out."""
 
@@ -304,9 +310,8 @@ class StructuredFactor:
         b = b.contiguous()
         out = torch.empty_like(b)
         pt, G, Y = self.pattern, _np(self.G), _np(self.Y)
-        _split(
-            lambda j0, j1: _kernels().ksolve(G, Y, pt.pos, pt.q, _np(b), _np(out), j0, j1), b, self.workers
-        )
+        fn = _kernels().ksolve4 if b.shape[-1] >= KSOLVE4_COLUMNS else _kernels().ksolve
+        _split(lambda j0, j1: fn(G, Y, pt.pos, pt.q, _np(b), _np(out), j0, j1), b, self.workers)
         return out
 
     def _jvp(self, x: Tensor, first: int = 0) -> Tensor:

@@ -267,6 +267,27 @@ def test_compiled_stein_sum_equals_the_tensor_reference(bits, workers) -> None:
         assert err <= 1e-12, f"{('S', 'xi')[k]}: relative difference {err:.2e}"
 
 
+@pytest.mark.parametrize("columns", [1, 3, 4, 6, 10])
+def test_four_column_solve_equals_the_per_column_solve(columns) -> None:
+    """``kernels.ksolve4`` (padded groups of four right-hand sides) against ``kernels.ksolve``."""
+    from avo_core.solver import kernels
+
+    problem = _problem((1, 1, 1))
+    s = _solver("structured")
+    jac = _jacobian(s, problem, _particles(problem, n=3))
+    pt = _pattern(problem, jac)
+    chol = factor_structured(compact_of(jac, pt), pt, s.reg)
+    assert chol.G is not None and chol.Y is not None
+    G, Y = chol.G.numpy(), chol.Y.numpy()
+    T, M, nv, _ = G.shape
+    b = torch.randn(T, M, nv, columns, generator=torch.Generator().manual_seed(4), dtype=F64).numpy()
+    a, c = b * 0.0, b * 0.0
+    kernels.ksolve(G, Y, pt.pos, pt.q, b, a, 0, M)
+    kernels.ksolve4(G, Y, pt.pos, pt.q, b, c, 0, M)
+    err = float(abs(a - c).max() / abs(a).max())
+    assert err <= 1e-12, f"{columns} columns: relative difference {err:.2e}"
+
+
 def test_toys_solve_equal_dense() -> None:
     g = torch.Generator().manual_seed(1)
     a = torch.randn(2, 4, 3, generator=g, dtype=F64)
