@@ -23,8 +23,10 @@ through each step as one tensor pass; problem b draws its random numbers only fr
 from __future__ import annotations
 
 import math
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -177,6 +179,7 @@ class CSVTO:
         self.linalg = settings.linalg
         self.check_sparsity = settings.check_sparsity
         self._compact: Pattern | None = None  # set per solve (solve)
+        self._threads_now = 0  # linalg_threads.count of the solve under way, 0 "torch's" resolved
 
     # ------------------------------------------------------------------ public API
     def solve(
@@ -212,7 +215,7 @@ class CSVTO:
             else torch.as_tensor(list(declared), dtype=torch.long, device=self.device)
         )
         B, T = int(problem.batch_size), int(problem.horizon)
-        nv, ne = int(problem.knot_dim), int(problem.num_eq)
+        nv = int(problem.knot_dim)
         self._sparsity = getattr(problem, "sparsity", None)
         self._pattern: tuple[tuple[int, ...] | None, Pattern] | None = None  # by coupled columns
         # The structured path on the CPU reads the Jacobian's declared entries only: a problem
@@ -249,6 +252,31 @@ class CSVTO:
         lo = lo.to(self.device, self.dtype).unsqueeze(1)
         hi = hi.to(self.device, self.dtype).unsqueeze(1)
         x = torch.clamp(x.to(self.device, self.dtype), lo, hi)
+        # The structured path's kernels split the particles over threads of their own; torch's
+        # operations between them then run on one thread (_torch_on_one_thread).
+        self._threads_now = self.threads or torch.get_num_threads()
+        one = self.linalg == "structured" and self.linalg_workers(B * x.shape[1]) > 1
+        with _torch_on_one_thread(one):
+            return self._iterate(
+                problem, x, lo, hi, iterations, generators, extra_costs, resample, stop, ws, t_start
+            )
+
+    def _iterate(
+        self,
+        problem: TrajectoryProblem,
+        x: Tensor,
+        lo: Tensor,
+        hi: Tensor,
+        iterations: int,
+        generators: Sequence[torch.Generator],
+        extra_costs: Sequence[ExtraCost],
+        resample: bool,
+        stop: Callable[[], bool] | None,
+        ws: Workspace,
+        t_start: float,
+    ) -> SolveResult:
+        """``solve``'s iterations from the clamped initial particles x (B, N, T, nv)."""
+        B, nv, ne = int(problem.batch_size), int(problem.knot_dim), int(problem.num_eq)
 
         ev = self._evaluate(problem, x, jacobians=resample, extra_costs=extra_costs, ws=ws)
         z = torch.sqrt(2.0 * ev.ineq.abs()).clamp_(max=self.slack_clamp).to(self.dtype)
@@ -446,7 +474,7 @@ class CSVTO:
         """
         if self.device.type != "cpu" or particles < self.split_min:
             return 1
-        return self.threads or torch.get_num_threads()
+        return self.threads or self._threads_now or torch.get_num_threads()
 
     def _pattern_for(self, cols: Tensor | None, nv: int, m: int) -> Pattern:
         """The structured path's Pattern for the coupled columns cols (declared, or detected per
@@ -651,6 +679,41 @@ def stein_compiled(
     gz = zd * (Cr[:, :, ne:, 0] - jr[..., N + 1])
     xi = torch.cat([sol[..., N + 1], gz], dim=-1).view(T, B, N, ny)
     return S.unsqueeze(-1), xi
+
+
+_ONE_THREAD = threading.Lock()
+_one_thread_state = {"depth": 0, "saved": 0}
+
+
+@contextmanager
+def _torch_on_one_thread(active: bool) -> Iterator[None]:
+    """torch's CPU operations on one thread while active (nested and concurrent solves share it).
+
+    torch's OpenMP threads spin for a while after each parallel region before they sleep, and the
+    structured path alternates torch operations with its kernels' own threads every millisecond
+    or so: on 2 cores the spinning took a core from the kernels at every turn. Measured by
+    ``avo bench --only csvto`` at 32 problems on 2 torch threads (``csvto_problem_iter_ms_batched``,
+    the session note of 2026-12-25): 5.1, 5.2 and 5.7 ms per problem-iteration with the spinning,
+    3.7, 4.1 and 4.1 with this. Making libgomp's waiting passive (OMP_WAIT_POLICY, process-wide)
+    gave 4.1 and 4.3, but made the dense path at one problem 2x slower and the value term's share
+    of a solve larger. The operations between the kernels are small (the solve's own tensors), so
+    one thread costs them little.
+    """
+    if not active:
+        yield
+        return
+    with _ONE_THREAD:
+        if _one_thread_state["depth"] == 0:
+            _one_thread_state["saved"] = torch.get_num_threads()
+            torch.set_num_threads(1)
+        _one_thread_state["depth"] += 1
+    try:
+        yield
+    finally:
+        with _ONE_THREAD:
+            _one_thread_state["depth"] -= 1
+            if _one_thread_state["depth"] == 0:
+                torch.set_num_threads(_one_thread_state["saved"])
 
 
 def _span(cols: Tensor | None) -> slice | None:

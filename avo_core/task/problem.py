@@ -148,8 +148,11 @@ class ContactTrajectoryProblem:
             compiled=cfg["solver"]["evaluation"] == "compiled",
         )
         # The compiled rows split the knots over the linear algebra's threads, by its rule.
+        # count 0 ("torch's thread count") is read here, not per evaluation: the solver runs torch
+        # on one thread while its kernels split (csvto._torch_on_one_thread).
         threads = cfg["solver"]["linalg_threads"]
-        self._threads, self._split_min = int(threads["count"]), int(threads["min_particles"])
+        self._threads = int(threads["count"]) or torch.get_num_threads()
+        self._split_min = int(threads["min_particles"])
         self.layout: KnotLayout = self.constraints.layout
         self.knot_dim = self.layout.dim
         self.num_eq = self.constraints.num_eq
@@ -274,7 +277,7 @@ class ContactTrajectoryProblem:
 
     def _workers(self, particles: int) -> int:
         """Threads the compiled rows split the knots over: the linear algebra's rule."""
-        return (self._threads or torch.get_num_threads()) if particles >= self._split_min else 1
+        return self._threads if particles >= self._split_min else 1
 
     def _compiled_cost(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``trajectory_cost`` by ``avo_core.task.compiled`` (float64 inside)."""
