@@ -663,21 +663,23 @@ def stein_compiled(
     ws: Workspace,
     workers: int,
 ) -> tuple[Tensor, Tensor]:
-    """``stein_reference`` on the compiled structured path: the columns x_i - xbar go into the
-    solve once per problem (``StructuredFactor.solve_shared``), and the kernel ``stein_sum`` reads
-    the solves where they are, split over the problems (equal to the reference up to rounding)."""
+    """``stein_reference`` on the compiled structured path: the columns x_i - xbar (but the last,
+    minus the sum of the others) go into the solve once per problem
+    (``StructuredFactor.solve_shared``), and the kernel ``stein_sum`` reads the solves where they
+    are, split over the problems (equal to the reference up to rounding)."""
     B, N, T, nv = xc.shape
     M = B * N
     ne = chol.jac.ne
-    sol, jr = chol.solve_shared(xc.permute(2, 0, 3, 1), g, Cr, ws)
+    shared = xc[:, : N - 1].permute(2, 0, 3, 1)  # (T, B, nv, N - 1)
+    sol, jr, solr, jrr = chol.solve_shared(shared, g, Cr, ws)
     zd = chol.zd()[..., 0]  # (T, M, ni)
     ny = nv + zd.shape[-1]
     S = xc.new_empty(T, M, ny)
     args = [t.detach().contiguous().numpy() for t in (sol, jr, zd, Kmat, coef)]
     Sn = S.numpy()
     _run_split(lambda sl: _kernels().stein_sum(*args, float(gamma), Sn, sl.start, sl.stop), B, workers)
-    gz = zd * (Cr[:, :, ne:, 0] - jr[..., N + 1])
-    xi = torch.cat([sol[..., N + 1], gz], dim=-1).view(T, B, N, ny)
+    gz = zd * (Cr[:, :, ne:, 0] - jrr[..., 0])
+    xi = torch.cat([solr[..., 0], gz], dim=-1).view(T, B, N, ny)
     return S.unsqueeze(-1), xi
 
 

@@ -398,10 +398,11 @@ def stein_sum(sol, jr, zd, kmat, coef, gamma, S, b0, b1):  # type: ignore[no-unt
 
         S_i = sum_j k_ji [gamma P_j (-grad_j) + coef (P_j (x_i - xbar) - P_j (x_j - xbar))]
 
-    with P_j c = (sol_j[:, c], -zd_j * jr_j[:, c]) for the column c of sol_j (T, M, nv, K): c < N
-    the column x_c - xbar, c = N the gradient's. jr (T, M, ni, K): the inequality rows of J sol;
-    zd (T, M, ni): Z D^{-1}; kmat (B, N, N): k_ji; coef (B,): 2 / h. S (T, M, nv + ni), particle
-    j of problem b at M index b N + j.
+    with P_j c = (sol_j[:, c], -zd_j * jr_j[:, c]) for the column c of sol_j (T, M, nv, N): c < N - 1
+    the column x_c - xbar, c = N - 1 the gradient's. The columns x_i - xbar sum to zero, so
+    P_j (x_{N-1} - xbar) is minus the sum of the others (one solve fewer). jr (T, M, ni, N): the
+    inequality rows of J sol; zd (T, M, ni): Z D^{-1}; kmat (B, N, N): k_ji; coef (B,): 2 / h.
+    S (T, M, nv + ni), particle j of problem b at M index b N + j.
     """
     T = sol.shape[0]
     nv = sol.shape[2]
@@ -425,10 +426,14 @@ def stein_sum(sol, jr, zd, kmat, coef, gamma, S, b0, b1):  # type: ignore[no-unt
                     else:
                         col = jr[t, jj, y - nv]
                         scale = -zd[t, jj, y - nv]
-                    base = gamma * col[N] - cb * col[j]
+                    last = 0.0  # the column of x_{N-1} - xbar
+                    for i in range(N - 1):
+                        last -= col[i]
+                    base = gamma * col[N - 1] - cb * (col[j] if j < N - 1 else last)
                     ay = acc[y]
-                    for i in range(N):
+                    for i in range(N - 1):
                         ay[i] += scale * (kj[i] * (base + cb * col[i]))
+                    ay[N - 1] += scale * (kj[N - 1] * (base + cb * last))
             for i in range(N):
                 Si = S[t, b * N + i]
                 for y in range(ny):
@@ -469,7 +474,7 @@ def compile_all() -> float:
     X = np.ones((1, 2, 3))
     kmat = np.empty((1, 2, 2))
     sq_dists(X, kmat, 0, 1)
-    sol, jr, zd = np.ones((T, 2, nv, 4)), np.ones((T, 2, 1, 4)), np.ones((T, 2, 1))
+    sol, jr, zd = np.ones((T, 2, nv, 2)), np.ones((T, 2, 1, 2)), np.ones((T, 2, 1))
     stein_sum(sol, jr, zd, kmat, np.ones(1), 1.0, np.empty((T, 2, nv + 1)), 0, 1)
     if not ok.all():
         raise RuntimeError("the structured solver's kernels failed on their warm-up problem")

@@ -369,24 +369,27 @@ class StructuredFactor:
         """Factorised by the numba kernels (G, Y), not by banded's block Cholesky."""
         return self.G is not None
 
-    def solve_shared(self, shared: Tensor, vx: Tensor, r: Tensor, ws: Workspace) -> tuple[Tensor, Tensor]:
-        """``project_solve``'s one solve with K for the columns [shared | vx | J^T D^{-1} r], where
-        shared (T, B, nv, S) is the same for the M / B particles of each problem (CSVTO's
-        x_i - xbar): no copy of it per particle is made before the solve's own.
+    def solve_shared(
+        self, shared: Tensor, vx: Tensor, r: Tensor, ws: Workspace
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``project_solve`` for the columns [shared | vx], where shared (T, B, nv, S) is the same
+        for the M / B particles of each problem (CSVTO's x_i - xbar), and for J^T D^{-1} r: the
+        shared columns are copied once per particle, into the solve's own right-hand sides.
 
-        vx (T, M, nv, K), r (T, M, m, 1) -> sol = K^{-1} [...] (T, M, nv, S + K + 1) and jr, the
-        inequality rows of J sol (T, M, ni, S + K + 1). Column by column, P (v, 0) =
-        (sol, -Z D^{-1} jr) for the first S + K, and dC^T A^{-1} r = (sol, Z D^{-1} (r_ineq - jr))
-        for the last.
+        vx (T, M, nv, K), r (T, M, m, 1) -> sol = K^{-1} [shared | vx] (T, M, nv, S + K), jr = the
+        inequality rows of J sol (T, M, ni, S + K), and the same pair (T, M, ., 1) for
+        K^{-1} J^T D^{-1} r, solved apart (four columns at a time are cheaper than three and
+        one). Column by column P (v, 0) = (sol, -Z D^{-1} jr), and dC^T A^{-1} r =
+        (solr, Z D^{-1} (r_ineq - jrr)).
         """
         T, B, nv, ns = shared.shape
         M, K = vx.shape[1], vx.shape[-1]
-        rhs = ws.get("shared_rhs", (T, M, nv, ns + K + 1), vx)
+        rhs = ws.get("shared_rhs", (T, M, nv, ns + K), vx)
         rhs.view(T, B, M // B, nv, -1)[..., :ns] = shared.unsqueeze(2)
-        rhs[..., ns : ns + K] = vx
-        rhs[..., ns + K :] = self._vjp(self.dinv.unsqueeze(-1) * r)
+        rhs[..., ns:] = vx
         sol = self.ksolve(rhs)
-        return sol, self._jvp(sol, self._ne)
+        solr = self.ksolve(self._vjp(self.dinv.unsqueeze(-1) * r))
+        return sol, self._jvp(sol, self._ne), solr, self._jvp(solr, self._ne)
 
     def solve(self, r: Tensor) -> Tensor:
         """A^{-1} r for r (T, M, m, K) (diagnostics and tests: the solver never needs it)."""
