@@ -123,9 +123,13 @@ def tables_of(mc: ModeConstraints) -> Tables:
         s_frac = a(links.frac).reshape(-1)
         pair_a = ints([-1 if pa is None else pa for pa, _, _, _, _ in links.pairs])
         pair_b = ints([-1 if pb is None else pb for _, pb, _, _, _ in links.pairs])
-        pair_ia = np.stack([ints(ia) for _, _, ia, _, _ in links.pairs])
-        pair_ib = np.stack([ints(ib) for _, _, _, ib, _ in links.pairs])
-        pair_radii = np.stack([a(rd) for _, _, _, _, rd in links.pairs])
+        if links.pairs:
+            pair_ia = np.stack([ints(ia) for _, _, ia, _, _ in links.pairs])
+            pair_ib = np.stack([ints(ib) for _, _, _, ib, _ in links.pairs])
+            pair_radii = np.stack([a(rd) for _, _, _, _, rd in links.pairs])
+        else:  # link_clearance.finger_pairs: [] (the links against the object only)
+            pair_ia = pair_ib = np.zeros((0, 1), dtype=np.int64)
+            pair_radii = np.zeros((0, 1))
         link_distance, link_radius = float(links.distance), float(links.radius)
     q_mid = a(mc.q_mid)
     q_half = a(mc.q_half)
@@ -294,14 +298,17 @@ def _sphere(p, R, W, pivot, parts, tie, radius, n, dndp, dde, dnde, derivs):  # 
     p0 = r0 * R[0, 0] + r1 * R[1, 0] + r2 * R[2, 0]
     p1 = r0 * R[0, 1] + r1 * R[1, 1] + r2 * R[2, 1]
     p2 = r0 * R[0, 2] + r1 * R[1, 2] + r2 * R[2, 2]
-    rho = math.hypot(p0, p1)
+    # sqrt of the sum of squares, not math.hypot (libm's, guarded against overflow and several
+    # times as slow): the lengths here are metres. Measured: /tmp A/B of the evaluation, B = 32.
+    rho = math.sqrt(p0 * p0 + p1 * p1)
     best = -1
     bval = 0.0
     dist = 0.0
     for k in range(3):
         u = rho - parts[k, 0]
         v = abs(p2 - parts[k, 1]) - parts[k, 2]
-        d = min(max(u, v), 0.0) + math.hypot(max(u, 0.0), max(v, 0.0))
+        uo, vo = max(u, 0.0), max(v, 0.0)
+        d = min(max(u, v), 0.0) + math.sqrt(uo * uo + vo * vo)
         if best < 0 or d - tie[k] < bval:
             best = k
             bval = d - tie[k]

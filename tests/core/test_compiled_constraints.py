@@ -78,6 +78,23 @@ def test_compiled_rows_equal_torch_rows_in_every_mode(max_object_step, links) ->
             _compare(ref, fast, x, 1e-10, jacobians=False)
 
 
+def test_link_clearance_without_finger_pairs() -> None:
+    """link_clearance.finger_pairs: [] (the links against the object only): the compiled rows
+    build their tables with no pair rows and equal the torch rows."""
+    import yaml
+
+    from avo_core.config import CONFIG_DIR
+    from avo_core.task import task_from_dict
+
+    data = yaml.safe_load((CONFIG_DIR / "task.yaml").read_text(encoding="utf-8"))
+    data["constraints"]["link_clearance"]["finger_pairs"] = []
+    task = task_from_dict(data, "no finger pairs")
+    gen = torch.Generator().manual_seed(3)
+    ref, fast = _pair(task, task.sequence[-1].name, _start(2, gen, 0.02))
+    assert ref.num_ineq == fast.num_ineq
+    _compare(ref, fast, _particles(ref, 3, gen, 0.02), 1e-10)
+
+
 def test_the_comparison_reaches_every_branch_of_the_contacts() -> None:
     """The states above put fingertips near every part, inside and outside, and on rims: the
     equality is not only checked where one branch of the distance is taken."""
