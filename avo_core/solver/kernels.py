@@ -153,7 +153,11 @@ def ksolve(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
     T, _, nv, K = b.shape
     p = Y.shape[-2]
     w = np.empty((T, K, nv), dtype=b.dtype)  # one right-hand side per row, factor order
+    rd = np.empty((T, nv))  # 1 / the diagonals: a multiplication, not a division, in the sweeps' chain
     for j in range(j0, j1):
+        for t in range(T):
+            for i in range(nv):
+                rd[t, i] = 1.0 / G[t, j, i, i]
         for t in range(T):
             for i in range(nv):
                 pi = pos[i]
@@ -176,7 +180,7 @@ def ksolve(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
                     s = y[i]
                     for k in range(i):
                         s -= Gi[k] * y[k]
-                    y[i] = s / Gi[i]
+                    y[i] = s * rd[t, i]
         for t in range(T - 1, -1, -1):  # backward: u_t = G_t^{-T} (y_t - [0; Y_{t+1}^T u_{t+1}])
             Gt = G[t, j]
             for c in range(K):
@@ -192,7 +196,7 @@ def ksolve(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
                         u[q + a] -= s
                 for i in range(nv - 1, -1, -1):
                     Gi = Gt[i]
-                    ui = u[i] / Gi[i]
+                    ui = u[i] * rd[t, i]
                     u[i] = ui
                     for k in range(i):
                         u[k] -= ui * Gi[k]
@@ -211,7 +215,11 @@ def ksolve4(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
     T, _, nv, K = b.shape
     p = Y.shape[-2]
     w = np.zeros((T, nv, 4), dtype=b.dtype)  # four right-hand sides per row, factor order
+    rd = np.empty((T, nv))  # 1 / the diagonals (as in ksolve)
     for j in range(j0, j1):
+        for t in range(T):
+            for i in range(nv):
+                rd[t, i] = 1.0 / G[t, j, i, i]
         for c0 in range(0, K, 4):
             nc = min(4, K - c0)
             for t in range(T):
@@ -245,8 +253,8 @@ def ksolve4(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
                         s1 -= g * w[t, k, 1]
                         s2 -= g * w[t, k, 2]
                         s3 -= g * w[t, k, 3]
-                    d = Gi[i]
-                    w[t, i, 0], w[t, i, 1], w[t, i, 2], w[t, i, 3] = s0 / d, s1 / d, s2 / d, s3 / d
+                    d = rd[t, i]
+                    w[t, i, 0], w[t, i, 1], w[t, i, 2], w[t, i, 3] = s0 * d, s1 * d, s2 * d, s3 * d
             for t in range(T - 1, -1, -1):  # backward: u_t = G_t^{-T} (y_t - [0; Y_{t+1}^T u_{t+1}])
                 Gt = G[t, j]
                 if t < T - 1:
@@ -265,8 +273,8 @@ def ksolve4(G, Y, pos, q, b, out, j0, j1):  # type: ignore[no-untyped-def]
                         w[t, q + a, 3] -= s3
                 for i in range(nv - 1, -1, -1):
                     Gi = Gt[i]
-                    d = Gi[i]
-                    x0, x1, x2, x3 = w[t, i, 0] / d, w[t, i, 1] / d, w[t, i, 2] / d, w[t, i, 3] / d
+                    d = rd[t, i]
+                    x0, x1, x2, x3 = w[t, i, 0] * d, w[t, i, 1] * d, w[t, i, 2] * d, w[t, i, 3] * d
                     w[t, i, 0], w[t, i, 1], w[t, i, 2], w[t, i, 3] = x0, x1, x2, x3
                     for k in range(i):
                         g = Gi[k]
