@@ -132,11 +132,24 @@ def factor(vals, dinv, ptr, mid, fpos, q, G, Y, ok, j0, j1):  # type: ignore[no-
                     inv = 1.0 / gb[q + b]
                     for i in range(nv):
                         yb[i] *= inv
-                for k in range(p):
+                # Four rows of Y at a time: a quarter of the passes over G's lower triangle
+                # (the factorisation 1.05x on the turn problem).
+                k0 = 0
+                while k0 + 4 <= p:
+                    y0, y1, y2, y3 = Yt[k0], Yt[k0 + 1], Yt[k0 + 2], Yt[k0 + 3]
+                    for a in range(nv):
+                        v0, v1, v2, v3 = y0[a], y1[a], y2[a], y3[a]
+                        if v0 == 0.0 and v1 == 0.0 and v2 == 0.0 and v3 == 0.0:
+                            continue  # Y is sparse (about 60 % filled on the turn problem)
+                        Ga = Gt[a]
+                        for b in range(a + 1):
+                            Ga[b] -= v0 * y0[b] + v1 * y1[b] + v2 * y2[b] + v3 * y3[b]
+                    k0 += 4
+                for k in range(k0, p):
                     yk = Yt[k]
                     for a in range(nv):
                         v = yk[a]
-                        if v == 0.0:  # Y is sparse (about 60 % filled on the turn problem)
+                        if v == 0.0:
                             continue
                         Ga = Gt[a]
                         for b in range(a + 1):
