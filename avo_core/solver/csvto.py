@@ -671,15 +671,15 @@ def stein_compiled(
     M = B * N
     ne = chol.jac.ne
     shared = xc[:, : N - 1].permute(2, 0, 3, 1)  # (T, B, nv, N - 1)
-    sol, jr, solr, jrr = chol.solve_shared(shared, g, Cr, ws)
+    sol, jr = chol.solve_shared(shared, g, Cr, ws)  # columns: N - 1 shared, the gradient, C
     zd = chol.zd()[..., 0]  # (T, M, ni)
     ny = nv + zd.shape[-1]
     S = xc.new_empty(T, M, ny)
     args = [t.detach().contiguous().numpy() for t in (sol, jr, zd, Kmat, coef)]
     Sn = S.numpy()
     _run_split(lambda sl: _kernels().stein_sum(*args, float(gamma), Sn, sl.start, sl.stop), B, workers)
-    gz = zd * (Cr[:, :, ne:, 0] - jrr[..., 0])
-    xi = torch.cat([solr[..., 0], gz], dim=-1).view(T, B, N, ny)
+    gz = zd * (Cr[:, :, ne:, 0] - jr[..., N])
+    xi = torch.cat([sol[..., N], gz], dim=-1).view(T, B, N, ny)
     return S.unsqueeze(-1), xi
 
 

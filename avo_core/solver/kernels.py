@@ -419,9 +419,10 @@ def stein_sum(sol, jr, zd, kmat, coef, gamma, S, b0, b1):  # type: ignore[no-unt
 
         S_i = sum_j k_ji [gamma P_j (-grad_j) + coef (P_j (x_i - xbar) - P_j (x_j - xbar))]
 
-    with P_j c = (sol_j[:, c], -zd_j * jr_j[:, c]) for the column c of sol_j (T, M, nv, N): c < N - 1
+    with P_j c = (sol_j[:, c], -zd_j * jr_j[:, c]) for the column c of sol_j (T, M, nv, >= N): c < N - 1
     the column x_c - xbar, c = N - 1 the gradient's. The columns x_i - xbar sum to zero, so
-    P_j (x_{N-1} - xbar) is minus the sum of the others (one solve fewer). jr (T, M, ni, N): the
+    P_j (x_{N-1} - xbar) is minus the sum of the others (one solve fewer); columns from N on are
+    not read. jr (T, M, ni, N): the
     inequality rows of J sol; zd (T, M, ni): Z D^{-1}; kmat (B, N, N): k_ji; coef (B,): 2 / h.
     S (T, M, nv + ni), particle j of problem b at M index b N + j.
     """
@@ -489,6 +490,9 @@ def compile_all() -> float:
     out = np.empty_like(b)
     ksolve(G, Y, pos, nv - p, b, out, 0, M)
     ksolve4(G, Y, pos, nv - p, b, out, 0, M)
+    b5, out5 = np.ones((T, M, nv, 5)), np.empty((T, M, nv, 5))  # four by four, then one (views)
+    ksolve4(G, Y, pos, nv - p, b5[..., :4], out5[..., :4], 0, M)
+    ksolve(G, Y, pos, nv - p, b5[..., 4:], out5[..., 4:], 0, M)
     r = np.empty((T, M, m, 2))
     jvp(vals, ptr, col, cols, b, 0, r, 0, M)
     vjp(vals, ptr, col, cols, r, 0, out, 0, M)

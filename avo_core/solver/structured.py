@@ -64,9 +64,10 @@ from avo_core.solver.problem import CompactLayout, Sparsity
 log = logging.getLogger(__name__)
 
 
-# From this many right-hand sides on, K^{-1} b takes four columns at a time (``kernels.ksolve4``):
-# measured on the turn problem (B = 32, /tmp A/B of the two kernels, thread CPU time), 1.14x at 4
-# columns and 1.16x at 10 (CSVTO's round one), 0.68x at 2 and 0.46x at 1.
+# From this many right-hand sides on, K^{-1} b takes four columns at a time (``kernels.ksolve4``),
+# and the columns beyond a multiple of four one at a time (``kernels.ksolve``): measured on the
+# turn problem (B = 32, /tmp A/B of the two kernels, thread CPU time), four at a time is 1.14x
+# at 4 columns and 1.16x at 10 (CSVTO's round one), 0.68x at 2 and 0.46x at 1.
 KSOLVE4_COLUMNS = 4
 
 
@@ -309,9 +310,18 @@ class StructuredFactor:
         assert self.G is not None and self.Y is not None
         b = b.contiguous()
         out = torch.empty_like(b)
-        pt, G, Y = self.pattern, _np(self.G), _np(self.Y)
-        fn = _kernels().ksolve4 if b.shape[-1] >= KSOLVE4_COLUMNS else _kernels().ksolve
-        _split(lambda j0, j1: fn(G, Y, pt.pos, pt.q, _np(b), _np(out), j0, j1), b, self.workers)
+        pt, G, Y, kern = self.pattern, _np(self.G), _np(self.Y), _kernels()
+        K = b.shape[-1]
+        K4 = K - K % 4 if K >= KSOLVE4_COLUMNS else 0  # by fours, the rest one by one
+        bn, on = _np(b), _np(out)
+
+        def part(j0: int, j1: int) -> None:
+            if K4:
+                kern.ksolve4(G, Y, pt.pos, pt.q, bn[..., :K4], on[..., :K4], j0, j1)
+            if K4 < K:
+                kern.ksolve(G, Y, pt.pos, pt.q, bn[..., K4:], on[..., K4:], j0, j1)
+
+        _split(part, b, self.workers)
         return out
 
     def _jvp(self, x: Tensor, first: int = 0) -> Tensor:
@@ -369,27 +379,25 @@ class StructuredFactor:
         """Factorised by the numba kernels (G, Y), not by banded's block Cholesky."""
         return self.G is not None
 
-    def solve_shared(
-        self, shared: Tensor, vx: Tensor, r: Tensor, ws: Workspace
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """``project_solve`` for the columns [shared | vx], where shared (T, B, nv, S) is the same
-        for the M / B particles of each problem (CSVTO's x_i - xbar), and for J^T D^{-1} r: the
-        shared columns are copied once per particle, into the solve's own right-hand sides.
+    def solve_shared(self, shared: Tensor, vx: Tensor, r: Tensor, ws: Workspace) -> tuple[Tensor, Tensor]:
+        """``project_solve``'s one solve with K for the columns [shared | vx | J^T D^{-1} r], where
+        shared (T, B, nv, S) is the same for the M / B particles of each problem (CSVTO's
+        x_i - xbar): it is copied once per particle, into the solve's own right-hand sides.
 
-        vx (T, M, nv, K), r (T, M, m, 1) -> sol = K^{-1} [shared | vx] (T, M, nv, S + K), jr = the
-        inequality rows of J sol (T, M, ni, S + K), and the same pair (T, M, ., 1) for
-        K^{-1} J^T D^{-1} r, solved apart (four columns at a time are cheaper than three and
-        one). Column by column P (v, 0) = (sol, -Z D^{-1} jr), and dC^T A^{-1} r =
-        (solr, Z D^{-1} (r_ineq - jrr)).
+        vx (T, M, nv, K), r (T, M, m, 1) -> sol = K^{-1} [...] (T, M, nv, S + K + 1) and jr, the
+        inequality rows of J sol (T, M, ni, S + K + 1), in one pass each (the products with J
+        cost per entry much the same for one column as for ten). Column by column, P (v, 0) =
+        (sol, -Z D^{-1} jr) for the first S + K, and dC^T A^{-1} r = (sol, Z D^{-1} (r_ineq - jr))
+        for the last.
         """
         T, B, nv, ns = shared.shape
         M, K = vx.shape[1], vx.shape[-1]
-        rhs = ws.get("shared_rhs", (T, M, nv, ns + K), vx)
+        rhs = ws.get("shared_rhs", (T, M, nv, ns + K + 1), vx)
         rhs.view(T, B, M // B, nv, -1)[..., :ns] = shared.unsqueeze(2)
-        rhs[..., ns:] = vx
+        rhs[..., ns : ns + K] = vx
+        rhs[..., ns + K :] = self._vjp(self.dinv.unsqueeze(-1) * r)
         sol = self.ksolve(rhs)
-        solr = self.ksolve(self._vjp(self.dinv.unsqueeze(-1) * r))
-        return sol, self._jvp(sol, self._ne), solr, self._jvp(solr, self._ne)
+        return sol, self._jvp(sol, self._ne)
 
     def solve(self, r: Tensor) -> Tensor:
         """A^{-1} r for r (T, M, m, K) (diagnostics and tests: the solver never needs it)."""

@@ -261,9 +261,9 @@ def test_compiled_stein_sum_equals_the_tensor_reference(bits, workers) -> None:
     coef = torch.rand(B, generator=g, dtype=F64) + 0.5
     want = stein_reference(chol.jac, chol, xc, grad, Cr, Kmat, coef, 0.7)
     got = stein_compiled(chol, xc, grad, Cr, Kmat, coef, 0.7, Workspace(), workers)
-    # Rounding only: the compiled path solves the last x_i - xbar column as minus the sum of the
-    # others and J^T D^-1 r apart from the other columns (the per-column sweeps, not the
-    # four-column ones), and K's conditioning (1 / reg on the equality rows) amplifies it.
+    # Rounding only: the compiled path takes the last x_i - xbar column as minus the sum of the
+    # others and solves J^T D^-1 r by the per-column sweeps (the others four at a time), and K's
+    # conditioning (1 / reg on the equality rows) amplifies it.
     for k, (gv, wv) in enumerate(zip(got, want, strict=True)):
         assert gv.shape == wv.shape
         err = float((gv - wv).abs().max() / wv.abs().max())
