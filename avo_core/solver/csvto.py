@@ -561,22 +561,20 @@ class CSVTO:
         coef = 2.0 / h
         if fused:
             assert isinstance(chol, StructuredFactor)
-            S, xi = stein_compiled(chol, xc, g, Cr, Kmat, coef, gamma, ws, workers)
+            Sx, Sz, xi = stein_compiled(chol, xc, g, Cr, Kmat, coef, gamma, ws, workers)
         else:
-            S, xi = stein_reference(jac, chol, xc, g, Cr, Kmat, coef, gamma)
-        ny = nv + ni
+            Sx, Sz, xi = stein_reference(jac, chol, xc, g, Cr, Kmat, coef, gamma)
 
-        # Round 2: phi_i = (1/N) P_i S_i.
-        ppx, ppz = project(jac, chol, S[:, :, :nv], S[:, :, nv:])
-        phi = torch.cat([ppx, ppz], dim=-2).view(T, B, N, ny) / N
-
-        d = (-self.alpha_J * phi + self.alpha_C * xi).permute(1, 2, 0, 3)  # (B, N, T, ny)
+        # Round 2: phi_i = (1/N) P_i S_i; d = -alpha_J phi + alpha_C xi, knot-major (T, M, ny).
+        ppx, ppz = project(jac, chol, Sx, Sz)
+        d = torch.cat([ppx, ppz], dim=-2)[..., 0].mul_(-self.alpha_J / N).add_(xi, alpha=self.alpha_C)
+        d = d.view(T, B, N, nv + ni)
         if self.clip_per == "knot":
-            norm = d.norm(dim=-1, keepdim=True)  # (B, N, T, 1)
+            norm = d.norm(dim=-1, keepdim=True)  # (T, B, N, 1)
         else:
-            norm = d.flatten(2).norm(dim=-1)[:, :, None, None]  # (B, N, 1, 1)
+            norm = torch.linalg.vector_norm(d, dim=(0, 3), keepdim=True)  # (1, B, N, 1)
         scale = torch.clamp(self.clip / norm.clamp_min(1e-300), max=1.0)
-        return d * scale, nfb
+        return (d * scale).permute(1, 2, 0, 3).contiguous(), nfb  # (B, N, T, ny)
 
     def _resample(
         self,
@@ -625,7 +623,7 @@ def stein_reference(
     Kmat: Tensor,
     coef: Tensor,
     gamma: float,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Round one of an iteration and the Stein sum, by tensor operations (every path's reference).
 
     For every particle j (of problem b): P_j (x_i - xbar) for every i, P_j (-grad J_j) and
@@ -634,14 +632,15 @@ def stein_reference(
         S_i = sum_j k_ji [gamma P_j (-grad J_j) + coef_b P_j (x_i - x_j)].
 
     xc (B, N, T, nv): x - xbar; g (T, M, nv, 1): -grad J; Cr (T, M, m, 1): C; Kmat (B, j, i);
-    coef (B,): 2 / h. Returns S (T, M, nv + ni, 1) and xi (T, B, N, nv + ni).
+    coef (B,): 2 / h. Returns S as its x and z parts, (T, M, nv, 1) and (T, M, ni, 1), and xi
+    (T, M, nv + ni).
     """
     B, N, T, nv = xc.shape
     M = B * N
     cols_x = xc.permute(2, 0, 3, 1).unsqueeze(2).expand(T, B, N, nv, N).reshape(T, M, nv, N)
     ppx, ppz, gxi, gzi = project_solve(jac, chol, torch.cat([cols_x, g], dim=-1), Cr)
     ny = nv + ppz.shape[-2]
-    xi = torch.cat([gxi[..., 0], gzi[..., 0]], dim=-1).view(T, B, N, ny)
+    xi = torch.cat([gxi[..., 0], gzi[..., 0]], dim=-1)
     pg = torch.cat([ppx[..., N], ppz[..., N]], dim=-1).view(T, B, N, ny)  # P_j (-grad J_j)
     px = torch.cat([ppx[..., :N], ppz[..., :N]], dim=-2).view(T, B, N, ny, N)  # P_j (x_i - xbar)
     px_self = torch.diagonal(px, dim1=2, dim2=-1).permute(0, 1, 3, 2)  # P_j (x_j - xbar), (T, B, j, ny)
@@ -649,7 +648,8 @@ def stein_reference(
     S = torch.einsum("bji,tbjy->tbiy", gamma * Kmat, pg)
     S += torch.einsum("bji,tbjyi->tbiy", kc, px)
     S -= torch.einsum("bji,tbjy->tbiy", kc, px_self)
-    return S.reshape(T, M, ny, 1), xi
+    S = S.reshape(T, M, ny, 1)
+    return S[:, :, :nv], S[:, :, nv:], xi
 
 
 def stein_compiled(
@@ -662,25 +662,28 @@ def stein_compiled(
     gamma: float,
     ws: Workspace,
     workers: int,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """``stein_reference`` on the compiled structured path: the columns x_i - xbar (but the last,
     minus the sum of the others) go into the solve once per problem
     (``StructuredFactor.solve_shared``), and the kernel ``stein_sum`` reads the solves where they
-    are, split over the problems (equal to the reference up to rounding)."""
+    are and writes S and xi, split over the problems (equal to the reference up to rounding)."""
     B, N, T, nv = xc.shape
     M = B * N
     ne = chol.jac.ne
     shared = xc[:, : N - 1].permute(2, 0, 3, 1)  # (T, B, nv, N - 1)
     sol, jr = chol.solve_shared(shared, g, Cr, ws)  # columns: N - 1 shared, the gradient, C
     zd = chol.zd()[..., 0]  # (T, M, ni)
-    ny = nv + zd.shape[-1]
-    S = xc.new_empty(T, M, ny)
+    ni = zd.shape[-1]
+    Sx, Sz, xi = xc.new_empty(T, M, nv, 1), xc.new_empty(T, M, ni, 1), xc.new_empty(T, M, nv + ni)
     args = [t.detach().contiguous().numpy() for t in (sol, jr, zd, Kmat, coef)]
-    Sn = S.numpy()
-    _run_split(lambda sl: _kernels().stein_sum(*args, float(gamma), Sn, sl.start, sl.stop), B, workers)
-    gz = zd * (Cr[:, :, ne:, 0] - jr[..., N])
-    xi = torch.cat([sol[..., N], gz], dim=-1).view(T, B, N, ny)
-    return S.unsqueeze(-1), xi
+    cr = Cr[..., 0].contiguous().numpy()
+    outs = (Sx[..., 0].numpy(), Sz[..., 0].numpy(), xi.numpy())
+
+    def part(sl: slice) -> None:
+        _kernels().stein_sum(*args, float(gamma), cr, ne, *outs, sl.start, sl.stop)
+
+    _run_split(part, B, workers)
+    return Sx, Sz, xi
 
 
 _ONE_THREAD = threading.Lock()

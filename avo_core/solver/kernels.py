@@ -414,17 +414,18 @@ def sq_dists(X, out, b0, b1):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def stein_sum(sol, jr, zd, kmat, coef, gamma, S, b0, b1):  # type: ignore[no-untyped-def]
+def stein_sum(sol, jr, zd, kmat, coef, gamma, cr, ne, Sx, Sz, xi, b0, b1):  # type: ignore[no-untyped-def]
     """The Stein sum of a CSVTO iteration from round one's solves, problems [b0, b1):
 
         S_i = sum_j k_ji [gamma P_j (-grad_j) + coef (P_j (x_i - xbar) - P_j (x_j - xbar))]
 
-    with P_j c = (sol_j[:, c], -zd_j * jr_j[:, c]) for the column c of sol_j (T, M, nv, >= N): c < N - 1
-    the column x_c - xbar, c = N - 1 the gradient's. The columns x_i - xbar sum to zero, so
-    P_j (x_{N-1} - xbar) is minus the sum of the others (one solve fewer); columns from N on are
-    not read. jr (T, M, ni, N): the
-    inequality rows of J sol; zd (T, M, ni): Z D^{-1}; kmat (B, N, N): k_ji; coef (B,): 2 / h.
-    S (T, M, nv + ni), particle j of problem b at M index b N + j.
+    with P_j c = (sol_j[:, c], -zd_j * jr_j[:, c]) for the column c of sol_j (T, M, nv, N + 1):
+    c < N - 1 the column x_c - xbar, N - 1 the gradient's and N the solve of J^T D^{-1} C. The
+    columns x_i - xbar sum to zero, so P_j (x_{N-1} - xbar) is minus the sum of the others (one
+    solve fewer). jr (T, M, ni, N + 1): the inequality rows of J sol; zd (T, M, ni): Z D^{-1};
+    kmat (B, N, N): k_ji; coef (B,): 2 / h; cr (T, M, m): C. Writes S as Sx (T, M, nv) and
+    Sz (T, M, ni), and xi = dC^T A^{-1} C (T, M, nv + ni) = (sol[:, N], Z D^{-1} (C_ineq - jr[:, N])),
+    particle j of problem b at M index b N + j.
     """
     T = sol.shape[0]
     nv = sol.shape[2]
@@ -445,9 +446,11 @@ def stein_sum(sol, jr, zd, kmat, coef, gamma, S, b0, b1):  # type: ignore[no-unt
                     if y < nv:
                         col = sol[t, jj, y]
                         scale = 1.0
+                        xi[t, jj, y] = col[N]
                     else:
                         col = jr[t, jj, y - nv]
                         scale = -zd[t, jj, y - nv]
+                        xi[t, jj, y] = zd[t, jj, y - nv] * (cr[t, jj, ne + y - nv] - col[N])
                     last = 0.0  # the column of x_{N-1} - xbar
                     for i in range(N - 1):
                         last -= col[i]
@@ -457,9 +460,10 @@ def stein_sum(sol, jr, zd, kmat, coef, gamma, S, b0, b1):  # type: ignore[no-unt
                         ay[i] += scale * (kj[i] * (base + cb * col[i]))
                     ay[N - 1] += scale * (kj[N - 1] * (base + cb * last))
             for i in range(N):
-                Si = S[t, b * N + i]
-                for y in range(ny):
-                    Si[y] = acc[y, i]
+                for y in range(nv):
+                    Sx[t, b * N + i, y] = acc[y, i]
+                for y in range(ni):
+                    Sz[t, b * N + i, y] = acc[nv + y, i]
 
 
 def compile_all() -> float:
@@ -499,8 +503,9 @@ def compile_all() -> float:
     X = np.ones((1, 2, 3))
     kmat = np.empty((1, 2, 2))
     sq_dists(X, kmat, 0, 1)
-    sol, jr, zd = np.ones((T, 2, nv, 2)), np.ones((T, 2, 1, 2)), np.ones((T, 2, 1))
-    stein_sum(sol, jr, zd, kmat, np.ones(1), 1.0, np.empty((T, 2, nv + 1)), 0, 1)
+    sol, jr, zd, cr = np.ones((T, 2, nv, 3)), np.ones((T, 2, 1, 3)), np.ones((T, 2, 1)), np.ones((T, 2, m))
+    Sx, Sz, xi = np.empty((T, 2, nv)), np.empty((T, 2, 1)), np.empty((T, 2, nv + 1))
+    stein_sum(sol, jr, zd, kmat, np.ones(1), 1.0, cr, m - 1, Sx, Sz, xi, 0, 1)
     if not ok.all():
         raise RuntimeError("the structured solver's kernels failed on their warm-up problem")
     return time.perf_counter() - t0

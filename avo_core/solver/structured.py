@@ -294,14 +294,17 @@ class StructuredFactor:
     G: Tensor | None = None
     Y: Tensor | None = None
     chol: BlockCholesky | None = None
+    _zd: Tensor | None = None
 
     @property
     def _ne(self) -> int:
         return self.jac.ne
 
     def zd(self) -> Tensor:
-        """Z D^{-1} on the inequality rows, (T, M, ni, 1)."""
-        return (self.jac.z * self.dinv[..., self._ne :]).unsqueeze(-1)
+        """Z D^{-1} on the inequality rows, (T, M, ni, 1) (computed once: the factor is final)."""
+        if self._zd is None:
+            self._zd = (self.jac.z * self.dinv[..., self._ne :]).unsqueeze(-1)
+        return self._zd
 
     def ksolve(self, b: Tensor) -> Tensor:
         """K^{-1} b for b (T, M, nv, K)."""
@@ -553,4 +556,5 @@ def factor_structured(
             max_tries,
         )
     fac.reg = regs
+    fac._zd = None  # D changed with the regularisation of any fallback
     return fac

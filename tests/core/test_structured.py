@@ -267,7 +267,7 @@ def test_compiled_stein_sum_equals_the_tensor_reference(bits, workers) -> None:
     for k, (gv, wv) in enumerate(zip(got, want, strict=True)):
         assert gv.shape == wv.shape
         err = float((gv - wv).abs().max() / wv.abs().max())
-        assert err <= 1e-10, f"{('S', 'xi')[k]}: relative difference {err:.2e}"
+        assert err <= 1e-10, f"{('S_x', 'S_z', 'xi')[k]}: relative difference {err:.2e}"
 
 
 @pytest.mark.parametrize("columns", [1, 3, 4, 6, 10])
