@@ -1,0 +1,7 @@
+value:
+  modes:
+    regrasp:
+      hidden: 24
+  train:
+    lr: 3.0e-4
+    batch_size: 100

@@ -1,0 +1,7 @@
+value:
+  modes:
+    regrasp:
+      hidden: 64
+  train:
+    lr: 1.0e-3
+    batch_size: 100
