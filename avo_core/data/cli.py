@@ -1,5 +1,6 @@
 """``avo train``: fit a value-function ensemble to a collected dataset (no simulator needed);
-``avo learning-curve``: how its validation error falls with the number of training trials.
+``avo learning-curve``: how its validation error falls with the number of training trials;
+``avo data-check DIR``: every shard its manifest lists present and matching its checksum.
 
 ``avo train --data DIR --mode turn --out runs/turn.pt --seed 0`` writes the checkpoint,
 ``runs/turn.curve.png`` (learning curves) and ``runs/turn.json`` (losses, dataset, command).
@@ -159,6 +160,32 @@ def _curve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check(args: argparse.Namespace) -> int:
+    from avo_core.cli import fail
+    from avo_core.data.dataset import DatasetError, check_dataset, resume_command
+
+    try:
+        found = check_dataset(args.data)
+    except DatasetError as exc:
+        return fail("data-check", str(exc))
+    m = found.manifest
+    listed = len(m.get("shards", []))
+    print(
+        f"{args.data}: {found.trials_listed} trials in {listed} shards listed (of {m.get('trials')} asked, "
+        f"config hash {m.get('config_hash')}); {len(found.verified)} verified by checksum, "
+        f"{len(found.unrecorded)} readable with no checksum recorded, {len(found.absent)} absent, "
+        f"{len(found.damaged)} damaged"
+    )
+    for name, why in found.damaged.items():
+        print(f"  damaged {name}: {why}")
+    if found.absent or found.damaged:
+        print(
+            f"Make the absent and damaged shards again (the complete ones are skipped, a damaged one is "
+            f"redone): {resume_command(m, args.data)}"
+        )
+    return 0 if found.ok else 1
+
+
 def _dataset_args(parser: argparse.ArgumentParser, out_help: str, seed_help: str, mismatch_help: str) -> None:
     """The arguments ``avo train`` and ``avo learning-curve`` share: the dataset, the mode, the output,
     the ensemble's sizes and training settings."""
@@ -176,7 +203,16 @@ def _dataset_args(parser: argparse.ArgumentParser, out_help: str, seed_help: str
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``avo train`` and ``avo learning-curve``."""
+    """Add ``avo train``, ``avo learning-curve`` and ``avo data-check``."""
+    d = sub.add_parser(
+        "data-check",
+        help="check a dataset against its manifest: every listed shard present, its SHA-256 and CRCs good",
+        description="A dataset may be held in part (git holds the shards that fit; the manifest lists every "
+        "shard with its checksum). Prints what is verified, absent or damaged and the avo collect call "
+        "that makes the rest; exits 1 unless every listed shard is here and good.",
+    )
+    d.add_argument("data", metavar="DIR", help="dataset directory (avo collect --out)")
+    d.set_defaults(func=_check)
     c = sub.add_parser(
         "learning-curve",
         help="validation MSE and R^2 of a value-function mode against the number of training trials",

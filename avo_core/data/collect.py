@@ -12,8 +12,10 @@ kept but flagged (``pregrasp_ok``), and training skips it.
 Resuming: run the same collection again. Shards already complete (they load, CRCs check,
 and they hold the expected seeds and configuration) are skipped; a damaged one is redone.
 The directory's ``manifest.json`` records the configuration, its hash, the git commit, the
-code version and the complete shards; a second run with another configuration, seed,
-batch or budget in the same directory is refused. ``trials`` may grow between runs.
+code version and the complete shards, each with its file's SHA-256 (so a copy that holds only
+some shards, as git does, is checked with ``avo data-check`` and completed by the same call).
+A second run with another configuration, seed, batch or budget in the same directory is refused;
+``trials`` may grow between runs.
 
 Parallelism: in-process by default (one shard at a time). With ``ray`` set, every missing
 shard is a Ray task (``ray=True`` or ``""``: a local Ray instance on this machine's cores;
@@ -52,6 +54,7 @@ from avo_core.data.dataset import (
     MANIFEST,
     VERSION,
     DatasetError,
+    file_sha256,
     read_manifest,
     read_shard,
     rho_labels,
@@ -445,7 +448,10 @@ def prepare_collection(
             path.unlink()
             missing.append(i)
             continue
-        kept.append(recorded.get(i) or _shard_entry(i, seeds, sh.meta))
+        entry = recorded.get(i)
+        if entry is None or entry.get("sha256") != file_sha256(path):  # a shard made or replaced since
+            entry = _shard_entry(i, seeds, sh.meta, path)
+        kept.append(entry)
     commit, dirty = process_git_state()
     manifest: dict[str, Any] = {
         "format": FORMAT,
@@ -468,10 +474,11 @@ def prepare_collection(
     return CollectionPlan(cfg, out, shards, missing, redone, manifest, actions_per_trial(task))
 
 
-def _shard_entry(index: int, seeds: Sequence[int], meta: Mapping[str, Any]) -> dict[str, Any]:
+def _shard_entry(index: int, seeds: Sequence[int], meta: Mapping[str, Any], path: Path) -> dict[str, Any]:
     return {
         "index": int(index),
         "file": shard_name(index),
+        "sha256": file_sha256(path),
         "trials": len(seeds),
         "first_seed": int(seeds[0]),
         "last_seed": int(seeds[-1]),
@@ -529,7 +536,7 @@ class _Driver:
             raise RuntimeError(
                 f"shard {index} came back with seeds {arrays['seeds'][:4]}..., expected {seeds[:4]}..."
             )
-        write_shard(self.plan.out / shard_name(index), arrays, meta)
+        path = write_shard(self.plan.out / shard_name(index), arrays, meta)
         theirs = meta.get("worker", {}).get("git_commit")
         if theirs != self.plan.manifest["git_commit"] and not self.warned:
             self.warned = True
@@ -540,7 +547,7 @@ class _Driver:
                 "worker's commit)",
                 file=sys.stderr,
             )
-        self.plan.manifest["shards"].append(_shard_entry(index, seeds, meta))
+        self.plan.manifest["shards"].append(_shard_entry(index, seeds, meta, path))
         write_manifest(self.plan.out, self._manifest())
         self.summary.trials_done += len(seeds)
         self.summary.trials_run += len(seeds)

@@ -56,6 +56,7 @@ file damaged later (a cut copy) is rejected and redone on resume, never mistaken
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import zipfile
@@ -254,10 +255,80 @@ class SubtaskTrajectories:
         return states, knots, zeta, targets, traj
 
 
-def complete_shards(data_dir: str | Path) -> list[Path]:
-    """The shard files the manifest lists as complete, in shard order."""
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes, hex: what a manifest's shard entry records (``sha256``)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def resume_command(manifest: Mapping[str, Any], data_dir: str | Path) -> str:
+    """The ``avo collect`` call that makes the shards of ``manifest`` that ``data_dir`` lacks."""
+    parts = ["avo collect", f"--trials {manifest.get('trials')}", f"--seed {manifest.get('seed')}"]
+    if manifest.get("batch") is not None:
+        parts.append(f"--batch {manifest.get('batch')}")
+    return " ".join([*parts, f"--out {data_dir}", "--ray"])
+
+
+@dataclass
+class DatasetCheck:
+    """What :func:`check_dataset` found: the manifest's shard entries by what is on disk."""
+
+    manifest: dict[str, Any]
+    verified: list[str]  # present, checksum (where recorded) and every array's CRC good
+    unrecorded: list[str]  # present and readable, but the entry records no checksum
+    absent: list[str]  # listed but not on disk (a partial copy: regenerate them)
+    damaged: dict[str, str]  # name -> what is wrong (checksum, CRC, seeds)
+
+    @property
+    def trials_listed(self) -> int:
+        return sum(int(e["trials"]) for e in self.manifest.get("shards", []))
+
+    @property
+    def ok(self) -> bool:
+        return not self.absent and not self.damaged
+
+
+def check_dataset(data_dir: str | Path) -> DatasetCheck:
+    """Check every shard a manifest lists: on disk, its SHA-256 as recorded, its arrays' CRCs and
+    seeds as listed. A dataset may be held in part (git holds what fits, the manifest lists all)."""
     manifest = read_manifest(data_dir)
-    return [Path(data_dir) / s["file"] for s in sorted(manifest.get("shards", []), key=lambda s: s["index"])]
+    found = DatasetCheck(manifest, [], [], [], {})
+    for entry in sorted(manifest.get("shards", []), key=lambda e: e["index"]):
+        path = Path(data_dir) / entry["file"]
+        if not path.is_file():
+            found.absent.append(entry["file"])
+            continue
+        want = entry.get("sha256")
+        if want is not None and file_sha256(path) != want:
+            found.damaged[entry["file"]] = f"SHA-256 is not the manifest's {want[:12]}..."
+            continue
+        seeds = list(range(int(entry["first_seed"]), int(entry["last_seed"]) + 1))
+        try:
+            read_shard(path, expect_seeds=seeds, expect_config_hash=manifest.get("config_hash"))
+        except DatasetError as exc:
+            found.damaged[entry["file"]] = str(exc)
+            continue
+        (found.verified if want is not None else found.unrecorded).append(entry["file"])
+    return found
+
+
+def complete_shards(data_dir: str | Path) -> list[Path]:
+    """The shard files the manifest lists as complete, in shard order. A listed shard that is not
+    on disk (a partial copy of the dataset, as git holds) is refused, naming the command that
+    makes it."""
+    manifest = read_manifest(data_dir)
+    files = [Path(data_dir) / s["file"] for s in sorted(manifest.get("shards", []), key=lambda s: s["index"])]
+    absent = [f.name for f in files if not f.is_file()]
+    if absent:
+        raise DatasetError(
+            f"{data_dir}: {len(absent)} of the {len(files)} shards its manifest lists are not here "
+            f"({', '.join(absent[:3])}{', ...' if len(absent) > 3 else ''}); this copy holds part of the "
+            f"dataset. Make the rest (the complete shards are skipped): {resume_command(manifest, data_dir)}"
+        )
+    return files
 
 
 def load_subtask(data_dir: str | Path, subtask: str, rho_max: float | None = None) -> SubtaskTrajectories:

@@ -15,6 +15,9 @@ from avo_core.data.dataset import (
     VERSION,
     DatasetError,
     SubtaskTrajectories,
+    check_dataset,
+    complete_shards,
+    file_sha256,
     load_subtask,
     read_shard,
     rho_labels,
@@ -89,6 +92,48 @@ def test_torn_or_foreign_shard_is_never_taken_for_data(tmp_path):
         read_shard(other)
     with pytest.raises(DatasetError, match="not found"):
         read_shard(tmp_path / "absent.npz")
+
+
+def _partial_dataset(tmp_path):
+    """Three shards listed with their checksums, as `avo collect` writes them."""
+    entries = []
+    for i in range(3):
+        seeds = [3 * i, 3 * i + 1, 3 * i + 2]
+        arrays = {"seeds": np.array(seeds), "rho": np.zeros(3)}
+        path = write_shard(tmp_path / shard_name(i), arrays, _meta(seeds))
+        entries.append(
+            {"index": i, "file": path.name, "sha256": file_sha256(path), "trials": 3}
+            | {"first_seed": seeds[0], "last_seed": seeds[-1]}
+        )
+    manifest = {"format": FORMAT, "version": VERSION, "trials": 12, "seed": 0, "batch": 3}
+    write_manifest(tmp_path, manifest | {"config_hash": "abc", "shards": entries})
+    return entries
+
+
+def test_a_partial_copy_is_checked_by_checksum_and_names_the_command_that_completes_it(tmp_path):
+    _partial_dataset(tmp_path)
+    found = check_dataset(tmp_path)
+    assert found.ok and found.verified == [shard_name(i) for i in range(3)] and found.trials_listed == 9
+    assert len(complete_shards(tmp_path)) == 3
+    # git holds only some shards: the rest are absent, and reading the dataset says how to make them.
+    (tmp_path / shard_name(2)).unlink()
+    found = check_dataset(tmp_path)
+    assert not found.ok and found.absent == [shard_name(2)] and len(found.verified) == 2
+    command = "avo collect --trials 12 --seed 0 --batch 3"
+    with pytest.raises(DatasetError, match=rf"1 of the 3 shards .* {command}"):
+        complete_shards(tmp_path)
+    # A shard replaced by another file of the same seeds is caught by its checksum, not read as data.
+    write_shard(tmp_path / shard_name(1), {"seeds": np.array([3, 4, 5]), "rho": np.ones(3)}, _meta([3, 4, 5]))
+    assert list(check_dataset(tmp_path).damaged) == [shard_name(1)]
+    # An entry with no checksum (made before they were recorded) is still CRC- and seed-checked.
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    for e in m["shards"]:
+        e.pop("sha256")
+    m["shards"][0]["last_seed"] = 7  # lists seeds the file does not hold
+    write_manifest(tmp_path, m)
+    found = check_dataset(tmp_path)
+    assert found.unrecorded == [shard_name(1)] and list(found.damaged) == [shard_name(0)]
+    assert "holds seeds" in found.damaged[shard_name(0)]
 
 
 def test_rho_is_the_capped_squared_distance():

@@ -17,6 +17,8 @@ from avo_core.cli import main
 from avo_core.config import load_config
 from avo_core.data.collect import collect, collection_config
 from avo_core.data.dataset import (
+    DatasetError,
+    file_sha256,
     load_subtask,
     read_manifest,
     read_shard,
@@ -134,6 +136,37 @@ def test_resume_skips_complete_shards_and_redoes_a_torn_one(collected, tmp_path,
     # Another seed in the same directory is refused before any work.
     assert main([*argv[:5], "--seed", "21", *argv[7:], "--no-progress"]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_a_partial_copy_is_checked_and_completed_by_the_same_collect(collected, tmp_path, capsys):
+    """As git holds the big dataset: the manifest lists every shard with its SHA-256, some files are
+    not here. `avo data-check` says so and names the call; that call makes only the absent ones."""
+    import shutil
+
+    out, argv = collected
+    part = tmp_path / "part"
+    part.mkdir()
+    shutil.copy(out / "manifest.json", part)
+    shutil.copy(out / "shard_00000.npz", part)
+    entries = read_manifest(out)["shards"]
+    assert [e["sha256"] for e in entries] == [file_sha256(out / e["file"]) for e in entries]
+    capsys.readouterr()
+    assert main(["data-check", str(part)]) == 1
+    printed = capsys.readouterr().out
+    assert "1 verified by checksum" in printed and "1 absent" in printed
+    assert f"avo collect --trials 4 --seed 20 --batch 2 --out {part} --ray" in printed
+    with pytest.raises(DatasetError, match="1 of the 2 shards"):
+        load_subtask(part, "regrasp")
+    i = argv.index("--out")
+    kept = (part / "shard_00000.npz").read_bytes()
+    assert main([*argv[:i], "--out", str(part), *argv[i + 2 :], "--no-progress"]) == 0
+    assert "1 of 2 shards already" in capsys.readouterr().out
+    assert (part / "shard_00000.npz").read_bytes() == kept
+    _same_shards(out, part, ["shard_00001.npz"])
+    assert main(["data-check", str(part)]) == 0
+    assert "2 verified by checksum, 0 readable with no checksum recorded, 0 absent, 0 damaged" in (
+        capsys.readouterr().out
+    )
 
 
 def test_a_dataset_collected_before_the_compact_plans_resumes(collected, tmp_path, capsys):
