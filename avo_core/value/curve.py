@@ -12,6 +12,11 @@ units, on every executed state of the validation trajectories (the training samp
     MSE = mean (mean_m V_m - rho)^2,    R^2 = 1 - MSE / Var(rho)    (Var over those samples)
 
 R^2 > 0 is a prediction better than the validation mean; the issue asks by how much.
+
+``knot_r2`` splits the same score by knot index t (1 - MSE_t / Var(rho), the one variance): how
+well the outcome is known from a state t actions into the sub-task. A regrasp curve that rises
+with t toward the turn's t = 0 (the turn starts where the regrasp ends) says the early states do
+not yet decide rho, which no network width changes; one far below it says the model misses it.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ class CurvePoint:
     r2: float
     member_r2: tuple[float, ...]
     best_epochs: tuple[int, ...]
+    knot_r2: tuple[float, ...]  # the ensemble mean's R^2 on the states of knot t = 0, 1, ...
 
 
 def learning_curve(
@@ -106,8 +112,11 @@ def learning_curve(
             pred = res.ensemble.forward(
                 s_va.float(), k_va.float(), z_va.float() if zeta_dim else None
             ).double()
-        mse = float(((pred.mean(0) - y_va) ** 2).mean())
+        err = (pred.mean(0) - y_va) ** 2
+        mse = float(err.mean())
         member = ((pred - y_va) ** 2).mean(-1)
+        knot = k_va.reshape(-1).long()
+        knot_mse = [float(err[knot == t].mean()) for t in range(int(knot.max()) + 1)]
         points.append(
             CurvePoint(
                 trials=n,
@@ -116,6 +125,7 @@ def learning_curve(
                 r2=1.0 - mse / var if var > 0 else float("nan"),
                 member_r2=tuple(float(1.0 - v / var) if var > 0 else float("nan") for v in member),
                 best_epochs=tuple(int(e) for e in res.best_epoch),
+                knot_r2=tuple(1.0 - v / var if var > 0 else float("nan") for v in knot_mse),
             )
         )
     return {
@@ -128,13 +138,16 @@ def learning_curve(
         "val_rho_variance": var,
         "val_seeds": [int(s) for s in usable.seeds[val_idx.numpy()]],
         "points": [
-            p.__dict__ | {"member_r2": list(p.member_r2), "best_epochs": list(p.best_epochs)} for p in points
+            p.__dict__
+            | {"member_r2": list(p.member_r2), "best_epochs": list(p.best_epochs), "knot_r2": list(p.knot_r2)}
+            for p in points
         ],
     }
 
 
 def plot_curve(record: Mapping[str, Any], path: str | Path) -> Path:
-    """R^2 and MSE of the ensemble mean against the training trials (log axis), as a PNG."""
+    """R^2 and MSE of the ensemble mean against the training trials (log axis), and R^2 by knot
+    index at each size (where the record has it), as a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -142,7 +155,9 @@ def plot_curve(record: Mapping[str, Any], path: str | Path) -> Path:
 
     pts = record["points"]
     n = [p["trials"] for p in pts]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    by_knot = all("knot_r2" in p for p in pts)
+    fig, axes = plt.subplots(1, 3 if by_knot else 2, figsize=(13.5 if by_knot else 9, 3.4))
+    a, b = axes[0], axes[1]
     a.plot(n, [p["r2"] for p in pts], "o-", label="ensemble mean")
     for m in range(len(pts[0]["member_r2"])):
         a.plot(n, [p["member_r2"][m] for p in pts], ".", color="0.6", label="members" if m == 0 else None)
@@ -153,6 +168,14 @@ def plot_curve(record: Mapping[str, Any], path: str | Path) -> Path:
     b.axhline(record["val_rho_variance"], color="0.3", lw=0.8, ls="--", label="Var(rho): the mean's MSE")
     b.set(xscale="log", xlabel="training trials", ylabel="validation MSE (rho^2)")
     b.legend(fontsize=8)
+    if by_knot:
+        for p in pts:
+            axes[2].plot(range(len(p["knot_r2"])), p["knot_r2"], "o-", ms=3, label=f"{p['trials']} trials")
+        axes[2].axhline(0.0, color="0.3", lw=0.8)
+        axes[2].set(
+            xlabel="knot index t (actions into the sub-task)", ylabel="validation R^2", title="by knot"
+        )
+        axes[2].legend(fontsize=8)
     title = (
         f"{record['val_trials']} validation trials ({record['val_samples']} states), seed {record['seed']}"
     )

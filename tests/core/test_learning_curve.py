@@ -31,6 +31,9 @@ def test_more_trials_predict_better_on_the_same_validation_set():
     # R^2 is 1 - MSE / Var(rho) on the validation states
     assert large["r2"] == pytest.approx(1.0 - large["mse"] / record["val_rho_variance"])
     assert len(large["member_r2"]) == 4 and len(large["best_epochs"]) == 4
+    # by knot: one score per knot index, which together make the whole (equal samples per knot)
+    assert len(large["knot_r2"]) == 6
+    assert np.mean(large["knot_r2"]) == pytest.approx(large["r2"])
     # the same seed gives the same curve
     again = learning_curve(CFG, "turn", traj, [8, 100], val_trials=40, epochs=25, seed=1, num_members=4)
     assert again["points"] == record["points"] and again["val_seeds"] == record["val_seeds"]
