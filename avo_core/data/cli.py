@@ -154,7 +154,8 @@ def _curve(args: argparse.Namespace) -> int:
     for p in record["points"]:
         print(
             f"avo learning-curve: {args.mode}: {p['trials']} trials ({p['train_samples']} states): "
-            f"validation R^2 {p['r2']:.3f}, MSE {p['mse']:.4g} (Var(rho) {record['val_rho_variance']:.4g}); "
+            f"validation R^2 {p['r2']:.3f} (95 % {p['r2_interval'][0]:.3f} .. {p['r2_interval'][1]:.3f}), "
+            f"MSE {p['mse']:.4g} (Var(rho) {record['val_rho_variance']:.4g}); "
             f"by knot t = 0 .. {len(p['knot_r2']) - 1}: {' '.join(f'{r:.2f}' for r in p['knot_r2'])}"
         )
     print(f"avo learning-curve: wrote {out}, {png}")

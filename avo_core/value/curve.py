@@ -12,6 +12,9 @@ units, on every executed state of the validation trajectories (the training samp
     MSE = mean (mean_m V_m - rho)^2,    R^2 = 1 - MSE / Var(rho)    (Var over those samples)
 
 R^2 > 0 is a prediction better than the validation mean; the issue asks by how much.
+``r2_interval`` is its 95 % percentile bootstrap interval over the validation trials (a trial's
+states resampled together; ``avo_core.eval.report.bootstrap_interval``'s resamples and seed): how
+much another draw of the validation set could move it.
 
 ``knot_r2`` splits the same score by knot index t (1 - MSE_t / Var(rho), the one variance): how
 well the outcome is known from a state t actions into the sub-task. A regrasp curve that rises
@@ -30,6 +33,7 @@ import numpy as np
 import torch
 
 from avo_core.data.dataset import SubtaskTrajectories
+from avo_core.eval.report import bootstrap_interval
 from avo_core.value.train import TrainingError, _fit, _samples, usable_trajectories
 
 
@@ -44,6 +48,22 @@ class CurvePoint:
     member_r2: tuple[float, ...]
     best_epochs: tuple[int, ...]
     knot_r2: tuple[float, ...]  # the ensemble mean's R^2 on the states of knot t = 0, 1, ...
+    r2_interval: tuple[float, float]  # 95 % bootstrap over the validation trials
+
+
+def _r2_interval(err: torch.Tensor, y: torch.Tensor, trials: int) -> tuple[float, float]:
+    """Bootstrap interval of R^2 = 1 - MSE / Var(rho) over whole trials: err and y hold each trial's
+    states in a row (the samples' trial-major order), ``trials`` of them."""
+    e, y1, y2 = (v.reshape(trials, -1).sum(1).numpy() for v in (err, y, y * y))
+    per_trial = y.numel() // trials
+
+    def r2(draws: np.ndarray, axis: int) -> np.ndarray:
+        idx = draws.astype(np.int64)
+        n = idx.shape[axis] * per_trial
+        mean = y1[idx].sum(axis) / n
+        return 1.0 - (e[idx].sum(axis) / n) / (y2[idx].sum(axis) / n - mean**2)
+
+    return bootstrap_interval(list(range(trials)), r2)
 
 
 def learning_curve(
@@ -126,6 +146,7 @@ def learning_curve(
                 member_r2=tuple(float(1.0 - v / var) if var > 0 else float("nan") for v in member),
                 best_epochs=tuple(int(e) for e in res.best_epoch),
                 knot_r2=tuple(1.0 - v / var if var > 0 else float("nan") for v in knot_mse),
+                r2_interval=_r2_interval(err, y_va, int(val_idx.numel())),
             )
         )
     return {
@@ -140,6 +161,7 @@ def learning_curve(
         "points": [
             p.__dict__
             | {"member_r2": list(p.member_r2), "best_epochs": list(p.best_epochs), "knot_r2": list(p.knot_r2)}
+            | {"r2_interval": list(p.r2_interval)}
             for p in points
         ],
     }
@@ -159,6 +181,9 @@ def plot_curve(record: Mapping[str, Any], path: str | Path) -> Path:
     fig, axes = plt.subplots(1, 3 if by_knot else 2, figsize=(13.5 if by_knot else 9, 3.4))
     a, b = axes[0], axes[1]
     a.plot(n, [p["r2"] for p in pts], "o-", label="ensemble mean")
+    if all("r2_interval" in p for p in pts):
+        lo, hi = ([p["r2_interval"][i] for p in pts] for i in (0, 1))
+        a.fill_between(n, lo, hi, alpha=0.2, label="95 % bootstrap (validation trials)")
     for m in range(len(pts[0]["member_r2"])):
         a.plot(n, [p["member_r2"][m] for p in pts], ".", color="0.6", label="members" if m == 0 else None)
     a.axhline(0.0, color="0.3", lw=0.8)

@@ -34,6 +34,9 @@ def test_more_trials_predict_better_on_the_same_validation_set():
     # by knot: one score per knot index, which together make the whole (equal samples per knot)
     assert len(large["knot_r2"]) == 6
     assert np.mean(large["knot_r2"]) == pytest.approx(large["r2"])
+    # the bootstrap over validation trials brackets the score; fewer training trials, a lower one
+    lo, hi = large["r2_interval"]
+    assert lo < large["r2"] < hi and hi - lo < 0.5 and small["r2_interval"][1] < lo
     # the same seed gives the same curve
     again = learning_curve(CFG, "turn", traj, [8, 100], val_trials=40, epochs=25, seed=1, num_members=4)
     assert again["points"] == record["points"] and again["val_seeds"] == record["val_seeds"]
