@@ -66,7 +66,7 @@ log = logging.getLogger(__name__)
 
 # From this many right-hand sides on, K^{-1} b takes four columns at a time (``kernels.ksolve4``),
 # and the columns beyond a multiple of four one at a time (``kernels.ksolve``): measured on the
-# turn problem (B = 32, /tmp A/B of the two kernels, thread CPU time), four at a time is 1.14x
+# turn problem (B = 32, a one-off A/B of the two kernels, thread CPU time), four at a time is 1.14x
 # at 4 columns and 1.16x at 10 (CSVTO's round one), 0.68x at 2 and 0.46x at 1.
 KSOLVE4_COLUMNS = 4
 

@@ -299,7 +299,7 @@ def _sphere(p, R, W, pivot, parts, tie, radius, n, dndp, dde, dnde, derivs):  # 
     p1 = r0 * R[0, 1] + r1 * R[1, 1] + r2 * R[2, 1]
     p2 = r0 * R[0, 2] + r1 * R[1, 2] + r2 * R[2, 2]
     # sqrt of the sum of squares, not math.hypot (libm's, guarded against overflow and several
-    # times as slow): the lengths here are metres. Measured: /tmp A/B of the evaluation, B = 32.
+    # times as slow): the lengths here are metres. Measured: a one-off A/B of the evaluation, B = 32.
     rho = math.sqrt(p0 * p0 + p1 * p1)
     best = -1
     bval = 0.0
