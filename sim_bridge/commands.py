@@ -1,4 +1,5 @@
-"""Sub-commands of ``avo`` provided by sim_bridge: ``avo render``, ``avo evaluate``, ``avo trial``."""
+"""Sub-commands of ``avo`` provided by sim_bridge: ``avo render``, ``avo evaluate``, ``avo trial``,
+``avo collect``, ``avo grid-search`` and ``avo protocol``."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import sys
 
 from avo_core.cli import add_params, int_range
 from avo_core.config import ConfigError, load_config
-from sim_bridge import collect_cli, experiment_cli
+from sim_bridge import collect_cli, experiment_cli, protocol
 
 
 def _render(args: argparse.Namespace) -> int:
@@ -69,3 +70,4 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     experiment_cli.register(sub)
     collect_cli.register(sub)
+    protocol.register(sub)

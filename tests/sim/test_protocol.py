@@ -1,0 +1,147 @@
+"""``avo protocol``: a plan's rows tuned on tuning seeds, each best cell run once on the final
+seeds, the report over them; and plans that would tune methods unequally, refused.
+
+The planner is ``tests.params.tiny`` (one CSVTO iteration per solve, two particles, horizons cut
+to 2 / 2 / 3, 0.25 s actions) and the final seeds are cut to one, so the whole protocol of two
+rows of two cells runs in seconds through the real runner and pybullet worlds.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+
+from avo_core.cli import main
+from avo_core.config import load_config
+from tests.params import tiny
+
+TINY = tiny(
+    budgets=("low", "high"),
+    horizons=(2, 2, 3),
+    extra={
+        "sim": {"action_duration": 0.25},
+        "runner": {"protocol": {"final_seeds": {"first": 0, "count": 1}}},
+    },
+)
+
+PLAN = {
+    "tuning": {"seed": 2000, "trials": 1, "batch": None},
+    "final": {"batch": 1},
+    "rows": [
+        {"method": "to", "budget": "high", "grid": {"task.costs.dq": [10, 3]}},
+        {"method": "to", "budget": "low", "grid": {"task.costs.goal_final": [10, 30]}},
+    ],
+}
+
+
+def _write(path, doc):
+    path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    return path
+
+
+@pytest.fixture
+def params(tmp_path):
+    p = tmp_path / "tiny.yaml"
+    p.write_text(TINY, encoding="utf-8")
+    return p
+
+
+def test_the_protocol_tunes_each_row_runs_its_best_cell_once_on_the_final_seeds_and_reports(
+    tmp_path, params, capsys
+):
+    plan = _write(tmp_path / "plan.yaml", PLAN)
+    out = tmp_path / "table"
+    argv = ["protocol", str(plan), "--out", str(out), "--params", str(params)]
+    # the final stage before the tune stage is refused, naming the command that tunes
+    assert main([*argv, "--stage", "final"]) == 2
+    assert f"--out {out} --stage tune" in capsys.readouterr().err
+    assert main(argv) == 0
+    said = capsys.readouterr().out
+    record = json.loads((out / "protocol.json").read_text())
+    for name, key in (("to_high", "task.costs.dq"), ("to_low", "task.costs.goal_final")):
+        tuning = record["tuning"][name]
+        grid = json.loads((out / "tuning" / name / "grid.json").read_text())
+        assert tuning["cells"] == 2 and tuning["tuning_trials"] == 2 and len(grid["cells"]) == 2
+        assert grid["seeds"] == [2000]  # tuning seeds only
+        best = grid["cells"][0]
+        assert tuning["best"]["values"] == best["values"]
+        # the tuned parameter file is the base settings with the best cell's value, and loads
+        tuned = load_config(out / "tuned" / f"{name}.yaml")
+        section, leaf = key.split(".")[1:]
+        assert tuned["task"][section][leaf] == best["values"][key]
+        assert tuned["solver"]["num_particles"] == 2  # the base --params file's settings carried over
+        final = json.loads((out / "final" / name / "summary.json").read_text())
+        assert final["trials"] == 1 and final["seeds"] == [0] and final["complete"]
+        assert record["final"][name]["config_hash"] == final["config_hash"]
+        assert f"avo protocol: {name}: best of 2 cells x 1 seeds" in said
+    ledger = [json.loads(line) for line in (out / "final" / "final_runs.jsonl").read_text().splitlines()]
+    assert sorted(r["dir"] for r in ledger) == ["to_high", "to_low"]
+    table = (out / "table.md").read_text()
+    assert "| T.O. | high | 1 |" in table and "| T.O. | low | 1 |" in table
+    assert (out / "angles.png").stat().st_size > 0
+    # rerunning resumes: nothing is run again and the ledger records each configuration once
+    assert main(argv) == 0
+    again = [json.loads(line) for line in (out / "final" / "final_runs.jsonl").read_text().splitlines()]
+    assert again == ledger
+    # a tuned file changed after its final run is refused: a changed configuration is tuned again
+    tuned_file = out / "tuned" / "to_high.yaml"
+    tuned_file.write_text(tuned_file.read_text() + "sim:\n  action_duration: 0.3\n", encoding="utf-8")
+    assert main([*argv, "--stage", "final"]) == 2
+    assert "holds trials of method 'to', budget 'high', config" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("change", "expected"),
+    [
+        (
+            {
+                "rows": [
+                    *PLAN["rows"][:1],
+                    {"method": "to", "budget": "low", "grid": {"task.costs.dq": [1, 2, 3]}},
+                ]
+            },
+            "the rows' grids differ in size (to_high 2, to_low 3 cells), so the methods would be tuned with "
+            "unequal effort",
+        ),
+        ({"tuning": {"seed": 10, "trials": 1}}, "tuning.seed 10: tuning runs only on tuning seeds >= 2000"),
+        ({"tuning": {"seed": 2000, "trials": 0}}, "tuning.trials: expected a whole number >= 1, got 0"),
+        (
+            {"rows": [{"method": "nope", "budget": "high", "grid": {"task.costs.dq": [1]}}]},
+            "unknown method 'nope'",
+        ),
+        (
+            {"rows": [{"method": "to", "budget": "medium", "grid": {"task.costs.dq": [1]}}]},
+            "unknown budget 'medium'",
+        ),
+        (
+            {"rows": [{"method": "to", "budget": "high", "grid": {"task.costs.nope": [1]}}]},
+            "'task.costs.nope' is not a setting",
+        ),
+        ({"rows": [PLAN["rows"][0], PLAN["rows"][0]]}, "a second row for method 'to' at budget 'high'"),
+        ({"rows": [{"method": "to", "budget": "high"}]}, "rows[0]: missing 'grid'"),
+        ({"extra": 1}, "unknown key 'extra'"),
+    ],
+)
+def test_a_plan_that_cannot_run_as_written_is_refused_before_any_work(
+    tmp_path, params, capsys, change, expected
+):
+    plan = _write(tmp_path / "plan.yaml", {**PLAN, **change})
+    out = tmp_path / "table"
+    assert main(["protocol", str(plan), "--out", str(out), "--params", str(params)]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and str(plan) in err
+    assert not out.exists()
+
+
+def test_the_shipped_plan_tunes_every_row_of_the_papers_table_with_equal_effort():
+    from pathlib import Path
+
+    from sim_bridge.protocol import load_plan
+
+    plan = load_plan(Path(__file__).resolve().parents[2] / "results" / "protocol.yaml", load_config())
+    rows = {(r.method, r.budget) for r in plan.rows}
+    high = {"avo", "to", "diffusion_to", "diffusion_to_contact", "hybrid", "single_vf"}
+    assert rows == {(m, "high") for m in high} | {("avo", "low"), ("to", "low")}
+    assert len({r.cells for r in plan.rows}) == 1 and plan.tuning_seeds[0] >= 2000
