@@ -1,6 +1,6 @@
 """``avo collect`` (T.O. trials into a value-function dataset) and ``avo grid-search`` (alpha, beta).
 
-``avo collect --trials 2000 --out data/screwdriver --ray`` runs trials 0..1999 as shards of
+``avo collect --trials 10000 --out data/screwdriver_10k --ray`` runs trials 0..9999 as shards of
 ``--batch`` worlds (:mod:`avo_core.data.collect`), one Ray task per shard on this machine's
 cores (``--ray ADDRESS``: an existing cluster; no ``--ray``: in-process, one shard at a time).
 Rerunning the same command after an interrupt runs only the missing shards.

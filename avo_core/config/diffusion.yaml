@@ -18,7 +18,7 @@ rho_successful: 1.0
 # One model per sub-task that plans with a receding horizon. zeta_dim: 1 conditions on the
 # sub-task's start yaw (as the value function of the turn). checkpoint: absolute, or relative
 # to the working directory or, failing that, to the avo_core package directory; written by
-# `avo train-diffusion --data data/screwdriver --mode MODE --out avo_core/models/diffusion_MODE.pt`.
+# `avo train-diffusion --data data/screwdriver_10k --mode MODE --out avo_core/models/diffusion_MODE.pt`.
 modes:
   regrasp:
     zeta_dim: 0

@@ -1,6 +1,7 @@
 """``avo train``: fit a value-function ensemble to a collected dataset (no simulator needed);
 ``avo learning-curve``: how its validation error falls with the number of training trials;
-``avo data-check DIR``: every shard its manifest lists present and matching its checksum.
+``avo data-check DIR``: every shard its manifest lists present and matching its checksum;
+``avo data-extract DIR``: the value extracts of its shards (``avo_core.data.dataset``).
 
 ``avo train --data DIR --mode turn --out runs/turn.pt --seed 0`` writes the checkpoint,
 ``runs/turn.curve.png`` (learning curves) and ``runs/turn.json`` (losses, dataset, command).
@@ -164,7 +165,7 @@ def _curve(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     from avo_core.cli import fail
-    from avo_core.data.dataset import DatasetError, check_dataset, resume_command
+    from avo_core.data.dataset import VALUES_DIR, DatasetError, check_dataset, resume_command
 
     try:
         found = check_dataset(args.data)
@@ -180,12 +181,47 @@ def _check(args: argparse.Namespace) -> int:
     )
     for name, why in found.damaged.items():
         print(f"  damaged {name}: {why}")
+    if found.extracted:
+        print(
+            f"{len(found.extracted)} of the {len(found.absent)} absent shards are here as value extracts "
+            f"({VALUES_DIR}/, checked by checksum): avo train and avo learning-curve read the whole dataset; "
+            "avo train-diffusion reads only whole shards"
+        )
     if found.absent or found.damaged:
         print(
             f"Make the absent and damaged shards again (the complete ones are skipped, a damaged one is "
             f"redone): {resume_command(m, args.data)}"
         )
     return 0 if found.ok else 1
+
+
+def _extract(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from avo_core.cli import fail
+    from avo_core.data.dataset import DatasetError, extract_values, read_manifest
+
+    if args.first_shard < 0:
+        return fail("data-extract", f"--first-shard must be >= 0, got {args.first_shard}")
+    try:
+        listed = [
+            e for e in read_manifest(args.data).get("shards", []) if int(e["index"]) >= args.first_shard
+        ]
+        with tqdm(total=len(listed), desc="extract", unit="shard", disable=args.no_progress) as bar:
+            result = extract_values(args.data, args.first_shard, progress=bar.update)
+    except (DatasetError, OSError) as exc:
+        return fail("data-extract", str(exc))
+    print(
+        f"avo data-extract: shards {args.first_shard} and up: {len(result.written)} value extract(s) "
+        f"written, {len(result.kept)} up to date, {len(result.missing)} shard(s) absent with none; "
+        f"wrote {result.index}"
+    )
+    if result.missing:
+        print(
+            f"  absent without an extract: {', '.join(result.missing[:5])}"
+            + (", ..." if len(result.missing) > 5 else "")
+        )
+    return 1 if result.missing else 0
 
 
 def _dataset_args(parser: argparse.ArgumentParser, out_help: str, seed_help: str, mismatch_help: str) -> None:
@@ -205,7 +241,7 @@ def _dataset_args(parser: argparse.ArgumentParser, out_help: str, seed_help: str
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``avo train``, ``avo learning-curve`` and ``avo data-check``."""
+    """Add ``avo train``, ``avo learning-curve``, ``avo data-check`` and ``avo data-extract``."""
     d = sub.add_parser(
         "data-check",
         help="check a dataset against its manifest: every listed shard present, its SHA-256 and CRCs good",
@@ -215,6 +251,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     d.add_argument("data", metavar="DIR", help="dataset directory (avo collect --out)")
     d.set_defaults(func=_check)
+    x = sub.add_parser(
+        "data-extract",
+        help="write the value extracts of a dataset's shards (what avo train reads, a seventh of a shard)",
+        description="For every shard the manifest lists, from --first-shard on, that is here in full: "
+        "DIR/values/values_IIIII.npz with the labels, filters and every sub-task's states (float32) and "
+        "zeta, and DIR/values/index.json with each extract's SHA-256 and its shard's. Git holds these "
+        "for the shards it does not hold in full, so avo train and avo learning-curve read the whole "
+        "dataset on any clone. Extracts already made from the same shard file are kept. Exits 1 when a "
+        "listed shard is absent and has no extract. Format: avo_core/data/dataset.py.",
+    )
+    x.add_argument("data", metavar="DIR", help="dataset directory (avo collect --out)")
+    x.add_argument(
+        "--first-shard", type=int, default=0, help="extract shards of this index and up (default 0: all)"
+    )
+    x.add_argument("--no-progress", action="store_true", help="no progress bar")
+    x.set_defaults(func=_extract)
     c = sub.add_parser(
         "learning-curve",
         help="validation MSE and R^2 of a value-function mode against the number of training trials",

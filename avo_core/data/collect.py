@@ -1,6 +1,6 @@
 """Data collection (docs/FORMULATION.md section 7): T.O. trials of the whole task, written as shards.
 
-    summary = collect(cfg, "data/screwdriver", trials=2000, seed=0, batch=8,
+    summary = collect(cfg, "data/screwdriver_10k", trials=10000, seed=0, batch=16,
                       make_env=lambda cfg, b: BatchedScrewdriverEnv(cfg, b))
 
 Each shard is one batch of worlds run through :func:`avo_core.eval.runner.run_batch` with

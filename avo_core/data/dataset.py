@@ -52,6 +52,18 @@ which is ``ValueCost(knot_start=k)``. The start state (i = 0) is fixed data, not
 Shards are written to a temporary name and renamed, so a file under a shard's name is either
 complete or absent; :func:`read_shard` still checks every array's CRC and the metadata, so a
 file damaged later (a cut copy) is rejected and redone on resume, never mistaken for data.
+
+Value extracts (``avo data-extract DIR``): git holds what fits of a large dataset (the manifest
+lists every shard). What the value functions learn from is a seventh of a shard, so for the
+shards git does not hold in full, ``DIR/values/values_IIIII.npz`` keeps it: the per-trial arrays
+of ``TRIAL_KEYS`` as stored and every sub-task's ``<s>/states`` in float32 and ``<s>/zeta``
+(format ``VALUES_FORMAT``; meta: index, seeds, config_hash, source (the shard's file name),
+source_sha256). ``DIR/values/index.json`` lists each extract with its own SHA-256 and its
+source shard's. :func:`load_subtask` (``avo train``, ``avo learning-curve``) reads a shard where
+it is here and its extract where it is not, if the extract was made from the very file the
+manifest lists (same SHA-256). Lossless for the value functions: they read the states in float32
+(``avo_core.value.train``), and float32(float64(x)) of a float32 x is x. The diffusion model
+needs the plans and targets, so it reads only whole shards (:func:`complete_shards`).
 """
 
 from __future__ import annotations
@@ -61,7 +73,7 @@ import json
 import os
 import zipfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +83,15 @@ FORMAT = "avo-dataset"
 VERSION = 1
 MANIFEST = "manifest.json"
 SHARD_PATTERN = "shard_{:05d}.npz"
+
+# Value extracts (see "Value extracts" below): DIR/values/values_00221.npz and DIR/values/index.json.
+VALUES_DIR = "values"
+VALUES_INDEX = "index.json"
+VALUES_FORMAT = "avo-dataset-values"
+VALUES_VERSION = 1
+VALUES_PATTERN = "values_{:05d}.npz"
+# The per-trial arrays an extract copies as they are (the labels and the filters of the value data).
+TRIAL_KEYS = ("seeds", "rho", "final_euler", "goal_euler", "dropped", "pregrasp_ok")
 
 
 class DatasetError(ValueError):
@@ -136,9 +157,11 @@ def read_shard(
     expect_seeds: Sequence[int] | None = None,
     expect_config_hash: str | None = None,
     optional: Sequence[str] = (),
+    kind: tuple[str, int] = (FORMAT, VERSION),
 ) -> Shard:
     """Read (and CRC-check) a shard; ``keys`` limits the arrays loaded (None: all), each required;
-    ``optional`` names more to load where the file has them.
+    ``optional`` names more to load where the file has them; ``kind`` is the (format, version) the
+    file must have (a value extract's: ``(VALUES_FORMAT, VALUES_VERSION)``).
 
     Raises DatasetError naming the file when it is unreadable, of another format or version,
     or holds other seeds / another configuration than expected.
@@ -154,10 +177,10 @@ def read_shard(
         raise DatasetError(f"{path}: shard not found") from None
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
         raise DatasetError(f"{path}: damaged or not a shard ({type(exc).__name__}: {exc})") from None
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+    if (meta.get("format"), meta.get("version")) != tuple(kind):
         raise DatasetError(
             f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}; this code reads "
-            f"{FORMAT!r} version {VERSION}"
+            f"{kind[0]!r} version {kind[1]} here"
         )
     if keys is not None:
         missing = sorted(set(keys) - set(arrays))
@@ -281,6 +304,7 @@ class DatasetCheck:
     unrecorded: list[str]  # present and readable, but the entry records no checksum
     absent: list[str]  # listed but not on disk (a partial copy: regenerate them)
     damaged: dict[str, str]  # name -> what is wrong (checksum, CRC, seeds)
+    extracted: list[str] = field(default_factory=list)  # absent, but its value extract is here and good
 
     @property
     def trials_listed(self) -> int:
@@ -296,10 +320,13 @@ def check_dataset(data_dir: str | Path) -> DatasetCheck:
     seeds as listed. A dataset may be held in part (git holds what fits, the manifest lists all)."""
     manifest = read_manifest(data_dir)
     found = DatasetCheck(manifest, [], [], [], {})
+    extracts = usable_extracts(data_dir, manifest, verify=True)
     for entry in sorted(manifest.get("shards", []), key=lambda e: e["index"]):
         path = Path(data_dir) / entry["file"]
         if not path.is_file():
             found.absent.append(entry["file"])
+            if int(entry["index"]) in extracts:
+                found.extracted.append(entry["file"])
             continue
         want = entry.get("sha256")
         if want is not None and file_sha256(path) != want:
@@ -337,21 +364,31 @@ def load_subtask(data_dir: str | Path, subtask: str, rho_max: float | None = Non
     rho is recomputed from the stored final and goal orientations with ``rho_max`` (None: the
     labels as collected).
     """
-    files = complete_shards(data_dir)
-    if not files:
+    manifest = read_manifest(data_dir)
+    entries = sorted(manifest.get("shards", []), key=lambda e: e["index"])
+    if not entries:
         raise DatasetError(f"{data_dir}: the dataset has no complete shard yet")
-    keys = [
-        f"{subtask}/states",
-        f"{subtask}/zeta",
-        "rho",
-        "final_euler",
-        "goal_euler",
-        "dropped",
-        "pregrasp_ok",
-    ]
+    extracts = usable_extracts(data_dir, manifest)
+    sources: list[tuple[Path, tuple[str, int]]] = []
+    absent = []
+    for e in entries:
+        full = Path(data_dir) / e["file"]
+        if full.is_file():
+            sources.append((full, (FORMAT, VERSION)))
+        elif int(e["index"]) in extracts:
+            sources.append((extracts[int(e["index"])], (VALUES_FORMAT, VALUES_VERSION)))
+        else:
+            absent.append(e["file"])
+    if absent:
+        raise DatasetError(
+            f"{data_dir}: {len(absent)} of the {len(entries)} shards its manifest lists are not here, in "
+            f"full or as a value extract ({', '.join(absent[:3])}{', ...' if len(absent) > 3 else ''}). Make "
+            f"them (the complete shards are skipped): {resume_command(manifest, data_dir)}"
+        )
+    keys = [f"{subtask}/states", f"{subtask}/zeta", *TRIAL_KEYS]
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("states", "zeta", "rho", "seeds", "dropped", "ok")}
-    for f in files:
-        sh = read_shard(f, keys=keys)
+    for f, kind in sources:
+        sh = read_shard(f, keys=keys, kind=kind)
         parts["states"].append(sh.arrays[f"{subtask}/states"])
         parts["zeta"].append(sh.arrays[f"{subtask}/zeta"])
         rho = sh.arrays["rho"]
@@ -370,3 +407,159 @@ def load_subtask(data_dir: str | Path, subtask: str, rho_max: float | None = Non
         np.concatenate(parts["dropped"]),
         np.concatenate(parts["ok"]),
     )
+
+
+# ---------------------------------------------------------------------- value extracts
+def values_name(index: int) -> str:
+    return VALUES_PATTERN.format(int(index))
+
+
+def read_values_index(data_dir: str | Path) -> dict[int, dict[str, Any]]:
+    """The value extracts ``DIR/values/index.json`` lists, by shard index ({} when there is none)."""
+    path = Path(data_dir) / VALUES_DIR / VALUES_INDEX
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(
+            f"{path}: unreadable index of value extracts ({exc}); remake it: avo data-extract {data_dir}"
+        ) from None
+    if not isinstance(doc, dict) or (doc.get("format"), doc.get("version")) != (
+        VALUES_FORMAT,
+        VALUES_VERSION,
+    ):
+        raise DatasetError(
+            f"{path}: not an index of value extracts of this version; remake it: avo data-extract {data_dir}"
+        )
+    return {int(e["index"]): e for e in doc.get("shards", [])}
+
+
+def usable_extracts(
+    data_dir: str | Path, manifest: Mapping[str, Any], verify: bool = False
+) -> dict[int, Path]:
+    """Shard index -> its value extract, for the extracts made from the very shard file the manifest
+    lists (the source's SHA-256 is the manifest entry's) and present; ``verify`` also checks each
+    extract's own SHA-256 against the index."""
+    index = read_values_index(data_dir)
+    usable = {}
+    for e in manifest.get("shards", []):
+        v = index.get(int(e["index"]))
+        if v is None or e.get("sha256") is None or v.get("source_sha256") != e["sha256"]:
+            continue
+        path = Path(data_dir) / VALUES_DIR / v["file"]
+        if not path.is_file() or (verify and file_sha256(path) != v.get("sha256")):
+            continue
+        usable[int(e["index"])] = path
+    return usable
+
+
+@dataclass
+class ExtractResult:
+    written: list[str]  # extracts made (new, or their shard changed since)
+    kept: list[str]  # extracts already up to date
+    missing: list[str]  # shards absent here with no usable extract (they cannot be extracted here)
+    index: Path
+
+
+def value_extract_arrays(shard: Shard) -> dict[str, np.ndarray]:
+    """What an extract holds of a shard: TRIAL_KEYS as stored, each sub-task's states in float32 and zeta."""
+    arrays = {k: shard.arrays[k] for k in TRIAL_KEYS}
+    for sub in shard.meta.get("subtasks", []):
+        name = sub["name"]
+        arrays[f"{name}/states"] = shard.subtask(name, "states").astype(np.float32)
+        arrays[f"{name}/zeta"] = shard.subtask(name, "zeta")
+    return arrays
+
+
+def extract_values(data_dir: str | Path, first_shard: int = 0, progress: Any = None) -> ExtractResult:
+    """Write the value extract of every listed shard from ``first_shard`` on that is here in full
+    (checked against the manifest's SHA-256 first), keep those already made from the same file, and
+    write ``DIR/values/index.json``. See the module docstring."""
+    manifest = read_manifest(data_dir)
+    out = Path(data_dir) / VALUES_DIR
+    old = read_values_index(data_dir)
+    result = ExtractResult([], [], [], out / VALUES_INDEX)
+    entries = {}
+    todo = [
+        e
+        for e in sorted(manifest.get("shards", []), key=lambda e: e["index"])
+        if int(e["index"]) >= first_shard
+    ]
+    for e in todo:
+        i, full = int(e["index"]), Path(data_dir) / e["file"]
+        name = values_name(i)
+        previous = old.get(i)
+        if not full.is_file():
+            # nothing to extract from: an extract listed before stays listed (a stale one, made from
+            # another file than the listed shard, is never read: usable_extracts compares the checksums)
+            if previous is not None:
+                entries[i] = previous
+            if (
+                previous is not None
+                and previous.get("source_sha256") == e.get("sha256")
+                and (out / name).is_file()
+            ):
+                result.kept.append(name)
+            else:
+                result.missing.append(e["file"])
+            if progress:
+                progress(1)
+            continue
+        source_sha = file_sha256(full)
+        if e.get("sha256") is not None and source_sha != e["sha256"]:
+            raise DatasetError(
+                f"{full}: its SHA-256 is not the manifest's, so it is not the shard listed; "
+                f"check the dataset with `avo data-check {data_dir}` and remake it before extracting"
+            )
+        if (
+            previous is not None
+            and previous.get("source_sha256") == source_sha
+            and (out / name).is_file()
+            and file_sha256(out / name) == previous.get("sha256")
+        ):
+            entries[i] = previous
+            result.kept.append(name)
+        else:
+            seeds = list(range(int(e["first_seed"]), int(e["last_seed"]) + 1))
+            shard = read_shard(full, expect_seeds=seeds, expect_config_hash=manifest.get("config_hash"))
+            out.mkdir(parents=True, exist_ok=True)
+            meta = {
+                "format": VALUES_FORMAT,
+                "version": VALUES_VERSION,
+                "index": i,
+                "seeds": shard.seeds,
+                "config_hash": shard.meta.get("config_hash"),
+                "source": e["file"],
+                "source_sha256": source_sha,
+                "subtasks": [sub["name"] for sub in shard.meta.get("subtasks", [])],
+            }
+            path = write_shard(out / name, value_extract_arrays(shard), meta)
+            entries[i] = {
+                "index": i,
+                "file": name,
+                "sha256": file_sha256(path),
+                "source": e["file"],
+                "source_sha256": source_sha,
+                "trials": int(e["trials"]),
+                "first_seed": int(e["first_seed"]),
+                "last_seed": int(e["last_seed"]),
+            }
+            result.written.append(name)
+        if progress:
+            progress(1)
+    # extracts of shards before first_shard stay listed as they were
+    for i, v in old.items():
+        if i < first_shard:
+            entries.setdefault(i, v)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "format": VALUES_FORMAT,
+        "version": VALUES_VERSION,
+        "config_hash": manifest.get("config_hash"),
+        "shards": [entries[i] for i in sorted(entries)],
+    }
+    tmp = out / f".{VALUES_INDEX}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, out / VALUES_INDEX)
+    return result

@@ -1,6 +1,6 @@
 """``avo train-diffusion``: fit a sub-task's trajectory diffusion model to a dataset (no simulator).
 
-``avo train-diffusion --data data/screwdriver --mode turn --out avo_core/models/diffusion_turn.pt``
+``avo train-diffusion --data data/screwdriver_10k --mode turn --out avo_core/models/diffusion_turn.pt``
 writes the checkpoint and ``FILE.json`` (losses per epoch, held-out loss, split, data, command).
 Imports stay light so ``avo --help`` does not load torch.
 """

@@ -1,6 +1,6 @@
 """Training a trajectory diffusion model (``avo train-diffusion``).
 
-    result = train_from_dataset(cfg, "data/screwdriver", "turn", "runs/diffusion_turn.pt")
+    result = train_from_dataset(cfg, "data/screwdriver_10k", "turn", "runs/diffusion_turn.pt")
 
 A dataset collected under other trial settings is refused as by ``avo train`` (pass
 ``allow_config_mismatch=True``, ``--allow-config-mismatch``, to train on it anyway).

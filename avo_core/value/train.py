@@ -1,10 +1,11 @@
 """Training a value-function ensemble on a collected dataset (docs/FORMULATION.md section 6).
 
-    result = train_from_dataset(cfg, "data/screwdriver", "turn", "runs/turn.pt", seed=0)
+    result = train_from_dataset(cfg, "data/screwdriver_10k", "turn", "runs/turn.pt", seed=0)
 
 A dataset whose manifest's config hash is not ``cfg``'s (another configuration decided its trials)
 is refused, naming both hashes and where they differ, unless ``allow_config_mismatch=True``
-(``avo train --allow-config-mismatch``); the committed ``data/screwdriver`` is such a dataset.
+(``avo train --allow-config-mismatch``); the 2,000 trials of the earlier simulator (in the history
+as ``data/screwdriver``, 893cfa5) are such a dataset.
 
 Samples are every (state, t) of every executed trajectory of the mode's sub-task (the knot
 convention of :mod:`avo_core.data.dataset`), plus zeta for modes with ``zeta_dim`` 1; the

@@ -387,3 +387,88 @@ def test_shard_plans_are_refused_naming_the_shard_and_the_array(tmp_path):
                 "turn/plan_knots": np.zeros((b, h, 3, 39), np.float32),
             },
         )
+
+
+def _value_dataset(path, shards=3, b=4, seed=7):
+    """A dataset of `shards` shards of b trials with what `avo collect` stores for the value data (and
+    a targets array the extracts leave out), listed with checksums."""
+    rng = np.random.default_rng(seed)
+    entries = []
+    for i in range(shards):
+        seeds = list(range(b * i + 100, b * i + 100 + b))
+        arrays = {
+            "seeds": np.array(seeds),
+            "final_euler": rng.normal(size=(b, 3)),
+            "goal_euler": rng.normal(size=(b, 3)),
+            "dropped": rng.random(b) < 0.2,
+            "pregrasp_ok": rng.random(b) < 0.9,
+            "regrasp/states": rng.normal(size=(b, 5, 15)),
+            "regrasp/zeta": rng.normal(size=b),
+            "regrasp/targets": rng.normal(size=(b, 4, 16)),
+            "turn/states": rng.normal(size=(b, 5, 15)),
+            "turn/zeta": rng.normal(size=b),
+        }
+        arrays["rho"] = rho_labels(arrays["final_euler"], arrays["goal_euler"], 5.0)
+        meta = _meta(seeds) | {"index": i, "subtasks": [{"name": "regrasp"}, {"name": "turn"}]}
+        f = write_shard(path / shard_name(i), arrays, meta)
+        entries.append(
+            {"index": i, "file": f.name, "sha256": file_sha256(f), "trials": b}
+            | {"first_seed": seeds[0], "last_seed": seeds[-1]}
+        )
+    manifest = {"format": FORMAT, "version": VERSION, "trials": 100, "seed": 100, "batch": b}
+    write_manifest(path, manifest | {"config_hash": "abc", "shards": entries})
+    return entries
+
+
+def test_value_extracts_stand_in_for_the_shards_git_does_not_hold_and_train_the_same_ensemble(tmp_path):
+    import torch
+
+    from avo_core.cli import main
+    from avo_core.data.dataset import VALUES_DIR, extract_values, read_values_index
+    from avo_core.value.train import train_ensemble
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    full.mkdir()
+    _value_dataset(full)
+    result = extract_values(full, first_shard=1)
+    assert result.written == ["values_00001.npz", "values_00002.npz"] and not result.missing
+    index = read_values_index(full)
+    assert sorted(index) == [1, 2] and index[1]["source_sha256"] == file_sha256(full / shard_name(1))
+    extract = read_shard(full / VALUES_DIR / "values_00001.npz", kind=("avo-dataset-values", 1))
+    assert extract.arrays["turn/states"].dtype == np.float32 and "regrasp/targets" not in extract.arrays
+    assert extract_values(full, first_shard=1).kept == result.written  # nothing to redo
+    # A copy as git holds it: shard 0 in full, shards 1 and 2 as extracts only.
+    part.mkdir()
+    for name in ("manifest.json", shard_name(0)):
+        (part / name).write_bytes((full / name).read_bytes())
+    (part / VALUES_DIR).mkdir()
+    for f in (full / VALUES_DIR).iterdir():
+        (part / VALUES_DIR / f.name).write_bytes(f.read_bytes())
+    found = check_dataset(part)
+    assert found.absent == [shard_name(1), shard_name(2)] and found.extracted == found.absent
+    with pytest.raises(DatasetError, match="2 of the 3 shards"):
+        complete_shards(part)  # the diffusion model's reader needs whole shards
+    a, b = load_subtask(full, "turn"), load_subtask(part, "turn")
+    np.testing.assert_array_equal(a.rho, b.rho)
+    np.testing.assert_array_equal(a.seeds, b.seeds)
+    np.testing.assert_array_equal(a.states.astype(np.float32), b.states.astype(np.float32))
+    assert not np.array_equal(a.states, b.states)  # the extracts' states are float32
+    # ... which the value functions read in float32 anyway: the same ensemble, bit for bit.
+    cfg = load_config()
+    ea = train_ensemble(cfg, "turn", a, epochs=2, seed=0, num_members=2).ensemble
+    eb = train_ensemble(cfg, "turn", b, epochs=2, seed=0, num_members=2).ensemble
+    for (ka, va), (kb, vb) in zip(ea.state_dict().items(), eb.state_dict().items(), strict=True):
+        assert ka == kb and torch.equal(va, vb), ka
+    # An extract of another file than the listed shard (a shard remade since) is not used.
+    m = json.loads((part / "manifest.json").read_text())
+    m["shards"][2]["sha256"] = "0" * 64
+    write_manifest(part, m)
+    assert check_dataset(part).extracted == [shard_name(1)]
+    with pytest.raises(DatasetError, match=r"1 of the 3 shards .* not here, in full or as a value extract"):
+        load_subtask(part, "turn")
+    assert main(["data-extract", str(part), "--no-progress"]) == 1  # shard 2: absent, its extract stale
+    # A damaged extract is caught by its checksum.
+    write_manifest(part, json.loads((full / "manifest.json").read_text()))
+    damaged = part / VALUES_DIR / "values_00001.npz"
+    damaged.write_bytes(damaged.read_bytes()[:-40])
+    assert check_dataset(part).extracted == [shard_name(2)]

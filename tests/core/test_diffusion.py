@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from avo_core.config import load_config
-from avo_core.data.dataset import FORMAT, VERSION, shard_name, write_manifest, write_shard
+from avo_core.data.dataset import FORMAT, VERSION, read_manifest, shard_name, write_manifest, write_shard
 from avo_core.data.plans import encode_plans, plan_meta
 from avo_core.diffusion.data import DiffusionTrajectories, load_trajectories
 from avo_core.diffusion.model import (
@@ -34,7 +34,7 @@ from avo_core.task.problem import perturbed_start_states
 
 HORIZON = 4
 SCHEDULE = {"num_train_timesteps": 32, "beta_schedule": "squaredcos_cap_v2"}
-DATA = Path(__file__).resolve().parents[2] / "data" / "screwdriver"
+DATA = Path(__file__).resolve().parents[2] / "data" / "screwdriver_10k"
 
 
 def _model(mode: str, horizon: int = HORIZON, zeta_dim: int = 0, seed: int = 0) -> TrajectoryDiffusion:
@@ -160,16 +160,29 @@ def test_training_lowers_the_held_out_loss_and_the_checkpoint_round_trips(tmp_pa
     assert torch.allclose(result.model.sample(c, None, noise, 4)[0], loaded.sample(c, None, noise, 4)[0])
 
 
-def test_training_trajectories_are_the_successful_held_in_trials():
+def _committed_shards(path, indices):
+    """A dataset of some shards of the committed collection (git holds its first 221 in full)."""
+    manifest = read_manifest(DATA)
+    manifest["shards"] = [e for e in manifest["shards"] if e["index"] in indices]
+    for e in manifest["shards"]:
+        (path / e["file"]).symlink_to(DATA / e["file"])
+    write_manifest(path, manifest)
+    return path
+
+
+def test_training_trajectories_are_the_successful_held_in_trials(tmp_path):
     cfg = load_config()
-    data = load_trajectories(cfg, DATA, "regrasp")
+    data = load_trajectories(cfg, _committed_shards(tmp_path, {3}), "regrasp")  # seeds 48..63
     assert data.states.shape[1:] == (12, 15) and data.dq.shape[1:] == (12, 12)
     kept_seeds = data.seeds[data.kept]
-    assert kept_seeds.min() >= 50  # the evaluation's seeds (value.train.holdout_seeds) never train it
+    assert {48, 49} <= set(data.seeds.tolist()) and kept_seeds.min() >= 50  # value.train.holdout_seeds
     assert (data.rho[data.kept] <= cfg["diffusion"]["rho_successful"]).all()
-    assert len(data) == int(data.kept.sum()) and not data.augmented
+    # the executed trajectory of every kept trial, then one more per planner step (the plans)
+    assert data.augmented and set(data.trial.tolist()) == set(np.flatnonzero(data.kept).tolist())
+    executed = int(data.kept.sum())
+    assert len(data) > executed and (data.trial[:executed] == np.flatnonzero(data.kept)).all()
     # The first joint step moves the start joints to the first command's planned joints.
-    assert np.abs(data.dq).max() <= cfg["task"]["constraints"]["dq_bound"] + 1e-6
+    assert np.abs(data.dq[:executed]).max() <= cfg["task"]["constraints"]["dq_bound"] + 1e-6
 
 
 def _plans_dataset(path, states, targets, plans, compact, resolution=2.0**-12):

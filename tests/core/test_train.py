@@ -300,16 +300,19 @@ def test_a_manifest_without_its_settings_is_refused_saying_so(tmp_path, capsys):
     assert "collected with config 0123456789ab" in err and "its manifest holds no 'config' to compare" in err
 
 
-def test_the_committed_dataset_is_refused_by_todays_settings_as_the_readme_says() -> None:
+def test_the_committed_dataset_was_collected_under_todays_settings_as_the_readme_says() -> None:
+    """data/screwdriver_10k trains today's ensembles: its manifest's config hash is the one today's
+    trial-deciding settings give (a change to them makes this fail, as it would make `avo train`
+    refuse the dataset), and the copy git holds reads in full through the value extracts."""
     from pathlib import Path
 
     from avo_core.data.collect import check_dataset_config
-    from avo_core.data.dataset import DatasetError, read_manifest
+    from avo_core.data.dataset import check_dataset, read_manifest
 
-    data = Path(__file__).resolve().parents[2] / "data" / "screwdriver"
+    data = Path(__file__).resolve().parents[2] / "data" / "screwdriver_10k"
     manifest = read_manifest(data)
-    assert manifest["config_hash"] == "81449612d9ca"  # README "Value functions", models/README.md
-    with pytest.raises(DatasetError, match="collected with config 81449612d9ca, but these settings hash to"):
-        check_dataset_config(load_config(), manifest, data)
-    kept = check_dataset_config(load_config(), manifest, data, allow_mismatch=True)
-    assert kept["config_mismatch_allowed"] and kept["dataset_config_hash"] == "81449612d9ca"
+    assert manifest["config_hash"] == "0c268d57a070"  # README "Value functions", models/README.md
+    kept = check_dataset_config(load_config(), manifest, data)
+    assert not kept["config_mismatch_allowed"] and kept["dataset_config_hash"] == "0c268d57a070"
+    found = check_dataset(data)
+    assert not found.damaged and found.extracted == found.absent  # every shard git lacks, extracted
