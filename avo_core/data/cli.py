@@ -224,6 +224,18 @@ def _extract(args: argparse.Namespace) -> int:
     return 1 if result.missing else 0
 
 
+def _size(text: str) -> int | None:
+    """A training size of ``--sizes``: a whole number, or 'all' (None)."""
+    if text == "all":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number of trials or 'all', got {text!r}"
+        ) from None
+
+
 def _dataset_args(parser: argparse.ArgumentParser, out_help: str, seed_help: str, mismatch_help: str) -> None:
     """The arguments ``avo train`` and ``avo learning-curve`` share: the dataset, the mode, the output,
     the ensemble's sizes and training settings."""
@@ -281,7 +293,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         mismatch_help="use a dataset collected under other trial settings (its config hash differs)",
     )
     c.add_argument(
-        "--sizes", type=int, nargs="+", default=[1000, 2000, 5000, 10000], help="training trials per point"
+        "--sizes",
+        type=_size,
+        nargs="+",
+        default=[1000, 2000, 5000, None],
+        metavar="N",
+        help="training trials per point, ascending; the last may be 'all' (every usable trial besides the "
+        "validation set); default 1000 2000 5000 all",
     )
     c.add_argument("--val-trials", type=int, default=500, help="validation trials (default 500)")
     c.set_defaults(func=_curve)

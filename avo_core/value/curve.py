@@ -70,7 +70,7 @@ def learning_curve(
     cfg: Mapping[str, Any],
     mode: str,
     traj: SubtaskTrajectories,
-    sizes: Sequence[int],
+    sizes: Sequence[int | None],
     val_trials: int,
     epochs: int | None = None,
     seed: int = 0,
@@ -79,15 +79,20 @@ def learning_curve(
 ) -> dict[str, Any]:
     """The curve of ``mode`` on ``traj`` (one sub-task's trajectories, ``load_subtask``).
 
-    sizes: training trials per point, ascending; a size above what the dataset holds besides the
-    validation set is refused, naming both. Returns a JSON-ready record with the points.
+    sizes: training trials per point, ascending; None (last): every usable trial besides the
+    validation set. A size above what the dataset holds besides the validation set is refused,
+    naming both. Returns a JSON-ready record with the points.
     """
     vcfg = cfg["value"]
     if mode not in vcfg["modes"]:
         raise TrainingError(f"unknown mode '{mode}'; configured modes: {', '.join(vcfg['modes'])}", "mode")
-    sizes = [int(n) for n in sizes]
-    if not sizes or any(n < 1 for n in sizes) or sizes != sorted(set(sizes)):
-        raise TrainingError(f"training sizes must be positive and ascending, got {sizes}", "sizes")
+    if None in sizes[:-1]:
+        raise TrainingError(
+            "'all' (every trial besides the validation set) can only be the last size", "sizes"
+        )
+    fixed = [int(n) for n in sizes if n is not None]
+    if not sizes or any(n < 1 for n in fixed) or fixed != sorted(set(fixed)):
+        raise TrainingError(f"training sizes must be positive and ascending, got {list(sizes)}", "sizes")
     usable, held_out = usable_trajectories(cfg, traj)
     if val_trials < 1 or val_trials >= len(usable):
         raise TrainingError(
@@ -101,6 +106,13 @@ def learning_curve(
     val_idx = perm[:val_trials].sort().values
     rest = perm[val_trials:].numpy()
     rest = rest[np.argsort(usable.seeds[rest], kind="stable")]  # growing sets: in seed order
+    sizes = [*fixed, rest.size] if sizes[-1] is None else fixed
+    if sizes != sorted(set(sizes)):
+        raise TrainingError(
+            f"training sizes {fixed} and 'all' ({rest.size} trials besides the validation set) are not "
+            "ascending; drop the sizes at or above it",
+            "sizes",
+        )
     if sizes[-1] > rest.size:
         raise TrainingError(
             f"training size {sizes[-1]}: the dataset has {rest.size} usable trials of '{mode}' besides the "

@@ -52,6 +52,12 @@ def test_sizes_beyond_the_data_and_bad_validation_sets_are_refused():
         learning_curve(CFG, "turn", traj, [5], val_trials=27, epochs=1)
     with pytest.raises(TrainingError, match=r"training sizes must be positive and ascending, got \[10, 5\]"):
         learning_curve(CFG, "turn", traj, [10, 5], val_trials=5, epochs=1)
+    with pytest.raises(
+        TrainingError, match=r"'all' \(every trial besides the validation set\) can only be the last"
+    ):
+        learning_curve(CFG, "turn", traj, [None, 5], val_trials=5, epochs=1)
+    with pytest.raises(TrainingError, match=r"training sizes \[5, 17\] and 'all' \(17 trials besides the"):
+        learning_curve(CFG, "turn", traj, [5, 17, None], val_trials=10, epochs=1)
 
 
 def test_avo_learning_curve_writes_the_json_and_the_plot(tmp_path, capsys):
@@ -76,3 +82,11 @@ def test_avo_learning_curve_writes_the_json_and_the_plot(tmp_path, capsys):
     assert (
         "--sizes: training size 100: the dataset has 42 usable trials of 'regrasp'" in capsys.readouterr().err
     )
+    # 'all': every usable trial besides the validation set is the last point
+    everything = tmp_path / "all.json"
+    args = ["--sizes", "10", "all", "--val-trials", "15", "--epochs", "1", "--members", "2", "--no-progress"]
+    assert main([*argv[:5], "--out", str(everything), *args]) == 0
+    assert [p["trials"] for p in json.loads(everything.read_text())["points"]] == [10, 42]
+    with pytest.raises(SystemExit):
+        main([*argv[:5], "--out", str(everything), "--sizes", "10", "most"])
+    assert "expected a whole number of trials or 'all', got 'most'" in capsys.readouterr().err
