@@ -41,6 +41,7 @@ import argparse
 import copy
 import json
 import math
+import re
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -115,9 +116,38 @@ def _count(node: Any, where: str, allow_null: bool = False) -> int | None:
     return int(node)
 
 
-def load_plan(path: str | Path, cfg: Mapping[str, Any]) -> Plan:
-    """Read and check a plan against the configuration ``cfg`` (methods, budgets, the settings its
-    grids sweep, the tuning seeds) and for equal tuning effort, before anything runs."""
+# Settings a grid may not sweep: they change the comparison itself (the final seeds a row runs, the
+# iterations it may spend), not a method's own weights.
+FIXED_SETTINGS = ("runner.protocol.", "solver.budgets.")
+
+
+def _check_keys(where: str, method: str, axes: Mapping[str, Any]) -> None:
+    """A grid sweeps only settings its method reads: value.* for the value-guided methods,
+    diffusion.* for the diffusion ones, and never FIXED_SETTINGS."""
+    from avo_core.methods import DIFFUSION_METHODS, USES_VALUE
+
+    for key in axes:
+        fixed = next((p for p in FIXED_SETTINGS if key.startswith(p)), None)
+        if fixed is not None:
+            raise ProtocolError(
+                f"{where}: grid.{key}: the protocol fixes {fixed}* for every row (the final seeds and the "
+                "budgets are the comparison, not a method's weights); sweep the method's own settings"
+            )
+        section = key.split(".")[0]
+        reads = {"value": method in USES_VALUE, "diffusion": method in DIFFUSION_METHODS}
+        if not reads.get(section, True):
+            raise ProtocolError(
+                f"{where}: grid.{key}: method '{method}' does not read the {section} section, so its cells "
+                "would all be one configuration; sweep a setting the method reads"
+            )
+
+
+def load_plan(path: str | Path, cfg: Mapping[str, Any], params: str | None = None) -> Plan:
+    """Read and check a plan against the configuration ``cfg`` (loaded from ``params``; methods,
+    budgets, the settings its grids sweep, every cell against the settings' schema, the tuning
+    seeds) and for equal tuning effort, before anything runs."""
+    import itertools
+
     from sim_bridge.collect_cli import parse_axes
 
     path = Path(path)
@@ -173,7 +203,17 @@ def load_plan(path: str | Path, cfg: Mapping[str, Any]) -> Plan:
         try:
             axes = parse_axes(copy.deepcopy(dict(cfg)), sets, None, None, None)
         except ValueError as exc:
-            raise ProtocolError(f"{where}: grid: {exc}".replace("--set: ", "")) from None
+            said = re.sub(r"--set (\S+): ", r"grid.\1: ", str(exc)).replace("--set: ", "")
+            raise ProtocolError(f"{where}: {said if said.startswith('grid.') else 'grid: ' + said}") from None
+        _check_keys(where, str(method), axes)
+        for combo in itertools.product(*axes.values()):
+            values = dict(zip(axes, combo, strict=True))
+            try:
+                load_config(params, overrides=_nested(values))
+            except ConfigError as exc:
+                raise ProtocolError(
+                    f"{where}: the grid's cell {values} is not a valid configuration: {exc}"
+                ) from None
         row = Row(str(method), str(budget), axes)
         if any(r.name == row.name for r in rows):
             raise ProtocolError(f"{where}: a second row for method {method!r} at budget {budget!r}")
@@ -285,9 +325,20 @@ def run_tune(
             progress=progress,
         )
         best = cells[0]
-        (tuned / f"{row.name}.yaml").write_text(
-            tuned_params_text(base_params, best, row, plan.tuning_seeds), encoding="utf-8"
-        )
+        text = tuned_params_text(base_params, best, row, plan.tuning_seeds)
+        path = tuned / f"{row.name}.yaml"
+        ran_final = (out / "final" / row.name / "trials.jsonl").is_file()
+        if (
+            ran_final
+            and path.is_file()
+            and yaml.safe_load(path.read_text(encoding="utf-8")) != yaml.safe_load(text)
+        ):
+            raise ProtocolError(
+                f"{path}: tuning now gives {row.name} another configuration than the one its final run used "
+                f"({out / 'final' / row.name}); the final seeds run once per configuration, so run the "
+                "changed plan into a new --out"
+            )
+        path.write_text(text, encoding="utf-8")
         rows_record[row.name] = {
             "method": row.method,
             "budget": row.budget,
@@ -327,6 +378,14 @@ def run_final(plan: Plan, out: Path, make_env: Any, progress: Progress | None = 
     check_tuned(plan, out)
     record = _read_record(out)
     finals = record.setdefault("final", {})
+    seeds_range = [plan.tuning_seeds[0], plan.tuning_seeds[-1]]
+    for row in plan.rows:
+        tuned = record.get("tuning", {}).get(row.name, {})
+        if tuned.get("grid") != row.grid or tuned.get("seeds") != seeds_range:
+            raise ProtocolError(
+                f"{tuned_path(out, row)}: tuned on another grid or other seeds than {plan.path} gives "
+                f"{row.name}; tune it again: avo protocol {plan.path} --out {out} --stage tune"
+            )
     for row in plan.rows:
         cfg = load_config(tuned_path(out, row))
         seeds = list(final_seed_range(cfg))
@@ -355,6 +414,9 @@ def run_final(plan: Plan, out: Path, make_env: Any, progress: Progress | None = 
 
 
 def final_dirs(plan: Plan, out: Path) -> list[Path]:
+    """The rows' final evaluations, each checked to have run its tuned parameter file."""
+    from avo_core.eval.experiment import config_hash, evaluation_config
+
     dirs = [out / "final" / r.name for r in plan.rows]
     missing = [d for d in dirs if not (d / "summary.json").is_file()]
     if missing:
@@ -363,6 +425,14 @@ def final_dirs(plan: Plan, out: Path) -> list[Path]:
             "run the final stage: "
             f"avo protocol {plan.path} --out {out} --stage final"
         )
+    for row, d in zip(plan.rows, dirs, strict=True):
+        ran = json.loads((d / "summary.json").read_text(encoding="utf-8")).get("config_hash")
+        tuned = config_hash(evaluation_config(load_config(tuned_path(out, row)), row.method))
+        if ran != tuned:
+            raise ProtocolError(
+                f"{d}: ran config {ran}, but {tuned_path(out, row)} is config {tuned}; the table reports "
+                "the tuned configurations only (a changed one runs into a new --out)"
+            )
     return dirs
 
 
@@ -406,7 +476,7 @@ def _protocol(args: argparse.Namespace) -> int:
     stages = list(STAGES) if args.stage == "all" else [args.stage]
     out = Path(args.out)
     try:
-        plan = load_plan(args.plan, cfg)
+        plan = load_plan(args.plan, cfg, args.params)
         if "final" in stages and "tune" not in stages:
             check_tuned(plan, out)
         if stages == ["report"]:
@@ -442,7 +512,10 @@ def _protocol(args: argparse.Namespace) -> int:
     except (ProtocolError, ExperimentError, ValueError, RuntimeError, OSError) as exc:
         return fail("protocol", str(exc))
     record = _read_record(out)
+    names = {r.name for r in plan.rows}
     for name, row in record.get("tuning", {}).items():
+        if name not in names:
+            continue
         values = ", ".join(f"{k.rsplit('.', 1)[-1]} {v:g}" for k, v in row["best"]["values"].items())
         print(
             f"avo protocol: {name}: best of {row['cells']} cells x {len(plan.tuning_seeds)} seeds: {values}"

@@ -368,15 +368,17 @@ def load_subtask(data_dir: str | Path, subtask: str, rho_max: float | None = Non
     entries = sorted(manifest.get("shards", []), key=lambda e: e["index"])
     if not entries:
         raise DatasetError(f"{data_dir}: the dataset has no complete shard yet")
-    extracts = usable_extracts(data_dir, manifest)
-    sources: list[tuple[Path, tuple[str, int]]] = []
+    # the extracts are read only for shards that are not here (a complete copy never needs the index)
+    lacking = [e for e in entries if not (Path(data_dir) / e["file"]).is_file()]
+    extracts = usable_extracts(data_dir, manifest) if lacking else {}
+    sources: list[tuple[Path, dict[str, Any], bool]] = []
     absent = []
     for e in entries:
         full = Path(data_dir) / e["file"]
         if full.is_file():
-            sources.append((full, (FORMAT, VERSION)))
+            sources.append((full, e, False))
         elif int(e["index"]) in extracts:
-            sources.append((extracts[int(e["index"])], (VALUES_FORMAT, VALUES_VERSION)))
+            sources.append((extracts[int(e["index"])], e, True))
         else:
             absent.append(e["file"])
     if absent:
@@ -387,8 +389,17 @@ def load_subtask(data_dir: str | Path, subtask: str, rho_max: float | None = Non
         )
     keys = [f"{subtask}/states", f"{subtask}/zeta", *TRIAL_KEYS]
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("states", "zeta", "rho", "seeds", "dropped", "ok")}
-    for f, kind in sources:
-        sh = read_shard(f, keys=keys, kind=kind)
+    for f, e, extract in sources:
+        if extract:  # the extract of the very shard listed: its seeds and its source's checksum
+            seeds = list(range(int(e["first_seed"]), int(e["last_seed"]) + 1))
+            sh = read_shard(f, keys=keys, expect_seeds=seeds, kind=(VALUES_FORMAT, VALUES_VERSION))
+            if sh.meta.get("source_sha256") != e.get("sha256"):
+                raise DatasetError(
+                    f"{f}: made from another file than the shard the manifest lists ({e['file']}); "
+                    f"remake the extracts where the shards are: avo data-extract {data_dir}"
+                )
+        else:
+            sh = read_shard(f, keys=keys)
         parts["states"].append(sh.arrays[f"{subtask}/states"])
         parts["zeta"].append(sh.arrays[f"{subtask}/zeta"])
         rho = sh.arrays["rho"]
@@ -432,7 +443,16 @@ def read_values_index(data_dir: str | Path) -> dict[int, dict[str, Any]]:
         raise DatasetError(
             f"{path}: not an index of value extracts of this version; remake it: avo data-extract {data_dir}"
         )
-    return {int(e["index"]): e for e in doc.get("shards", [])}
+    entries = doc.get("shards", [])
+    fields = ("index", "file", "sha256", "source_sha256")
+    if not isinstance(entries, list) or not all(
+        isinstance(e, dict) and all(k in e for k in fields) for e in entries
+    ):
+        raise DatasetError(
+            f"{path}: an entry lacks one of {', '.join(fields)}; remake the index: "
+            f"avo data-extract {data_dir}"
+        )
+    return {int(e["index"]): e for e in entries}
 
 
 def usable_extracts(
@@ -499,6 +519,7 @@ def extract_values(data_dir: str | Path, first_shard: int = 0, progress: Any = N
                 previous is not None
                 and previous.get("source_sha256") == e.get("sha256")
                 and (out / name).is_file()
+                and file_sha256(out / name) == previous.get("sha256")
             ):
                 result.kept.append(name)
             else:

@@ -467,8 +467,20 @@ def test_value_extracts_stand_in_for_the_shards_git_does_not_hold_and_train_the_
     with pytest.raises(DatasetError, match=r"1 of the 3 shards .* not here, in full or as a value extract"):
         load_subtask(part, "turn")
     assert main(["data-extract", str(part), "--no-progress"]) == 1  # shard 2: absent, its extract stale
-    # A damaged extract is caught by its checksum.
+    # An extract of another shard under this one's name is refused by its seeds, not read as data.
     write_manifest(part, json.loads((full / "manifest.json").read_text()))
+    swapped = part / VALUES_DIR / "values_00002.npz"
+    kept = swapped.read_bytes()
+    swapped.write_bytes((part / VALUES_DIR / "values_00001.npz").read_bytes())
+    with pytest.raises(DatasetError, match="values_00002.npz: holds seeds"):
+        load_subtask(part, "turn")
+    swapped.write_bytes(kept)
+    # A damaged extract is caught by its checksum.
     damaged = part / VALUES_DIR / "values_00001.npz"
     damaged.write_bytes(damaged.read_bytes()[:-40])
     assert check_dataset(part).extracted == [shard_name(2)]
+    # A copy that holds every shard never needs the index: a damaged one does not stop training.
+    (full / VALUES_DIR / "index.json").write_text("{not json", encoding="utf-8")
+    np.testing.assert_array_equal(load_subtask(full, "turn").rho, a.rho)
+    with pytest.raises(DatasetError, match="unreadable index of value extracts"):
+        check_dataset(full)

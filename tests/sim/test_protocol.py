@@ -85,11 +85,21 @@ def test_the_protocol_tunes_each_row_runs_its_best_cell_once_on_the_final_seeds_
     assert main(argv) == 0
     again = [json.loads(line) for line in (out / "final" / "final_runs.jsonl").read_text().splitlines()]
     assert again == ledger
-    # a tuned file changed after its final run is refused: a changed configuration is tuned again
+    # a plan changed after tuning: its final stage is refused until its rows are tuned again
+    rows = [PLAN["rows"][0], {"method": "to", "budget": "low", "grid": {"task.costs.goal_final": [10, 20]}}]
+    changed = _write(tmp_path / "changed.yaml", {**PLAN, "rows": rows})
+    assert main(["protocol", str(changed), *argv[2:], "--stage", "final"]) == 2
+    assert "tuned on another grid or other seeds than" in capsys.readouterr().err
+    # a tuned file that is not the configuration its final run used: the final seeds run once per
+    # configuration, so the final stage, the report and a re-tune over it are all refused
     tuned_file = out / "tuned" / "to_high.yaml"
     tuned_file.write_text(tuned_file.read_text() + "sim:\n  action_duration: 0.3\n", encoding="utf-8")
     assert main([*argv, "--stage", "final"]) == 2
     assert "holds trials of method 'to', budget 'high', config" in capsys.readouterr().err
+    assert main([*argv, "--stage", "report"]) == 2
+    assert "the table reports the tuned configurations only" in capsys.readouterr().err
+    assert main([*argv, "--stage", "tune"]) == 2
+    assert "another configuration than the one its final run used" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -122,6 +132,42 @@ def test_the_protocol_tunes_each_row_runs_its_best_cell_once_on_the_final_seeds_
         ({"rows": [PLAN["rows"][0], PLAN["rows"][0]]}, "a second row for method 'to' at budget 'high'"),
         ({"rows": [{"method": "to", "budget": "high"}]}, "rows[0]: missing 'grid'"),
         ({"extra": 1}, "unknown key 'extra'"),
+        (
+            {
+                "rows": [
+                    {"method": "to", "budget": "high", "grid": {"runner.protocol.final_seeds.count": [5, 6]}}
+                ]
+            },
+            "the protocol fixes runner.protocol.* for every row",
+        ),
+        (
+            {
+                "rows": [
+                    {"method": "to", "budget": "high", "grid": {"solver.budgets.high.turn.online": [5, 6]}}
+                ]
+            },
+            "the protocol fixes solver.budgets.* for every row",
+        ),
+        (
+            {"rows": [{"method": "to", "budget": "high", "grid": {"value.modes.turn.alpha": [1, 2]}}]},
+            "method 'to' does not read the value section",
+        ),
+        (
+            {
+                "rows": [
+                    {"method": "avo", "budget": "high", "grid": {"diffusion.contact_cost.weight": [1, 2]}}
+                ]
+            },
+            "method 'avo' does not read the diffusion section",
+        ),
+        (
+            {"rows": [{"method": "to", "budget": "high", "grid": {"solver.num_particles": [0, 2]}}]},
+            "the grid's cell {'solver.num_particles': 0.0} is not a valid configuration",
+        ),
+        (
+            {"rows": [{"method": "to", "budget": "high", "grid": {"task.costs.dq": ["x"]}}]},
+            "rows[0]: grid.task.costs.dq: expected comma-separated numbers, got 'x'",
+        ),
     ],
 )
 def test_a_plan_that_cannot_run_as_written_is_refused_before_any_work(
