@@ -1,9 +1,11 @@
 # The paper's table (six methods at the high budget, AVO and T.O. at the low), as one protocol:
 # `avo protocol results/protocol.yaml --out results/table` (sim_bridge/protocol.py says what
 # each stage does). Every row gets the same tuning effort: a grid of 4 cells, each on the same
-# 32 tuning seeds (2000..2031, outside the final seeds 0-49 and the dataset's holdout), 128
-# trials per row; the best cell (fewest drops, then the lowest median angle difference) is each
-# row's configuration, run once on the final seeds.
+# 32 tuning seeds, 128 trials per row; the best cell (fewest drops, then the lowest median angle
+# difference) is each row's configuration, run once on the final seeds. The tuning seeds,
+# 10000..10031, are outside the final seeds 0-49 and outside the dataset the value functions and
+# the diffusion models learn from (data/screwdriver_10k: seeds 0..9999), so no method is tuned on
+# start states its models were trained on.
 #
 # What each grid varies is the method's own weights:
 # - T.O. and Diffusion+T.O. (J_V = 0): the goal and smoothness costs;
@@ -12,7 +14,7 @@
 # - Single VF (one member, beta = 0 by definition): the turn's alpha alone, four values;
 # - Diffusion+T.O.+Contact Cost: the contact cost's weight (the reference's 1000 among them).
 tuning:
-  seed: 2000
+  seed: 10000
   trials: 32
   batch: null  # worlds per batch: all 32 seeds of a cell at once
 final:

@@ -6,7 +6,7 @@
 A plan (YAML; the shipped one is ``results/protocol.yaml``) names the table's rows, each a
 method and a budget with its own grid of settings, and the tuning seeds they share::
 
-    tuning: {seed: 2000, trials: 32, batch: null}   # seeds 2000..2031 for every cell
+    tuning: {seed: 10000, trials: 32, batch: null}  # seeds 10000..10031 for every cell
     final: {batch: 1}                               # one trial at a time (what one hand waits for)
     rows:
       - {method: to, budget: high, grid: {task.costs.goal_final: [10, 30], task.costs.dq: [10, 3]}}

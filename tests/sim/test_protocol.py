@@ -191,3 +191,8 @@ def test_the_shipped_plan_tunes_every_row_of_the_papers_table_with_equal_effort(
     high = {"avo", "to", "diffusion_to", "diffusion_to_contact", "hybrid", "single_vf"}
     assert rows == {(m, "high") for m in high} | {("avo", "low"), ("to", "low")}
     assert len({r.cells for r in plan.rows}) == 1 and plan.tuning_seeds[0] >= 2000
+    # tuned on starts outside the collection the models learn from, not only outside the final seeds
+    from avo_core.data.dataset import read_manifest
+
+    collected = read_manifest(Path(__file__).resolve().parents[2] / "data" / "screwdriver_10k")
+    assert plan.tuning_seeds[0] >= collected["seed"] + collected["trials"]
