@@ -249,10 +249,10 @@ def _read_record(out: Path) -> dict[str, Any]:
 
 
 def _write_record(out: Path, record: Mapping[str, Any]) -> None:
+    from avo_core.data.dataset import write_json_atomic
+
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / f".{RECORD}.tmp"
-    tmp.write_text(json.dumps(record, indent=1, default=str) + "\n", encoding="utf-8")
-    tmp.replace(out / RECORD)
+    write_json_atomic(out / RECORD, record)
 
 
 def _nested(values: Mapping[str, float]) -> dict[str, Any]:

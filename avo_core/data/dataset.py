@@ -197,12 +197,18 @@ def read_shard(
 
 
 # ---------------------------------------------------------------------- manifest
-def write_manifest(out_dir: str | Path, manifest: Mapping[str, Any]) -> Path:
-    path = Path(out_dir) / MANIFEST
-    tmp = path.with_name(f".{MANIFEST}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(dict(manifest), indent=1, default=str) + "\n", encoding="utf-8")
+def write_json_atomic(path: str | Path, data: Any) -> Path:
+    """Write JSON to a temporary file beside ``path`` and rename it, so a reader sees the old file
+    or the new one, never a part (the manifest, the extracts' index, the protocol's record)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n", encoding="utf-8")
     os.replace(tmp, path)
     return path
+
+
+def write_manifest(out_dir: str | Path, manifest: Mapping[str, Any]) -> Path:
+    return write_json_atomic(Path(out_dir) / MANIFEST, dict(manifest))
 
 
 def read_manifest(data_dir: str | Path) -> dict[str, Any]:
@@ -580,7 +586,5 @@ def extract_values(data_dir: str | Path, first_shard: int = 0, progress: Any = N
         "config_hash": manifest.get("config_hash"),
         "shards": [entries[i] for i in sorted(entries)],
     }
-    tmp = out / f".{VALUES_INDEX}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, out / VALUES_INDEX)
+    write_json_atomic(out / VALUES_INDEX, doc)
     return result
