@@ -93,7 +93,7 @@ def summarise(problem: Any, x: torch.Tensor, final_exec: torch.Tensor) -> dict[s
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=100)
-    ap.add_argument("--data", default=str(ROOT / "data" / "screwdriver"))
+    ap.add_argument("--data", default=str(ROOT / "data" / "screwdriver_10k"))
     ap.add_argument("--params", default=None)
     ap.add_argument("--out", default=None)
     ap.add_argument("--modes", nargs="*", default=None, help="sub-tasks of diffusion.modes (default: all)")

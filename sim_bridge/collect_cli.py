@@ -187,6 +187,24 @@ def check_tuning_seeds(cfg: dict[str, Any], seeds: list[int]) -> None:
         )
 
 
+def grid_cells(
+    cfg: dict[str, Any], axes: dict[str, list[float]]
+) -> list[tuple[str, dict[str, float], dict[str, Any]]]:
+    """Every combination of the ``axes`` values, in grid order: (its directory name, the values,
+    ``cfg`` with them set)."""
+    import itertools
+
+    keys = list(axes)
+    cells = []
+    for combo in itertools.product(*(axes[k] for k in keys)):
+        values = dict(zip(keys, (float(v) for v in combo), strict=True))
+        cell = copy.deepcopy(cfg)
+        for key, value in values.items():
+            _set(cell, key, value)
+        cells.append((cell_name(values), values, cell))
+    return cells
+
+
 def grid_search(
     cfg: dict[str, Any],
     axes: dict[str, list[float]],
@@ -199,20 +217,12 @@ def grid_search(
 ) -> list[dict[str, Any]]:
     """Evaluate ``method`` for every combination of the ``axes`` values on the same seeds; one row
     per cell, best first (lowest drop rate, then lowest median angle difference). Writes DIR/grid.json."""
-    import itertools
-
     from avo_core.eval.experiment import evaluate
 
     check_tuning_seeds(cfg, seeds)
     out = Path(out_dir)
     rows = []
-    keys = list(axes)
-    for combo in itertools.product(*(axes[k] for k in keys)):
-        values = dict(zip(keys, (float(v) for v in combo), strict=True))
-        cell = copy.deepcopy(cfg)
-        for key, value in values.items():
-            _set(cell, key, value)
-        name = cell_name(values)
+    for name, values, cell in grid_cells(cfg, axes):
         summary = evaluate(cell, method, budget, seeds, out / name, make_env, batch=batch, progress=progress)
         row: dict[str, Any] = {"values": values, "dir": name}
         for key, value in values.items():

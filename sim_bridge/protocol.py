@@ -2,6 +2,7 @@
 
     avo protocol results/protocol.yaml --out results/table            # tune, final, report
     avo protocol results/protocol.yaml --out results/table --stage tune
+    avo protocol results/protocol.yaml --out results/table --workers 2  # one process per core
 
 A plan (YAML; the shipped one is ``results/protocol.yaml``) names the table's rows, each a
 method and a budget with its own grid of settings, and the tuning seeds they share::
@@ -30,6 +31,11 @@ harder than another is refused, naming the rows and their sizes. The stages, eac
   is tuned again and run into a new ``--out``;
 - ``report``: ``avo report`` over the final directories, into ``OUT/table.md`` and
   ``OUT/angles.png`` (and a README's results section with ``--readme``).
+
+With ``--workers N`` the tuning cells, then the final rows, run on N spawned processes, each
+taking the next evaluation when it is free; every evaluation has its own directory, so the
+results are those of one process (tested), and the tables and tuned files are then made in plan
+order from the finished evaluations, as a resume makes them.
 
 ``OUT/protocol.json`` records the plan, each row's grid table, winner and tuning trials, and
 what each stage did, so the tuning effort behind every row of the table is on record.
@@ -298,16 +304,155 @@ def tuned_params_text(
 Progress = Callable[[int, str, int], None]
 
 
+@dataclass(frozen=True)
+class Job:
+    """One evaluation of a stage, into its own directory: a tuning cell or a row's final run."""
+
+    cfg: dict[str, Any]
+    method: str
+    budget: str
+    seeds: list[int]
+    out_dir: Path
+    batch: int | None
+
+
+def tune_jobs(cfg: dict[str, Any], plan: Plan, out: Path) -> list[Job]:
+    """Every cell of every row's grid, in plan order (the directories ``grid_search`` uses)."""
+    from sim_bridge.collect_cli import grid_cells
+
+    return [
+        Job(
+            cell,
+            row.method,
+            row.budget,
+            plan.tuning_seeds,
+            out / "tuning" / row.name / cell_dir,
+            plan.tuning_batch,
+        )
+        for row in plan.rows
+        for cell_dir, _, cell in grid_cells(cfg, row.grid)
+    ]
+
+
+def final_jobs(plan: Plan, out: Path) -> list[Job]:
+    """Each row's tuned settings on the final seeds, in plan order."""
+    from avo_core.eval.experiment import final_seed_range
+
+    jobs = []
+    for row in plan.rows:
+        cfg = load_config(tuned_path(out, row))
+        seeds = list(final_seed_range(cfg))
+        jobs.append(Job(cfg, row.method, row.budget, seeds, out / "final" / row.name, plan.final_batch))
+    return jobs
+
+
+def _worker(todo: Any, events: Any) -> None:
+    """A worker process: evaluates the jobs it takes from ``todo`` until the sentinel None, and
+    reports progress, each job's end or its failure on ``events``. Ctrl-C is the parent's to act
+    on (it stops the workers with SIGTERM, which keeps their finished trials as Ctrl-C would)."""
+    import signal
+
+    from avo_core.eval.experiment import evaluate
+    from avo_core.runtime import apply_torch_threads
+    from sim_bridge.collect_cli import make_env
+    from sim_bridge.experiment_cli import sigterm_as_interrupt
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def progress(trials: int, subtask: str, step: int) -> None:
+        events.put(("progress", trials, subtask, step))
+
+    with sigterm_as_interrupt():
+        try:
+            while (item := todo.get()) is not None:
+                index, job = item
+                apply_torch_threads(job.cfg)
+                try:
+                    evaluate(
+                        job.cfg, job.method, job.budget, job.seeds, job.out_dir, make_env, job.batch, progress
+                    )
+                except Exception as exc:  # reported to the parent, which stops the run and names it
+                    events.put(("failed", index, f"{type(exc).__name__}: {exc}"))
+                    return
+                events.put(("done", index))
+        except KeyboardInterrupt:
+            return
+
+
+def run_jobs(jobs: Sequence[Job], workers: int, progress: Progress | None = None) -> None:
+    """Run ``jobs`` on ``workers`` processes (spawned, each taking the next job when it is free).
+
+    Each job is an ``evaluate`` into its own directory, so they share nothing but the final runs'
+    ledger (one appended line each). A failed job stops the others and raises ProtocolError naming
+    its directory; KeyboardInterrupt (or SIGTERM under ``sigterm_as_interrupt``) stops the workers,
+    whose finished trials are kept, and is raised again."""
+    import multiprocessing as mp
+    import queue
+
+    if not jobs:
+        return
+    ctx = mp.get_context("spawn")
+    todo, events = ctx.Queue(), ctx.Queue()
+    count = min(workers, len(jobs))
+    procs = [ctx.Process(target=_worker, args=(todo, events), daemon=True) for _ in range(count)]
+    for item in enumerate(jobs):
+        todo.put(item)
+    for _ in procs:
+        todo.put(None)
+    for p in procs:
+        p.start()
+    done = 0
+    try:
+        while done < len(jobs):
+            try:
+                event = events.get(timeout=1.0)
+            except queue.Empty:
+                dead = [p for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise ProtocolError(
+                        f"a protocol worker died (exit code {dead[0].exitcode}) with {len(jobs) - done} of "
+                        f"{len(jobs)} evaluations unfinished; finished trials are kept: run the same command "
+                        "again to finish"
+                    ) from None
+                if all(p.exitcode is not None for p in procs):
+                    raise ProtocolError(
+                        f"the protocol workers ended with {len(jobs) - done} evaluations unfinished"
+                    ) from None
+                continue
+            if event[0] == "progress":
+                if progress is not None:
+                    progress(event[1], event[2], event[3])
+            elif event[0] == "done":
+                done += 1
+            else:
+                raise ProtocolError(f"{jobs[event[1]].out_dir}: {event[2]}")
+    finally:
+        for p in procs:
+            if p.exitcode is None:
+                p.terminate()
+        for p in procs:
+            p.join(timeout=30.0)
+            if p.exitcode is None:
+                p.kill()
+                p.join()
+
+
 def run_tune(
     cfg: dict[str, Any],
     plan: Plan,
     out: Path,
     base_params: str | None,
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """Every row's grid on the tuning seeds, then its best cell as ``OUT/tuned/<row>.yaml``."""
+    """Every row's grid on the tuning seeds, then its best cell as ``OUT/tuned/<row>.yaml``.
+
+    With ``workers`` > 1 the cells run on that many processes first; the rows' tables and tuned
+    files are then made in plan order from the finished cells, as a resume would."""
     from sim_bridge.collect_cli import grid_search
 
+    if workers > 1:
+        run_jobs(tune_jobs(cfg, plan, out), workers, progress)
     record = _read_record(out)
     tuned = out / "tuned"
     tuned.mkdir(parents=True, exist_ok=True)
@@ -371,13 +516,10 @@ def check_tuned(plan: Plan, out: Path) -> None:
         )
 
 
-def run_final(plan: Plan, out: Path, make_env: Any, progress: Progress | None = None) -> dict[str, Any]:
-    """Each row's tuned settings once on the final seeds, into ``OUT/final/<row>/``."""
-    from avo_core.eval.experiment import evaluate, final_seed_range
-
+def check_final_ready(plan: Plan, out: Path) -> None:
+    """Every row was tuned, on the plan's grid and seeds, before any final seed runs."""
     check_tuned(plan, out)
     record = _read_record(out)
-    finals = record.setdefault("final", {})
     seeds_range = [plan.tuning_seeds[0], plan.tuning_seeds[-1]]
     for row in plan.rows:
         tuned = record.get("tuning", {}).get(row.name, {})
@@ -386,18 +528,25 @@ def run_final(plan: Plan, out: Path, make_env: Any, progress: Progress | None = 
                 f"{tuned_path(out, row)}: tuned on another grid or other seeds than {plan.path} gives "
                 f"{row.name}; tune it again: avo protocol {plan.path} --out {out} --stage tune"
             )
-    for row in plan.rows:
-        cfg = load_config(tuned_path(out, row))
-        seeds = list(final_seed_range(cfg))
+
+
+def run_final(
+    plan: Plan, out: Path, make_env: Any, progress: Progress | None = None, workers: int = 1
+) -> dict[str, Any]:
+    """Each row's tuned settings once on the final seeds, into ``OUT/final/<row>/`` (with
+    ``workers`` > 1, the rows on that many processes first, then recorded in plan order)."""
+    from avo_core.eval.experiment import evaluate
+
+    check_final_ready(plan, out)
+    jobs = final_jobs(plan, out)
+    if workers > 1:
+        run_jobs(jobs, workers, progress)
+    record = _read_record(out)
+    finals = record.setdefault("final", {})
+    for row, job in zip(plan.rows, jobs, strict=True):
+        seeds = job.seeds
         summary = evaluate(
-            cfg,
-            row.method,
-            row.budget,
-            seeds,
-            out / "final" / row.name,
-            make_env,
-            batch=plan.final_batch,
-            progress=progress,
+            job.cfg, row.method, row.budget, seeds, job.out_dir, make_env, batch=job.batch, progress=progress
         )
         finals[row.name] = {
             "dir": f"final/{row.name}",
@@ -498,10 +647,10 @@ def _protocol(args: argparse.Namespace) -> int:
 
                     if "tune" in stages:
                         bar.set_description("protocol tune")
-                        run_tune(cfg, plan, out, args.params, progress)
+                        run_tune(cfg, plan, out, args.params, progress, args.workers)
                     if "final" in stages:
                         bar.set_description("protocol final")
-                        run_final(plan, out, make_env, progress)
+                        run_final(plan, out, make_env, progress, args.workers)
     except KeyboardInterrupt:
         print(
             f"\navo protocol: interrupted; finished trials are kept under {out}; run the same command again "
@@ -548,5 +697,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--readme", metavar="README.md", help="the report stage also rewrites this README's results section"
     )
+    p.add_argument(
+        "--workers",
+        type=_workers,
+        default=1,
+        metavar="N",
+        help="processes the tuning cells and the final rows run on (default 1: in this process); "
+        "use one per core, with commands.torch_threads 1",
+    )
     add_params(p, "the base settings every row's grid varies")
     p.set_defaults(func=_protocol)
+
+
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of processes >= 1, got '{text}'")
+    return n

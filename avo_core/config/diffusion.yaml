@@ -42,8 +42,11 @@ schedule:
   sampling_steps: 16
 
 train:
-  epochs: 400
-  batch_size: 64
+  # Sized for the 10,000-trial collection (~9.8e4 augmented trajectories per mode, ~380 steps per
+  # epoch): one step costs 7 ms at batch 64, 14 ms at 256 and 45 ms at 1024 on one thread, so 100
+  # epochs at 256 take ~9 min per mode, where 400 at 64 (the 2,000-trial setting) took over 50.
+  epochs: 100
+  batch_size: 256
   lr: 1.0e-3
   weight_decay: 1.0e-4
   # Fraction of the successful trials held out (by trial) for the held-out loss.

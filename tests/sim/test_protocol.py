@@ -102,6 +102,50 @@ def test_the_protocol_tunes_each_row_runs_its_best_cell_once_on_the_final_seeds_
     assert "another configuration than the one its final run used" in capsys.readouterr().err
 
 
+def _trials(path):
+    return sorted(
+        (t["seed"], t["angle_deg"], t["dropped"])
+        for t in map(json.loads, (path / "trials.jsonl").read_text().splitlines())
+    )
+
+
+def test_workers_run_the_cells_and_the_final_rows_in_processes_with_the_in_process_results(
+    tmp_path, params, capsys
+):
+    import shutil
+
+    plan = _write(tmp_path / "plan.yaml", PLAN)
+    one, two = tmp_path / "one", tmp_path / "two"
+    base = ["protocol", str(plan), "--params", str(params)]
+    assert main([*base, "--out", str(one), "--stage", "tune"]) == 0
+    assert main([*base, "--out", str(one), "--stage", "final"]) == 0
+    assert main([*base, "--out", str(two), "--workers", "2"]) == 0
+    for name, cells in (("to_high", ("dq_10", "dq_3")), ("to_low", ("goal_final_10", "goal_final_30"))):
+        assert (two / "tuned" / f"{name}.yaml").read_text() == (one / "tuned" / f"{name}.yaml").read_text()
+        for cell in cells:
+            assert _trials(two / "tuning" / name / cell) == _trials(one / "tuning" / name / cell)
+        assert _trials(two / "final" / name) == _trials(one / "final" / name)
+    ledger = [json.loads(line) for line in (two / "final" / "final_runs.jsonl").read_text().splitlines()]
+    assert sorted(r["dir"] for r in ledger) == ["to_high", "to_low"]  # one line per row, none lost
+    assert "| T.O. | high | 1 |" in (two / "table.md").read_text()
+    capsys.readouterr()
+    # a worker's failure stops the stage and names the evaluation: a cell directory holding another
+    # configuration's trials (here a T.O. low-budget cell's) is refused by the worker that takes it
+    three = tmp_path / "three"
+    shutil.copytree(one / "tuning" / "to_low" / "goal_final_10", three / "tuning" / "to_high" / "dq_10")
+    assert main([*base, "--out", str(three), "--workers", "2", "--stage", "tune"]) == 2
+    err = capsys.readouterr().err
+    assert str(three / "tuning" / "to_high" / "dq_10") in err and "holds trials of method 'to'" in err
+    assert not (three / "tuned").exists() or not list((three / "tuned").iterdir())
+
+
+def test_a_worker_count_below_one_is_refused(tmp_path, params, capsys):
+    plan = _write(tmp_path / "plan.yaml", PLAN)
+    with pytest.raises(SystemExit):
+        main(["protocol", str(plan), "--out", str(tmp_path / "t"), "--workers", "0"])
+    assert "--workers: expected a whole number of processes >= 1, got '0'" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("change", "expected"),
     [
