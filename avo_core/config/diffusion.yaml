@@ -36,10 +36,22 @@ model:
 
 # diffusers' schedulers: DDPM for training (the reference's 256 steps), DDIM (eta 0) for
 # sampling in sampling_steps steps; the sampling time counts in the planning time.
+# clip_sample_range: each DDIM step's predicted clean trajectory is clipped to +-this many
+# standard deviations (z-scored units; null: not clipped). Unclipped, the sampler diverges: the
+# cosine schedule's last betas are capped at 0.999, so the first steps multiply the denoiser's
+# error by up to sqrt(1 / (1 - 0.999)) = 31.6, and more steps make it worse, not better (the
+# turn's largest joint step per sample, median: 1.7 rad at 16 steps, 8.6 at 64, 816 with
+# trailing spacing, against 0.27 in the data). timestep_spacing: diffusers' (leading, trailing,
+# linspace). Chosen on the models' held-out trials (40 per mode, 8 samples each) by the distance
+# of the samples' object angles from the trial's executed ones and the step sizes against the
+# data's: clip 2, trailing, 32 steps gave 0.072 rad (turn) and 0.015 (regrasp), unclipped 16
+# leading steps 0.334 and 0.070; clip 3 or 4 lay between (bench/diffusion_sampler.py).
 schedule:
   num_train_timesteps: 256
   beta_schedule: squaredcos_cap_v2
-  sampling_steps: 16
+  sampling_steps: 32
+  clip_sample_range: 2.0
+  timestep_spacing: trailing
 
 train:
   # Sized for the 10,000-trial collection (~9.8e4 augmented trajectories per mode, ~380 steps per

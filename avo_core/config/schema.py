@@ -85,6 +85,10 @@ class DiffusionSchedule(Section):
     num_train_timesteps: Count
     beta_schedule: Annotated[str, choice("linear", "scaled_linear", "squaredcos_cap_v2")]
     sampling_steps: Count
+    clip_sample_range: Annotated[
+        float | None, nullable(number_kind(gt=0), "null: the predicted clean samples are not clipped")
+    ]
+    timestep_spacing: Annotated[str, choice("leading", "trailing", "linspace")]
 
     @model_validator(mode="after")
     def _steps(self) -> DiffusionSchedule:

@@ -144,15 +144,20 @@ class TrajectoryDiffusion(nn.Module):
             prediction_type="epsilon",
         )
 
-    def sample_scheduler(self, steps: int) -> Any:
+    def sample_scheduler(self, steps: int, clip: float | None = None, spacing: str = "leading") -> Any:
+        """diffusers' DDIM over ``steps`` of the training schedule; ``clip``: each step's predicted
+        clean sample is clipped to [-clip, clip] (z-scored units), None: not clipped; ``spacing``:
+        where the steps sit among the training timesteps (diffusers' ``timestep_spacing``)."""
         from diffusers import DDIMScheduler
 
         sched: Any = DDIMScheduler(
             num_train_timesteps=self.schedule["num_train_timesteps"],
             beta_schedule=self.schedule["beta_schedule"],
-            clip_sample=False,
+            clip_sample=clip is not None,
+            clip_sample_range=1.0 if clip is None else float(clip),
             prediction_type="epsilon",
             set_alpha_to_one=True,
+            timestep_spacing=spacing,
         )
         sched.set_timesteps(int(steps))
         return sched
@@ -188,10 +193,19 @@ class TrajectoryDiffusion(nn.Module):
     # ------------------------------------------------------------ sampling
 
     @torch.no_grad()
-    def sample(self, start: Tensor, zeta: Tensor | None, noise: Tensor, steps: int) -> tuple[Tensor, Tensor]:
+    def sample(
+        self,
+        start: Tensor,
+        zeta: Tensor | None,
+        noise: Tensor,
+        steps: int,
+        clip: float | None = None,
+        spacing: str = "leading",
+    ) -> tuple[Tensor, Tensor]:
         """DDIM (eta 0) from noise (B, N, H * D) -> knot states (B, N, H, S), joint steps (B, N, H, A).
 
-        Deterministic given ``noise``; conditions start (B, S) and zeta (B, Z) or None.
+        Deterministic given ``noise``; conditions start (B, S) and zeta (B, Z) or None; ``clip`` and
+        ``spacing`` as in :meth:`sample_scheduler`.
         """
         b, n, flat = noise.shape
         if flat != self.x_mean.numel() or b != start.shape[0]:
@@ -199,7 +213,7 @@ class TrajectoryDiffusion(nn.Module):
                 f"noise must be (B={start.shape[0]}, N, {self.x_mean.numel()}), got {tuple(noise.shape)}"
             )
         cond = self.condition(start, zeta)[:, None].expand(b, n, -1).reshape(b * n, -1)
-        sched = self.sample_scheduler(steps)
+        sched = self.sample_scheduler(steps, clip, spacing)
         z = noise.reshape(b * n, flat).to(self.x_mean.dtype)
         for t in sched.timesteps:
             k = torch.full((b * n,), int(t), dtype=torch.long, device=z.device)

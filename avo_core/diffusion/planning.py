@@ -40,6 +40,10 @@ def start_yaw(problem: ContactTrajectoryProblem) -> Tensor:
     return problem.goal[:, 2] - float(problem.subtask.goal.yaw_offset)
 
 
+# diffusers' DDIMScheduler timestep_spacing values.
+SPACINGS = ("leading", "trailing", "linspace")
+
+
 class DiffusionInitializer:
     """(problem, N, generators) -> particles (B, N, T, nv) from ``model``'s samples.
 
@@ -48,11 +52,25 @@ class DiffusionInitializer:
     for :func:`contact_cost_factory`; ``last_samples`` the raw knot states (B, N, T, 15).
     """
 
-    def __init__(self, model: TrajectoryDiffusion, sampling_steps: int) -> None:
+    def __init__(
+        self,
+        model: TrajectoryDiffusion,
+        sampling_steps: int,
+        clip: float | None = None,
+        spacing: str = "leading",
+    ) -> None:
         if int(sampling_steps) < 1:
             raise ValueError(f"diffusion.schedule.sampling_steps must be >= 1, got {sampling_steps}")
+        if clip is not None and not float(clip) > 0.0:
+            raise ValueError(f"diffusion.schedule.clip_sample_range must be > 0 or null, got {clip}")
+        if spacing not in SPACINGS:
+            raise ValueError(
+                f"diffusion.schedule.timestep_spacing must be one of {', '.join(SPACINGS)}, got '{spacing}'"
+            )
         self.model = model
         self.sampling_steps = int(sampling_steps)
+        self.clip = None if clip is None else float(clip)
+        self.spacing = spacing
         self.last_tips: Tensor | None = None
         self.last_samples: Tensor | None = None
 
@@ -78,7 +96,7 @@ class DiffusionInitializer:
         ).to(self.model.x_mean.device)
         start = problem.start_state.to(self.model.x_mean)
         zeta = start_yaw(problem).to(start)[:, None] if spec.zeta_dim else None
-        states, dq = self.model.sample(start, zeta, noise, self.sampling_steps)
+        states, dq = self.model.sample(start, zeta, noise, self.sampling_steps, self.clip, self.spacing)
         return (
             states.to(device=problem.device, dtype=problem.dtype),
             dq.to(device=problem.device, dtype=problem.dtype),
@@ -201,5 +219,8 @@ def load_initializers(cfg: Mapping[str, Any], task: Any) -> dict[str, DiffusionI
             expected_action_dim=int(dcfg["action_dim"]),
             expected_zeta_dim=int(mc["zeta_dim"]),
         )
-        out[mode] = DiffusionInitializer(model, int(dcfg["schedule"]["sampling_steps"]))
+        sch = dcfg["schedule"]
+        out[mode] = DiffusionInitializer(
+            model, int(sch["sampling_steps"]), sch["clip_sample_range"], str(sch["timestep_spacing"])
+        )
     return out

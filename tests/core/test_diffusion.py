@@ -94,6 +94,28 @@ def test_samples_have_the_planner_shapes_and_follow_the_condition():
         m.sample(start, None, noise, steps=4)
 
 
+def test_clipped_sampling_keeps_every_sample_within_the_range_and_spacing_reaches_the_scheduler():
+    from avo_core.diffusion.planning import DiffusionInitializer
+
+    m = _model("turn", zeta_dim=1)
+    start = torch.tensor([[0.1] * 15, [0.3] * 15])
+    zeta = torch.tensor([[0.1], [0.3]])
+    noise = 30.0 * torch.randn(2, 5, HORIZON * 27, generator=torch.Generator().manual_seed(0))
+    free, free_dq = m.sample(start, zeta, noise, steps=8)
+    states, dq = m.sample(start, zeta, noise, steps=8, clip=0.5)
+    starts = start.repeat_interleave(5, 0)
+    z = m.encode(starts, states.flatten(0, 1), dq.flatten(0, 1))
+    assert z.abs().max() <= 0.5 + 1e-4  # the last step returns its clipped clean sample
+    assert m.encode(starts, free.flatten(0, 1), free_dq.flatten(0, 1)).abs().max() > 0.5
+    trailing, _ = m.sample(start, zeta, noise, steps=8, clip=0.5, spacing="trailing")
+    assert not torch.allclose(trailing, states)
+    assert m.sample_scheduler(8, None, "trailing").timesteps[0] == 31  # 32 training steps: from the last
+    with pytest.raises(ValueError, match="timestep_spacing must be one of leading, trailing, linspace"):
+        DiffusionInitializer(m, 8, 2.0, "backwards")
+    with pytest.raises(ValueError, match="clip_sample_range must be > 0 or null"):
+        DiffusionInitializer(m, 8, 0.0)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "words"),
     [
