@@ -93,6 +93,7 @@ def _train(args: argparse.Namespace) -> int:
         f"{result.val_trajectories} validation trajectories ({result.train_samples} / {result.val_samples} "
         f"states), {len(result.train_loss)} epochs; validation MSE (z-scored) per member: "
         f"min {best.min():.4f}, median {float(sorted(best)[len(best) // 2]):.4f}, max {best.max():.4f}; "
+        f"the ensemble mean's validation R^2 {result.extra['val_r2_ensemble_mean']:.3f}; "
         f"torch threads {cfg['value']['train']['torch_threads']} (value.train.torch_threads)"
     )
     print(f"avo train: wrote {args.out}, {png}, {record}")

@@ -72,6 +72,7 @@ class AngleClaim:
     budget: str
     reference: str
     text: str
+    percent: float  # the stated reduction of the median angle difference, %
 
 
 ANGLE_CLAIMS: tuple[AngleClaim, ...] = (
@@ -80,13 +81,17 @@ ANGLE_CLAIMS: tuple[AngleClaim, ...] = (
         "high",
         "best_high_baseline",
         "42.86 % closer to the goal than the next best method, Diffusion+T.O. (high)",
+        42.86,
     ),
-    AngleClaim("avo", "low", "same_budget_to", "22.58 % lower median angle difference than T.O. (low)"),
+    AngleClaim(
+        "avo", "low", "same_budget_to", "22.58 % lower median angle difference than T.O. (low)", 22.58
+    ),
     AngleClaim(
         "avo",
         "low",
         "best_high_baseline",
         "14.29 % lower median angle difference than the best high-budget baseline",
+        14.29,
     ),
 )
 

@@ -237,6 +237,7 @@ def _fit(
         for b, p in zip(best, params, strict=True):
             p.copy_(b)
     ens.eval()
+    r2 = ensemble_mean_r2(ens, u_va, yn_va)
     return TrainResult(
         ensemble=ens,
         mode=mode,
@@ -248,8 +249,21 @@ def _fit(
         train_samples=int(u_tr.shape[0]),
         val_samples=int(u_va.shape[0]),
         seed=int(seed),
-        extra={"val_seeds": [int(s) for s in traj.seeds[val_idx.numpy()]]},
+        extra={"val_seeds": [int(s) for s in traj.seeds[val_idx.numpy()]], "val_r2_ensemble_mean": r2},
     )
+
+
+def ensemble_mean_r2(ens: ValueEnsemble, u: Tensor, y: Tensor, chunk: int = 65536) -> float:
+    """R^2 = 1 - MSE / Var(y) of the members' mean prediction on raw inputs u (K, D) against the
+    z-scored targets y (K,): what the planner's mu explains of the validation rho (z-scoring is
+    affine, so this is the R^2 in rad^2 too)."""
+    err = torch.zeros((), dtype=torch.float64)
+    with torch.no_grad():
+        for i in range(0, u.shape[0], chunk):
+            pred, _ = ens.forward_normalised(u[i : i + chunk])
+            err += ((pred.mean(0) - y[i : i + chunk]).double() ** 2).sum()
+    var = float(y.double().var(unbiased=False))
+    return float(1.0 - float(err) / max(u.shape[0], 1) / var) if var > 0 else math.nan
 
 
 def plot_learning_curve(result: TrainResult, path: str | Path) -> Path:

@@ -17,9 +17,12 @@ from avo_core.eval.report import (
     ReportError,
     angle_comparisons,
     bootstrap_interval,
+    claim_verdict,
+    drop_claims,
     dropped_at,
     load_evaluation,
     markdown_table,
+    paired_change_interval,
     provenance,
     read_trials,
     threshold_table,
@@ -197,7 +200,10 @@ def test_avo_is_compared_with_to_and_the_best_high_budget_baseline(evals, tmp_pa
         lower = sum(t["angle_deg"] < per_seed[t["seed"]] for t in loaded[ours].trials)
         change = 100 * (1 - a / b)
         how = f"{change:.1f} % lower" if change >= 0 else f"{-change:.1f} % higher"
-        return f"{a:.1f} vs {b:.1f} deg, {how}; lower on {lower} of the 50 seeds"
+        lo, hi = paired_change_interval({t["seed"]: t["angle_deg"] for t in loaded[ours].trials}, per_seed)
+        assert lo <= change <= hi
+        ci = f"(reduction, 95 % CI over paired seeds: [{lo:.1f}, {hi:.1f}] %)"
+        return f"{a:.1f} vs {b:.1f} deg, {how} {ci}; lower on {lower} of the 50 seeds"
 
     # T.O. high is both AVO high's same-budget baseline and the best high-budget one: one line
     assert len(lines) == 4, lines
@@ -209,8 +215,47 @@ def test_avo_is_compared_with_to_and_the_best_high_budget_baseline(evals, tmp_pa
     assert "Paper: 22.58 %" in lines[2]
     assert lines[3].startswith("- AVO (low) vs T.O. (high), the best high-budget baseline evaluated here: ")
     assert expected("avo_low", "to_high") in lines[3] and "Paper: 14.29 %" in lines[3]
+    assert "Paper: 42.86 % closer to the goal than the next best method, Diffusion+T.O. (high): " in lines[0]
     # no AVO row, nothing to compare
     assert angle_comparisons([loaded["to_high"], loaded["to_low"]]) == []
+
+
+def test_a_claimed_reduction_is_judged_by_its_paired_interval():
+    theirs = {k: 10.0 + k for k in range(40)}
+    half = {k: 0.5 * v for k, v in theirs.items()}
+    lo, hi = paired_change_interval(half, theirs)
+    assert lo == pytest.approx(50.0) and hi == pytest.approx(50.0)  # every resample halves the median
+    assert claim_verdict(42.86, lo, hi) == (
+        "reproduced in direction (lower at 95 %), "
+        "but not in size (the paper's 42.86 % is outside the interval)"
+    )
+    assert claim_verdict(50.0, 40.0, 60.0).endswith("and in size (the paper's figure is inside the interval)")
+    rng = np.random.default_rng(0)
+    noisy = {k: v * float(rng.uniform(0.8, 1.25)) for k, v in theirs.items()}
+    lo, hi = paired_change_interval(noisy, theirs)
+    assert (
+        lo < 0 < hi and claim_verdict(22.58, lo, hi) == "not established here: the interval holds no change"
+    )
+    assert claim_verdict(10.0, -30.0, -5.0) == "not reproduced: higher here at 95 %"
+    # only the seeds both ran are paired
+    assert paired_change_interval({1: 5.0}, {2: 5.0}) != paired_change_interval({1: 5.0}, {1: 5.0})
+
+
+def test_drop_rates_are_set_against_the_papers_with_their_intervals(tmp_path):
+    rng = np.random.default_rng(2)
+    trials = _trials("single_vf", "high", 50, 0, rng, 1, 30.0, 0.5)
+    for k, t in enumerate(trials):
+        t["max_link_penetration_mm"] = 0.0
+        t["dropped"] = k < 2  # 4 %
+    e = load_evaluation(_write_eval(tmp_path / "svf", trials))
+    (line,) = drop_claims([e])
+    assert line.startswith("- Single VF (high): paper 46.0 %, here 4.0 % [") and line.endswith(
+        "differs (outside)."
+    )
+    for t in trials:
+        t["dropped"] = t["seed"] < 20  # 40 %
+    e = load_evaluation(_write_eval(tmp_path / "svf2", trials))
+    assert drop_claims([e])[0].endswith("consistent (the paper's rate is inside the interval).")
 
 
 def test_paper_data_matches_formulation():

@@ -87,6 +87,26 @@ def test_training_learns_a_learnable_target_and_is_deterministic():
     with torch.no_grad():
         st = ens.evaluate(torch.as_tensor(traj.states[5:10, 3], dtype=torch.float32), 2, torch.ones(5, 1))
     assert (st.variance > 0).all()
+    # The record's R^2 is what the planner's mu explains of the validation trajectories' rho,
+    # here recomputed through evaluate() in rad^2 from the validation seeds alone.
+    val = np.isin(traj.seeds, sorted(val_seeds))
+    knots = np.tile(np.arange(6), (int(val.sum()), 1))
+    with torch.no_grad():
+        mu = (
+            ens.evaluate(
+                torch.as_tensor(
+                    traj.states[val, 1:], dtype=torch.float32
+                ),  # the samples: states 1..A at t 0..A-1
+                torch.as_tensor(knots),
+                torch.as_tensor(np.repeat(traj.zeta[val, None, None], 6, 1), dtype=torch.float32),
+            )
+            .mean.double()
+            .numpy()
+        )
+    rho = np.repeat(traj.rho[val, None], 6, 1)
+    expected = 1.0 - ((mu - rho) ** 2).mean() / rho.var()
+    assert res.extra["val_r2_ensemble_mean"] == pytest.approx(expected, abs=2e-3)
+    assert res.extra["val_r2_ensemble_mean"] > 0.5  # a learnable target is learned
     # Deterministic under the seed; another seed gives other weights.
     again = train_ensemble(cfg, "turn", traj, epochs=EPOCHS, seed=7)
     for k, v in ens.state_dict().items():
