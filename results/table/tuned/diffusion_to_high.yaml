@@ -1,0 +1,6 @@
+# avo protocol: the best of the 4 cells of tuning/diffusion_to_high/grid.json (diffusion_to, high budget, seeds 10000..10031): drop rate 0.000, median angle difference 44.38 deg.
+# Base settings: the shipped configuration.
+task:
+  costs:
+    dq: 10.0
+    goal_final: 10.0
