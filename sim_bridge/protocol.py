@@ -608,6 +608,33 @@ def _trials_in(plan: Plan, stages: Sequence[str], cfg: Mapping[str, Any]) -> int
     return n
 
 
+def _trials_done(plan: Plan, stages: Sequence[str], cfg: dict[str, Any], out: Path) -> int:
+    """The trials of ``stages`` that ``out`` already holds (what a resume will not run again)."""
+    from avo_core.eval.experiment import final_seed_range
+    from avo_core.eval.report import TRIALS_FILE, ReportError, read_trials
+    from sim_bridge.collect_cli import grid_cells
+
+    def held(directory: Path, seeds: Sequence[int]) -> int:
+        path = directory / TRIALS_FILE
+        if not path.is_file():
+            return 0
+        try:
+            trials, _ = read_trials(path)
+        except (ReportError, OSError):
+            return 0  # the evaluation itself will say what is wrong with it
+        return len({int(t["seed"]) for t in trials} & set(seeds))
+
+    n = 0
+    if "tune" in stages:
+        for row in plan.rows:
+            for name, _, _ in grid_cells(cfg, row.grid):
+                n += held(out / "tuning" / row.name / name, plan.tuning_seeds)
+    if "final" in stages:
+        seeds = list(final_seed_range(cfg))
+        n += sum(held(out / "final" / row.name, seeds) for row in plan.rows)
+    return n
+
+
 def _protocol(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -638,8 +665,14 @@ def _protocol(args: argparse.Namespace) -> int:
     try:
         with sigterm_as_interrupt():
             if total:
+                done = _trials_done(plan, stages, cfg, out) * per_trial
                 with tqdm(
-                    total=total, desc="protocol", unit="action", dynamic_ncols=True, mininterval=1.0
+                    total=total,
+                    initial=min(done, total),
+                    desc="protocol",
+                    unit="action",
+                    dynamic_ncols=True,
+                    mininterval=1.0,
                 ) as bar:
 
                     def progress(trials: int, subtask: str, step: int) -> None:

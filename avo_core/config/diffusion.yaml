@@ -54,9 +54,10 @@ schedule:
   timestep_spacing: trailing
 
 train:
-  # Sized for the 10,000-trial collection (~9.8e4 augmented trajectories per mode, ~380 steps per
-  # epoch): one step costs 7 ms at batch 64, 14 ms at 256 and 45 ms at 1024 on one thread, so 100
-  # epochs at 256 take ~9 min per mode, where 400 at 64 (the 2,000-trial setting) took over 50.
+  # Sized for the 10,000-trial collection (97,292 augmented training trajectories per mode, 380
+  # steps per epoch): one step costs 7 ms at batch 64, 14 ms at 256 and 45 ms at 1024 on one
+  # thread under load, so 400 epochs at 64 (the 2,000-trial setting) would take over 50 min per
+  # mode; 100 at 256 took 390 s (avo_core/models/diffusion_<mode>.json: wall_s).
   epochs: 100
   batch_size: 256
   lr: 1.0e-3

@@ -82,7 +82,9 @@ def test_the_protocol_tunes_each_row_runs_its_best_cell_once_on_the_final_seeds_
     assert "| T.O. | high | 1 |" in table and "| T.O. | low | 1 |" in table
     assert (out / "angles.png").stat().st_size > 0
     # rerunning resumes: nothing is run again and the ledger records each configuration once
+    capsys.readouterr()
     assert main(argv) == 0
+    assert "100%" in capsys.readouterr().err  # the bar starts at what the directory already holds
     again = [json.loads(line) for line in (out / "final" / "final_runs.jsonl").read_text().splitlines()]
     assert again == ledger
     # a plan changed after tuning: its final stage is refused until its rows are tuned again
