@@ -227,16 +227,17 @@ _GRASP_TIPS = (0, 1, 3)
 
 
 def bootstrap_interval(
-    values: Sequence[float], statistic: Any = np.median, level: float = 0.95
+    values: Sequence[float] | Sequence[tuple[float, float]], statistic: Any = np.median, level: float = 0.95
 ) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``statistic`` over ``values`` (BOOTSTRAP_RESAMPLES, fixed seed)."""
+    """Percentile bootstrap interval of ``statistic`` over ``values`` (BOOTSTRAP_RESAMPLES, fixed
+    seed); rows of 2-D ``values`` (paired observations) are resampled together."""
     x = np.asarray(values, dtype=float)
-    if x.size == 0:
+    if len(x) == 0:
         return math.nan, math.nan
     rng = np.random.default_rng(BOOTSTRAP_SEED)
-    draws = statistic(x[rng.integers(0, x.size, (BOOTSTRAP_RESAMPLES, x.size))], axis=1)
+    draws = statistic(x[rng.integers(0, len(x), (BOOTSTRAP_RESAMPLES, len(x)))], axis=1)
     tail = 50.0 * (1.0 - level)
-    lo, hi = np.percentile(draws, [tail, 100.0 - tail])
+    lo, hi = np.nanpercentile(draws, [tail, 100.0 - tail])
     return float(lo), float(hi)
 
 
@@ -348,8 +349,7 @@ def drop_claims(evaluations: Sequence[Evaluation]) -> list[str]:
 
 def _lower_on(a: Evaluation, b: Evaluation) -> tuple[int, int]:
     """(seeds on which a's angle difference is below b's, seeds the two share)."""
-    ang_a = {int(t["seed"]): float(t["angle_deg"]) for t in a.trials}
-    ang_b = {int(t["seed"]): float(t["angle_deg"]) for t in b.trials}
+    ang_a, ang_b = _angles(a), _angles(b)
     common = set(ang_a) & set(ang_b)
     return sum(ang_a[k] < ang_b[k] for k in common), len(common)
 
@@ -359,17 +359,13 @@ def paired_change_interval(
 ) -> tuple[float, float]:
     """Percentile bootstrap interval (%) of 100 (1 - median(ours) / median(theirs)) over the seeds
     both ran, resampled together (the same start state in both), BOOTSTRAP_RESAMPLES, fixed seed."""
-    common = sorted(set(ours) & set(theirs))
-    if not common:
-        return math.nan, math.nan
-    a = np.asarray([ours[k] for k in common], dtype=float)
-    b = np.asarray([theirs[k] for k in common], dtype=float)
-    idx = np.random.default_rng(BOOTSTRAP_SEED).integers(0, a.size, (BOOTSTRAP_RESAMPLES, a.size))
-    mb = np.median(b[idx], axis=1)
-    change = 100.0 * (1.0 - np.median(a[idx], axis=1) / np.where(mb > 0, mb, np.nan))
-    tail = 50.0 * (1.0 - level)
-    lo, hi = np.nanpercentile(change, [tail, 100.0 - tail])
-    return float(lo), float(hi)
+    pairs = [(ours[k], theirs[k]) for k in sorted(set(ours) & set(theirs))]
+
+    def reduction(draws: np.ndarray, axis: int) -> np.ndarray:  # draws (R, n, 2)
+        mb = np.median(draws[..., 1], axis=axis)
+        return 100.0 * (1.0 - np.median(draws[..., 0], axis=axis) / np.where(mb > 0, mb, np.nan))
+
+    return bootstrap_interval(pairs, reduction, level)
 
 
 def claim_verdict(percent: float, lo: float, hi: float) -> str:
