@@ -65,9 +65,8 @@ log = logging.getLogger(__name__)
 
 
 # From this many right-hand sides on, K^{-1} b takes four columns at a time (``kernels.ksolve4``),
-# and the columns beyond a multiple of four one at a time (``kernels.ksolve``): measured on the
-# turn problem (B = 32, a one-off A/B of the two kernels, thread CPU time), four at a time is 1.14x
-# at 4 columns and 1.16x at 10 (CSVTO's round one), 0.68x at 2 and 0.46x at 1.
+# and the columns beyond a multiple of four one at a time (``kernels.ksolve``): with four lanes of
+# particles in each vector, a load of G or Y then serves four columns instead of one.
 KSOLVE4_COLUMNS = 4
 
 
@@ -282,8 +281,9 @@ class StructuredFactor:
     """K = I + J^T D^{-1} J factorised (module docstring), with what the projections need.
 
     dinv (T, M, m): D^{-1};  reg (M,): the regularisation each particle was factorised with.
-    Numba kernels: G (T, M, nv, nv) and Y (T, M, p, nv) (``kernels``); torch: ``chol``, the
-    block Cholesky of K (``banded.BlockCholesky``, dense coupling blocks).
+    Numba kernels: G (T, Mg, nv, nv, 4) and Y (T, Mg, p, nv, 4), float64, the particles in groups
+    of four, and VL (T, Mg, nnz, 4), the entries of J so grouped (``kernels``); torch: ``chol``,
+    the block Cholesky of K (``banded.BlockCholesky``, dense coupling blocks).
     """
 
     jac: KnotJacobian | CompactJacobian
@@ -293,6 +293,7 @@ class StructuredFactor:
     workers: int = 1
     G: Tensor | None = None
     Y: Tensor | None = None
+    VL: Tensor | None = None
     chol: BlockCholesky | None = None
     _zd: Tensor | None = None
 
@@ -310,22 +311,47 @@ class StructuredFactor:
         """K^{-1} b for b (T, M, nv, K)."""
         if self.chol is not None:
             return self.chol.solve(b.contiguous())
-        assert self.G is not None and self.Y is not None
-        b = b.contiguous()
-        out = torch.empty_like(b)
-        pt, G, Y, kern = self.pattern, _np(self.G), _np(self.Y), _kernels()
-        K = b.shape[-1]
-        K4 = K - K % 4 if K >= KSOLVE4_COLUMNS else 0  # by fours, the rest one by one
-        bn, on = _np(b), _np(out)
+        # The compiled factor is float64 whatever the Jacobian's dtype (its vectors are).
+        b64 = b.to(torch.float64)
+        out = torch.empty(b.shape, dtype=torch.float64)
+        self._ksolve(b64, out)
+        return out if b.dtype == torch.float64 else out.to(b.dtype)
 
-        def part(j0: int, j1: int) -> None:
+    def _ksolve(
+        self,
+        b: Tensor,
+        out: Tensor,
+        u: Tensor | None = None,
+        first_u: int = 0,
+        jr: Tensor | None = None,
+        first_jr: int = 0,
+    ) -> None:
+        """The compiled kernels: out = K^{-1} (b + J^T u) and, given jr, jr = rows first_jr.. of
+        J out; b, out (T, M, nv, K), u (T, M, m - first_u, K) on rows first_u.. (None: 0),
+        jr (T, M, m - first_jr, K), all float64 (views of wider buffers are fine).
+
+        The products with J are done by the solve kernels on the group's column while it is in
+        cache (J's entries: VL), not by separate passes. Four columns at a time from
+        ``KSOLVE4_COLUMNS`` on (without u), the rest one by one.
+        """
+        assert self.G is not None and self.Y is not None and self.VL is not None
+        T, M, _, K = b.shape
+        m = self.jac.rows
+        none = np.empty((T, M, 0, K))
+        ru, un = (m, none) if u is None else (first_u, _np(u))
+        rj, jn = (m, none) if jr is None else (first_jr, _np(jr))
+        K4 = K - K % 4 if K >= KSOLVE4_COLUMNS and u is None else 0  # by fours, the rest one by one
+        pt, kern, bn, on = self.pattern, _kernels(), _np(b), _np(out)
+        fixed = (_np(self.G), _np(self.Y), _np(self.VL), pt.ptr, pt.mid, pt.fpos, pt.pos, pt.q)
+
+        def part(sl: slice) -> None:
             if K4:
-                kern.ksolve4(G, Y, pt.pos, pt.q, bn[..., :K4], on[..., :K4], j0, j1)
+                kern.ksolve4(*fixed, bn[..., :K4], on[..., :K4], rj, jn[..., :K4], sl.start, sl.stop)
             if K4 < K:
-                kern.ksolve(G, Y, pt.pos, pt.q, bn[..., K4:], on[..., K4:], j0, j1)
+                r = slice(K4, None)
+                kern.ksolve(*fixed, bn[..., r], on[..., r], ru, un[..., r], rj, jn[..., r], sl.start, sl.stop)
 
-        _split(part, b, self.workers)
-        return out
+        _run_split(part, self.G.shape[1], self.workers)
 
     def _jvp(self, x: Tensor, first: int = 0) -> Tensor:
         """Rows first.. of J x (the x columns only), x (T, M, nv, K) -> (T, M, m - first, K)."""
@@ -359,9 +385,18 @@ class StructuredFactor:
     def project(self, jac: AnyJacobian, vx: Tensor, vz: Tensor | None) -> tuple[Tensor, Tensor]:
         """P v = v - dC^T A^{-1} dC v for v = (vx (T, M, nv, K), vz (T, M, ni, K) or None = 0)."""
         zd = self.zd()
-        bx = vx if vz is None else vx - self._vjp(zd * vz, self._ne)
-        px = self.ksolve(bx)
-        pz = -zd * self._jvp(px, self._ne)
+        if self.compiled:  # one kernel: the product with J^T, the solve and the product with J
+            T, M, nv, K = vx.shape
+            px = torch.empty(T, M, nv, K, dtype=torch.float64)
+            jr = torch.empty(T, M, zd.shape[2], K, dtype=torch.float64)
+            u = None if vz is None else (zd * vz).neg_().to(torch.float64)
+            self._ksolve(vx.to(torch.float64), px, u, self._ne, jr, self._ne)
+            px, jr = px.to(vx.dtype), jr.to(vx.dtype)
+        else:
+            bx = vx if vz is None else vx - self._vjp(zd * vz, self._ne)
+            px = self.ksolve(bx)
+            jr = self._jvp(px, self._ne)
+        pz = -zd * jr
         if vz is not None:
             pz += (self.reg[None, :, None, None] * self.dinv[..., self._ne :, None]) * vz
         return px, pz
@@ -395,12 +430,24 @@ class StructuredFactor:
         """
         T, B, nv, ns = shared.shape
         M, K = vx.shape[1], vx.shape[-1]
-        rhs = ws.get("shared_rhs", (T, M, nv, ns + K + 1), vx)
+        # float64 for the compiled kernels (their vectors are), vx's dtype for the torch factor
+        rhs = ws.get("shared_rhs", (T, M, nv, ns + K + 1), vx, dtype=torch.float64 if self.compiled else None)
         rhs.view(T, B, M // B, nv, -1)[..., :ns] = shared.unsqueeze(2)
         rhs[..., ns : ns + K] = vx
-        rhs[..., ns + K :] = self._vjp(self.dinv.unsqueeze(-1) * r)
-        sol = self.ksolve(rhs)
-        return sol, self._jvp(sol, self._ne)
+        if not self.compiled:
+            rhs[..., ns + K :] = self._vjp(self.dinv.unsqueeze(-1) * r)
+            sol = self.ksolve(rhs)
+            return sol, self._jvp(sol, self._ne)
+        # The compiled kernels, into the workspace's buffers: the columns but the last as they
+        # are, the last (J^T D^{-1} r) with its product with J^T inside the solve, and the
+        # products with J inside both.
+        n, ni = ns + K, self.zd().shape[2]
+        sol = ws.get("shared_sol", (T, M, nv, n + 1), vx, dtype=torch.float64)
+        jr = ws.get("shared_jr", (T, M, ni, n + 1), vx, dtype=torch.float64)
+        self._ksolve(rhs[..., :n], sol[..., :n], jr=jr[..., :n], first_jr=self._ne)
+        u = (self.dinv.unsqueeze(-1) * r).to(torch.float64)
+        self._ksolve(rhs[..., n:].zero_(), sol[..., n:], u, 0, jr[..., n:], self._ne)
+        return sol, jr
 
     def solve(self, r: Tensor) -> Tensor:
         """A^{-1} r for r (T, M, m, K) (diagnostics and tests: the solver never needs it)."""
@@ -444,23 +491,29 @@ def _factor_numba(
     dinv: Tensor,
     G: Tensor,
     Y: Tensor,
+    VL: Tensor,
     workers: int,
     index: Sequence[int] | None = None,
 ) -> Tensor:
-    """Factorise K into G, Y for every particle (index None, split over workers) or for the
-    particles ``index``; returns ok (M,) bool."""
+    """Factorise K into G, Y (and VL: J's entries; all float64, particles in groups of
+    ``kernels.LANES``) for every
+    particle (index None, the groups split over workers) or for the groups that hold the
+    particles ``index`` (the others of those groups come out as before: same inputs, same
+    operations); returns ok (M,) bool."""
     ok = torch.ones(jac.particles, dtype=torch.bool)
-    vn, dn, Gn, Yn, okn = _np(jac.values), _np(dinv.contiguous()), _np(G), _np(Y), _np(ok)
-    pt = jac.pattern
+    f64 = torch.float64
+    vn, dn = _np(jac.values.to(f64).contiguous()), _np(dinv.to(f64).contiguous())
+    Gn, Yn, Vn, okn, pt = _np(G), _np(Y), _np(VL), _np(ok), jac.pattern
 
-    def part(j0: int, j1: int) -> None:
-        _kernels().factor(vn, dn, pt.ptr, pt.mid, pt.fpos, pt.q, Gn, Yn, okn, j0, j1)
+    def part(sl: slice) -> None:
+        _kernels().factor(vn, dn, pt.ptr, pt.mid, pt.fpos, pt.q, Gn, Yn, Vn, okn, sl.start, sl.stop)
 
     if index is None:
-        _split(part, jac.values, workers)
+        _run_split(part, G.shape[1], workers)
     else:
-        for j in index:
-            part(j, j + 1)
+        lanes = _kernels().LANES
+        for g in sorted({j // lanes for j in index}):
+            part(slice(g, g + 1))
     return ok
 
 
@@ -525,10 +578,13 @@ def factor_structured(
         dinv = _dinv(jac, regs)
         T, nv, p = jac.horizon, jac.nv, len(pattern.cols)
         wsp = ws if ws is not None else Workspace()
-        G = wsp.get("kfactor", (T, M, nv, nv), like)
-        Y = wsp.get("kcoupling", (T, M, p, nv), like)
-        ok = _factor_numba(jac, dinv, G, Y, workers)
-        fac = StructuredFactor(jac, pattern, dinv, regs, workers, G=G, Y=Y)
+        lanes = _kernels().LANES
+        groups = -(-M // lanes)
+        G = wsp.get("kfactor", (T, groups, nv, nv, lanes), like, dtype=torch.float64)
+        Y = wsp.get("kcoupling", (T, groups, p, nv, lanes), like, dtype=torch.float64)
+        VL = wsp.get("kvalues", (T, groups, pattern.nnz, lanes), like, dtype=torch.float64)
+        ok = _factor_numba(jac, dinv, G, Y, VL, workers)
+        fac = StructuredFactor(jac, pattern, dinv, regs, workers, G=G, Y=Y, VL=VL)
     tries = 0
     while not bool(ok.all()):
         bad = (~ok).nonzero().squeeze(-1)
@@ -545,8 +601,8 @@ def factor_structured(
             chol, ok = _factor_torch(jac, dinv, workers)
             fac.chol = chol
         else:
-            assert fac.G is not None and fac.Y is not None
-            ok[bad] = _factor_numba(jac, dinv, fac.G, fac.Y, workers, bad.tolist())[bad]
+            assert fac.G is not None and fac.Y is not None and fac.VL is not None
+            ok[bad] = _factor_numba(jac, dinv, fac.G, fac.Y, fac.VL, workers, bad.tolist())[bad]
         log.warning(
             "CSVTO: factorisation of I + dC^T D^-1 dC failed for %d particle(s); retried with "
             "regularisation x%g (try %d of %d)",

@@ -9,6 +9,7 @@ import itertools
 import logging
 import math
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -272,7 +273,9 @@ def test_compiled_stein_sum_equals_the_tensor_reference(bits, workers) -> None:
 
 @pytest.mark.parametrize("columns", [1, 3, 4, 6, 10])
 def test_four_column_solve_equals_the_per_column_solve(columns) -> None:
-    """``kernels.ksolve4`` (padded groups of four right-hand sides) against ``kernels.ksolve``."""
+    """``kernels.ksolve4`` (padded groups of four right-hand sides) against ``kernels.ksolve``,
+    both with the rows of J x they return; and ``kernels.ksolve`` with J^T u against the solve of
+    b + J^T u (three particles: a group of four with one padded lane)."""
     from avo_core.solver import kernels
 
     problem = _problem((1, 1, 1))
@@ -280,15 +283,28 @@ def test_four_column_solve_equals_the_per_column_solve(columns) -> None:
     jac = _jacobian(s, problem, _particles(problem, n=3))
     pt = _pattern(problem, jac)
     chol = factor_structured(compact_of(jac, pt), pt, s.reg)
-    assert chol.G is not None and chol.Y is not None
-    G, Y = chol.G.numpy(), chol.Y.numpy()
-    T, M, nv, _ = G.shape
-    b = torch.randn(T, M, nv, columns, generator=torch.Generator().manual_seed(4), dtype=F64).numpy()
-    a, c = b * 0.0, b * 0.0
-    kernels.ksolve(G, Y, pt.pos, pt.q, b, a, 0, M)
-    kernels.ksolve4(G, Y, pt.pos, pt.q, b, c, 0, M)
-    err = float(abs(a - c).max() / abs(a).max())
+    assert chol.G is not None and chol.Y is not None and chol.VL is not None
+    fixed = (chol.G.numpy(), chol.Y.numpy(), chol.VL.numpy(), pt.ptr, pt.mid, pt.fpos, pt.pos, pt.q)
+    T, groups, nv = chol.G.shape[:3]
+    M, m, ne = jac.particles, jac.rows, jac.ne
+    gen = torch.Generator().manual_seed(4)
+    b = torch.randn(T, M, nv, columns, generator=gen, dtype=F64)
+    a, c = torch.zeros_like(b), torch.zeros_like(b)
+    ja, jc = torch.zeros(T, M, m - ne, columns, dtype=F64), torch.zeros(T, M, m - ne, columns, dtype=F64)
+    kernels.ksolve(*fixed, b.numpy(), a.numpy(), m, np.empty((T, M, 0, columns)), ne, ja.numpy(), 0, groups)
+    kernels.ksolve4(*fixed, b.numpy(), c.numpy(), ne, jc.numpy(), 0, groups)
+    err = float((a - c).abs().max() / a.abs().max())
     assert err <= 1e-12, f"{columns} columns: relative difference {err:.2e}"
+    err = float((ja - jc).abs().max() / ja.abs().max())
+    assert err <= 1e-12, f"{columns} columns, J x: relative difference {err:.2e}"
+    assert torch.allclose(ja, chol._jvp(a, ne), rtol=1e-12, atol=1e-12 * float(ja.abs().max()))
+    # J^T u inside the solve: the same as adding it to b first.
+    u = torch.randn(T, M, m - ne, columns, generator=gen, dtype=F64)
+    d = torch.zeros_like(b)
+    kernels.ksolve(*fixed, b.numpy(), d.numpy(), ne, u.numpy(), m, np.empty((T, M, 0, columns)), 0, groups)
+    want = chol.ksolve(b + chol._vjp(u, ne))
+    err = float((d - want).abs().max() / want.abs().max())
+    assert err <= 1e-12, f"{columns} columns, J^T u: relative difference {err:.2e}"
 
 
 def test_toys_solve_equal_dense() -> None:
