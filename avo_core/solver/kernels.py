@@ -340,16 +340,18 @@ def _lanes_in(src, j0, M, n, dst):  # type: ignore[no-untyped-def]
 
 
 @_jit
-def ksolve(G, Y, VL, ptr, mid, fpos, pos, q, b, out, ru, u, rj, jr, g0, g1):  # type: ignore[no-untyped-def]
+def ksolve(G, Y, VL, ptr, mid, fpos, pos, q, b, per, out, ru, u, rj, jr, g0, g1):  # type: ignore[no-untyped-def]
     """out = K^{-1} (b + J^T u) and jr = rows rj.. of J out, one column at a time, for the groups
     of four particles [g0, g1).
 
-    b, out (T, M, nv, K) (original column order); u (T, M, m - ru, K): weights of the rows ru..
+    out (T, M, nv, K) (original column order); b (T, M / per, nv, K): particle j's right-hand
+    sides are b[:, j // per] (per > 1: the same for each run of per particles, not copied out to
+    each); u (T, M, m - ru, K): weights of the rows ru..
     (ru = m: none), jr (T, M, m - rj, K) (rj = m: none); J's entries are read from VL (T, Mg, nnz, 4),
     the factorisation's copy in groups. The products with J are done while the group's column is
     in cache, four particles per vector operation.
     """
-    T, M, nv, K = b.shape
+    T, M, nv, K = out.shape
     m = ptr.shape[0] - 1
     Mg, p, nnz = G.shape[1], Y.shape[2], VL.shape[2]
     Gf, Yf, Vf = G.reshape(-1), Y.reshape(-1), VL.reshape(-1)
@@ -363,9 +365,10 @@ def ksolve(G, Y, VL, ptr, mid, fpos, pos, q, b, out, ru, u, rj, jr, g0, g1):  # 
         for c in range(K):
             for lane in range(4):
                 j = 4 * g + lane
+                jb = j // per
                 for t in range(T):
                     for i in range(nv):
-                        w[(t * nv + pos[i]) * 4 + lane] = b[t, j, i, c] if j < M else 0.0
+                        w[(t * nv + pos[i]) * 4 + lane] = b[t, jb, i, c] if j < M else 0.0
             if ru < m:  # + J^T u: row r adds u_r times its entries to their variables
                 for t in range(T):
                     _lanes_in(u[t, :, :, c], 4 * g, M, m - ru, U)
@@ -446,10 +449,10 @@ def ksolve(G, Y, VL, ptr, mid, fpos, pos, q, b, out, ru, u, rj, jr, g0, g1):  # 
 
 
 @_jit
-def ksolve4(G, Y, VL, ptr, mid, fpos, pos, q, b, out, rj, jr, g0, g1):  # type: ignore[no-untyped-def]
+def ksolve4(G, Y, VL, ptr, mid, fpos, pos, q, b, per, out, rj, jr, g0, g1):  # type: ignore[no-untyped-def]
     """``ksolve`` four right-hand sides at a time (the last group padded with zeros), without
     the J^T u part: each load of G, Y or VL serves four columns (of four particles each)."""
-    T, M, nv, K = b.shape
+    T, M, nv, K = out.shape
     m = ptr.shape[0] - 1
     Mg, p, nnz = G.shape[1], Y.shape[2], VL.shape[2]
     Gf, Yf, Vf = G.reshape(-1), Y.reshape(-1), VL.reshape(-1)
@@ -465,11 +468,12 @@ def ksolve4(G, Y, VL, ptr, mid, fpos, pos, q, b, out, rj, jr, g0, g1):  # type: 
             nc = min(4, K - c0)
             for lane in range(4):
                 j = 4 * g + lane
+                jb = j // per
                 for t in range(T):
                     for i in range(nv):
                         o = (t * nv + pos[i]) * 16 + lane
                         for c in range(4):
-                            w[o + 4 * c] = b[t, j, i, c0 + c] if j < M and c < nc else 0.0
+                            w[o + 4 * c] = b[t, jb, i, c0 + c] if j < M and c < nc else 0.0
             for t in range(T):  # forward
                 gt, wt = (t * Mg + g) * sG, t * rW
                 if t > 0:
@@ -767,13 +771,13 @@ def compile_all() -> float:
     b = np.ones((T, M, nv, 2))
     out = np.empty_like(b)
     none = np.empty((T, M, 0, 2))
-    ksolve(*fixed, b, out, m, none, m, none, 0, 1)
+    ksolve(*fixed, b, 1, out, m, none, m, none, 0, 1)
     b4, out4, jr4 = np.ones((T, M, nv, 4)), np.empty((T, M, nv, 4)), np.empty((T, M, m - 1, 4))
-    ksolve4(*fixed, b4, out4, 1, jr4, 0, 1)
+    ksolve4(*fixed, b4, 1, out4, 1, jr4, 0, 1)
     # The solver's calls: views of wider buffers, four by four and then one, with J^T u and J x.
     b5, out5, jr5 = np.ones((T, M, nv, 5)), np.empty((T, M, nv, 5)), np.empty((T, M, m - 1, 5))
-    ksolve4(*fixed, b5[..., :4], out5[..., :4], 1, jr5[..., :4], 0, 1)
-    ksolve(*fixed, b5[..., 4:], out5[..., 4:], 0, np.ones((T, M, m, 1)), 1, jr5[..., 4:], 0, 1)
+    ksolve4(*fixed, b5[..., :4], 1, out5[..., :4], 1, jr5[..., :4], 0, 1)
+    ksolve(*fixed, b5[..., 4:], 1, out5[..., 4:], 0, np.ones((T, M, m, 1)), 1, jr5[..., 4:], 0, 1)
     r = np.empty((T, M, m, 2))
     jvp(vals, ptr, col, cols, b, 0, r, 0, M)
     vjp(vals, ptr, col, cols, r, 0, out, 0, M)

@@ -325,17 +325,19 @@ class StructuredFactor:
         first_u: int = 0,
         jr: Tensor | None = None,
         first_jr: int = 0,
+        per: int = 1,
     ) -> None:
         """The compiled kernels: out = K^{-1} (b + J^T u) and, given jr, jr = rows first_jr.. of
-        J out; b, out (T, M, nv, K), u (T, M, m - first_u, K) on rows first_u.. (None: 0),
-        jr (T, M, m - first_jr, K), all float64 (views of wider buffers are fine).
+        J out; out (T, M, nv, K), b (T, M / per, nv, K) (particle j's columns are b[:, j // per]),
+        u (T, M, m - first_u, K) on rows first_u.. (None: 0), jr (T, M, m - first_jr, K), all
+        float64 (views of wider buffers are fine).
 
         The products with J are done by the solve kernels on the group's column while it is in
         cache (J's entries: VL), not by separate passes. Four columns at a time from
         ``KSOLVE4_COLUMNS`` on (without u), the rest one by one.
         """
         assert self.G is not None and self.Y is not None and self.VL is not None
-        T, M, _, K = b.shape
+        T, M, _, K = out.shape
         m = self.jac.rows
         none = np.empty((T, M, 0, K))
         ru, un = (m, none) if u is None else (first_u, _np(u))
@@ -346,10 +348,12 @@ class StructuredFactor:
 
         def part(sl: slice) -> None:
             if K4:
-                kern.ksolve4(*fixed, bn[..., :K4], on[..., :K4], rj, jn[..., :K4], sl.start, sl.stop)
+                kern.ksolve4(*fixed, bn[..., :K4], per, on[..., :K4], rj, jn[..., :K4], sl.start, sl.stop)
             if K4 < K:
                 r = slice(K4, None)
-                kern.ksolve(*fixed, bn[..., r], on[..., r], ru, un[..., r], rj, jn[..., r], sl.start, sl.stop)
+                kern.ksolve(
+                    *fixed, bn[..., r], per, on[..., r], ru, un[..., r], rj, jn[..., r], sl.start, sl.stop
+                )
 
         _run_split(part, self.G.shape[1], self.workers)
 
@@ -420,33 +424,36 @@ class StructuredFactor:
     def solve_shared(self, shared: Tensor, vx: Tensor, r: Tensor, ws: Workspace) -> tuple[Tensor, Tensor]:
         """``project_solve``'s one solve with K for the columns [shared | vx | J^T D^{-1} r], where
         shared (T, B, nv, S) is the same for the M / B particles of each problem (CSVTO's
-        x_i - xbar): it is copied once per particle, into the solve's own right-hand sides.
+        x_i - xbar): the compiled kernels read it where it is (the torch factor: copied once per
+        particle, into the solve's own right-hand sides).
 
         vx (T, M, nv, K), r (T, M, m, 1) -> sol = K^{-1} [...] (T, M, nv, S + K + 1) and jr, the
-        inequality rows of J sol (T, M, ni, S + K + 1), in one pass each (the products with J
-        cost per entry much the same for one column as for ten). Column by column, P (v, 0) =
+        inequality rows of J sol (T, M, ni, S + K + 1); the compiled path returns them in ws's
+        buffers (valid until its next call). Column by column, P (v, 0) =
         (sol, -Z D^{-1} jr) for the first S + K, and dC^T A^{-1} r = (sol, Z D^{-1} (r_ineq - jr))
         for the last.
         """
         T, B, nv, ns = shared.shape
         M, K = vx.shape[1], vx.shape[-1]
-        # float64 for the compiled kernels (their vectors are), vx's dtype for the torch factor
-        rhs = ws.get("shared_rhs", (T, M, nv, ns + K + 1), vx, dtype=torch.float64 if self.compiled else None)
-        rhs.view(T, B, M // B, nv, -1)[..., :ns] = shared.unsqueeze(2)
-        rhs[..., ns : ns + K] = vx
         if not self.compiled:
+            rhs = ws.get("shared_rhs", (T, M, nv, ns + K + 1), vx)
+            rhs.view(T, B, M // B, nv, -1)[..., :ns] = shared.unsqueeze(2)
+            rhs[..., ns : ns + K] = vx
             rhs[..., ns + K :] = self._vjp(self.dinv.unsqueeze(-1) * r)
             sol = self.ksolve(rhs)
             return sol, self._jvp(sol, self._ne)
-        # The compiled kernels, into the workspace's buffers: the columns but the last as they
-        # are, the last (J^T D^{-1} r) with its product with J^T inside the solve, and the
-        # products with J inside both.
+        # The compiled kernels, into the workspace's buffers: the shared columns read once per
+        # problem (per = M / B), vx, and J^T D^{-1} r with its product with J^T inside the
+        # solve; the products with J inside all three.
+        f64, ne = torch.float64, self._ne
         n, ni = ns + K, self.zd().shape[2]
-        sol = ws.get("shared_sol", (T, M, nv, n + 1), vx, dtype=torch.float64)
-        jr = ws.get("shared_jr", (T, M, ni, n + 1), vx, dtype=torch.float64)
-        self._ksolve(rhs[..., :n], sol[..., :n], jr=jr[..., :n], first_jr=self._ne)
-        u = (self.dinv.unsqueeze(-1) * r).to(torch.float64)
-        self._ksolve(rhs[..., n:].zero_(), sol[..., n:], u, 0, jr[..., n:], self._ne)
+        sol = ws.get("shared_sol", (T, M, nv, n + 1), vx, dtype=f64)
+        jr = ws.get("shared_jr", (T, M, ni, n + 1), vx, dtype=f64)
+        self._ksolve(shared.to(f64), sol[..., :ns], jr=jr[..., :ns], first_jr=ne, per=M // B)
+        self._ksolve(vx.to(f64), sol[..., ns:n], jr=jr[..., ns:n], first_jr=ne)
+        zero = ws.get("zero_rhs", (T, M, nv, 1), vx, dtype=f64).zero_()
+        u = (self.dinv.unsqueeze(-1) * r).to(f64)
+        self._ksolve(zero, sol[..., n:], u, 0, jr[..., n:], ne)
         return sol, jr
 
     def solve(self, r: Tensor) -> Tensor:

@@ -291,8 +291,9 @@ def test_four_column_solve_equals_the_per_column_solve(columns) -> None:
     b = torch.randn(T, M, nv, columns, generator=gen, dtype=F64)
     a, c = torch.zeros_like(b), torch.zeros_like(b)
     ja, jc = torch.zeros(T, M, m - ne, columns, dtype=F64), torch.zeros(T, M, m - ne, columns, dtype=F64)
-    kernels.ksolve(*fixed, b.numpy(), a.numpy(), m, np.empty((T, M, 0, columns)), ne, ja.numpy(), 0, groups)
-    kernels.ksolve4(*fixed, b.numpy(), c.numpy(), ne, jc.numpy(), 0, groups)
+    none = np.empty((T, M, 0, columns))
+    kernels.ksolve(*fixed, b.numpy(), 1, a.numpy(), m, none, ne, ja.numpy(), 0, groups)
+    kernels.ksolve4(*fixed, b.numpy(), 1, c.numpy(), ne, jc.numpy(), 0, groups)
     err = float((a - c).abs().max() / a.abs().max())
     assert err <= 1e-12, f"{columns} columns: relative difference {err:.2e}"
     err = float((ja - jc).abs().max() / ja.abs().max())
@@ -301,7 +302,7 @@ def test_four_column_solve_equals_the_per_column_solve(columns) -> None:
     # J^T u inside the solve: the same as adding it to b first.
     u = torch.randn(T, M, m - ne, columns, generator=gen, dtype=F64)
     d = torch.zeros_like(b)
-    kernels.ksolve(*fixed, b.numpy(), d.numpy(), ne, u.numpy(), m, np.empty((T, M, 0, columns)), 0, groups)
+    kernels.ksolve(*fixed, b.numpy(), 1, d.numpy(), ne, u.numpy(), m, none, 0, groups)
     want = chol.ksolve(b + chol._vjp(u, ne))
     err = float((d - want).abs().max() / want.abs().max())
     assert err <= 1e-12, f"{columns} columns, J^T u: relative difference {err:.2e}"
