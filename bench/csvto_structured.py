@@ -10,8 +10,9 @@ mostly waiting for a core. Parts: evaluate (the problem and the checks), jacobia
 knot-major copy of the dense blocks; structured: the compact Jacobian, with no copy, and the
 dropping of held columns), factor (all of forming and factorising A, with its parts gram, the
 Cholesky knot loop: dense, the block Cholesky of A; structured, the compiled factorisation of
-K = I + J^T D^-1 J, its blocks included), solve (the applications of A^{-1}, structured: of K^{-1}),
-jvp / vjp (the products with dC), and total. Prints JSON:
+K = I + J^T D^-1 J, its blocks included), solve (the applications of A^{-1}, structured: of K^{-1},
+with the products with dC that the compiled kernels do inside the solve), jvp / vjp (the products
+with dC done on their own), and total. Prints JSON:
 ms per problem-iteration, best of the repeats, for each batch size and path, and the
 dense / structured ratio of the totals.
 """
@@ -42,6 +43,7 @@ _PARTS = (
     (structured, "_factor_numba", "cholesky_loop"),
     (banded.BlockCholesky, "solve", "solve"),
     (structured.StructuredFactor, "ksolve", "solve"),
+    (structured.StructuredFactor, "_ksolve", "solve"),
     (banded.KnotJacobian, "jvp", "jvp"),
     (banded.KnotJacobian, "vjp", "vjp"),
     (structured.StructuredFactor, "_jvp", "jvp"),

@@ -566,6 +566,11 @@ class CSVTO:
             Sx, Sz, xi = stein_reference(jac, chol, xc, g, Cr, Kmat, coef, gamma)
 
         # Round 2: phi_i = (1/N) P_i S_i; d = -alpha_J phi + alpha_C xi, knot-major (T, M, ny).
+        if fused:  # the same in one kernel pass after the solve (StructuredFactor.step)
+            assert isinstance(chol, StructuredFactor)
+            per_knot = self.clip_per == "knot"
+            d = chol.step(Sx, Sz, xi, -self.alpha_J / N, self.alpha_C, self.clip, per_knot, B)
+            return d, nfb
         ppx, ppz = project(jac, chol, Sx, Sz)
         d = torch.cat([ppx, ppz], dim=-2)[..., 0].mul_(-self.alpha_J / N).add_(xi, alpha=self.alpha_C)
         d = d.view(T, B, N, nv + ni)

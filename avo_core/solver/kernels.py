@@ -25,9 +25,9 @@ operation is one four-wide vector operation (AVX2), the same for each particle s
 particles share the sparsity pattern. numba leaves LLVM's straight-line (SLP) vectoriser off
 (numba issue 8705, a miscompilation) and unrolls short loops before its loop vectoriser sees
 them, so the vectors are written out: ``vload``, ``vfma`` and the rest below are llvmlite
-intrinsics on ``<4 x double>``. On the turn problem (B = 32, one thread) they took the
-factorisation and the solves with K from 1.7-2.4 ms to 0.9-1.2 ms per problem, and the four-column
-solve from 1.0 to 0.48 ms (``bench/csvto_structured.py``).
+intrinsics on ``<4 x double>``. Measured on the turn problem (B = 32, one thread, the captured
+arguments of a solve, alternating old and new): the factorisation 1.9x and the four-column
+solve 2.1x faster than the one-particle kernels they replaced (issue 19's note has the runs).
 
 Compiled on first use and cached beside the module (numba ``cache=True``).
 """
@@ -579,6 +579,47 @@ def ksolve4(G, Y, VL, ptr, mid, fpos, pos, q, b, per, out, rj, jr, g0, g1):  # t
 
 
 @_jit
+def step(px, jr, zd, dinv, reg, vz, xi, ne, aj, ac, clip, per_knot, N, out, b0, b1):  # type: ignore[no-untyped-def]
+    """CSVTO's step from the second round's projection, for the problems [b0, b1), in one pass:
+
+        d = aj (px, pz) + ac xi,   pz = -zd jr + reg D^{-1} vz      (the inequality rows' D^{-1})
+
+    clipped to norm <= clip per knot (per_knot) or per particle, into out (B, N, T, nv + ni).
+    px (T, M, nv, 1), jr (T, M, ni, 1) (the rows of J px), zd (T, M, ni, 1), dinv (T, M, m),
+    reg (M,), vz (T, M, ni, 1), xi (T, M, nv + ni); particle n of problem b at M index b N + n.
+    """
+    T, _, nv, _ = px.shape
+    ni = jr.shape[2]
+    for b in range(b0, b1):
+        for n in range(N):
+            j = b * N + n
+            total = 0.0
+            for t in range(T):
+                o, x = out[b, n, t], xi[t, j]
+                s = 0.0
+                for y in range(nv):
+                    d = aj * px[t, j, y, 0] + ac * x[y]
+                    o[y] = d
+                    s += d * d
+                for y in range(ni):
+                    pz = -zd[t, j, y, 0] * jr[t, j, y, 0] + (reg[j] * dinv[t, j, ne + y]) * vz[t, j, y, 0]
+                    d = aj * pz + ac * x[nv + y]
+                    o[nv + y] = d
+                    s += d * d
+                if per_knot:
+                    scale = min(clip / max(math.sqrt(s), 1e-300), 1.0)
+                    for y in range(nv + ni):
+                        o[y] *= scale
+                total += s
+            if not per_knot:
+                scale = min(clip / max(math.sqrt(total), 1e-300), 1.0)
+                for t in range(T):
+                    o = out[b, n, t]
+                    for y in range(nv + ni):
+                        o[y] *= scale
+
+
+@_jit
 def jvp(vals, ptr, col, cols, x, r0, out, j0, j1):  # type: ignore[no-untyped-def]
     """out = rows r0.. of J x: out[t, j, r - r0] = cur_t[r] x_t + prev_t[r] x_{t-1}[cols], x (T, M, nv, K),
     out (T, M, m - r0, K) (the projections need the inequality rows only)."""
@@ -787,6 +828,14 @@ def compile_all() -> float:
     sol, jr, zd, cr = np.ones((T, 2, nv, 3)), np.ones((T, 2, 1, 3)), np.ones((T, 2, 1)), np.ones((T, 2, m))
     Sx, Sz, xi = np.empty((T, 2, nv)), np.empty((T, 2, 1)), np.empty((T, 2, nv + 1))
     stein_sum(sol, jr, zd, kmat, np.ones(1), 1.0, cr, m - 1, Sx, Sz, xi, 0, 1)
+    px, jp, zc, vz = (
+        np.ones((T, 2, nv, 1)),
+        np.ones((T, 2, 1, 1)),
+        np.ones((T, 2, 1, 1)),
+        np.ones((T, 2, 1, 1)),
+    )
+    d = np.empty((1, 2, T, nv + 1))
+    step(px, jp, zc, np.ones((T, 2, m)), np.ones(2), vz, xi, m - 1, -0.5, 1.0, 10.0, False, 2, d, 0, 1)
     if not ok.all():
         raise RuntimeError("the structured solver's kernels failed on their warm-up problem")
     return time.perf_counter() - t0

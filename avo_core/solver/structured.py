@@ -33,7 +33,8 @@ Cholesky and 78-row coupling; K's blocks are summed from the declared nonzeros o
 (``Sparsity``), and the products with J read only those.
 
 On the CPU the factorisation, the solves with K and the products with J are compiled kernels
-(``avo_core.solver.kernels``, numba), one particle at a time, the particles split over
+(``avo_core.solver.kernels``, numba), four particles per vector operation (the solves do the
+products with J and J^T of the projections inside, on the column in cache), the groups split over
 ``solver.linalg_threads``; elsewhere (a GPU) the same K is factorised by ``banded``'s batched
 block Cholesky (``kernel="torch"``, also usable on the CPU, for the tests). The result equals the
 dense path's up to rounding (the tests hold both to a relative 1e-8 in float64 on every mode
@@ -404,6 +405,39 @@ class StructuredFactor:
         if vz is not None:
             pz += (self.reg[None, :, None, None] * self.dinv[..., self._ne :, None]) * vz
         return px, pz
+
+    def step(
+        self,
+        vx: Tensor,
+        vz: Tensor,
+        xi: Tensor,
+        coef: float,
+        alpha_c: float,
+        clip: float,
+        per_knot: bool,
+        problems: int,
+    ) -> Tensor:
+        """CSVTO's step on the compiled path: d = coef P v + alpha_c xi for v = (vx, vz)
+        (T, M, nv | ni, 1), xi (T, M, nv + ni), clipped to norm <= clip per knot (per_knot) or per
+        particle; returns d as (B, N, T, nv + ni), B = problems. P v is ``project``'s, by the
+        compiled solve, and the rest is one pass of ``kernels.step`` (no tensor operations)."""
+        assert self.compiled
+        zd, f64, ne = self.zd(), torch.float64, self._ne
+        T, M, nv, _ = vx.shape
+        ni = zd.shape[2]
+        px = torch.empty(T, M, nv, 1, dtype=f64)
+        jr = torch.empty(T, M, ni, 1, dtype=f64)
+        self._ksolve(vx.to(f64), px, (zd * vz).neg_().to(f64), ne, jr, ne)
+        N = M // problems
+        out = torch.empty(problems, N, T, nv + ni, dtype=f64)
+        arrays = [_np(t.to(f64).contiguous()) for t in (px, jr, zd, self.dinv, self.reg, vz, xi)]
+        on = _np(out)
+
+        def part(sl: slice) -> None:
+            _kernels().step(*arrays, ne, coef, alpha_c, clip, per_knot, N, on, sl.start, sl.stop)
+
+        _run_split(part, problems, self.workers)
+        return out
 
     def project_solve(self, jac: AnyJacobian, vx: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """P (vx, 0) and dC^T A^{-1} r, with one solve with K: (px, pz, gx, gz)."""

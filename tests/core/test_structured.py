@@ -271,6 +271,37 @@ def test_compiled_stein_sum_equals_the_tensor_reference(bits, workers) -> None:
         assert err <= 1e-10, f"{('S_x', 'S_z', 'xi')[k]}: relative difference {err:.2e}"
 
 
+@pytest.mark.parametrize("per", ["particle", "knot"])
+@pytest.mark.parametrize("workers", [1, 2])
+def test_compiled_step_equals_the_tensor_reference(per, workers) -> None:
+    """``StructuredFactor.step`` (the second round's projection and the clipped step in one
+    kernel pass) against the same from the torch factor's projection and tensor operations."""
+    problem = _problem((1, 1, 1), b=3)
+    s = _solver("structured")
+    x = _particles(problem, n=4)
+    jac = _jacobian(s, problem, x)
+    pt = _pattern(problem, jac)
+    chol = factor_structured(compact_of(jac, pt), pt, s.reg, workers=workers)
+    ref = factor_structured(jac, pt, s.reg, kernel="torch")
+    assert chol.compiled and not ref.compiled
+    B, N, T, nv = x.shape
+    M, ni = B * N, jac.rows - jac.ne
+    g = torch.Generator().manual_seed(8)
+    Sx = torch.randn(T, M, nv, 1, generator=g, dtype=F64)
+    Sz = torch.randn(T, M, ni, 1, generator=g, dtype=F64)
+    xi = torch.randn(T, M, nv + ni, generator=g, dtype=F64)
+    coef, alpha_c, clip = -0.3, 0.8, 2.0
+    got = chol.step(Sx, Sz, xi, coef, alpha_c, clip, per == "knot", B)
+    px, pz = ref.project(jac, Sx, Sz)
+    d = (coef * torch.cat([px, pz], dim=-2)[..., 0] + alpha_c * xi).view(T, B, N, nv + ni)
+    norm = d.norm(dim=-1, keepdim=True) if per == "knot" else d.norm(dim=(0, 3), keepdim=True)
+    want = (d * torch.clamp(clip / norm, max=1.0)).permute(1, 2, 0, 3)
+    assert got.shape == want.shape == (B, N, T, nv + ni)
+    assert bool((got.norm(dim=-1) if per == "knot" else got.norm(dim=(2, 3))).max() <= clip * (1 + 1e-12))
+    err = float((got - want).abs().max() / want.abs().max())
+    assert err <= 1e-9, f"relative difference {err:.2e}"
+
+
 @pytest.mark.parametrize("columns", [1, 3, 4, 6, 10])
 def test_four_column_solve_equals_the_per_column_solve(columns) -> None:
     """``kernels.ksolve4`` (padded groups of four right-hand sides) against ``kernels.ksolve``,

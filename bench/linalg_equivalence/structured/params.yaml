@@ -1,2 +1,0 @@
-solver:
-  linalg: structured
