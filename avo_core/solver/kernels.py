@@ -819,6 +819,15 @@ def compile_all() -> float:
     b5, out5, jr5 = np.ones((T, M, nv, 5)), np.empty((T, M, nv, 5)), np.empty((T, M, m - 1, 5))
     ksolve4(*fixed, b5[..., :4], 1, out5[..., :4], 1, jr5[..., :4], 0, 1)
     ksolve(*fixed, b5[..., 4:], 1, out5[..., 4:], 0, np.ones((T, M, m, 1)), 1, jr5[..., 4:], 0, 1)
+    b1, out1, u1, jr1 = (
+        np.ones((T, M, nv, 1)),
+        np.empty((T, M, nv, 1)),
+        np.ones((T, M, m, 1)),
+        np.empty((T, M, m - 1, 1)),
+    )
+    ksolve(*fixed, b1, 1, out5[..., 4:], 0, u1, 1, jr5[..., 4:], 0, 1)
+    ksolve(*fixed, b5[..., 4:], 1, out1, 0, u1, 1, jr1, 0, 1)  # the resampling's projection
+    ksolve(*fixed, b1, 1, out1, 0, np.ones((T, M, m, 2))[..., 1:], 1, jr1, 0, 1)
     r = np.empty((T, M, m, 2))
     jvp(vals, ptr, col, cols, b, 0, r, 0, M)
     vjp(vals, ptr, col, cols, r, 0, out, 0, M)

@@ -1,0 +1,2 @@
+solver:
+  linalg: dense
