@@ -536,10 +536,9 @@ def _factor_numba(
     workers: int,
     index: Sequence[int] | None = None,
 ) -> Tensor:
-    """Factorise K into G, Y (and VL: J's entries; all float64, particles in groups of
-    ``kernels.LANES``) for every
-    particle (index None, the groups split over workers) or for the groups that hold the
-    particles ``index`` (the others of those groups come out as before: same inputs, same
+    """Factorise K into G, Y and VL (J's entries), all float64, the particles in groups of
+    ``kernels.LANES``: every group (index None, split over workers), or the groups that hold the
+    particles ``index`` (their other particles come out as before: same inputs, same
     operations); returns ok (M,) bool."""
     ok = torch.ones(jac.particles, dtype=torch.bool)
     f64 = torch.float64
