@@ -485,9 +485,9 @@ class StructuredFactor:
         jr = ws.get("shared_jr", (T, M, ni, n + 1), vx, dtype=f64)
         self._ksolve(shared.to(f64), sol[..., :ns], jr=jr[..., :ns], first_jr=ne, per=M // B)
         self._ksolve(vx.to(f64), sol[..., ns:n], jr=jr[..., ns:n], first_jr=ne)
-        zero = ws.get("zero_rhs", (T, M, nv, 1), vx, dtype=f64).zero_()
+        zero = vx.new_zeros(T, 1, nv, 1, dtype=f64)  # one zero column for every particle (per = M)
         u = (self.dinv.unsqueeze(-1) * r).to(f64)
-        self._ksolve(zero, sol[..., n:], u, 0, jr[..., n:], ne)
+        self._ksolve(zero, sol[..., n:], u, 0, jr[..., n:], ne, per=M)
         return sol, jr
 
     def solve(self, r: Tensor) -> Tensor:
