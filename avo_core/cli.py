@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 from importlib.metadata import entry_points
-from typing import Any
+from typing import Any, NoReturn
 
 from avo_core import __version__
 
@@ -162,10 +162,11 @@ def _sigterm(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, owns_process: bool = False) -> int:
     """Run one command. Ctrl-C or SIGTERM that reaches a command which does not handle it
     itself (the ROS tools, the launcher and the long commands do) ends it with exit 130 and one
-    line, never a traceback."""
+    line, never a traceback. ``owns_process``: this command is all the process does (:func:`run`),
+    so a command may end it (the ROS tools do, when their clean-up hangs)."""
     previous = None
     try:
         if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
@@ -181,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
             print("\navo: name a COMMAND (avo COMMAND --help for its options)", file=sys.stderr)
             return 2
         command = f"avo {args.command}"
+        args.owns_process = owns_process
         problem = join_network(args)
         if problem is not None:
             return fail(args.command, problem)
@@ -193,5 +195,10 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
+def run() -> NoReturn:
+    """The ``avo`` script and ``python -m avo_core.cli``: one command, in a process of its own."""
+    sys.exit(main(owns_process=True))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

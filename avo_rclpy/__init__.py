@@ -1,8 +1,9 @@
 """rclpy plumbing shared by the ROS-side packages (avo_ros, sim_bridge, hardware_bridge).
 
 Each of those depends on avo_core and on this package, never on one another. Here: the QoS
-profiles of the graph, :func:`run_node` (the ``main`` of every node process), :func:`exit_process`
-and message stamps from seconds.
+profiles of the graph, :func:`run_node` (the ``main`` of every node process), :func:`exit_process`,
+message stamps from seconds, and (``avo_rclpy.watchdog``) the exit watchdog of the command-line
+tools' clean-up.
 """
 
 from avo_rclpy.node import exit_process, run_node

@@ -20,24 +20,19 @@ def _launch(args: argparse.Namespace) -> int:
 def _guard(fn):  # noqa: ANN001, ANN202 - a small decorator for the tool commands
     def run(args: argparse.Namespace) -> int:
         name = f"avo {args.command} {getattr(args, f'{args.command}_command', '')}".rstrip()
-        code = _run_guarded(fn, args, name)
-        _exit_if_teardown_hung(code)
-        return code
+        if not getattr(args, "owns_process", False):  # main() called by a test or a library
+            return _run_guarded(fn, args, name)
+        from avo_core.config import ConfigError
+        from avo_ros.tools import owning_the_process, teardown_timeout
+
+        try:
+            timeout = teardown_timeout(args.params)
+        except ConfigError as exc:
+            print(f"{name}: --params: {exc}", file=sys.stderr)
+            return 2
+        return owning_the_process(lambda: _run_guarded(fn, args, name), timeout)
 
     return run
-
-
-def _exit_if_teardown_hung(code: int) -> None:
-    """End the process now with ``code`` when a tool's ROS clean-up hung (``tools.teardown_hung``):
-    the interpreter's exit would wait on the stuck DDS thread again."""
-    import os
-
-    from avo_ros.tools import teardown_hung
-
-    if teardown_hung.is_set():
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
 
 
 def _run_guarded(fn, args: argparse.Namespace, name: str) -> int:  # noqa: ANN001

@@ -29,6 +29,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from avo_core.config import load_config
+from avo_rclpy.watchdog import flush_and_arm
 
 
 class ToolError(RuntimeError):
@@ -88,12 +89,26 @@ _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 @contextmanager
 def tool(name: str) -> Iterator[Tool]:
     """A node in its own context; after Ctrl-C / SIGTERM the body raises :class:`Interrupted`
-    (any error raised once the stop has arrived counts as it)."""
+    (any error raised once the stop has arrived counts as it). The node and its context are
+    cleaned up when the block ends, or, inside :func:`owning_the_process`, once the command's exit
+    status is known."""
     stopped = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stopped.set()) for s in _STOP_SIGNALS}
     context = Context()
     node: Node | None = None
     executor: SingleThreadedExecutor | None = None
+
+    def clean_up() -> None:
+        try:
+            if executor is not None:
+                executor.shutdown(timeout_sec=0.5)
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown(context=context)
+        finally:  # a signal during the clean-up only notes the stop, as before it
+            for s, h in previous.items():
+                signal.signal(s, h)
+
     try:
         rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
         node = Node(name, context=context, start_parameter_services=False)
@@ -109,40 +124,57 @@ def tool(name: str) -> Iterator[Tool]:
             raise
         raise Interrupted from None  # a failure caused by the stop
     finally:
-        _teardown(executor, node, context)
-        for s, h in previous.items():
-            signal.signal(s, h)
+        if _deferred is not None:
+            _deferred.append(clean_up)
+        else:
+            clean_up()
 
 
-# How long a tool's ROS clean-up may take before the tool stops waiting for it. Once in a suite
-# run a stopped ``topic hz`` hung in the DDS participant's destruction (rclpy's destroy_node, in
-# Fast DDS) for over 30 s, its output already printed and nothing left to do.
-TEARDOWN_TIMEOUT_S = 5.0
-# Set when a clean-up did not finish in time: the command then ends the process at once with its
-# exit status (``avo_ros.commands``), because the interpreter's own exit would wait on it again.
-teardown_hung = threading.Event()
+# The clean-ups of the tools of a command that owns its process (owning_the_process), run once its
+# exit status is known; None elsewhere (a test or a library calling tool() cleans up in place).
+_deferred: list[Callable[[], None]] | None = None
 
 
-def _teardown(executor: SingleThreadedExecutor | None, node: Node | None, context: Context) -> None:
-    """Shut the executor down, destroy the node and the context, on a thread of its own that the
-    caller waits for up to TEARDOWN_TIMEOUT_S; past that, say so and mark ``teardown_hung``."""
+def owning_the_process(command: Callable[[], int], timeout_s: float) -> int:
+    """Run ``command`` (its exit status) as the one command of this process (``avo topic ...``
+    from a shell): its tools' ROS clean-up waits until the status is known, its output is flushed,
+    and the clean-up runs under an :class:`avo_rclpy.watchdog.ExitWatchdog` that ends the process
+    with that status if the clean-up has not finished within ``timeout_s``.
 
-    def work() -> None:
-        if executor is not None:
-            executor.shutdown(timeout_sec=0.5)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
+    Why: Fast DDS can spin without end in a participant's destruction, holding the GIL
+    (avo_rclpy.watchdog says when). The tool's work is done by then, and its exit status is what a
+    script reads; what is skipped is only the participant's goodbye (the others drop it at its lease).
+    """
+    global _deferred
+    if _deferred is not None:
+        raise RuntimeError("owning_the_process: a command already owns this process")
+    _deferred = []
+    status = 1  # an exception escaping the command: Python's status for it
+    try:
+        status = command()
+        return status
+    except KeyboardInterrupt:
+        status = 130
+        raise
+    finally:
+        pending, _deferred = _deferred, None
+        if pending:
+            _clean_up_all(pending, status, timeout_s)
 
-    worker = threading.Thread(target=work, name="avo-tool-teardown", daemon=True)
-    worker.start()
-    worker.join(TEARDOWN_TIMEOUT_S)
-    if worker.is_alive():
-        teardown_hung.set()
-        print(
-            f"(the ROS clean-up did not finish within {TEARDOWN_TIMEOUT_S:g} s; not waiting for it)",
-            file=sys.stderr,
-        )
+
+def _clean_up_all(pending: list[Callable[[], None]], status: int, timeout_s: float) -> None:
+    watchdog = flush_and_arm(timeout_s, status, "avo")
+    try:
+        for clean_up in reversed(pending):
+            clean_up()
+    finally:
+        if watchdog is not None:
+            watchdog.cancel()
+
+
+def teardown_timeout(params: str | None) -> float:
+    """ros.tools.teardown_timeout_s: how long a tool's ROS clean-up may take (owning_the_process)."""
+    return float(load_config(params)["ros"]["tools"]["teardown_timeout_s"])
 
 
 def import_message(type_name: str) -> type:

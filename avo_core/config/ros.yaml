@@ -235,6 +235,11 @@ tools:
   task_status_settle_s: 0.5
   # `avo task status`: how many of the latched events it prints (the newest).
   task_status_events: 8
+  # A tool run from the command line (`avo topic|bag|task|view`) cleans up its node once its exit
+  # status is known; a clean-up still running after this long (s) ends the process with that status
+  # (Fast DDS can spin without end in a participant's destruction: avo_rclpy/watchdog.py). A clean
+  # one took 8-55 ms (a node with one subscription, 2 loaded cores). At least 0.5.
+  teardown_timeout_s: 2.0
 
 faults:
   # `avo faults` (avo_ros/faults.py, README "Faults"): each row injects one fault into the launched

@@ -346,6 +346,7 @@ class Tools(Section):
     task_service_timeout_s: Positive
     task_status_settle_s: NonNegative
     task_status_events: Count
+    teardown_timeout_s: Annotated[float, num(ge=0.5)]
 
 
 class FaultRow(Section):

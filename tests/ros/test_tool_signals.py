@@ -42,7 +42,10 @@ def _start(argv: list[str]) -> subprocess.Popen:
         stderr=subprocess.PIPE,
         text=True,
         # PYTHONFAULTHANDLER: a tool that hangs after its signal is sent SIGABRT, and prints where
-        # each of its threads was (one hang in `make test`'s run of 24 Dec 2026, not reproduced)
+        # each of its threads was. The hang seen so (CI, 25 Dec 2026: destroy_node) was Fast DDS
+        # spinning in the participant's destruction while the other tools' participants left;
+        # 1 run in 43 here. The tools now end at ros.tools.teardown_timeout_s with their status
+        # (avo_rclpy/watchdog.py, tests/ros/test_tool_teardown.py).
         env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"},
     )
 
