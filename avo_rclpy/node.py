@@ -28,8 +28,34 @@ from rclpy.task import Future
 
 from avo_core.config import ConfigError, load_config
 from avo_core.network import NetworkError, apply_network_defaults
+from avo_rclpy.watchdog import flush_and_arm
 
 NodeFactory = Callable[[dict[str, Any], argparse.Namespace, Context], Node]
+
+
+class GraphNode(Node):
+    """rclpy's Node, for the nodes of the graph: run by :func:`run_node`, the ROS part of its
+    clean-up (rclpy's ``destroy_node``, in which Fast DDS destroys the process's participant with
+    its last node) runs under an exit watchdog. Fast DDS can spin without end there, holding the
+    GIL, when other participants leave at the same moment, as the whole graph does on Ctrl-C
+    (avo_rclpy/watchdog.py); past ``ros.node.teardown_timeout_s`` the process then ends with its
+    exit status instead of waiting for the launcher's SIGTERM and SIGKILL.
+
+    A subclass releases its own resources first (the CAN driver's servo-off, its threads' joins)
+    and calls ``super().destroy_node()`` last: that work is not timed. Constructed anywhere else
+    (a test), a GraphNode is a plain Node."""
+
+    # Set by run_node just before it destroys the node: (seconds, exit status, who).
+    _clean_up_watchdog: tuple[float, int, str] | None = None
+
+    def destroy_node(self) -> None:
+        armed = self._clean_up_watchdog
+        watchdog = flush_and_arm(*armed) if armed is not None else None
+        try:
+            super().destroy_node()
+        finally:
+            if watchdog is not None:
+                watchdog.cancel()
 
 
 def run_node(
@@ -71,6 +97,7 @@ def run_node(
         print(f"{description}: {exc}", file=sys.stderr)
         return 2
     wake = float(cfg["ros"]["node"]["spin_timeout_s"])
+    teardown = float(cfg["ros"]["node"]["teardown_timeout_s"])
     if not wake > 0:
         print(f"{description}: ros.node.spin_timeout_s must be > 0 (seconds), got {wake}", file=sys.stderr)
         return 2
@@ -144,6 +171,9 @@ def run_node(
         finally:
             shutdown_executor(executor, description)
     finally:
+        if isinstance(node, GraphNode):
+            failing = sys.exc_info()[0] is not None  # an exception on its way out: Python's status 1
+            node._clean_up_watchdog = (teardown, 1 if failing else 0, description)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)

@@ -14,10 +14,9 @@ task start`` still in ``destroy_node`` 30 s after its SIGTERM), and here in 1 of
 ``tests/ros/test_tool_signals.py``, where gdb showed that pair of threads: the clean-up looping in
 ``set_listener``, a UDP receive thread blocked on the mutex in ``onReaderDiscovery``.
 
-Used by the command-line tools (``avo_ros.tools.owning_the_process``). The graph's nodes are not
-armed: their ``destroy_node`` overrides do work that must not be cut short (the CAN driver's
-servo-off, joins of the planner's and the sim's threads), and the launcher already ends a node
-that does not stop (SIGTERM, its stacks, SIGKILL: ``ros.launcher``).
+Used by the command-line tools (``avo_ros.tools.owning_the_process``) and by the graph's nodes
+(``avo_rclpy.GraphNode`` run by ``run_node``), around rclpy's own clean-up only: a node's own
+(the CAN driver's servo-off, its threads' joins) runs before, untimed.
 
 How: a POSIX timer (``timer_create`` with ``SIGEV_THREAD``). At the deadline the C library starts
 a thread of its own that calls ``_exit(status)``: no interpreter state is touched, so a held GIL

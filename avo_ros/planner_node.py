@@ -65,7 +65,6 @@ from avo_msgs.msg import ContactMode, Plan, TaskEvent, TaskState
 from avo_msgs.srv import EvaluateValue
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from avo_core.planner import Pipeline, PipelineSettings, PipelineStats, Prepared, SubtaskPlanner
@@ -73,7 +72,7 @@ from avo_core.planner import subtask_planner as make_subtask_planner
 from avo_core.task import TaskSpec, task_from_config
 from avo_core.task.spec import SubTask
 from avo_core.value import LogOnce
-from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
+from avo_rclpy import GraphNode, exit_process, latched_qos, reliable_qos, run_node
 from avo_ros.common import logged_publisher, node_options, now_s
 from avo_ros.planner_io import (
     EVENT_NAMES,
@@ -101,7 +100,7 @@ class PlannerAbort(Exception):
     """The planner cannot go on; the message is the ABORTED event's detail."""
 
 
-class PlannerNode(Node):
+class PlannerNode(GraphNode):
     """The node shell (subscriptions store messages) and the worker protocol (one task at a time,
     waits that abort on a stall); each step executes what avo_core.planner returns."""
 

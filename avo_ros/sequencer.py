@@ -39,7 +39,6 @@ import numpy as np
 from avo_msgs.msg import ContactMode, TaskEvent, TaskState
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
@@ -48,12 +47,12 @@ from avo_core.robots.names import JOINT_NAMES
 from avo_core.task.outcome import DropRule
 from avo_core.task.sequence import Event, EventKind, TaskSequencer
 from avo_core.task.spec import TaskSpecError, task_from_config
-from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node
+from avo_rclpy import GraphNode, exit_process, latched_qos, reliable_qos, run_node
 from avo_ros.common import node_options, now_s
 from avo_ros.state_estimator import HAND_STATUS, hand_servo_problem
 
 
-class SequencerNode(Node):
+class SequencerNode(GraphNode):
     def __init__(self, cfg: dict[str, Any], context: Context | None = None) -> None:
         super().__init__("avo_sequencer", context=context, **node_options(cfg))
         ros = cfg["ros"]

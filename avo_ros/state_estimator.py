@@ -28,11 +28,10 @@ from avo_msgs.msg import TaskState
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from avo_core.estimation import JOINT_NAMES, EstimatorConfig, FusedState, Pacer, StateFuser
-from avo_rclpy import exit_process, latched_qos, reliable_qos, run_node, sensor_qos
+from avo_rclpy import GraphNode, exit_process, latched_qos, reliable_qos, run_node, sensor_qos
 from avo_ros.common import node_options, now_s
 
 HAND_STATUS = "allegro_can"  # the CAN driver's DiagnosticStatus name
@@ -75,7 +74,7 @@ def to_message(est: FusedState, stamp: Any) -> TaskState:
     return msg
 
 
-class StateEstimatorNode(Node):
+class StateEstimatorNode(GraphNode):
     def __init__(self, cfg: dict[str, Any], context: Context | None = None) -> None:
         super().__init__("avo_state_estimator", context=context, **node_options(cfg))
         ros = cfg["ros"]

@@ -24,15 +24,14 @@ import numpy as np
 import torch
 from avo_msgs.srv import EvaluateValue
 from rclpy.context import Context
-from rclpy.node import Node
 
 from avo_core.runtime import torch_threads
 from avo_core.value import ValueEnsemble, load_mode_ensembles, select_members
-from avo_rclpy import exit_process, run_node
+from avo_rclpy import GraphNode, exit_process, run_node
 from avo_ros.common import float64_field
 
 
-class ValueServerNode(Node):
+class ValueServerNode(GraphNode):
     def __init__(
         self,
         cfg: dict[str, Any],

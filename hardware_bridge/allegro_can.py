@@ -31,11 +31,10 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.context import Context
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from avo_rclpy import exit_process, latched_qos, qos, run_node, to_time
+from avo_rclpy import GraphNode, exit_process, latched_qos, qos, run_node, to_time
 from hardware_bridge.driver import AllegroDriver, DriverState
 from hardware_bridge.emulator import HandEmulator
 from hardware_bridge.joints import JOINT_NAMES
@@ -43,7 +42,7 @@ from hardware_bridge.loop_process import LoopProcess, open_bus
 from hardware_bridge.rosnode import QueuedLog
 
 
-class AllegroCanNode(Node):
+class AllegroCanNode(GraphNode):
     """``AllegroCanNode(cfg, emulate=False)``: opens the bus, starts the driver (and emulator)."""
 
     def __init__(self, cfg: dict[str, Any], context: Context | None = None, emulate: bool = False) -> None:

@@ -41,10 +41,9 @@ from avo_msgs.srv import InjectFault
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.context import Context
-from rclpy.node import Node
 
 from avo_core.objects.rotations_np import quat_angle, quat_conjugate, quat_multiply, quat_rotate
-from avo_rclpy import exit_process, qos, run_node, to_time
+from avo_rclpy import GraphNode, exit_process, qos, run_node, to_time
 
 
 @dataclass
@@ -113,7 +112,7 @@ class MocapFilter:
         return Verdict(True, "ok", pw, qw)
 
 
-class ViconAdapterNode(Node):
+class ViconAdapterNode(GraphNode):
     def __init__(self, cfg: dict[str, Any], context: Context | None = None, emulate: bool = False) -> None:
         super().__init__("vicon_adapter", context=context)
         vc = cfg["hardware"]["vicon"]

@@ -25,12 +25,11 @@ from typing import Any
 
 import numpy as np
 from rclpy.context import Context
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from avo_core.robots.command_policy import check_joint_command
-from avo_rclpy import exit_process, qos, run_node
+from avo_rclpy import GraphNode, exit_process, qos, run_node
 from hardware_bridge.joints import JOINT_INDEX, JOINT_NAMES, N_JOINTS, joint_limits
 
 # Wonik finger digit -> our finger block (index 0, middle 1, ring 2, thumb 3)
@@ -86,7 +85,7 @@ def wonik_to_ours(
     return np.array([values[pos[w]] for w in wonik], dtype=np.float64)
 
 
-class WonikAdapterNode(Node):
+class WonikAdapterNode(GraphNode):
     def __init__(self, cfg: dict[str, Any], context: Context | None = None) -> None:
         super().__init__("wonik_adapter", context=context)
         wk, cmd = cfg["hardware"]["wonik"], cfg["hardware"]["command"]

@@ -33,13 +33,12 @@ import numpy as np
 from avo_msgs.srv import InjectFault, ResetSim
 from geometry_msgs.msg import TransformStamped
 from rclpy.context import Context
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from avo_core.robots.command_policy import CommandPolicy, CommandResult
 from avo_core.robots.names import JOINT_NAMES
-from avo_rclpy import exit_process, qos, run_node, to_time
+from avo_rclpy import GraphNode, exit_process, qos, run_node, to_time
 from sim_bridge.env import InfeasibleStartError, ScrewdriverEnv
 from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
 
@@ -47,7 +46,7 @@ from sim_bridge.sensors import RateSampler, ViconEmulator, interpolate
 FAULT_STREAMS = ("mocap", "joint_states", "clock")
 
 
-class SimBridgeNode(Node):
+class SimBridgeNode(GraphNode):
     """``SimBridgeNode(cfg)``: resets the world with ``sim.node.seed`` and starts the physics."""
 
     def __init__(self, cfg: dict[str, Any], context: Context | None = None, start: bool = True) -> None:

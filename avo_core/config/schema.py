@@ -310,6 +310,7 @@ class ValueServer(Section):
 class RosNode(Section):
     spin_timeout_s: Positive
     executor: Annotated[str, choice("events", "single_threaded")]
+    teardown_timeout_s: Annotated[float, num(ge=0.5)]
 
 
 class Demo(Section):

@@ -164,3 +164,80 @@ def test_an_executor_whose_shutdown_fails_is_kept_and_the_node_still_exits_0(tmp
     out = res.stdout + res.stderr
     assert "callbacks remaining" not in out and res.returncode == 0, (res.returncode, out)
     assert "listener_node: the executor's shutdown failed (Failed to clear the on new message" in out, out
+
+
+# A GraphNode whose own clean-up takes 1.5 s (longer than ros.node.teardown_timeout_s, 1 s), then
+# rclpy's destroy_node hangs holding the GIL, as Fast DDS's spin in a participant's destruction does
+# (avo_rclpy/watchdog.py). It stops itself as the quiet node does.
+HUNG_CLEAN_UP_NODE = """
+import ctypes
+import threading
+import time
+
+import rclpy.node
+
+from avo_rclpy import GraphNode, run_node
+
+
+def stuck_in_rclpy_destroy_node(self):
+    ctypes.PyDLL(None).sleep(60)
+
+
+rclpy.node.Node.destroy_node = stuck_in_rclpy_destroy_node
+
+
+class SlowToClose(GraphNode):
+    def __init__(self, context):
+        super().__init__("slow_to_close", context=context)
+        threading.Thread(target=self._stop_quietly, args=(context,), daemon=True).start()
+
+    def _stop_quietly(self, context):
+        time.sleep(0.5)
+        with context.handle:
+            context.handle.shutdown()
+
+    def destroy_node(self):
+        time.sleep(1.5)  # its own resources: not cut short
+        print("own clean-up done", flush=True)
+        super().destroy_node()
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_node(lambda cfg, args, ctx: SlowToClose(ctx), None, "slow_node"))
+"""
+
+
+def test_a_graph_node_whose_rclpy_clean_up_hangs_exits_0_after_its_own_clean_up(tmp_path: Path) -> None:
+    script = tmp_path / "hung_clean_up_node.py"
+    script.write_text(HUNG_CLEAN_UP_NODE)
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    took = time.monotonic() - t0
+    assert proc.returncode == 0, (proc.stdout, proc.stderr)
+    assert "own clean-up done" in proc.stdout, (proc.stdout, proc.stderr)
+    assert "stuck_in_rclpy_destroy_node" in proc.stderr, proc.stderr  # where it hung
+    assert 2.5 <= took < 30.0, took  # 0.5 s up, 1.5 s of its own, then 1 s of rclpy's
+
+
+def test_every_node_the_launcher_starts_is_a_graph_node() -> None:
+    """So that each one's rclpy clean-up has the watchdog (GraphNode)."""
+    import importlib
+    import inspect
+
+    from rclpy.node import Node
+
+    from avo_core.config import load_config
+    from avo_rclpy import GraphNode
+
+    modules = sorted(load_config()["ros"]["launcher"]["on_exit"])
+    assert len(modules) >= 8, modules
+    for name in modules:
+        module = importlib.import_module(name)
+        nodes = [
+            c
+            for _, c in inspect.getmembers(module, inspect.isclass)
+            if c.__module__ == name and issubclass(c, Node)
+        ]
+        assert nodes, f"{name} defines no Node"
+        for c in nodes:
+            assert issubclass(c, GraphNode), f"{name}.{c.__name__} is a plain rclpy Node"
