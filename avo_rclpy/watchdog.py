@@ -97,8 +97,7 @@ class _ExitTimer:
         if libc.timer_create(_CLOCK_MONOTONIC, ctypes.byref(event), ctypes.byref(self._timer)) != 0:
             raise OSError(ctypes.get_errno(), "timer_create failed")
         when = _Itimerspec()
-        when.value.sec = int(seconds)
-        when.value.nsec = max(1, int(round((seconds - int(seconds)) * 1e9)))  # 0 0 would disarm
+        when.value.sec, when.value.nsec = divmod(max(1, round(seconds * 1e9)), 1_000_000_000)  # 0 disarms
         if libc.timer_settime(self._timer, 0, ctypes.byref(when), None) != 0:
             errno = ctypes.get_errno()
             libc.timer_delete(self._timer)

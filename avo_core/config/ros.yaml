@@ -149,9 +149,9 @@ node:
   executor: events
   # A node's ROS clean-up (rclpy's destroy_node, after the node's own: avo_rclpy.GraphNode) still
   # running after this long (s) ends the process with its status: Fast DDS can spin without end
-  # there when other participants leave at once (avo_rclpy/watchdog.py). With the node's own
-  # clean-up and the stop's notice (spin_timeout_s) it stays within launcher.sigint_timeout_s. A
-  # clean one took 8-55 ms (ros.tools.teardown_timeout_s). At least 0.5.
+  # there when other participants leave at once (avo_rclpy/watchdog.py). With the stop's notice
+  # (spin_timeout_s) and a short clean-up of the node's own, a hung node still ends within
+  # launcher.sigint_timeout_s. A clean one took 8-55 ms (ros.tools.teardown_timeout_s). At least 0.5.
   teardown_timeout_s: 1.0
 
 demo:
