@@ -23,8 +23,8 @@ from avo_ros import tools
 
 pytestmark = pytest.mark.ros
 
-# A process whose first arguments are a Python snippet run before the command (argv[1]), then the
-# avo command line: destroy_node holds the GIL for 60 s.
+# `python -c _HANG ARGS...` runs the avo command line ARGS as the `avo` script does, with rclpy's
+# destroy_node holding the GIL for 60 s.
 _HANG = textwrap.dedent(
     """
     import ctypes, sys
