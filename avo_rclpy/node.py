@@ -28,7 +28,7 @@ from rclpy.task import Future
 
 from avo_core.config import ConfigError, load_config
 from avo_core.network import NetworkError, apply_network_defaults
-from avo_rclpy.watchdog import flush_and_arm
+from avo_rclpy.watchdog import flush_and_arm, flush_standard_streams
 
 NodeFactory = Callable[[dict[str, Any], argparse.Namespace, Context], Node]
 
@@ -257,9 +257,5 @@ def exit_process(code: int) -> NoReturn:
     standard streams are flushed first; nothing of ours relies on atexit.
     """
     logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
+    flush_standard_streams()
     os._exit(code)

@@ -139,14 +139,19 @@ class ExitWatchdog:
         self.cancel()
 
 
-def flush_and_arm(seconds: float, status: int, who: str) -> ExitWatchdog | None:
-    """Flush the standard streams, then ``ExitWatchdog(seconds, status)``; None, with one line on
-    stderr naming ``who``, where there is no such timer (the caller goes on without one)."""
+def flush_standard_streams() -> None:
+    """Flush stdout and stderr before an ``_exit``; a stream that is gone (a closed pipe) is skipped."""
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError):
             pass
+
+
+def flush_and_arm(seconds: float, status: int, who: str) -> ExitWatchdog | None:
+    """Flush the standard streams, then ``ExitWatchdog(seconds, status)``; None, with one line on
+    stderr naming ``who``, where there is no such timer (the caller goes on without one)."""
+    flush_standard_streams()
     try:
         return ExitWatchdog(seconds, status)
     except OSError as exc:
